@@ -1,0 +1,313 @@
+//! Model configuration: every architectural choice of SPEC §3 as a field, with presets and
+//! validation. The config travels with the weights (safetensors metadata) and the graphs
+//! (ONNX `metadata_props`), so a file always explains itself.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// Kind of dense description network γ.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BackboneKind {
+    /// SuperPoint-style VGG: conv1a/b … conv4a/b, max-pool after stages 1–3, convDa, convDb.
+    Vgg,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BackboneConfig {
+    pub kind: BackboneKind,
+    /// Channel widths of the four conv stages (conv1 … conv4).
+    pub widths: [usize; 4],
+    /// Width of the descriptor head's hidden layer (convDa).
+    pub head_width: usize,
+}
+
+impl BackboneConfig {
+    /// Output stride of the dense map.
+    pub fn stride(&self) -> usize {
+        match self.kind {
+            BackboneKind::Vgg => 8,
+        }
+    }
+}
+
+/// Type of one GNN layer: attention over the own keypoints or the other image's.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LayerKind {
+    #[serde(rename = "self")]
+    SelfAttention,
+    #[serde(rename = "cross")]
+    CrossAttention,
+}
+
+/// Single arm (SuperGlue-like, the paper's models #1/#2) or the three arms match/alpha/beta.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ArmMode {
+    Single,
+    Multi,
+}
+
+/// Which auxiliary heads (training only, optional graph outputs) the model has.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AuxConfig {
+    /// φ: overlap probability on the match-arm features.
+    pub overlap: bool,
+    /// ψ_A, ψ_B: near/far depth region on the alpha and beta features (multi-arm only).
+    pub depth: bool,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    pub backbone: BackboneConfig,
+    /// D, the descriptor and feature width.
+    pub descriptor_dim: usize,
+    /// h, the number of attention heads (contiguous channel blocks of D/h).
+    pub heads: usize,
+    /// GNN layer types in order.
+    pub layers: Vec<LayerKind>,
+    /// Hidden widths of the keypoint encoder; its input is 2 and its output D.
+    pub kenc_widths: Vec<usize>,
+    /// Hidden widths of each arm MLP; input and output are D.
+    pub arm_widths: Vec<usize>,
+    pub arms: ArmMode,
+    /// Whether `arm.match` is an MLP (true) or the identity (false, single arm only: what a
+    /// SuperGlue import produces).
+    pub match_arm: bool,
+    pub aux: AuxConfig,
+    /// T, the default number of Sinkhorn iterations (an export may override it).
+    pub sinkhorn_iterations: usize,
+    /// A match is kept when exp(P[i, j]) exceeds this.
+    pub match_threshold: f32,
+}
+
+/// Names of the presets `ModelConfig::preset` knows.
+pub const PRESETS: &[&str] = &[
+    "superglue-size",
+    "superglue-size-single",
+    "tiny",
+    "tiny-single",
+];
+
+impl ModelConfig {
+    pub fn preset(name: &str) -> Result<Self> {
+        let config = match name {
+            "superglue-size" => Self::superglue_size(),
+            "superglue-size-single" => Self::superglue_size().single_arm(),
+            "tiny" => Self::tiny(),
+            "tiny-single" => Self::tiny().single_arm(),
+            _ => {
+                return Err(Error::Config(format!(
+                    "unknown preset `{name}` (known: {})",
+                    PRESETS.join(", ")
+                )))
+            }
+        };
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// The size of SuperGlue's outdoor model: D = 256, 4 heads, [self, cross] × 9.
+    fn superglue_size() -> Self {
+        Self {
+            backbone: BackboneConfig {
+                kind: BackboneKind::Vgg,
+                widths: [64, 64, 128, 128],
+                head_width: 256,
+            },
+            descriptor_dim: 256,
+            heads: 4,
+            layers: alternating_layers(9),
+            kenc_widths: vec![32, 64, 128, 256],
+            arm_widths: vec![256],
+            arms: ArmMode::Multi,
+            match_arm: true,
+            aux: AuxConfig {
+                overlap: true,
+                depth: true,
+            },
+            sinkhorn_iterations: 100,
+            match_threshold: 0.2,
+        }
+    }
+
+    /// Small enough to train on a 2-core machine (about 0.4M parameters).
+    fn tiny() -> Self {
+        Self {
+            backbone: BackboneConfig {
+                kind: BackboneKind::Vgg,
+                widths: [16, 32, 64, 64],
+                head_width: 128,
+            },
+            descriptor_dim: 64,
+            heads: 4,
+            layers: alternating_layers(2),
+            kenc_widths: vec![32, 64],
+            arm_widths: vec![64],
+            arms: ArmMode::Multi,
+            match_arm: true,
+            aux: AuxConfig {
+                overlap: true,
+                depth: true,
+            },
+            sinkhorn_iterations: 20,
+            match_threshold: 0.2,
+        }
+    }
+
+    /// The single-arm twin: the match matrix only, no depth heads (they need alpha/beta).
+    fn single_arm(mut self) -> Self {
+        self.arms = ArmMode::Single;
+        self.aux.depth = false;
+        self
+    }
+
+    pub fn from_json(text: &str) -> Result<Self> {
+        let config: Self = serde_json::from_str(text)
+            .map_err(|e| Error::Config(format!("invalid model config JSON: {e}")))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).expect("a config always serialises")
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let fail = |msg: String| Err(Error::Config(msg));
+        let d = self.descriptor_dim;
+        if d == 0 {
+            return fail("descriptor_dim must be positive".into());
+        }
+        if self.heads == 0 || d % self.heads != 0 {
+            return fail(format!(
+                "heads = {} must be positive and divide descriptor_dim = {d}",
+                self.heads
+            ));
+        }
+        if self.backbone.widths.contains(&0) || self.backbone.head_width == 0 {
+            return fail(format!(
+                "backbone widths must be positive (widths {:?}, head_width {})",
+                self.backbone.widths, self.backbone.head_width
+            ));
+        }
+        if self.kenc_widths.contains(&0) {
+            return fail(format!(
+                "kenc_widths must be positive: {:?}",
+                self.kenc_widths
+            ));
+        }
+        if self.arm_widths.contains(&0) {
+            return fail(format!(
+                "arm_widths must be positive: {:?}",
+                self.arm_widths
+            ));
+        }
+        if self.aux.depth && self.arms == ArmMode::Single {
+            return fail("aux.depth needs the alpha and beta arms: set arms = \"multi\"".into());
+        }
+        if !self.match_arm && self.arms == ArmMode::Multi {
+            return fail(
+                "match_arm = false (identity) is only allowed for single-arm models".into(),
+            );
+        }
+        if (self.aux.overlap || self.aux.depth) && d < 4 {
+            return fail(format!(
+                "auxiliary heads need descriptor_dim >= 4 (D/4 wide), got {d}"
+            ));
+        }
+        if self.sinkhorn_iterations == 0 {
+            return fail("sinkhorn_iterations must be at least 1".into());
+        }
+        if !(self.match_threshold.is_finite() && (0.0..1.0).contains(&self.match_threshold)) {
+            return fail(format!(
+                "match_threshold must be in [0, 1), got {}",
+                self.match_threshold
+            ));
+        }
+        Ok(())
+    }
+
+    /// The arms in graph order (match, alpha, beta), as named by `sinkhorn.<arm>.bin_score`.
+    pub fn arm_names(&self) -> &'static [&'static str] {
+        match self.arms {
+            ArmMode::Single => &["match"],
+            ArmMode::Multi => &["match", "alpha", "beta"],
+        }
+    }
+
+    /// Full widths of the keypoint encoder: [2, hidden…, D].
+    pub fn kenc_dims(&self) -> Vec<usize> {
+        std::iter::once(2)
+            .chain(self.kenc_widths.iter().copied())
+            .chain(std::iter::once(self.descriptor_dim))
+            .collect()
+    }
+
+    /// Full widths of an arm MLP: [D, hidden…, D].
+    pub fn arm_dims(&self) -> Vec<usize> {
+        let d = self.descriptor_dim;
+        std::iter::once(d)
+            .chain(self.arm_widths.iter().copied())
+            .chain(std::iter::once(d))
+            .collect()
+    }
+
+    /// Widths of an auxiliary head: D → D/2 → D/4 → 1.
+    pub fn aux_dims(&self) -> Vec<usize> {
+        let d = self.descriptor_dim;
+        vec![d, d / 2, d / 4, 1]
+    }
+}
+
+fn alternating_layers(pairs: usize) -> Vec<LayerKind> {
+    (0..pairs)
+        .flat_map(|_| [LayerKind::SelfAttention, LayerKind::CrossAttention])
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_validate_and_round_trip_through_json() {
+        for name in PRESETS {
+            let config = ModelConfig::preset(name).unwrap();
+            assert_eq!(ModelConfig::from_json(&config.to_json()).unwrap(), config);
+        }
+    }
+
+    #[test]
+    fn superglue_size_has_the_papers_shape() {
+        let c = ModelConfig::preset("superglue-size").unwrap();
+        assert_eq!((c.descriptor_dim, c.heads, c.layers.len()), (256, 4, 18));
+        assert_eq!(c.backbone.widths, [64, 64, 128, 128]);
+        assert_eq!(c.kenc_dims(), vec![2, 32, 64, 128, 256, 256]);
+    }
+
+    #[test]
+    fn invalid_configs_are_named() {
+        let mut c = ModelConfig::preset("tiny").unwrap();
+        c.heads = 5;
+        assert!(c.validate().unwrap_err().to_string().contains("heads = 5"));
+        let mut c = ModelConfig::preset("tiny-single").unwrap();
+        c.aux.depth = true;
+        assert!(c.validate().unwrap_err().to_string().contains("aux.depth"));
+        let err = ModelConfig::from_json(r#"{"descriptor_dim": 3}"#).unwrap_err();
+        assert!(err.to_string().contains("missing field"), "{err}");
+        let mut json: serde_json::Value = serde_json::from_str(&c.to_json()).unwrap();
+        json["colour"] = "blue".into();
+        let err = ModelConfig::from_json(&json.to_string()).unwrap_err();
+        assert!(err.to_string().contains("unknown field `colour`"), "{err}");
+        assert!(ModelConfig::preset("huge")
+            .unwrap_err()
+            .to_string()
+            .contains("huge"));
+    }
+}

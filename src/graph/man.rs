@@ -1,0 +1,267 @@
+//! Assembles the three graphs of SPEC §4 (full, matcher, backbone) from the components, in
+//! the order of SPEC §3.
+
+use tract_onnx::pb;
+
+use super::builder::{Dim, Elem, GraphBuilder, Value, DEFAULT_OPSET};
+use super::{arms, aux, backbone, gnn, kenc, matcher, sampler, sinkhorn};
+use crate::config::ArmMode;
+use crate::error::{Error, Result};
+use crate::weights::{aux_heads, Weights, CONFIG_KEY};
+
+/// Which graph of SPEC §4 to emit.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum GraphKind {
+    /// Images and keypoints in, matches out.
+    Full,
+    /// Keypoints and descriptors in, matches out.
+    Matcher,
+    /// Image in, dense descriptor map out.
+    Backbone,
+}
+
+impl GraphKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            GraphKind::Full => "full",
+            GraphKind::Matcher => "matcher",
+            GraphKind::Backbone => "backbone",
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct ExportOptions {
+    pub graph: GraphKind,
+    pub opset: i64,
+    /// Overrides the config's Sinkhorn iteration count.
+    pub sinkhorn_iterations: Option<usize>,
+    pub with_log_assignment: bool,
+    pub with_aux: bool,
+}
+
+impl ExportOptions {
+    pub fn new(graph: GraphKind) -> Self {
+        Self {
+            graph,
+            opset: DEFAULT_OPSET,
+            sinkhorn_iterations: None,
+            with_log_assignment: false,
+            with_aux: false,
+        }
+    }
+}
+
+/// Metadata keys besides the config.
+pub const GRAPH_KEY: &str = "man.graph";
+pub const ITERATIONS_KEY: &str = "man.sinkhorn_iterations";
+
+/// Builds the ONNX model of `options.graph` for these weights.
+pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::ModelProto> {
+    let config = &weights.config;
+    let iterations = options
+        .sinkhorn_iterations
+        .unwrap_or(config.sinkhorn_iterations);
+    if iterations == 0 {
+        return Err(Error::Graph("--sinkhorn-iters must be at least 1".into()));
+    }
+    if options.graph == GraphKind::Backbone && (options.with_aux || options.with_log_assignment) {
+        return Err(Error::Graph(
+            "the backbone graph has no log_assignment or auxiliary outputs".into(),
+        ));
+    }
+    if options.with_aux && aux_heads(config).is_empty() {
+        return Err(Error::Graph(
+            "--with-aux: this model has no auxiliary heads".into(),
+        ));
+    }
+    let mut g = GraphBuilder::new(weights, options.opset)?;
+    let d = config.descriptor_dim as i64;
+    let image_dims = |h, w| [Dim::Fixed(1), Dim::Fixed(1), Dim::Named(h), Dim::Named(w)];
+    let keypoint_doc =
+        "keypoint coordinates (x, y) in pixels, (0, 0) the centre of the top-left pixel";
+    let image_doc = "grayscale image in [0, 1]";
+    let doc = match options.graph {
+        GraphKind::Backbone => {
+            let image = g.input("image", Elem::F32, &image_dims("H", "W"), image_doc);
+            let dense = backbone::backbone(&mut g, &image);
+            let dims = [
+                Dim::Fixed(1),
+                Dim::Fixed(d),
+                Dim::Named("Hs"),
+                Dim::Named("Ws"),
+            ];
+            g.output(
+                &dense,
+                "dense",
+                Elem::F32,
+                &dims,
+                "dense descriptors, L2-normalised per pixel",
+            );
+            "MAN backbone graph: image [1, 1, H, W] -> dense [1, D, H/8, W/8]. Needs H, W >= 8."
+                .to_string()
+        }
+        GraphKind::Full => {
+            let image0 = g.input("image0", Elem::F32, &image_dims("H0", "W0"), image_doc);
+            let image1 = g.input("image1", Elem::F32, &image_dims("H1", "W1"), image_doc);
+            let kp0 = keypoints_input(&mut g, "keypoints0", "M", keypoint_doc);
+            let kp1 = keypoints_input(&mut g, "keypoints1", "N", keypoint_doc);
+            let sides = [(&image0, &kp0), (&image1, &kp1)].map(|(image, kp)| {
+                let dense = backbone::backbone(&mut g, image);
+                let descriptors = sampler::sample_descriptors(&mut g, &dense, kp);
+                (descriptors, image_size(&mut g, image))
+            });
+            let [(desc0, size0), (desc1, size1)] = sides;
+            matcher_core(
+                &mut g,
+                [&kp0, &kp1],
+                [&desc0, &desc1],
+                [&size0, &size1],
+                iterations,
+                options,
+            );
+            format!(
+                "MAN full graph ({iterations} Sinkhorn iterations): images and keypoints in, \
+                 matches out. Needs M >= 1 and N >= 1 keypoints (ArgMax over an empty axis fails \
+                 in ONNX runtimes; the man runtime answers M = 0 or N = 0 itself) and images of \
+                 at least 8x8 pixels."
+            )
+        }
+        GraphKind::Matcher => {
+            let kp0 = keypoints_input(&mut g, "keypoints0", "M", keypoint_doc);
+            let kp1 = keypoints_input(&mut g, "keypoints1", "N", keypoint_doc);
+            let desc_doc = "descriptors sampled from the backbone's dense map, L2-normalised";
+            let desc0 = g.input(
+                "descriptors0",
+                Elem::F32,
+                &[Dim::Fixed(1), Dim::Named("M"), Dim::Fixed(d)],
+                desc_doc,
+            );
+            let desc1 = g.input(
+                "descriptors1",
+                Elem::F32,
+                &[Dim::Fixed(1), Dim::Named("N"), Dim::Fixed(d)],
+                desc_doc,
+            );
+            let size_dims = [Dim::Fixed(1), Dim::Fixed(2)];
+            let size0 = g.input("image_size0", Elem::F32, &size_dims, "(W, H) of image 0");
+            let size1 = g.input("image_size1", Elem::F32, &size_dims, "(W, H) of image 1");
+            let desc0 = g.reshape(&desc0, &[-1, d]);
+            let desc1 = g.reshape(&desc1, &[-1, d]);
+            matcher_core(
+                &mut g,
+                [&kp0, &kp1],
+                [&desc0, &desc1],
+                [&size0, &size1],
+                iterations,
+                options,
+            );
+            format!(
+                "MAN matcher graph ({iterations} Sinkhorn iterations): keypoints and descriptors \
+                 in, matches out. Needs M >= 1 and N >= 1 keypoints (ArgMax over an empty axis \
+                 fails in ONNX runtimes; the man runtime answers M = 0 or N = 0 itself)."
+            )
+        }
+    };
+    let metadata = vec![
+        (
+            CONFIG_KEY.to_string(),
+            serde_json::to_string(config).expect("serialisable"),
+        ),
+        (GRAPH_KEY.to_string(), options.graph.name().to_string()),
+        (ITERATIONS_KEY.to_string(), iterations.to_string()),
+    ];
+    Ok(g.finish(&format!("man_{}", options.graph.name()), &doc, metadata))
+}
+
+/// A keypoints input [1, K, 2], returned as [K, 2].
+fn keypoints_input(g: &mut GraphBuilder, name: &str, count: &'static str, doc: &str) -> Value {
+    let kp = g.input(
+        name,
+        Elem::F32,
+        &[Dim::Fixed(1), Dim::Named(count), Dim::Fixed(2)],
+        doc,
+    );
+    g.reshape(&kp, &[-1, 2])
+}
+
+/// (W, H) of an image [1, 1, H, W], as [1, 2].
+fn image_size(g: &mut GraphBuilder, image: &Value) -> Value {
+    let dims = g.shape_f32(image);
+    let wh = g.const_i64(&[3, 2]);
+    let wh = g.gather(&dims, &wh, 0);
+    g.reshape(&wh, &[1, 2])
+}
+
+/// Everything after the descriptors: kenc, GNN, final_proj, arms, Sinkhorn, matches.
+fn matcher_core(
+    g: &mut GraphBuilder,
+    keypoints: [&Value; 2],
+    descriptors: [&Value; 2],
+    image_sizes: [&Value; 2],
+    iterations: usize,
+    options: &ExportOptions,
+) {
+    let config = g.weights().config.clone();
+    let [x0, x1] = [0, 1].map(|i| {
+        let pn = kenc::normalize_keypoints(g, keypoints[i], image_sizes[i]);
+        let encoded = kenc::keypoint_encoder(g, &pn);
+        g.add(descriptors[i], &encoded)
+    });
+    let (f0, f1) = gnn::gnn(g, &x0, &x1);
+    let f0 = arms::final_proj(g, &f0);
+    let f1 = arms::final_proj(g, &f1);
+    let features = arms::arms(g, &f0, &f1);
+    let scores = arms::score_matrices(g, &features);
+    let transport = sinkhorn::add_dustbins(g, &scores);
+    let log_assignment = sinkhorn::log_sinkhorn(g, &transport, iterations);
+    let per_arm = matcher::mutual_matches(g, &log_assignment);
+    let matches = match config.arms {
+        ArmMode::Single => per_arm,
+        ArmMode::Multi => matcher::intersect(g, &per_arm),
+    };
+
+    let m = |count| [Dim::Fixed(1), Dim::Named(count)];
+    let index_doc = "index of the match in the other image, -1 if unmatched";
+    let score_doc = "match confidence (minimum over the arms), 0 if unmatched";
+    g.output(&matches.matches0, "matches0", Elem::I64, &m("M"), index_doc);
+    g.output(&matches.matches1, "matches1", Elem::I64, &m("N"), index_doc);
+    g.output(
+        &matches.scores0,
+        "matching_scores0",
+        Elem::F32,
+        &m("M"),
+        score_doc,
+    );
+    g.output(
+        &matches.scores1,
+        "matching_scores1",
+        Elem::F32,
+        &m("N"),
+        score_doc,
+    );
+    if options.with_log_assignment {
+        let p = g.unsqueeze(&log_assignment, &[0]);
+        let arms = Dim::Fixed(config.arm_names().len() as i64);
+        let dims = [Dim::Fixed(1), arms, Dim::Named("M+1"), Dim::Named("N+1")];
+        let doc = "log assignment per arm (match, alpha, beta), dustbins last";
+        g.output(&p, "log_assignment", Elem::F32, &dims, doc);
+    }
+    if options.with_aux {
+        for (name, value) in aux::aux_heads(g, &features) {
+            let count = if name.ends_with('0') { "M" } else { "N" };
+            g.output(
+                &value,
+                name,
+                Elem::F32,
+                &m(count),
+                "auxiliary head probability",
+            );
+        }
+    }
+}
+
+/// Serialises a model to ONNX bytes.
+pub fn encode(model: &pb::ModelProto) -> Vec<u8> {
+    prost::Message::encode_to_vec(model)
+}

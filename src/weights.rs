@@ -1,0 +1,433 @@
+//! Weights: one f32 tensor per parameter with the names of SPEC §5, stored as safetensors with
+//! the model config in the metadata. The list of expected tensors is derived from the config,
+//! so loading checks names and shapes before any model code sees them.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Uniform};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+use crate::config::{ArmMode, ModelConfig};
+use crate::error::{write_atomic, Error, Result};
+
+/// Metadata key under which the model config is stored in the safetensors header.
+pub const CONFIG_KEY: &str = "man.config";
+/// File names inside a model directory.
+pub const WEIGHTS_FILE: &str = "weights.safetensors";
+pub const CONFIG_FILE: &str = "config.json";
+
+/// The gain of `final_proj` at initialisation. L2-normalised descriptors give features of norm
+/// about 1, so the scores f·f/√D would start near 0 and every Sinkhorn row would be flat;
+/// this gain gives the initial match logits a spread of order 1 instead.
+const FINAL_PROJ_INIT_GAIN: f32 = 2.0;
+/// Gain of the last layer of each GNN residual branch: small, so that at initialisation every
+/// layer nudges the features instead of compounding their scale over 18 layers.
+const RESIDUAL_INIT_GAIN: f32 = 0.1;
+/// Initial dustbin score, as in SuperGlue.
+const BIN_SCORE_INIT: f32 = 1.0;
+
+/// How a parameter is initialised.
+#[derive(Clone, Copy, Debug)]
+enum Init {
+    /// Uniform with the variance that keeps signal scale through a following ReLU (He).
+    Relu,
+    /// Uniform with the variance that keeps signal scale through a linear map, times a gain.
+    Linear(f32),
+    Constant(f32),
+}
+
+#[derive(Clone, Debug)]
+struct ParamSpec {
+    name: String,
+    shape: Vec<usize>,
+    init: Init,
+}
+
+#[derive(Default)]
+struct SpecList(Vec<ParamSpec>);
+
+impl SpecList {
+    fn push(&mut self, name: String, shape: Vec<usize>, init: Init) {
+        self.0.push(ParamSpec { name, shape, init });
+    }
+
+    /// A Linear layer (`weight` [out, in], `bias` [out]) or, with a kernel size, a Conv2d.
+    fn layer(&mut self, prefix: &str, out: usize, inp: usize, kernel: Option<usize>, init: Init) {
+        let shape = match kernel {
+            Some(k) => vec![out, inp, k, k],
+            None => vec![out, inp],
+        };
+        self.push(format!("{prefix}.weight"), shape, init);
+        self.push(format!("{prefix}.bias"), vec![out], Init::Constant(0.0));
+    }
+
+    /// An MLP `prefix.0 … prefix.{n-1}` with ReLU between layers.
+    fn mlp(&mut self, prefix: &str, dims: &[usize], last: Init) {
+        for (i, w) in dims.windows(2).enumerate() {
+            let init = if i + 2 == dims.len() {
+                last
+            } else {
+                Init::Relu
+            };
+            self.layer(&format!("{prefix}.{i}"), w[1], w[0], None, init);
+        }
+    }
+}
+
+/// The backbone's convolutions in order: (SuperPoint layer name, out, in, kernel).
+pub fn backbone_convs(config: &ModelConfig) -> Vec<(&'static str, usize, usize, usize)> {
+    let [c1, c2, c3, c4] = config.backbone.widths;
+    let h = config.backbone.head_width;
+    vec![
+        ("conv1a", c1, 1, 3),
+        ("conv1b", c1, c1, 3),
+        ("conv2a", c2, c1, 3),
+        ("conv2b", c2, c2, 3),
+        ("conv3a", c3, c2, 3),
+        ("conv3b", c3, c3, 3),
+        ("conv4a", c4, c3, 3),
+        ("conv4b", c4, c4, 3),
+        ("convDa", h, c4, 3),
+        ("convDb", config.descriptor_dim, h, 1),
+    ]
+}
+
+/// The parameters a config implies, in SPEC order (backbone, kenc, gnn, final_proj, arms,
+/// sinkhorn, aux).
+fn parameter_specs(config: &ModelConfig) -> Vec<ParamSpec> {
+    let d = config.descriptor_dim;
+    let mut specs = SpecList::default();
+    for (name, out, inp, k) in backbone_convs(config) {
+        let init = if name == "convDb" {
+            Init::Linear(1.0)
+        } else {
+            Init::Relu
+        };
+        specs.layer(&format!("backbone.{name}"), out, inp, Some(k), init);
+    }
+    specs.mlp("kenc", &config.kenc_dims(), Init::Linear(1.0));
+    for l in 0..config.layers.len() {
+        for proj in ["q", "k", "v", "merge"] {
+            specs.layer(&format!("gnn.{l}.{proj}"), d, d, None, Init::Linear(1.0));
+        }
+        let residual = Init::Linear(RESIDUAL_INIT_GAIN);
+        specs.mlp(&format!("gnn.{l}.mlp"), &[2 * d, 2 * d, d], residual);
+    }
+    specs.layer("final_proj", d, d, None, Init::Linear(FINAL_PROJ_INIT_GAIN));
+    for arm in arm_mlps(config) {
+        specs.mlp(&format!("arm.{arm}"), &config.arm_dims(), Init::Linear(1.0));
+    }
+    for arm in config.arm_names() {
+        specs.push(
+            format!("sinkhorn.{arm}.bin_score"),
+            vec![],
+            Init::Constant(BIN_SCORE_INIT),
+        );
+    }
+    for head in aux_heads(config) {
+        specs.mlp(
+            &format!("aux.{head}"),
+            &config.aux_dims(),
+            Init::Linear(1.0),
+        );
+    }
+    specs.0
+}
+
+/// The arm MLPs a config has, in SPEC order.
+pub fn arm_mlps(config: &ModelConfig) -> Vec<&'static str> {
+    match (config.arms, config.match_arm) {
+        (ArmMode::Multi, _) => vec!["match", "own", "cross"],
+        (ArmMode::Single, true) => vec!["match"],
+        (ArmMode::Single, false) => vec![],
+    }
+}
+
+/// The auxiliary heads a config has, in SPEC order.
+pub fn aux_heads(config: &ModelConfig) -> Vec<&'static str> {
+    let mut heads = Vec::new();
+    if config.aux.overlap {
+        heads.push("overlap");
+    }
+    if config.aux.depth {
+        heads.extend(["depth_a", "depth_b"]);
+    }
+    heads
+}
+
+/// One parameter tensor, row-major.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Param {
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
+/// A model: its config and every parameter the config implies, nothing more.
+#[derive(Clone, Debug)]
+pub struct Weights {
+    pub config: ModelConfig,
+    params: BTreeMap<String, Param>,
+}
+
+impl Weights {
+    /// Deterministic random initialisation from a seed.
+    pub fn init(config: &ModelConfig, seed: u64) -> Result<Self> {
+        config.validate()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut params = BTreeMap::new();
+        for spec in parameter_specs(config) {
+            let count: usize = spec.shape.iter().product();
+            // fan_in: every dimension but the output one (Linear [out, in], Conv [out, in, k, k]).
+            let fan_in: usize = spec.shape.iter().skip(1).product::<usize>().max(1);
+            let bound = match spec.init {
+                Init::Relu => (6.0 / fan_in as f32).sqrt(),
+                Init::Linear(gain) => gain * (3.0 / fan_in as f32).sqrt(),
+                Init::Constant(_) => 0.0,
+            };
+            let data = match spec.init {
+                Init::Constant(value) => vec![value; count],
+                _ => {
+                    let dist = Uniform::new_inclusive(-bound, bound).expect("finite bound");
+                    (0..count).map(|_| dist.sample(&mut rng)).collect()
+                }
+            };
+            params.insert(
+                spec.name,
+                Param {
+                    shape: spec.shape,
+                    data,
+                },
+            );
+        }
+        Ok(Self {
+            config: config.clone(),
+            params,
+        })
+    }
+
+    /// Builds weights from named tensors, checking them against what the config implies.
+    pub fn from_params(config: ModelConfig, mut given: BTreeMap<String, Param>) -> Result<Self> {
+        config.validate()?;
+        let mut params = BTreeMap::new();
+        for spec in parameter_specs(&config) {
+            let param = given
+                .remove(&spec.name)
+                .ok_or_else(|| Error::Weights(format!("missing tensor `{}`", spec.name)))?;
+            if param.shape != spec.shape {
+                return Err(Error::Weights(format!(
+                    "tensor `{}` has shape {:?}, the config needs {:?}",
+                    spec.name, param.shape, spec.shape
+                )));
+            }
+            if let Some(bad) = param.data.iter().position(|v| !v.is_finite()) {
+                return Err(Error::Weights(format!(
+                    "tensor `{}` holds a non-finite value at flat index {bad}",
+                    spec.name
+                )));
+            }
+            params.insert(spec.name, param);
+        }
+        if let Some(extra) = given.keys().next() {
+            return Err(Error::Weights(format!(
+                "unexpected tensor `{extra}`: the config has no such parameter"
+            )));
+        }
+        Ok(Self { config, params })
+    }
+
+    pub fn get(&self, name: &str) -> &Param {
+        self.params
+            .get(name)
+            .unwrap_or_else(|| panic!("no parameter `{name}`: model code and config disagree"))
+    }
+
+    pub fn get_mut(&mut self, name: &str) -> &mut Param {
+        self.params
+            .get_mut(name)
+            .unwrap_or_else(|| panic!("no parameter `{name}`: model code and config disagree"))
+    }
+
+    pub fn params(&self) -> impl Iterator<Item = (&str, &Param)> {
+        self.params.iter().map(|(k, v)| (k.as_str(), v))
+    }
+
+    pub fn parameter_count(&self) -> usize {
+        self.params.values().map(|p| p.data.len()).sum()
+    }
+
+    /// Parses safetensors bytes; `origin` names the source in errors.
+    pub fn from_safetensors(bytes: &[u8], origin: &str) -> Result<Self> {
+        let bad = |what: String| Error::Weights(format!("{origin}: {what}"));
+        let (_, metadata) = SafeTensors::read_metadata(bytes)
+            .map_err(|e| bad(format!("not a valid safetensors file ({e})")))?;
+        let config_json = metadata
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get(CONFIG_KEY))
+            .ok_or_else(|| {
+                bad(format!(
+                    "no `{CONFIG_KEY}` entry in the safetensors metadata"
+                ))
+            })?;
+        let config = ModelConfig::from_json(config_json).map_err(|e| bad(e.to_string()))?;
+        let tensors = SafeTensors::deserialize(bytes)
+            .map_err(|e| bad(format!("not a valid safetensors file ({e})")))?;
+        let mut given = BTreeMap::new();
+        for (name, view) in tensors.tensors() {
+            if view.dtype() != Dtype::F32 {
+                return Err(bad(format!(
+                    "tensor `{name}` is {:?}, expected F32",
+                    view.dtype()
+                )));
+            }
+            let data = view
+                .data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            given.insert(
+                name,
+                Param {
+                    shape: view.shape().to_vec(),
+                    data,
+                },
+            );
+        }
+        Self::from_params(config, given).map_err(|e| bad(e.to_string()))
+    }
+
+    pub fn to_safetensors(&self) -> Result<Vec<u8>> {
+        let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = self
+            .params
+            .iter()
+            .map(|(name, p)| {
+                let raw = p.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+                (name.clone(), raw, p.shape.clone())
+            })
+            .collect();
+        let views = bytes
+            .iter()
+            .map(|(name, raw, shape)| {
+                TensorView::new(Dtype::F32, shape.clone(), raw).map(|view| (name.as_str(), view))
+            })
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| Error::Weights(format!("cannot serialise weights: {e}")))?;
+        let metadata = HashMap::from([
+            (
+                CONFIG_KEY.to_string(),
+                serde_json::to_string(&self.config).expect("serialisable"),
+            ),
+            ("format".to_string(), "pt".to_string()),
+        ]);
+        safetensors::serialize(views, Some(metadata))
+            .map_err(|e| Error::Weights(format!("cannot serialise weights: {e}")))
+    }
+
+    pub fn load(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        Self::from_safetensors(&bytes, &path.display().to_string())
+    }
+
+    pub fn save(&self, path: &Path) -> Result<()> {
+        write_atomic(path, &self.to_safetensors()?)
+    }
+}
+
+/// A model directory: `weights.safetensors` (the truth, config in its metadata), a readable
+/// `config.json` copy and a `MODEL_CARD.md`.
+pub fn load_model_dir(dir: &Path) -> Result<Weights> {
+    if !dir.is_dir() {
+        return Err(Error::Input(format!(
+            "{}: not a model directory",
+            dir.display()
+        )));
+    }
+    let weights = Weights::load(&dir.join(WEIGHTS_FILE))?;
+    let config_path = dir.join(CONFIG_FILE);
+    if config_path.exists() {
+        let text = std::fs::read_to_string(&config_path).map_err(|e| Error::io(&config_path, e))?;
+        let config = ModelConfig::from_json(&text)
+            .map_err(|e| Error::Config(format!("{}: {e}", config_path.display())))?;
+        if config != weights.config {
+            return Err(Error::Config(format!(
+                "{} disagrees with the config stored in {WEIGHTS_FILE}; the weights file is the \
+                 truth: delete or regenerate config.json",
+                config_path.display()
+            )));
+        }
+    }
+    Ok(weights)
+}
+
+/// Writes a model directory atomically file by file; `card` is the MODEL_CARD.md text.
+pub fn save_model_dir(dir: &Path, weights: &Weights, card: &str) -> Result<PathBuf> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    weights.save(&dir.join(WEIGHTS_FILE))?;
+    write_atomic(&dir.join(CONFIG_FILE), weights.config.to_json().as_bytes())?;
+    write_atomic(&dir.join("MODEL_CARD.md"), card.as_bytes())?;
+    Ok(dir.to_path_buf())
+}
+
+/// The model card of a freshly initialised model: it says plainly that it is untrained.
+pub fn random_init_card(weights: &Weights, source: &str, seed: u64) -> String {
+    format!(
+        "# Model card: random initialisation\n\n\
+         - **Status:** untrained. The weights are random (seed {seed}); matches from this model \
+         carry no meaning beyond exercising the pipeline.\n\
+         - **Config:** {source}, {} parameters; the full config is in `config.json` and in the \
+         safetensors metadata (`{CONFIG_KEY}`).\n\
+         - **Made by:** `man init` (man {}).\n",
+        weights.parameter_count(),
+        env!("CARGO_PKG_VERSION"),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny() -> Weights {
+        Weights::init(&ModelConfig::preset("tiny").unwrap(), 7).unwrap()
+    }
+
+    #[test]
+    fn init_is_deterministic_and_seed_dependent() {
+        let a = tiny();
+        let b = tiny();
+        let c = Weights::init(&a.config, 8).unwrap();
+        assert_eq!(a.get("gnn.0.q.weight"), b.get("gnn.0.q.weight"));
+        assert_ne!(a.get("gnn.0.q.weight"), c.get("gnn.0.q.weight"));
+    }
+
+    #[test]
+    fn names_follow_the_spec() {
+        let w = tiny();
+        for name in [
+            "backbone.conv1a.weight",
+            "backbone.convDb.bias",
+            "kenc.0.weight",
+            "gnn.3.merge.bias",
+            "gnn.0.mlp.1.weight",
+            "final_proj.weight",
+            "arm.cross.1.bias",
+            "sinkhorn.beta.bin_score",
+            "aux.depth_b.2.weight",
+        ] {
+            let _ = w.get(name);
+        }
+        assert_eq!(w.get("gnn.0.mlp.0.weight").shape, vec![128, 128]);
+        assert_eq!(w.get("sinkhorn.match.bin_score").shape, Vec::<usize>::new());
+        assert_eq!(w.get("aux.overlap.2.weight").shape, vec![1, 16]);
+    }
+
+    #[test]
+    fn safetensors_round_trip() {
+        let w = tiny();
+        let back = Weights::from_safetensors(&w.to_safetensors().unwrap(), "mem").unwrap();
+        assert_eq!(back.config, w.config);
+        assert!(w.params().zip(back.params()).all(|(a, b)| a == b));
+    }
+}

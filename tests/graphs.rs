@@ -1,0 +1,389 @@
+//! The exported graphs: valid ONNX (official checker, strict shape inference), runnable in
+//! tract, and equal to the eager model of SPEC §3.
+
+mod common;
+
+use std::ffi::OsStr;
+
+use man::eager::man::image_tensor;
+use man::eager::Man;
+use man::graph::{build_graph, encode, ExportOptions, GraphKind};
+use man::image::GrayImage;
+use man::runtime::tract::TractModel;
+use man::runtime::GraphOutputs;
+use man::Weights;
+
+fn export(
+    weights: &Weights,
+    graph: GraphKind,
+    opset: i64,
+    extras: bool,
+    iterations: usize,
+) -> Vec<u8> {
+    let options = ExportOptions {
+        graph,
+        opset,
+        sinkhorn_iterations: Some(iterations),
+        with_log_assignment: extras,
+        with_aux: extras,
+    };
+    encode(&build_graph(weights, &options).unwrap())
+}
+
+fn tract(bytes: &[u8]) -> TractModel {
+    TractModel::from_bytes(bytes, "test graph", 2).unwrap()
+}
+
+fn check_matches_in_range(out: &GraphOutputs, m: usize, n: usize) {
+    let matches = &out.matches;
+    assert_eq!((matches.matches0.len(), matches.matches1.len()), (m, n));
+    assert_eq!((matches.scores0.len(), matches.scores1.len()), (m, n));
+    for (i, &j) in matches.matches0.iter().enumerate() {
+        assert!(j >= -1 && j < n as i64);
+        if j >= 0 {
+            assert_eq!(
+                matches.matches1[j as usize], i as i64,
+                "matches must be mutual"
+            );
+            assert!(matches.scores0[i] > 0.0 && matches.scores0[i] <= 1.0);
+        } else {
+            assert_eq!(matches.scores0[i], 0.0);
+        }
+    }
+}
+
+#[test]
+fn every_graph_passes_the_onnx_checker_and_runs_in_tract() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut files = Vec::new();
+    let (w0, h0, w1, h1) = (64, 48, 40, 56);
+    let images = [common::image(w0, h0, 1), common::image(w1, h1, 2)];
+    let (kp0, kp1) = (
+        common::keypoints(20, w0, h0, 3),
+        common::keypoints(30, w1, h1, 4),
+    );
+    for preset in ["tiny", "tiny-single"] {
+        let weights = common::weights(preset, 7);
+        let d = weights.config.descriptor_dim;
+        for graph in [GraphKind::Full, GraphKind::Matcher, GraphKind::Backbone] {
+            for opset in [17, 20] {
+                for extras in [false, true] {
+                    if graph == GraphKind::Backbone && extras {
+                        continue;
+                    }
+                    let bytes = export(&weights, graph, opset, extras, 3);
+                    let path = dir
+                        .path()
+                        .join(format!("{preset}-{}-{opset}-{extras}.onnx", graph.name()));
+                    std::fs::write(&path, &bytes).unwrap();
+                    files.push(path);
+
+                    let model = tract(&bytes);
+                    match graph {
+                        GraphKind::Full => {
+                            let out = model
+                                .match_images([&images[0], &images[1]], [&kp0, &kp1])
+                                .unwrap();
+                            check_matches_in_range(&out, 20, 30);
+                            let arms = weights.config.arm_names().len();
+                            let la = out.log_assignment.as_ref().map(|(shape, _)| shape.clone());
+                            assert_eq!(la, extras.then(|| vec![1, arms, 21, 31]));
+                            let expected_aux = if !extras {
+                                0
+                            } else if preset == "tiny" {
+                                6
+                            } else {
+                                2
+                            };
+                            assert_eq!(out.aux.len(), expected_aux);
+                        }
+                        GraphKind::Matcher => {
+                            let (d0, d1) = (vec![0.1; 20 * d], vec![0.2; 30 * d]);
+                            let sizes = [images[0].size(), images[1].size()];
+                            let out = model
+                                .match_descriptors([&kp0, &kp1], [&d0, &d1], sizes)
+                                .unwrap();
+                            check_matches_in_range(&out, 20, 30);
+                        }
+                        GraphKind::Backbone => {
+                            let (shape, _) = model.dense(&images[0]).unwrap();
+                            assert_eq!(shape, vec![1, d, h0 / 8, w0 / 8]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let script = common::script("check_onnx.py");
+    let mut args: Vec<&OsStr> = vec![script.as_os_str()];
+    args.extend(files.iter().map(|f| f.as_os_str()));
+    let report = common::run_python(&args);
+    assert_eq!(
+        report.lines().filter(|l| l.starts_with("ok ")).count(),
+        files.len(),
+        "{report}"
+    );
+}
+
+/// Runs eager and tract on the same pair and holds them to the parity tolerances.
+/// Returns (largest |score|, number of matches) so callers can check the case means something.
+fn assert_parity(
+    weights: &Weights,
+    images: [&GrayImage; 2],
+    kp: [&[[f32; 2]]; 2],
+    iterations: usize,
+) -> (f32, usize) {
+    let eager = Man::from_weights(weights).unwrap();
+    let (matches, forward, aux) = eager.match_images(images, kp, iterations).unwrap();
+    let graph = tract(&export(weights, GraphKind::Full, 17, true, iterations));
+    let out = graph.match_images(images, kp).unwrap();
+
+    let expected: Vec<f32> = forward
+        .log_assignment
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let (shape, got) = out.log_assignment.unwrap();
+    assert_eq!(shape[1..], forward.log_assignment.dims()[..]);
+    let worst = expected
+        .iter()
+        .zip(&got)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst <= 1e-4, "log_assignment differs by {worst}");
+    assert!(
+        got.iter().all(|v| v.is_finite()),
+        "non-finite log assignment"
+    );
+    assert_eq!(out.matches.matches0, matches.matches0);
+    assert_eq!(out.matches.matches1, matches.matches1);
+    for (a, b) in [
+        (&out.matches.scores0, &matches.scores0),
+        (&out.matches.scores1, &matches.scores1),
+    ] {
+        let worst = a
+            .iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst <= 1e-5, "scores differ by {worst}");
+    }
+    assert_eq!(out.aux.len(), aux.len());
+    for (name, values) in &aux {
+        let worst = values
+            .iter()
+            .zip(&out.aux[*name])
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst <= 1e-5, "{name} differs by {worst}");
+    }
+    let max_score = forward
+        .scores
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    (max_score, matches.pairs().len())
+}
+
+#[test]
+fn eager_and_tract_agree_across_sizes() {
+    let weights = common::weights("tiny", 11);
+    for (case, (m, n)) in [(1, 1), (7, 300), (300, 7), (512, 512)]
+        .into_iter()
+        .enumerate()
+    {
+        let seed = 100 * case as u64;
+        let (im0, im1) = (
+            common::image(96, 64, seed),
+            common::image(72, 120, seed + 1),
+        );
+        let kp0 = common::keypoints(m, 96, 64, seed + 2);
+        let kp1 = common::keypoints(n, 72, 120, seed + 3);
+        assert_parity(&weights, [&im0, &im1], [&kp0, &kp1], 20);
+    }
+}
+
+#[test]
+fn eager_and_tract_agree_for_single_arm_and_superglue_size() {
+    let (im0, im1) = (common::image(80, 64, 5), common::image(64, 80, 6));
+    let (kp0, kp1) = (
+        common::keypoints(200, 80, 64, 7),
+        common::keypoints(150, 64, 80, 8),
+    );
+    assert_parity(
+        &common::weights("tiny-single", 3),
+        [&im0, &im1],
+        [&kp0, &kp1],
+        50,
+    );
+    assert_parity(
+        &common::weights("superglue-size", 3),
+        [&im0, &im1],
+        [&kp0, &kp1],
+        100,
+    );
+}
+
+/// Largest |score| of the eager model on a pair, before the dustbins.
+fn max_score(weights: &Weights, images: [&GrayImage; 2], kp: [&[[f32; 2]]; 2]) -> f32 {
+    let eager = Man::from_weights(weights).unwrap();
+    let (_, forward, _) = eager.match_images(images, kp, 1).unwrap();
+    forward
+        .scores
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar()
+        .unwrap()
+}
+
+#[test]
+fn eager_and_tract_agree_when_logits_exceed_80() {
+    let (im0, im1) = (common::image(96, 64, 1), common::image(96, 64, 1));
+    let kp0 = common::keypoints(256, 96, 64, 2);
+    let kp1: Vec<[f32; 2]> = kp0.iter().map(|p| [p[0] + 0.3, p[1] - 0.2]).collect();
+    for preset in ["tiny", "tiny-single"] {
+        let mut weights = common::weights(preset, 12);
+        // With own = cross, the alpha and beta arms also favour a keypoint's own twin, so the
+        // arms agree and the intersection is not empty.
+        if preset == "tiny" {
+            for (own, cross) in [("arm.own.0", "arm.cross.0"), ("arm.own.1", "arm.cross.1")] {
+                for part in ["weight", "bias"] {
+                    let copy = weights.get(&format!("{own}.{part}")).clone();
+                    *weights.get_mut(&format!("{cross}.{part}")) = copy;
+                }
+            }
+        }
+        // Scaling final_proj by k scales every score matrix by k² (the arms are positively
+        // homogeneous with zero biases at init): aim the largest logit at 120.
+        let k = (120.0 / max_score(&weights, [&im0, &im1], [&kp0, &kp1])).sqrt();
+        for v in &mut weights.get_mut("final_proj.weight").data {
+            *v *= k;
+        }
+        let (max_score, matched) = assert_parity(&weights, [&im0, &im1], [&kp0, &kp1], 100);
+        assert!(
+            max_score > 80.0,
+            "{preset}: logits must exceed 80, got {max_score}"
+        );
+        assert!(
+            matched > 10,
+            "{preset}: near-identical keypoints should match, got {matched}"
+        );
+    }
+}
+
+#[test]
+fn matcher_and_backbone_graphs_agree_with_eager() {
+    let weights = common::weights("tiny", 21);
+    let eager = Man::from_weights(&weights).unwrap();
+    let image = common::image(88, 60, 3);
+    let expected: Vec<f32> = eager
+        .backbone(&image_tensor(&image).unwrap())
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let (_, dense) = tract(&export(&weights, GraphKind::Backbone, 17, false, 1))
+        .dense(&image)
+        .unwrap();
+    let worst = expected
+        .iter()
+        .zip(&dense)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst <= 1e-5, "dense map differs by {worst}");
+
+    let images = [common::image(88, 60, 3), common::image(60, 88, 4)];
+    let kp = [
+        common::keypoints(40, 88, 60, 5),
+        common::keypoints(50, 60, 88, 6),
+    ];
+    let (full_matches, _, _) = eager
+        .match_images([&images[0], &images[1]], [&kp[0], &kp[1]], 20)
+        .unwrap();
+    let desc: Vec<Vec<f32>> = (0..2)
+        .map(|i| {
+            let d = eager
+                .describe(&image_tensor(&images[i]).unwrap(), &kp[i])
+                .unwrap();
+            d.flatten_all().unwrap().to_vec1().unwrap()
+        })
+        .collect();
+    let matcher = tract(&export(&weights, GraphKind::Matcher, 20, false, 20));
+    let out = matcher
+        .match_descriptors(
+            [&kp[0], &kp[1]],
+            [&desc[0], &desc[1]],
+            [images[0].size(), images[1].size()],
+        )
+        .unwrap();
+    assert_eq!(out.matches.matches0, full_matches.matches0);
+    assert_eq!(out.matches.matches1, full_matches.matches1);
+}
+
+#[test]
+fn zero_keypoints_give_empty_results() {
+    let weights = common::weights("tiny", 1);
+    let model = tract(&export(&weights, GraphKind::Full, 17, true, 3));
+    let (im0, im1) = (common::image(32, 32, 1), common::image(32, 32, 2));
+    let some = common::keypoints(5, 32, 32, 3);
+    for (kp0, kp1) in [
+        (&[][..], &some[..]),
+        (&some[..], &[][..]),
+        (&[][..], &[][..]),
+    ] {
+        let out = model.match_images([&im0, &im1], [kp0, kp1]).unwrap();
+        assert_eq!(
+            out.matches,
+            man::matches::Matches::unmatched(kp0.len(), kp1.len())
+        );
+        assert_eq!(out.aux["overlap1"].len(), kp1.len());
+    }
+}
+
+#[test]
+fn bad_graph_requests_and_inputs_are_named() {
+    let weights = common::weights("tiny-single", 1);
+    let err = |options: ExportOptions| build_graph(&weights, &options).unwrap_err().to_string();
+    let mut options = ExportOptions::new(GraphKind::Full);
+    options.opset = 16;
+    assert!(err(options.clone()).contains("opset 16"));
+    options.opset = 17;
+    options.sinkhorn_iterations = Some(0);
+    assert!(err(options).contains("--sinkhorn-iters"));
+    let mut options = ExportOptions::new(GraphKind::Backbone);
+    options.with_log_assignment = true;
+    assert!(err(options).contains("backbone graph"));
+
+    let model = tract(&export(&weights, GraphKind::Full, 17, false, 3));
+    let (im, small) = (common::image(32, 32, 1), common::image(7, 32, 1));
+    let kp = common::keypoints(4, 32, 32, 2);
+    let nan = vec![[1.0, f32::NAN]];
+    let e = model
+        .match_images([&im, &im], [&kp, &nan])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("keypoints1") && e.contains("keypoint 0"), "{e}");
+    let e = model
+        .match_images([&small, &im], [&kp, &kp])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("image0") && e.contains("7x32"), "{e}");
+    let e = model.dense(&im).unwrap_err().to_string();
+    assert!(e.contains("full graph"), "{e}");
+    let e = TractModel::from_bytes(b"not onnx at all", "junk.onnx", 1)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("junk.onnx"), "{e}");
+}
