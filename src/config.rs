@@ -87,12 +87,7 @@ pub struct ModelConfig {
 }
 
 /// Names of the presets `ModelConfig::preset` knows.
-pub const PRESETS: &[&str] = &[
-    "superglue-size",
-    "superglue-size-single",
-    "tiny",
-    "tiny-single",
-];
+pub const PRESETS: &[&str] = &["superglue-size", "superglue-size-single", "tiny", "tiny-single"];
 
 impl ModelConfig {
     pub fn preset(name: &str) -> Result<Self> {
@@ -101,12 +96,7 @@ impl ModelConfig {
             "superglue-size-single" => Self::superglue_size().single_arm(),
             "tiny" => Self::tiny(),
             "tiny-single" => Self::tiny().single_arm(),
-            _ => {
-                return Err(Error::Config(format!(
-                    "unknown preset `{name}` (known: {})",
-                    PRESETS.join(", ")
-                )))
-            }
+            _ => return Err(Error::Config(format!("unknown preset `{name}` (known: {})", PRESETS.join(", ")))),
         };
         config.validate()?;
         Ok(config)
@@ -115,11 +105,7 @@ impl ModelConfig {
     /// The size of SuperGlue's outdoor model: D = 256, 4 heads, [self, cross] × 9.
     fn superglue_size() -> Self {
         Self {
-            backbone: BackboneConfig {
-                kind: BackboneKind::Vgg,
-                widths: [64, 64, 128, 128],
-                head_width: 256,
-            },
+            backbone: BackboneConfig { kind: BackboneKind::Vgg, widths: [64, 64, 128, 128], head_width: 256 },
             descriptor_dim: 256,
             heads: 4,
             layers: alternating_layers(9),
@@ -127,10 +113,7 @@ impl ModelConfig {
             arm_widths: vec![256],
             arms: ArmMode::Multi,
             match_arm: true,
-            aux: AuxConfig {
-                overlap: true,
-                depth: true,
-            },
+            aux: AuxConfig { overlap: true, depth: true },
             sinkhorn_iterations: 100,
             match_threshold: 0.2,
         }
@@ -139,11 +122,7 @@ impl ModelConfig {
     /// Small enough to train on a 2-core machine (about 0.4M parameters).
     fn tiny() -> Self {
         Self {
-            backbone: BackboneConfig {
-                kind: BackboneKind::Vgg,
-                widths: [16, 32, 64, 64],
-                head_width: 128,
-            },
+            backbone: BackboneConfig { kind: BackboneKind::Vgg, widths: [16, 32, 64, 64], head_width: 128 },
             descriptor_dim: 64,
             heads: 4,
             layers: alternating_layers(2),
@@ -151,10 +130,7 @@ impl ModelConfig {
             arm_widths: vec![64],
             arms: ArmMode::Multi,
             match_arm: true,
-            aux: AuxConfig {
-                overlap: true,
-                depth: true,
-            },
+            aux: AuxConfig { overlap: true, depth: true },
             sinkhorn_iterations: 20,
             match_threshold: 0.2,
         }
@@ -168,8 +144,8 @@ impl ModelConfig {
     }
 
     pub fn from_json(text: &str) -> Result<Self> {
-        let config: Self = serde_json::from_str(text)
-            .map_err(|e| Error::Config(format!("invalid model config JSON: {e}")))?;
+        let config: Self =
+            serde_json::from_str(text).map_err(|e| Error::Config(format!("invalid model config JSON: {e}")))?;
         config.validate()?;
         Ok(config)
     }
@@ -184,11 +160,8 @@ impl ModelConfig {
         if d == 0 {
             return fail("descriptor_dim must be positive".into());
         }
-        if self.heads == 0 || d % self.heads != 0 {
-            return fail(format!(
-                "heads = {} must be positive and divide descriptor_dim = {d}",
-                self.heads
-            ));
+        if self.heads == 0 || !d.is_multiple_of(self.heads) {
+            return fail(format!("heads = {} must be positive and divide descriptor_dim = {d}", self.heads));
         }
         if self.backbone.widths.contains(&0) || self.backbone.head_width == 0 {
             return fail(format!(
@@ -197,38 +170,25 @@ impl ModelConfig {
             ));
         }
         if self.kenc_widths.contains(&0) {
-            return fail(format!(
-                "kenc_widths must be positive: {:?}",
-                self.kenc_widths
-            ));
+            return fail(format!("kenc_widths must be positive: {:?}", self.kenc_widths));
         }
         if self.arm_widths.contains(&0) {
-            return fail(format!(
-                "arm_widths must be positive: {:?}",
-                self.arm_widths
-            ));
+            return fail(format!("arm_widths must be positive: {:?}", self.arm_widths));
         }
         if self.aux.depth && self.arms == ArmMode::Single {
             return fail("aux.depth needs the alpha and beta arms: set arms = \"multi\"".into());
         }
         if !self.match_arm && self.arms == ArmMode::Multi {
-            return fail(
-                "match_arm = false (identity) is only allowed for single-arm models".into(),
-            );
+            return fail("match_arm = false (identity) is only allowed for single-arm models".into());
         }
         if (self.aux.overlap || self.aux.depth) && d < 4 {
-            return fail(format!(
-                "auxiliary heads need descriptor_dim >= 4 (D/4 wide), got {d}"
-            ));
+            return fail(format!("auxiliary heads need descriptor_dim >= 4 (D/4 wide), got {d}"));
         }
         if self.sinkhorn_iterations == 0 {
             return fail("sinkhorn_iterations must be at least 1".into());
         }
         if !(self.match_threshold.is_finite() && (0.0..1.0).contains(&self.match_threshold)) {
-            return fail(format!(
-                "match_threshold must be in [0, 1), got {}",
-                self.match_threshold
-            ));
+            return fail(format!("match_threshold must be in [0, 1), got {}", self.match_threshold));
         }
         Ok(())
     }
@@ -243,19 +203,13 @@ impl ModelConfig {
 
     /// Full widths of the keypoint encoder: [2, hidden…, D].
     pub fn kenc_dims(&self) -> Vec<usize> {
-        std::iter::once(2)
-            .chain(self.kenc_widths.iter().copied())
-            .chain(std::iter::once(self.descriptor_dim))
-            .collect()
+        std::iter::once(2).chain(self.kenc_widths.iter().copied()).chain(std::iter::once(self.descriptor_dim)).collect()
     }
 
     /// Full widths of an arm MLP: [D, hidden…, D].
     pub fn arm_dims(&self) -> Vec<usize> {
         let d = self.descriptor_dim;
-        std::iter::once(d)
-            .chain(self.arm_widths.iter().copied())
-            .chain(std::iter::once(d))
-            .collect()
+        std::iter::once(d).chain(self.arm_widths.iter().copied()).chain(std::iter::once(d)).collect()
     }
 
     /// Widths of an auxiliary head: D → D/2 → D/4 → 1.
@@ -266,9 +220,7 @@ impl ModelConfig {
 }
 
 fn alternating_layers(pairs: usize) -> Vec<LayerKind> {
-    (0..pairs)
-        .flat_map(|_| [LayerKind::SelfAttention, LayerKind::CrossAttention])
-        .collect()
+    (0..pairs).flat_map(|_| [LayerKind::SelfAttention, LayerKind::CrossAttention]).collect()
 }
 
 #[cfg(test)]
@@ -305,9 +257,6 @@ mod tests {
         json["colour"] = "blue".into();
         let err = ModelConfig::from_json(&json.to_string()).unwrap_err();
         assert!(err.to_string().contains("unknown field `colour`"), "{err}");
-        assert!(ModelConfig::preset("huge")
-            .unwrap_err()
-            .to_string()
-            .contains("huge"));
+        assert!(ModelConfig::preset("huge").unwrap_err().to_string().contains("huge"));
     }
 }

@@ -21,11 +21,7 @@ impl GrayImage {
                 width * height
             )));
         }
-        Ok(Self {
-            width,
-            height,
-            data,
-        })
+        Ok(Self { width, height, data })
     }
 
     /// Checks what the graphs need: at least 8×8 pixels, finite values. `name` names the image.
@@ -37,11 +33,7 @@ impl GrayImage {
             )));
         }
         if let Some(i) = self.data.iter().position(|v| !v.is_finite()) {
-            return Err(Error::Input(format!(
-                "{name}: non-finite pixel at ({}, {})",
-                i % self.width,
-                i / self.width
-            )));
+            return Err(Error::Input(format!("{name}: non-finite pixel at ({}, {})", i % self.width, i / self.width)));
         }
         Ok(())
     }
@@ -54,10 +46,7 @@ impl GrayImage {
 
 /// Checks keypoints for non-finite coordinates; `name` names the set in the error.
 pub fn validate_keypoints(keypoints: &[[f32; 2]], name: &str) -> Result<()> {
-    match keypoints
-        .iter()
-        .position(|p| !(p[0].is_finite() && p[1].is_finite()))
-    {
+    match keypoints.iter().position(|p| !(p[0].is_finite() && p[1].is_finite())) {
         Some(i) => Err(Error::Input(format!(
             "{name}: keypoint {i} has a non-finite coordinate ({}, {})",
             keypoints[i][0], keypoints[i][1]

@@ -1,16 +1,21 @@
 //! `man`: a compiler and runtime for MAN, the detector-oblivious Multi-Arm Network for
-//! keypoint matching. See SPEC.md for the model; the modules follow its sections.
+//! keypoint matching. See SPEC.md for the model; the modules follow the data flow:
+//! config and weights → graph (ONNX) or eager model → runtime → matches → geometry.
 
 pub mod config;
 pub mod error;
 pub mod weights;
 
+pub mod eager;
 pub mod graph;
+pub mod runtime;
+
+pub mod geometry;
+pub mod image;
+pub mod matches;
+pub mod pipeline;
+pub mod vision;
 
 pub use config::ModelConfig;
 pub use error::{Error, Result};
 pub use weights::Weights;
-pub mod eager;
-pub mod image;
-pub mod matches;
-pub mod runtime;

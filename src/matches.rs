@@ -13,12 +13,7 @@ pub struct Matches {
 impl Matches {
     /// No keypoint matched: the correct answer when either side has no keypoints.
     pub fn unmatched(m: usize, n: usize) -> Self {
-        Self {
-            matches0: vec![-1; m],
-            matches1: vec![-1; n],
-            scores0: vec![0.0; m],
-            scores1: vec![0.0; n],
-        }
+        Self { matches0: vec![-1; m], matches1: vec![-1; n], scores0: vec![0.0; m], scores1: vec![0.0; n] }
     }
 
     /// The matched pairs (i, j) with their scores, in order of i.

@@ -67,11 +67,7 @@ impl SpecList {
     /// An MLP `prefix.0 … prefix.{n-1}` with ReLU between layers.
     fn mlp(&mut self, prefix: &str, dims: &[usize], last: Init) {
         for (i, w) in dims.windows(2).enumerate() {
-            let init = if i + 2 == dims.len() {
-                last
-            } else {
-                Init::Relu
-            };
+            let init = if i + 2 == dims.len() { last } else { Init::Relu };
             self.layer(&format!("{prefix}.{i}"), w[1], w[0], None, init);
         }
     }
@@ -101,11 +97,7 @@ fn parameter_specs(config: &ModelConfig) -> Vec<ParamSpec> {
     let d = config.descriptor_dim;
     let mut specs = SpecList::default();
     for (name, out, inp, k) in backbone_convs(config) {
-        let init = if name == "convDb" {
-            Init::Linear(1.0)
-        } else {
-            Init::Relu
-        };
+        let init = if name == "convDb" { Init::Linear(1.0) } else { Init::Relu };
         specs.layer(&format!("backbone.{name}"), out, inp, Some(k), init);
     }
     specs.mlp("kenc", &config.kenc_dims(), Init::Linear(1.0));
@@ -121,18 +113,10 @@ fn parameter_specs(config: &ModelConfig) -> Vec<ParamSpec> {
         specs.mlp(&format!("arm.{arm}"), &config.arm_dims(), Init::Linear(1.0));
     }
     for arm in config.arm_names() {
-        specs.push(
-            format!("sinkhorn.{arm}.bin_score"),
-            vec![],
-            Init::Constant(BIN_SCORE_INIT),
-        );
+        specs.push(format!("sinkhorn.{arm}.bin_score"), vec![], Init::Constant(BIN_SCORE_INIT));
     }
     for head in aux_heads(config) {
-        specs.mlp(
-            &format!("aux.{head}"),
-            &config.aux_dims(),
-            Init::Linear(1.0),
-        );
+        specs.mlp(&format!("aux.{head}"), &config.aux_dims(), Init::Linear(1.0));
     }
     specs.0
 }
@@ -194,18 +178,9 @@ impl Weights {
                     (0..count).map(|_| dist.sample(&mut rng)).collect()
                 }
             };
-            params.insert(
-                spec.name,
-                Param {
-                    shape: spec.shape,
-                    data,
-                },
-            );
+            params.insert(spec.name, Param { shape: spec.shape, data });
         }
-        Ok(Self {
-            config: config.clone(),
-            params,
-        })
+        Ok(Self { config: config.clone(), params })
     }
 
     /// Builds weights from named tensors, checking them against what the config implies.
@@ -213,9 +188,8 @@ impl Weights {
         config.validate()?;
         let mut params = BTreeMap::new();
         for spec in parameter_specs(&config) {
-            let param = given
-                .remove(&spec.name)
-                .ok_or_else(|| Error::Weights(format!("missing tensor `{}`", spec.name)))?;
+            let param =
+                given.remove(&spec.name).ok_or_else(|| Error::Weights(format!("missing tensor `{}`", spec.name)))?;
             if param.shape != spec.shape {
                 return Err(Error::Weights(format!(
                     "tensor `{}` has shape {:?}, the config needs {:?}",
@@ -231,23 +205,17 @@ impl Weights {
             params.insert(spec.name, param);
         }
         if let Some(extra) = given.keys().next() {
-            return Err(Error::Weights(format!(
-                "unexpected tensor `{extra}`: the config has no such parameter"
-            )));
+            return Err(Error::Weights(format!("unexpected tensor `{extra}`: the config has no such parameter")));
         }
         Ok(Self { config, params })
     }
 
     pub fn get(&self, name: &str) -> &Param {
-        self.params
-            .get(name)
-            .unwrap_or_else(|| panic!("no parameter `{name}`: model code and config disagree"))
+        self.params.get(name).unwrap_or_else(|| panic!("no parameter `{name}`: model code and config disagree"))
     }
 
     pub fn get_mut(&mut self, name: &str) -> &mut Param {
-        self.params
-            .get_mut(name)
-            .unwrap_or_else(|| panic!("no parameter `{name}`: model code and config disagree"))
+        self.params.get_mut(name).unwrap_or_else(|| panic!("no parameter `{name}`: model code and config disagree"))
     }
 
     pub fn params(&self) -> impl Iterator<Item = (&str, &Param)> {
@@ -261,40 +229,23 @@ impl Weights {
     /// Parses safetensors bytes; `origin` names the source in errors.
     pub fn from_safetensors(bytes: &[u8], origin: &str) -> Result<Self> {
         let bad = |what: String| Error::Weights(format!("{origin}: {what}"));
-        let (_, metadata) = SafeTensors::read_metadata(bytes)
-            .map_err(|e| bad(format!("not a valid safetensors file ({e})")))?;
+        let (_, metadata) =
+            SafeTensors::read_metadata(bytes).map_err(|e| bad(format!("not a valid safetensors file ({e})")))?;
         let config_json = metadata
             .metadata()
             .as_ref()
             .and_then(|m| m.get(CONFIG_KEY))
-            .ok_or_else(|| {
-                bad(format!(
-                    "no `{CONFIG_KEY}` entry in the safetensors metadata"
-                ))
-            })?;
+            .ok_or_else(|| bad(format!("no `{CONFIG_KEY}` entry in the safetensors metadata")))?;
         let config = ModelConfig::from_json(config_json).map_err(|e| bad(e.to_string()))?;
-        let tensors = SafeTensors::deserialize(bytes)
-            .map_err(|e| bad(format!("not a valid safetensors file ({e})")))?;
+        let tensors =
+            SafeTensors::deserialize(bytes).map_err(|e| bad(format!("not a valid safetensors file ({e})")))?;
         let mut given = BTreeMap::new();
         for (name, view) in tensors.tensors() {
             if view.dtype() != Dtype::F32 {
-                return Err(bad(format!(
-                    "tensor `{name}` is {:?}, expected F32",
-                    view.dtype()
-                )));
+                return Err(bad(format!("tensor `{name}` is {:?}, expected F32", view.dtype())));
             }
-            let data = view
-                .data()
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect();
-            given.insert(
-                name,
-                Param {
-                    shape: view.shape().to_vec(),
-                    data,
-                },
-            );
+            let data = view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+            given.insert(name, Param { shape: view.shape().to_vec(), data });
         }
         Self::from_params(config, given).map_err(|e| bad(e.to_string()))
     }
@@ -310,18 +261,13 @@ impl Weights {
             .collect();
         let views = bytes
             .iter()
-            .map(|(name, raw, shape)| {
-                TensorView::new(Dtype::F32, shape.clone(), raw).map(|view| (name.as_str(), view))
-            })
+            .map(|(name, raw, shape)| TensorView::new(Dtype::F32, shape.clone(), raw).map(|view| (name.as_str(), view)))
             .collect::<Result<Vec<_>, _>>()
             .map_err(|e| Error::Weights(format!("cannot serialise weights: {e}")))?;
-        let metadata = HashMap::from([
-            (
-                CONFIG_KEY.to_string(),
-                serde_json::to_string(&self.config).expect("serialisable"),
-            ),
-            ("format".to_string(), "pt".to_string()),
-        ]);
+        // One entry only: safetensors writes the metadata map in hash order, and a single
+        // key keeps the file byte-for-byte deterministic.
+        let config = serde_json::to_string(&self.config).expect("serialisable");
+        let metadata = HashMap::from([(CONFIG_KEY.to_string(), config)]);
         safetensors::serialize(views, Some(metadata))
             .map_err(|e| Error::Weights(format!("cannot serialise weights: {e}")))
     }
@@ -340,17 +286,14 @@ impl Weights {
 /// `config.json` copy and a `MODEL_CARD.md`.
 pub fn load_model_dir(dir: &Path) -> Result<Weights> {
     if !dir.is_dir() {
-        return Err(Error::Input(format!(
-            "{}: not a model directory",
-            dir.display()
-        )));
+        return Err(Error::Input(format!("{}: not a model directory", dir.display())));
     }
     let weights = Weights::load(&dir.join(WEIGHTS_FILE))?;
     let config_path = dir.join(CONFIG_FILE);
     if config_path.exists() {
         let text = std::fs::read_to_string(&config_path).map_err(|e| Error::io(&config_path, e))?;
-        let config = ModelConfig::from_json(&text)
-            .map_err(|e| Error::Config(format!("{}: {e}", config_path.display())))?;
+        let config =
+            ModelConfig::from_json(&text).map_err(|e| Error::Config(format!("{}: {e}", config_path.display())))?;
         if config != weights.config {
             return Err(Error::Config(format!(
                 "{} disagrees with the config stored in {WEIGHTS_FILE}; the weights file is the \
@@ -429,5 +372,69 @@ mod tests {
         let back = Weights::from_safetensors(&w.to_safetensors().unwrap(), "mem").unwrap();
         assert_eq!(back.config, w.config);
         assert!(w.params().zip(back.params()).all(|(a, b)| a == b));
+    }
+
+    /// Re-serialises `w`'s tensors after `edit`, with `config_json` as the stored config.
+    fn edited(w: &Weights, config_json: &str, edit: impl FnOnce(&mut BTreeMap<String, Param>)) -> Vec<u8> {
+        let mut params = w.params.clone();
+        edit(&mut params);
+        let raw: Vec<(String, Vec<u8>, Vec<usize>)> = params
+            .iter()
+            .map(|(n, p)| (n.clone(), p.data.iter().flat_map(|v| v.to_le_bytes()).collect(), p.shape.clone()))
+            .collect();
+        let views = raw.iter().map(|(n, r, s)| (n.as_str(), TensorView::new(Dtype::F32, s.clone(), r).unwrap()));
+        let meta = HashMap::from([(CONFIG_KEY.to_string(), config_json.to_string())]);
+        safetensors::serialize(views, Some(meta)).unwrap()
+    }
+
+    fn load_err(bytes: &[u8]) -> String {
+        Weights::from_safetensors(bytes, "model.safetensors").unwrap_err().to_string()
+    }
+
+    #[test]
+    fn loader_errors_name_the_culprit() {
+        let w = tiny();
+        let config = serde_json::to_string(&w.config).unwrap();
+        let e = load_err(b"\x08\x00\x00\x00\x00\x00\x00\x00garbage!");
+        assert!(e.contains("model.safetensors") && e.contains("not a valid safetensors"), "{e}");
+        let mut truncated = w.to_safetensors().unwrap();
+        truncated.truncate(truncated.len() / 2);
+        assert!(load_err(&truncated).contains("not a valid safetensors"));
+
+        let e = load_err(&edited(&w, &config, |p| {
+            p.remove("gnn.1.k.bias");
+        }));
+        assert!(e.contains("missing tensor `gnn.1.k.bias`"), "{e}");
+        let e = load_err(&edited(&w, &config, |p| {
+            p.get_mut("final_proj.weight").unwrap().shape = vec![32, 128];
+        }));
+        assert!(e.contains("`final_proj.weight` has shape [32, 128]") && e.contains("[64, 64]"), "{e}");
+        let e = load_err(&edited(&w, &config, |p| {
+            p.insert("gnn.99.q.weight".into(), Param { shape: vec![1], data: vec![0.0] });
+        }));
+        assert!(e.contains("unexpected tensor `gnn.99.q.weight`"), "{e}");
+        let e = load_err(&edited(&w, &config, |p| {
+            p.get_mut("kenc.0.bias").unwrap().data[3] = f32::NAN;
+        }));
+        assert!(e.contains("`kenc.0.bias` holds a non-finite value"), "{e}");
+        let e = load_err(&edited(&w, &config.replace("\"heads\":4", "\"heads\":3"), |_| {}));
+        assert!(e.contains("heads = 3"), "{e}");
+        let e = load_err(&edited(&w, "{}", |_| {}));
+        assert!(e.contains("invalid model config JSON"), "{e}");
+    }
+
+    #[test]
+    fn model_dirs_round_trip_and_reject_a_disagreeing_config() {
+        let dir = tempfile::tempdir().unwrap();
+        let w = tiny();
+        save_model_dir(dir.path(), &w, "card").unwrap();
+        assert_eq!(load_model_dir(dir.path()).unwrap().config, w.config);
+        let mut other = w.config.clone();
+        other.match_threshold = 0.5;
+        std::fs::write(dir.path().join(CONFIG_FILE), other.to_json()).unwrap();
+        let e = load_model_dir(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("config.json disagrees"), "{e}");
+        let e = load_model_dir(&dir.path().join("nope")).unwrap_err().to_string();
+        assert!(e.contains("nope: not a model directory"), "{e}");
     }
 }

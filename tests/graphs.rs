@@ -9,17 +9,10 @@ use man::eager::man::image_tensor;
 use man::eager::Man;
 use man::graph::{build_graph, encode, ExportOptions, GraphKind};
 use man::image::GrayImage;
-use man::runtime::tract::TractModel;
-use man::runtime::GraphOutputs;
+use man::runtime::{GraphOutputs, Model, RuntimeKind};
 use man::Weights;
 
-fn export(
-    weights: &Weights,
-    graph: GraphKind,
-    opset: i64,
-    extras: bool,
-    iterations: usize,
-) -> Vec<u8> {
+fn export(weights: &Weights, graph: GraphKind, opset: i64, extras: bool, iterations: usize) -> Vec<u8> {
     let options = ExportOptions {
         graph,
         opset,
@@ -30,8 +23,8 @@ fn export(
     encode(&build_graph(weights, &options).unwrap())
 }
 
-fn tract(bytes: &[u8]) -> TractModel {
-    TractModel::from_bytes(bytes, "test graph", 2).unwrap()
+fn tract(bytes: &[u8]) -> Model {
+    Model::from_bytes(bytes, "test graph", RuntimeKind::Tract, 2).unwrap()
 }
 
 fn check_matches_in_range(out: &GraphOutputs, m: usize, n: usize) {
@@ -41,10 +34,7 @@ fn check_matches_in_range(out: &GraphOutputs, m: usize, n: usize) {
     for (i, &j) in matches.matches0.iter().enumerate() {
         assert!(j >= -1 && j < n as i64);
         if j >= 0 {
-            assert_eq!(
-                matches.matches1[j as usize], i as i64,
-                "matches must be mutual"
-            );
+            assert_eq!(matches.matches1[j as usize], i as i64, "matches must be mutual");
             assert!(matches.scores0[i] > 0.0 && matches.scores0[i] <= 1.0);
         } else {
             assert_eq!(matches.scores0[i], 0.0);
@@ -58,10 +48,7 @@ fn every_graph_passes_the_onnx_checker_and_runs_in_tract() {
     let mut files = Vec::new();
     let (w0, h0, w1, h1) = (64, 48, 40, 56);
     let images = [common::image(w0, h0, 1), common::image(w1, h1, 2)];
-    let (kp0, kp1) = (
-        common::keypoints(20, w0, h0, 3),
-        common::keypoints(30, w1, h1, 4),
-    );
+    let (kp0, kp1) = (common::keypoints(20, w0, h0, 3), common::keypoints(30, w1, h1, 4));
     for preset in ["tiny", "tiny-single"] {
         let weights = common::weights(preset, 7);
         let d = weights.config.descriptor_dim;
@@ -72,18 +59,14 @@ fn every_graph_passes_the_onnx_checker_and_runs_in_tract() {
                         continue;
                     }
                     let bytes = export(&weights, graph, opset, extras, 3);
-                    let path = dir
-                        .path()
-                        .join(format!("{preset}-{}-{opset}-{extras}.onnx", graph.name()));
+                    let path = dir.path().join(format!("{preset}-{}-{opset}-{extras}.onnx", graph.name()));
                     std::fs::write(&path, &bytes).unwrap();
                     files.push(path);
 
                     let model = tract(&bytes);
                     match graph {
                         GraphKind::Full => {
-                            let out = model
-                                .match_images([&images[0], &images[1]], [&kp0, &kp1])
-                                .unwrap();
+                            let out = model.match_images([&images[0], &images[1]], [&kp0, &kp1]).unwrap();
                             check_matches_in_range(&out, 20, 30);
                             let arms = weights.config.arm_names().len();
                             let la = out.log_assignment.as_ref().map(|(shape, _)| shape.clone());
@@ -100,9 +83,7 @@ fn every_graph_passes_the_onnx_checker_and_runs_in_tract() {
                         GraphKind::Matcher => {
                             let (d0, d1) = (vec![0.1; 20 * d], vec![0.2; 30 * d]);
                             let sizes = [images[0].size(), images[1].size()];
-                            let out = model
-                                .match_descriptors([&kp0, &kp1], [&d0, &d1], sizes)
-                                .unwrap();
+                            let out = model.match_descriptors([&kp0, &kp1], [&d0, &d1], sizes).unwrap();
                             check_matches_in_range(&out, 20, 30);
                         }
                         GraphKind::Backbone => {
@@ -118,91 +99,44 @@ fn every_graph_passes_the_onnx_checker_and_runs_in_tract() {
     let mut args: Vec<&OsStr> = vec![script.as_os_str()];
     args.extend(files.iter().map(|f| f.as_os_str()));
     let report = common::run_python(&args);
-    assert_eq!(
-        report.lines().filter(|l| l.starts_with("ok ")).count(),
-        files.len(),
-        "{report}"
-    );
+    assert_eq!(report.lines().filter(|l| l.starts_with("ok ")).count(), files.len(), "{report}");
 }
 
 /// Runs eager and tract on the same pair and holds them to the parity tolerances.
 /// Returns (largest |score|, number of matches) so callers can check the case means something.
-fn assert_parity(
-    weights: &Weights,
-    images: [&GrayImage; 2],
-    kp: [&[[f32; 2]]; 2],
-    iterations: usize,
-) -> (f32, usize) {
+fn assert_parity(weights: &Weights, images: [&GrayImage; 2], kp: [&[[f32; 2]]; 2], iterations: usize) -> (f32, usize) {
     let eager = Man::from_weights(weights).unwrap();
     let (matches, forward, aux) = eager.match_images(images, kp, iterations).unwrap();
     let graph = tract(&export(weights, GraphKind::Full, 17, true, iterations));
     let out = graph.match_images(images, kp).unwrap();
 
-    let expected: Vec<f32> = forward
-        .log_assignment
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
+    let expected: Vec<f32> = forward.log_assignment.flatten_all().unwrap().to_vec1().unwrap();
     let (shape, got) = out.log_assignment.unwrap();
     assert_eq!(shape[1..], forward.log_assignment.dims()[..]);
-    let worst = expected
-        .iter()
-        .zip(&got)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0f32, f32::max);
+    let worst = expected.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
     assert!(worst <= 1e-4, "log_assignment differs by {worst}");
-    assert!(
-        got.iter().all(|v| v.is_finite()),
-        "non-finite log assignment"
-    );
+    assert!(got.iter().all(|v| v.is_finite()), "non-finite log assignment");
     assert_eq!(out.matches.matches0, matches.matches0);
     assert_eq!(out.matches.matches1, matches.matches1);
-    for (a, b) in [
-        (&out.matches.scores0, &matches.scores0),
-        (&out.matches.scores1, &matches.scores1),
-    ] {
-        let worst = a
-            .iter()
-            .zip(b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0f32, f32::max);
+    for (a, b) in [(&out.matches.scores0, &matches.scores0), (&out.matches.scores1, &matches.scores1)] {
+        let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
         assert!(worst <= 1e-5, "scores differ by {worst}");
     }
     assert_eq!(out.aux.len(), aux.len());
     for (name, values) in &aux {
-        let worst = values
-            .iter()
-            .zip(&out.aux[*name])
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0f32, f32::max);
+        let worst = values.iter().zip(&out.aux[*name]).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
         assert!(worst <= 1e-5, "{name} differs by {worst}");
     }
-    let max_score = forward
-        .scores
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar()
-        .unwrap();
+    let max_score = forward.scores.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
     (max_score, matches.pairs().len())
 }
 
 #[test]
 fn eager_and_tract_agree_across_sizes() {
     let weights = common::weights("tiny", 11);
-    for (case, (m, n)) in [(1, 1), (7, 300), (300, 7), (512, 512)]
-        .into_iter()
-        .enumerate()
-    {
+    for (case, (m, n)) in [(1, 1), (7, 300), (300, 7), (512, 512)].into_iter().enumerate() {
         let seed = 100 * case as u64;
-        let (im0, im1) = (
-            common::image(96, 64, seed),
-            common::image(72, 120, seed + 1),
-        );
+        let (im0, im1) = (common::image(96, 64, seed), common::image(72, 120, seed + 1));
         let kp0 = common::keypoints(m, 96, 64, seed + 2);
         let kp1 = common::keypoints(n, 72, 120, seed + 3);
         assert_parity(&weights, [&im0, &im1], [&kp0, &kp1], 20);
@@ -212,38 +146,16 @@ fn eager_and_tract_agree_across_sizes() {
 #[test]
 fn eager_and_tract_agree_for_single_arm_and_superglue_size() {
     let (im0, im1) = (common::image(80, 64, 5), common::image(64, 80, 6));
-    let (kp0, kp1) = (
-        common::keypoints(200, 80, 64, 7),
-        common::keypoints(150, 64, 80, 8),
-    );
-    assert_parity(
-        &common::weights("tiny-single", 3),
-        [&im0, &im1],
-        [&kp0, &kp1],
-        50,
-    );
-    assert_parity(
-        &common::weights("superglue-size", 3),
-        [&im0, &im1],
-        [&kp0, &kp1],
-        100,
-    );
+    let (kp0, kp1) = (common::keypoints(200, 80, 64, 7), common::keypoints(150, 64, 80, 8));
+    assert_parity(&common::weights("tiny-single", 3), [&im0, &im1], [&kp0, &kp1], 50);
+    assert_parity(&common::weights("superglue-size", 3), [&im0, &im1], [&kp0, &kp1], 100);
 }
 
 /// Largest |score| of the eager model on a pair, before the dustbins.
 fn max_score(weights: &Weights, images: [&GrayImage; 2], kp: [&[[f32; 2]]; 2]) -> f32 {
     let eager = Man::from_weights(weights).unwrap();
     let (_, forward, _) = eager.match_images(images, kp, 1).unwrap();
-    forward
-        .scores
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar()
-        .unwrap()
+    forward.scores.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
 }
 
 #[test]
@@ -270,14 +182,8 @@ fn eager_and_tract_agree_when_logits_exceed_80() {
             *v *= k;
         }
         let (max_score, matched) = assert_parity(&weights, [&im0, &im1], [&kp0, &kp1], 100);
-        assert!(
-            max_score > 80.0,
-            "{preset}: logits must exceed 80, got {max_score}"
-        );
-        assert!(
-            matched > 10,
-            "{preset}: near-identical keypoints should match, got {matched}"
-        );
+        assert!(max_score > 80.0, "{preset}: logits must exceed 80, got {max_score}");
+        assert!(matched > 10, "{preset}: near-identical keypoints should match, got {matched}");
     }
 }
 
@@ -286,46 +192,24 @@ fn matcher_and_backbone_graphs_agree_with_eager() {
     let weights = common::weights("tiny", 21);
     let eager = Man::from_weights(&weights).unwrap();
     let image = common::image(88, 60, 3);
-    let expected: Vec<f32> = eager
-        .backbone(&image_tensor(&image).unwrap())
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
-    let (_, dense) = tract(&export(&weights, GraphKind::Backbone, 17, false, 1))
-        .dense(&image)
-        .unwrap();
-    let worst = expected
-        .iter()
-        .zip(&dense)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0f32, f32::max);
+    let expected: Vec<f32> =
+        eager.backbone(&image_tensor(&image).unwrap()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    let (_, dense) = tract(&export(&weights, GraphKind::Backbone, 17, false, 1)).dense(&image).unwrap();
+    let worst = expected.iter().zip(&dense).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
     assert!(worst <= 1e-5, "dense map differs by {worst}");
 
     let images = [common::image(88, 60, 3), common::image(60, 88, 4)];
-    let kp = [
-        common::keypoints(40, 88, 60, 5),
-        common::keypoints(50, 60, 88, 6),
-    ];
-    let (full_matches, _, _) = eager
-        .match_images([&images[0], &images[1]], [&kp[0], &kp[1]], 20)
-        .unwrap();
+    let kp = [common::keypoints(40, 88, 60, 5), common::keypoints(50, 60, 88, 6)];
+    let (full_matches, _, _) = eager.match_images([&images[0], &images[1]], [&kp[0], &kp[1]], 20).unwrap();
     let desc: Vec<Vec<f32>> = (0..2)
         .map(|i| {
-            let d = eager
-                .describe(&image_tensor(&images[i]).unwrap(), &kp[i])
-                .unwrap();
+            let d = eager.describe(&image_tensor(&images[i]).unwrap(), &kp[i]).unwrap();
             d.flatten_all().unwrap().to_vec1().unwrap()
         })
         .collect();
     let matcher = tract(&export(&weights, GraphKind::Matcher, 20, false, 20));
     let out = matcher
-        .match_descriptors(
-            [&kp[0], &kp[1]],
-            [&desc[0], &desc[1]],
-            [images[0].size(), images[1].size()],
-        )
+        .match_descriptors([&kp[0], &kp[1]], [&desc[0], &desc[1]], [images[0].size(), images[1].size()])
         .unwrap();
     assert_eq!(out.matches.matches0, full_matches.matches0);
     assert_eq!(out.matches.matches1, full_matches.matches1);
@@ -337,16 +221,9 @@ fn zero_keypoints_give_empty_results() {
     let model = tract(&export(&weights, GraphKind::Full, 17, true, 3));
     let (im0, im1) = (common::image(32, 32, 1), common::image(32, 32, 2));
     let some = common::keypoints(5, 32, 32, 3);
-    for (kp0, kp1) in [
-        (&[][..], &some[..]),
-        (&some[..], &[][..]),
-        (&[][..], &[][..]),
-    ] {
+    for (kp0, kp1) in [(&[][..], &some[..]), (&some[..], &[][..]), (&[][..], &[][..])] {
         let out = model.match_images([&im0, &im1], [kp0, kp1]).unwrap();
-        assert_eq!(
-            out.matches,
-            man::matches::Matches::unmatched(kp0.len(), kp1.len())
-        );
+        assert_eq!(out.matches, man::matches::Matches::unmatched(kp0.len(), kp1.len()));
         assert_eq!(out.aux["overlap1"].len(), kp1.len());
     }
 }
@@ -369,21 +246,12 @@ fn bad_graph_requests_and_inputs_are_named() {
     let (im, small) = (common::image(32, 32, 1), common::image(7, 32, 1));
     let kp = common::keypoints(4, 32, 32, 2);
     let nan = vec![[1.0, f32::NAN]];
-    let e = model
-        .match_images([&im, &im], [&kp, &nan])
-        .unwrap_err()
-        .to_string();
+    let e = model.match_images([&im, &im], [&kp, &nan]).unwrap_err().to_string();
     assert!(e.contains("keypoints1") && e.contains("keypoint 0"), "{e}");
-    let e = model
-        .match_images([&small, &im], [&kp, &kp])
-        .unwrap_err()
-        .to_string();
+    let e = model.match_images([&small, &im], [&kp, &kp]).unwrap_err().to_string();
     assert!(e.contains("image0") && e.contains("7x32"), "{e}");
     let e = model.dense(&im).unwrap_err().to_string();
     assert!(e.contains("full graph"), "{e}");
-    let e = TractModel::from_bytes(b"not onnx at all", "junk.onnx", 1)
-        .err()
-        .unwrap()
-        .to_string();
+    let e = Model::from_bytes(b"not onnx at all", "junk.onnx", RuntimeKind::Tract, 1).err().unwrap().to_string();
     assert!(e.contains("junk.onnx"), "{e}");
 }

@@ -1,15 +1,18 @@
 #!/usr/bin/env bash
 # The whole test suite. Installs what it needs when missing (a Python venv with onnx,
-# onnxruntime and numpy from tests/requirements.txt), then runs every Rust test.
+# onnxruntime, numpy and Pillow from tests/requirements.txt), points the `ort` feature at the
+# onnxruntime library of that wheel, then runs every Rust test.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 venv="${MAN_VENV:-$PWD/.venv}"
-if ! "$venv/bin/python" -c "import onnx, onnxruntime, numpy" 2>/dev/null; then
-  echo "setting up $venv (onnx, onnxruntime, numpy)"
+if ! "$venv/bin/python" -c "import onnx, onnxruntime, numpy, PIL" 2>/dev/null; then
+  echo "setting up $venv (onnx, onnxruntime, numpy, Pillow)"
   python3 -m venv "$venv"
   "$venv/bin/pip" install --quiet --disable-pip-version-check -r tests/requirements.txt
 fi
 export MAN_PYTHON="$venv/bin/python"
+ORT_DYLIB_PATH="$("$MAN_PYTHON" -c 'import glob, os, onnxruntime; print(sorted(glob.glob(os.path.join(os.path.dirname(onnxruntime.__file__), "capi", "libonnxruntime.so*")))[-1])')"
+export ORT_DYLIB_PATH
 
-cargo test --all-targets
+cargo test --all-targets --features ort

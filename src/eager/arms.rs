@@ -26,11 +26,7 @@ impl Arms {
         let arm = |name: &str| Mlp::load(params, &format!("arm.{name}"), layers);
         Ok(Self {
             final_proj: Linear::load(params, "final_proj")?,
-            matched: if config.match_arm {
-                Some(arm("match")?)
-            } else {
-                None
-            },
+            matched: if config.match_arm { Some(arm("match")?) } else { None },
             own_cross: match config.arms {
                 ArmMode::Single => None,
                 ArmMode::Multi => Some((arm("own")?, arm("cross")?)),
@@ -43,8 +39,7 @@ impl Arms {
     pub fn forward(&self, f0: &Tensor, f1: &Tensor) -> Result<ArmFeatures> {
         let f0 = self.final_proj.forward(f0)?;
         let f1 = self.final_proj.forward(f1)?;
-        let both =
-            |mlp: &Mlp| -> Result<[Tensor; 2]> { Ok([mlp.forward(&f0)?, mlp.forward(&f1)?]) };
+        let both = |mlp: &Mlp| -> Result<[Tensor; 2]> { Ok([mlp.forward(&f0)?, mlp.forward(&f1)?]) };
         let matched = match &self.matched {
             Some(mlp) => both(mlp)?,
             None => [f0.clone(), f1.clone()],
@@ -53,11 +48,7 @@ impl Arms {
             Some((own, cross)) => (Some(both(own)?), Some(both(cross)?)),
             None => (None, None),
         };
-        Ok(ArmFeatures {
-            matched,
-            own,
-            cross,
-        })
+        Ok(ArmFeatures { matched, own, cross })
     }
 
     /// S_match = f~A·f~Bᵀ, S_alpha = ownA·crossBᵀ, S_beta = crossA·ownBᵀ, each / √D → [arms, M, N].
@@ -68,10 +59,8 @@ impl Arms {
             pairs.push((&cross[0], &own[1]));
         }
         let scale = 1.0 / (self.descriptor_dim as f64).sqrt();
-        let scores = pairs
-            .into_iter()
-            .map(|(a, b)| a.matmul(&b.t()?)? * scale)
-            .collect::<candle_core::Result<Vec<_>>>()?;
+        let scores =
+            pairs.into_iter().map(|(a, b)| a.matmul(&b.t()?)? * scale).collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Tensor::stack(&scores, 0)?)
     }
 }

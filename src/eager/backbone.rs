@@ -18,9 +18,7 @@ impl Backbone {
         }
         let convs = backbone_convs(config)
             .into_iter()
-            .map(|(name, _, _, k)| {
-                Ok((name, Conv2d::load(params, &format!("backbone.{name}"), k)?))
-            })
+            .map(|(name, _, _, k)| Ok((name, Conv2d::load(params, &format!("backbone.{name}"), k)?)))
             .collect::<Result<_>>()?;
         Ok(Self { convs })
     }
@@ -46,9 +44,5 @@ impl Backbone {
 pub fn max_pool_2x2(x: &Tensor) -> candle_core::Result<Tensor> {
     let (n, c, h, w) = x.dims4()?;
     let (h2, w2) = (h / 2, w / 2);
-    x.narrow(2, 0, 2 * h2)?
-        .narrow(3, 0, 2 * w2)?
-        .reshape((n, c, h2, 2, w2, 2))?
-        .max(5)?
-        .max(3)
+    x.narrow(2, 0, 2 * h2)?.narrow(3, 0, 2 * w2)?.reshape((n, c, h2, 2, w2, 2))?.max(5)?.max(3)
 }

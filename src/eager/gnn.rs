@@ -52,24 +52,10 @@ impl AttentionalLayer {
         let (m, d) = x.dims2()?;
         let n = source.dim(0)?;
         let (h, dh) = (self.heads, d / self.heads);
-        let q = self
-            .q
-            .forward(x)?
-            .reshape((m, h, dh))?
-            .transpose(0, 1)?
-            .contiguous()?;
-        let k = self
-            .k
-            .forward(source)?
-            .reshape((n, h, dh))?
-            .transpose(0, 1)?;
+        let q = self.q.forward(x)?.reshape((m, h, dh))?.transpose(0, 1)?.contiguous()?;
+        let k = self.k.forward(source)?.reshape((n, h, dh))?.transpose(0, 1)?;
         let k = k.transpose(1, 2)?.contiguous()?; // [h, dh, N]
-        let v = self
-            .v
-            .forward(source)?
-            .reshape((n, h, dh))?
-            .transpose(0, 1)?
-            .contiguous()?;
+        let v = self.v.forward(source)?.reshape((n, h, dh))?.transpose(0, 1)?.contiguous()?;
         let logits = (q.matmul(&k)? * (1.0 / (dh as f64).sqrt()))?;
         let prob = candle_nn::ops::softmax(&logits, D::Minus1)?;
         let heads = prob.matmul(&v)?; // [h, M, dh]
@@ -88,9 +74,7 @@ impl Gnn {
             .layers
             .iter()
             .enumerate()
-            .map(|(l, &kind)| {
-                AttentionalLayer::load(params, &format!("gnn.{l}"), kind, config.heads)
-            })
+            .map(|(l, &kind)| AttentionalLayer::load(params, &format!("gnn.{l}"), kind, config.heads))
             .collect::<Result<_>>()?;
         Ok(Self { layers })
     }

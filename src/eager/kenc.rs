@@ -19,9 +19,7 @@ pub struct KeypointEncoder {
 
 impl KeypointEncoder {
     pub fn load(params: &dyn Params, config: &ModelConfig) -> Result<Self> {
-        Ok(Self {
-            mlp: Mlp::load(params, "kenc", config.kenc_dims().len() - 1)?,
-        })
+        Ok(Self { mlp: Mlp::load(params, "kenc", config.kenc_dims().len() - 1)? })
     }
 
     /// pn [M, 2] → kenc(pn) [M, D].

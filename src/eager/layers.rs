@@ -38,9 +38,7 @@ pub struct Mlp {
 
 impl Mlp {
     pub fn load(params: &dyn Params, prefix: &str, layers: usize) -> Result<Self> {
-        let layers = (0..layers)
-            .map(|i| Linear::load(params, &format!("{prefix}.{i}")))
-            .collect::<Result<_>>()?;
+        let layers = (0..layers).map(|i| Linear::load(params, &format!("{prefix}.{i}"))).collect::<Result<_>>()?;
         Ok(Self { layers })
     }
 }
@@ -79,8 +77,7 @@ impl Conv2d {
 
 impl Module for Conv2d {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        x.conv2d(&self.weight, self.padding, 1, 1, 1)?
-            .broadcast_add(&self.bias)
+        x.conv2d(&self.weight, self.padding, 1, 1, 1)?.broadcast_add(&self.bias)
     }
 }
 

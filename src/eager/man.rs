@@ -29,13 +29,12 @@ pub struct WeightParams<'a> {
 impl Params for WeightParams<'_> {
     fn tensor(&self, name: &str) -> Result<Tensor> {
         let p = self.weights.get(name);
-        Ok(Tensor::from_slice(
-            &p.data,
-            p.shape.as_slice(),
-            &self.device,
-        )?)
+        Ok(Tensor::from_slice(&p.data, p.shape.as_slice(), &self.device)?)
     }
 }
+
+/// Auxiliary head probabilities by graph output name (`overlap0`, `depth_a1`, …).
+pub type AuxByName = BTreeMap<&'static str, Vec<f32>>;
 
 /// One side of a pair: its keypoints (pixels) and the image size (W, H) they live in.
 pub struct Side<'a> {
@@ -77,10 +76,7 @@ impl Man {
     }
 
     pub fn from_weights(weights: &Weights) -> Result<Self> {
-        let params = WeightParams {
-            weights,
-            device: Device::Cpu,
-        };
+        let params = WeightParams { weights, device: Device::Cpu };
         Self::load(&params, &weights.config)
     }
 
@@ -96,16 +92,9 @@ impl Man {
     }
 
     /// descriptors [M, D], [N, D] → everything after them (the matcher graph's work).
-    pub fn forward_matcher(
-        &self,
-        sides: [Side; 2],
-        descriptors: [&Tensor; 2],
-        iterations: usize,
-    ) -> Result<Forward> {
+    pub fn forward_matcher(&self, sides: [Side; 2], descriptors: [&Tensor; 2], iterations: usize) -> Result<Forward> {
         if sides.iter().any(|s| s.keypoints.is_empty()) {
-            return Err(Error::Input(
-                "the eager forward needs at least one keypoint per image".into(),
-            ));
+            return Err(Error::Input("the eager forward needs at least one keypoint per image".into()));
         }
         let device = descriptors[0].device();
         let mut x = Vec::new();
@@ -120,12 +109,7 @@ impl Man {
         let transport = self.sinkhorn.add_dustbins(&scores)?;
         let log_assignment = log_sinkhorn(&transport, iterations)?;
         let aux = self.aux.forward(&arms)?;
-        Ok(Forward {
-            scores,
-            log_assignment,
-            arms,
-            aux,
-        })
+        Ok(Forward { scores, log_assignment, arms, aux })
     }
 
     /// Matches from a log assignment [arms, M+1, N+1]: per arm, then intersected.
@@ -137,11 +121,7 @@ impl Man {
             .map(|p| mutual_matches(p, m1 - 1, n1 - 1, self.config.match_threshold))
             .collect();
         debug_assert_eq!(per_arm.len(), a);
-        Ok(if per_arm.len() == 1 {
-            per_arm.into_iter().next().expect("one arm")
-        } else {
-            intersect(&per_arm)
-        })
+        Ok(if per_arm.len() == 1 { per_arm.into_iter().next().expect("one arm") } else { intersect(&per_arm) })
     }
 
     /// Both images and keypoint sets → matches, the forward pass and aux outputs by name.
@@ -150,13 +130,10 @@ impl Man {
         images: [&GrayImage; 2],
         keypoints: [&[[f32; 2]]; 2],
         iterations: usize,
-    ) -> Result<(Matches, Forward, BTreeMap<&'static str, Vec<f32>>)> {
+    ) -> Result<(Matches, Forward, AuxByName)> {
         let describe = |i: usize| self.describe(&image_tensor(images[i])?, keypoints[i]);
         let (desc0, desc1) = (describe(0)?, describe(1)?);
-        let sides = [0, 1].map(|i| Side {
-            keypoints: keypoints[i],
-            image_size: images[i].size(),
-        });
+        let sides = [0, 1].map(|i| Side { keypoints: keypoints[i], image_size: images[i].size() });
         let forward = self.forward_matcher(sides, [&desc0, &desc1], iterations)?;
         let matches = self.matches(&forward.log_assignment)?;
         let mut aux = BTreeMap::new();
@@ -177,9 +154,5 @@ impl Man {
 
 /// A grayscale image as a [1, 1, H, W] tensor.
 pub fn image_tensor(image: &GrayImage) -> Result<Tensor> {
-    Ok(Tensor::from_slice(
-        &image.data,
-        (1, 1, image.height, image.width),
-        &Device::Cpu,
-    )?)
+    Ok(Tensor::from_slice(&image.data, (1, 1, image.height, image.width), &Device::Cpu)?)
 }

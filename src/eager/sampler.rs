@@ -17,22 +17,11 @@ pub fn sample_descriptors(dense: &Tensor, keypoints: &[[f32; 2]], stride: usize)
     let mut weights = Vec::with_capacity(4 * m);
     for corner in 0..4 {
         for &[x, y] in keypoints {
-            let (u, v) = (
-                (x + 0.5) / stride as f32 - 0.5,
-                (y + 0.5) / stride as f32 - 0.5,
-            );
+            let (u, v) = ((x + 0.5) / stride as f32 - 0.5, (y + 0.5) / stride as f32 - 0.5);
             let (x0, y0) = (u.floor(), v.floor());
             let (cx, cy) = (x0 + (corner / 2) as f32, y0 + (corner % 2) as f32);
-            let wx = if corner / 2 == 0 {
-                1.0 - (u - x0)
-            } else {
-                u - x0
-            };
-            let wy = if corner % 2 == 0 {
-                1.0 - (v - y0)
-            } else {
-                v - y0
-            };
+            let wx = if corner / 2 == 0 { 1.0 - (u - x0) } else { u - x0 };
+            let wy = if corner % 2 == 0 { 1.0 - (v - y0) } else { v - y0 };
             let inside = cx >= 0.0 && cy >= 0.0 && cx <= (w - 1) as f32 && cy <= (h - 1) as f32;
             let (ix, iy) = (cx.clamp(0.0, (w - 1) as f32), cy.clamp(0.0, (h - 1) as f32));
             indices.push((iy as usize * w + ix as usize) as u32);

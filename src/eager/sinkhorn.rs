@@ -27,16 +27,9 @@ impl Sinkhorn {
         let bins = config
             .arm_names()
             .iter()
-            .map(|arm| {
-                params
-                    .tensor(&format!("sinkhorn.{arm}.bin_score"))?
-                    .reshape((1, 1, 1))
-                    .map_err(Into::into)
-            })
+            .map(|arm| params.tensor(&format!("sinkhorn.{arm}.bin_score"))?.reshape((1, 1, 1)).map_err(Into::into))
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self {
-            bins: Tensor::cat(&bins, 0)?,
-        })
+        Ok(Self { bins: Tensor::cat(&bins, 0)? })
     }
 
     /// scores [A, M, N] → Z [A, M+1, N+1] with each arm's bin score in the extra row, column
@@ -66,17 +59,9 @@ impl Sinkhorn {
 /// Transport → log assignment P = Z + u + v + log(M+N) after `iterations` updates
 /// `u = log_mu − LSE_j(Z + v)`, `v = log_nu − LSE_i(Z + u)` from u = v = 0.
 pub fn log_sinkhorn(transport: &Transport, iterations: usize) -> Result<Tensor> {
-    let Transport {
-        z,
-        log_mu,
-        log_nu,
-        norm,
-    } = transport;
+    let Transport { z, log_mu, log_nu, norm } = transport;
     let (a, _, n1) = z.dims3()?;
-    let mut u = log_mu
-        .zeros_like()?
-        .broadcast_as((a, log_mu.dim(1)?, 1))?
-        .contiguous()?;
+    let mut u = log_mu.zeros_like()?.broadcast_as((a, log_mu.dim(1)?, 1))?.contiguous()?;
     let mut v = Tensor::zeros((a, 1, n1), z.dtype(), z.device())?;
     for _ in 0..iterations {
         u = log_mu.broadcast_sub(&log_sum_exp(&z.broadcast_add(&v)?, D::Minus1)?)?;

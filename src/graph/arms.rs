@@ -20,24 +20,14 @@ pub fn arms(g: &mut GraphBuilder, f0: &Value, f1: &Value) -> ArmFeatures {
     let layers = config.arm_dims().len() - 1;
     let arm = |g: &mut GraphBuilder, name: &str| -> [Value; 2] {
         let prefix = format!("arm.{name}");
-        g.scoped(prefix.clone(), |g| {
-            [g.mlp(f0, &prefix, layers), g.mlp(f1, &prefix, layers)]
-        })
+        g.scoped(prefix.clone(), |g| [g.mlp(f0, &prefix, layers), g.mlp(f1, &prefix, layers)])
     };
-    let matched = if config.match_arm {
-        arm(g, "match")
-    } else {
-        [f0.clone(), f1.clone()]
-    };
+    let matched = if config.match_arm { arm(g, "match") } else { [f0.clone(), f1.clone()] };
     let (own, cross) = match config.arms {
         ArmMode::Single => (None, None),
         ArmMode::Multi => (Some(arm(g, "own")), Some(arm(g, "cross"))),
     };
-    ArmFeatures {
-        matched,
-        own,
-        cross,
-    }
+    ArmFeatures { matched, own, cross }
 }
 
 /// The score matrices, stacked in arm order: S_match = f~A·f~Bᵀ, S_alpha = ownA·crossBᵀ,

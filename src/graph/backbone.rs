@@ -20,10 +20,7 @@ pub fn backbone(g: &mut GraphBuilder, image: &Value) -> Value {
                     x = g.op(
                         "MaxPool",
                         &[&x],
-                        vec![
-                            ("kernel_shape", Attr::Ints(vec![2, 2])),
-                            ("strides", Attr::Ints(vec![2, 2])),
-                        ],
+                        vec![("kernel_shape", Attr::Ints(vec![2, 2])), ("strides", Attr::Ints(vec![2, 2]))],
                     );
                 }
             }
@@ -40,10 +37,7 @@ fn conv(g: &mut GraphBuilder, x: &Value, name: &str, k: usize) -> Value {
         g.op(
             "Conv",
             &[x, &w, &b],
-            vec![
-                ("kernel_shape", Attr::Ints(vec![k as i64, k as i64])),
-                ("pads", Attr::Ints(vec![pad; 4])),
-            ],
+            vec![("kernel_shape", Attr::Ints(vec![k as i64, k as i64])), ("pads", Attr::Ints(vec![pad; 4]))],
         )
     })
 }

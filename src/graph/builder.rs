@@ -82,11 +82,7 @@ fn tensor_type(elem: Elem, dims: &[Dim]) -> pb::TypeProto {
 }
 
 fn value_info(name: &str, elem: Elem, dims: &[Dim], doc: &str) -> pb::ValueInfoProto {
-    pb::ValueInfoProto {
-        name: name.to_string(),
-        r#type: Some(tensor_type(elem, dims)),
-        doc_string: doc.to_string(),
-    }
+    pb::ValueInfoProto { name: name.to_string(), r#type: Some(tensor_type(elem, dims)), doc_string: doc.to_string() }
 }
 
 /// The IR version that goes with an opset (ONNX's versioning table).
@@ -203,22 +199,13 @@ impl<'w> GraphBuilder<'w> {
     }
 
     /// Adds a node with `n` outputs.
-    pub fn op_n(
-        &mut self,
-        op_type: &str,
-        inputs: &[&Value],
-        attrs: Vec<(&str, Attr)>,
-        n: usize,
-    ) -> Vec<Value> {
+    pub fn op_n(&mut self, op_type: &str, inputs: &[&Value], attrs: Vec<(&str, Attr)>, n: usize) -> Vec<Value> {
         let name = self.fresh_name(op_type);
         let outputs: Vec<String> = (0..n).map(|i| format!("{name}:{i}")).collect();
         let attribute = attrs
             .into_iter()
             .map(|(key, attr)| {
-                let mut a = pb::AttributeProto {
-                    name: key.to_string(),
-                    ..Default::default()
-                };
+                let mut a = pb::AttributeProto { name: key.to_string(), ..Default::default() };
                 match attr {
                     Attr::Int(i) => (a.r#type, a.i) = (AttributeType::Int as i32, i),
                     Attr::Ints(v) => (a.r#type, a.ints) = (AttributeType::Ints as i32, v),
@@ -241,10 +228,7 @@ impl<'w> GraphBuilder<'w> {
     pub fn finish(self, name: &str, doc: &str, metadata: Vec<(String, String)>) -> pb::ModelProto {
         pb::ModelProto {
             ir_version: ir_version(self.opset),
-            opset_import: vec![pb::OperatorSetIdProto {
-                domain: String::new(),
-                version: self.opset,
-            }],
+            opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: self.opset }],
             producer_name: "man".into(),
             producer_version: env!("CARGO_PKG_VERSION").into(),
             doc_string: doc.to_string(),
@@ -306,11 +290,7 @@ impl<'w> GraphBuilder<'w> {
         self.op("Gather", &[x, indices], vec![("axis", Attr::Int(axis))])
     }
     pub fn slice(&mut self, x: &Value, starts: &[i64], ends: &[i64], axes: &[i64]) -> Value {
-        let (s, e, a) = (
-            self.const_i64(starts),
-            self.const_i64(ends),
-            self.const_i64(axes),
-        );
+        let (s, e, a) = (self.const_i64(starts), self.const_i64(ends), self.const_i64(axes));
         self.op("Slice", &[x, &s, &e, &a], vec![])
     }
     /// Float shape of `x`: tract mixes shape values and data only in float (RUNTIME-NOTES).
@@ -335,11 +315,7 @@ impl<'w> GraphBuilder<'w> {
             let axes = self.const_i64(axes);
             self.op(op_type, &[x, &axes], vec![keep])
         } else {
-            self.op(
-                op_type,
-                &[x],
-                vec![("axes", Attr::Ints(axes.to_vec())), keep],
-            )
+            self.op(op_type, &[x], vec![("axes", Attr::Ints(axes.to_vec())), keep])
         }
     }
 

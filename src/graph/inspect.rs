@@ -22,9 +22,7 @@ pub struct Summary {
 }
 
 fn type_string(info: &pb::ValueInfoProto) -> String {
-    let Some(pb::type_proto::Value::TensorType(t)) =
-        info.r#type.as_ref().and_then(|t| t.value.as_ref())
-    else {
+    let Some(pb::type_proto::Value::TensorType(t)) = info.r#type.as_ref().and_then(|t| t.value.as_ref()) else {
         return "?".into();
     };
     let elem = pb::tensor_proto::DataType::try_from(t.elem_type)
@@ -44,43 +42,22 @@ fn type_string(info: &pb::ValueInfoProto) -> String {
 }
 
 pub fn summarize(bytes: &[u8], origin: &str) -> Result<Summary> {
-    let model = pb::ModelProto::decode(bytes)
-        .map_err(|e| Error::Graph(format!("{origin}: not an ONNX file ({e})")))?;
+    let model = pb::ModelProto::decode(bytes).map_err(|e| Error::Graph(format!("{origin}: not an ONNX file ({e})")))?;
     let graph = model.graph.unwrap_or_default();
     let mut op_counts = BTreeMap::new();
     for node in &graph.node {
         *op_counts.entry(node.op_type.clone()).or_insert(0) += 1;
     }
-    let parameters = graph
-        .initializer
-        .iter()
-        .map(|t| t.dims.iter().product::<i64>().max(0) as usize)
-        .sum();
+    let parameters = graph.initializer.iter().map(|t| t.dims.iter().product::<i64>().max(0) as usize).sum();
     Ok(Summary {
         graph_name: graph.name.clone(),
-        opsets: model
-            .opset_import
-            .iter()
-            .map(|o| (o.domain.clone(), o.version))
-            .collect(),
-        inputs: graph
-            .input
-            .iter()
-            .map(|i| (i.name.clone(), type_string(i)))
-            .collect(),
-        outputs: graph
-            .output
-            .iter()
-            .map(|o| (o.name.clone(), type_string(o)))
-            .collect(),
+        opsets: model.opset_import.iter().map(|o| (o.domain.clone(), o.version)).collect(),
+        inputs: graph.input.iter().map(|i| (i.name.clone(), type_string(i))).collect(),
+        outputs: graph.output.iter().map(|o| (o.name.clone(), type_string(o))).collect(),
         nodes: graph.node.len(),
         op_counts,
         parameters,
-        metadata: model
-            .metadata_props
-            .iter()
-            .map(|p| (p.key.clone(), p.value.clone()))
-            .collect(),
+        metadata: model.metadata_props.iter().map(|p| (p.key.clone(), p.value.clone())).collect(),
         doc: model.doc_string,
     })
 }
@@ -102,11 +79,7 @@ impl fmt::Display for Summary {
         for (name, ty) in &self.outputs {
             writeln!(f, "  {name:<18} {ty}")?;
         }
-        let ops: Vec<String> = self
-            .op_counts
-            .iter()
-            .map(|(op, n)| format!("{op} {n}"))
-            .collect();
+        let ops: Vec<String> = self.op_counts.iter().map(|(op, n)| format!("{op} {n}")).collect();
         writeln!(f, "ops        {}", ops.join(", "))?;
         writeln!(f, "doc        {}", self.doc)?;
         for (key, value) in &self.metadata {

@@ -42,13 +42,7 @@ pub struct ExportOptions {
 
 impl ExportOptions {
     pub fn new(graph: GraphKind) -> Self {
-        Self {
-            graph,
-            opset: DEFAULT_OPSET,
-            sinkhorn_iterations: None,
-            with_log_assignment: false,
-            with_aux: false,
-        }
+        Self { graph, opset: DEFAULT_OPSET, sinkhorn_iterations: None, with_log_assignment: false, with_aux: false }
     }
 }
 
@@ -59,47 +53,28 @@ pub const ITERATIONS_KEY: &str = "man.sinkhorn_iterations";
 /// Builds the ONNX model of `options.graph` for these weights.
 pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::ModelProto> {
     let config = &weights.config;
-    let iterations = options
-        .sinkhorn_iterations
-        .unwrap_or(config.sinkhorn_iterations);
+    let iterations = options.sinkhorn_iterations.unwrap_or(config.sinkhorn_iterations);
     if iterations == 0 {
         return Err(Error::Graph("--sinkhorn-iters must be at least 1".into()));
     }
     if options.graph == GraphKind::Backbone && (options.with_aux || options.with_log_assignment) {
-        return Err(Error::Graph(
-            "the backbone graph has no log_assignment or auxiliary outputs".into(),
-        ));
+        return Err(Error::Graph("the backbone graph has no log_assignment or auxiliary outputs".into()));
     }
     if options.with_aux && aux_heads(config).is_empty() {
-        return Err(Error::Graph(
-            "--with-aux: this model has no auxiliary heads".into(),
-        ));
+        return Err(Error::Graph("--with-aux: this model has no auxiliary heads".into()));
     }
     let mut g = GraphBuilder::new(weights, options.opset)?;
     let d = config.descriptor_dim as i64;
     let image_dims = |h, w| [Dim::Fixed(1), Dim::Fixed(1), Dim::Named(h), Dim::Named(w)];
-    let keypoint_doc =
-        "keypoint coordinates (x, y) in pixels, (0, 0) the centre of the top-left pixel";
+    let keypoint_doc = "keypoint coordinates (x, y) in pixels, (0, 0) the centre of the top-left pixel";
     let image_doc = "grayscale image in [0, 1]";
     let doc = match options.graph {
         GraphKind::Backbone => {
             let image = g.input("image", Elem::F32, &image_dims("H", "W"), image_doc);
             let dense = backbone::backbone(&mut g, &image);
-            let dims = [
-                Dim::Fixed(1),
-                Dim::Fixed(d),
-                Dim::Named("Hs"),
-                Dim::Named("Ws"),
-            ];
-            g.output(
-                &dense,
-                "dense",
-                Elem::F32,
-                &dims,
-                "dense descriptors, L2-normalised per pixel",
-            );
-            "MAN backbone graph: image [1, 1, H, W] -> dense [1, D, H/8, W/8]. Needs H, W >= 8."
-                .to_string()
+            let dims = [Dim::Fixed(1), Dim::Fixed(d), Dim::Named("Hs"), Dim::Named("Ws")];
+            g.output(&dense, "dense", Elem::F32, &dims, "dense descriptors, L2-normalised per pixel");
+            "MAN backbone graph: image [1, 1, H, W] -> dense [1, D, H/8, W/8]. Needs H, W >= 8.".to_string()
         }
         GraphKind::Full => {
             let image0 = g.input("image0", Elem::F32, &image_dims("H0", "W0"), image_doc);
@@ -112,14 +87,7 @@ pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::Mod
                 (descriptors, image_size(&mut g, image))
             });
             let [(desc0, size0), (desc1, size1)] = sides;
-            matcher_core(
-                &mut g,
-                [&kp0, &kp1],
-                [&desc0, &desc1],
-                [&size0, &size1],
-                iterations,
-                options,
-            );
+            matcher_core(&mut g, [&kp0, &kp1], [&desc0, &desc1], [&size0, &size1], iterations, options);
             format!(
                 "MAN full graph ({iterations} Sinkhorn iterations): images and keypoints in, \
                  matches out. Needs M >= 1 and N >= 1 keypoints (ArgMax over an empty axis fails \
@@ -131,31 +99,14 @@ pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::Mod
             let kp0 = keypoints_input(&mut g, "keypoints0", "M", keypoint_doc);
             let kp1 = keypoints_input(&mut g, "keypoints1", "N", keypoint_doc);
             let desc_doc = "descriptors sampled from the backbone's dense map, L2-normalised";
-            let desc0 = g.input(
-                "descriptors0",
-                Elem::F32,
-                &[Dim::Fixed(1), Dim::Named("M"), Dim::Fixed(d)],
-                desc_doc,
-            );
-            let desc1 = g.input(
-                "descriptors1",
-                Elem::F32,
-                &[Dim::Fixed(1), Dim::Named("N"), Dim::Fixed(d)],
-                desc_doc,
-            );
+            let desc0 = g.input("descriptors0", Elem::F32, &[Dim::Fixed(1), Dim::Named("M"), Dim::Fixed(d)], desc_doc);
+            let desc1 = g.input("descriptors1", Elem::F32, &[Dim::Fixed(1), Dim::Named("N"), Dim::Fixed(d)], desc_doc);
             let size_dims = [Dim::Fixed(1), Dim::Fixed(2)];
             let size0 = g.input("image_size0", Elem::F32, &size_dims, "(W, H) of image 0");
             let size1 = g.input("image_size1", Elem::F32, &size_dims, "(W, H) of image 1");
             let desc0 = g.reshape(&desc0, &[-1, d]);
             let desc1 = g.reshape(&desc1, &[-1, d]);
-            matcher_core(
-                &mut g,
-                [&kp0, &kp1],
-                [&desc0, &desc1],
-                [&size0, &size1],
-                iterations,
-                options,
-            );
+            matcher_core(&mut g, [&kp0, &kp1], [&desc0, &desc1], [&size0, &size1], iterations, options);
             format!(
                 "MAN matcher graph ({iterations} Sinkhorn iterations): keypoints and descriptors \
                  in, matches out. Needs M >= 1 and N >= 1 keypoints (ArgMax over an empty axis \
@@ -164,10 +115,7 @@ pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::Mod
         }
     };
     let metadata = vec![
-        (
-            CONFIG_KEY.to_string(),
-            serde_json::to_string(config).expect("serialisable"),
-        ),
+        (CONFIG_KEY.to_string(), serde_json::to_string(config).expect("serialisable")),
         (GRAPH_KEY.to_string(), options.graph.name().to_string()),
         (ITERATIONS_KEY.to_string(), iterations.to_string()),
     ];
@@ -176,12 +124,7 @@ pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::Mod
 
 /// A keypoints input [1, K, 2], returned as [K, 2].
 fn keypoints_input(g: &mut GraphBuilder, name: &str, count: &'static str, doc: &str) -> Value {
-    let kp = g.input(
-        name,
-        Elem::F32,
-        &[Dim::Fixed(1), Dim::Named(count), Dim::Fixed(2)],
-        doc,
-    );
+    let kp = g.input(name, Elem::F32, &[Dim::Fixed(1), Dim::Named(count), Dim::Fixed(2)], doc);
     g.reshape(&kp, &[-1, 2])
 }
 
@@ -226,20 +169,8 @@ fn matcher_core(
     let score_doc = "match confidence (minimum over the arms), 0 if unmatched";
     g.output(&matches.matches0, "matches0", Elem::I64, &m("M"), index_doc);
     g.output(&matches.matches1, "matches1", Elem::I64, &m("N"), index_doc);
-    g.output(
-        &matches.scores0,
-        "matching_scores0",
-        Elem::F32,
-        &m("M"),
-        score_doc,
-    );
-    g.output(
-        &matches.scores1,
-        "matching_scores1",
-        Elem::F32,
-        &m("N"),
-        score_doc,
-    );
+    g.output(&matches.scores0, "matching_scores0", Elem::F32, &m("M"), score_doc);
+    g.output(&matches.scores1, "matching_scores1", Elem::F32, &m("N"), score_doc);
     if options.with_log_assignment {
         let p = g.unsqueeze(&log_assignment, &[0]);
         let arms = Dim::Fixed(config.arm_names().len() as i64);
@@ -250,13 +181,7 @@ fn matcher_core(
     if options.with_aux {
         for (name, value) in aux::aux_heads(g, &features) {
             let count = if name.ends_with('0') { "M" } else { "N" };
-            g.output(
-                &value,
-                name,
-                Elem::F32,
-                &m(count),
-                "auxiliary head probability",
-            );
+            g.output(&value, name, Elem::F32, &m(count), "auxiliary head probability");
         }
     }
 }

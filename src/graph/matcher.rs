@@ -30,17 +30,9 @@ pub fn mutual_matches(g: &mut GraphBuilder, log_assignment: &Value) -> Matches {
         let confident = g.op("Greater", &[&scores0, &th], vec![]);
         let confident = g.cast(&confident, Elem::F32);
         let valid0 = g.mul(&mutual0, &confident);
-        let valid0_back = g.op(
-            "GatherElements",
-            &[&valid0, &indices1],
-            vec![("axis", Attr::Int(1))],
-        );
+        let valid0_back = g.op("GatherElements", &[&valid0, &indices1], vec![("axis", Attr::Int(1))]);
         let valid1 = g.mul(&mutual1, &valid0_back);
-        let scores0_back = g.op(
-            "GatherElements",
-            &[&scores0, &indices1],
-            vec![("axis", Attr::Int(1))],
-        );
+        let scores0_back = g.op("GatherElements", &[&scores0, &indices1], vec![("axis", Attr::Int(1))]);
         Matches {
             matches0: keep_or_unmatched(g, &valid0, &indices0),
             matches1: keep_or_unmatched(g, &valid1, &indices1),
@@ -52,11 +44,7 @@ pub fn mutual_matches(g: &mut GraphBuilder, log_assignment: &Value) -> Matches {
 
 /// 1.0 where `there[a, there_back[a, i]] == i`, as float [A, K].
 fn is_mutual(g: &mut GraphBuilder, there: &Value, back: &Value) -> Value {
-    let round_trip = g.op(
-        "GatherElements",
-        &[back, there],
-        vec![("axis", Attr::Int(1))],
-    );
+    let round_trip = g.op("GatherElements", &[back, there], vec![("axis", Attr::Int(1))]);
     let round_trip = g.cast(&round_trip, Elem::F32);
     // arange(K) as float [1, K], via CumSum (Range with a data-derived limit is not portable).
     let k = g.dims(there, 1, 2);
@@ -83,12 +71,7 @@ pub fn intersect(g: &mut GraphBuilder, arms: &Matches) -> Matches {
     g.scoped("intersection", |g| {
         let (m0, s0) = intersect_side(g, &arms.matches0, &arms.scores0);
         let (m1, s1) = intersect_side(g, &arms.matches1, &arms.scores1);
-        Matches {
-            matches0: m0,
-            matches1: m1,
-            scores0: s0,
-            scores1: s1,
-        }
+        Matches { matches0: m0, matches1: m1, scores0: s0, scores1: s1 }
     })
 }
 
@@ -103,8 +86,5 @@ fn intersect_side(g: &mut GraphBuilder, matches: &Value, scores: &Value) -> (Val
     let index = g.cast(&lowest, Elem::I64);
     let unmatched = g.const_i64(&[-1]);
     let min_score = g.reduce("ReduceMin", scores, &[0], true);
-    (
-        g.op("Where", &[&keep, &index, &unmatched], vec![]),
-        g.op("Where", &[&keep, &min_score, &zero], vec![]),
-    )
+    (g.op("Where", &[&keep, &index, &unmatched], vec![]), g.op("Where", &[&keep, &min_score, &zero], vec![]))
 }

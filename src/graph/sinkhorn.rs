@@ -53,12 +53,7 @@ pub fn add_dustbins(g: &mut GraphBuilder, scores: &Value) -> Transport {
         let n_dim = g.dims(scores, 2, 3);
         let log_mu = marginal(g, &norm, &m_dim, &n);
         let log_nu = marginal(g, &norm, &n_dim, &m);
-        Transport {
-            z,
-            log_mu,
-            log_nu,
-            norm,
-        }
+        Transport { z, log_mu, log_nu, norm }
     })
 }
 
@@ -77,12 +72,7 @@ fn marginal(g: &mut GraphBuilder, norm: &Value, count: &Value, other: &Value) ->
 /// updates `u = log_mu − LSE_j(Z + v)`, `v = log_nu − LSE_i(Z + u)` from u = v = 0.
 pub fn log_sinkhorn(g: &mut GraphBuilder, transport: &Transport, iterations: usize) -> Value {
     let arms = g.weights().config.arm_names().len() as i64;
-    let Transport {
-        z,
-        log_mu,
-        log_nu,
-        norm,
-    } = transport;
+    let Transport { z, log_mu, log_nu, norm } = transport;
     g.scoped("sinkhorn", |g| {
         let zt = g.transpose(z, &[0, 2, 1]);
         let mut v_row: Option<Value> = None;

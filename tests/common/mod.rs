@@ -17,21 +17,12 @@ pub fn weights(preset: &str, seed: u64) -> Weights {
 pub fn image(width: usize, height: usize, seed: u64) -> GrayImage {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let waves: Vec<(f32, f32, f32)> = (0..6)
-        .map(|_| {
-            (
-                rng.random_range(0.02..0.4),
-                rng.random_range(0.02..0.4),
-                rng.random_range(0.0..6.3),
-            )
-        })
+        .map(|_| (rng.random_range(0.02..0.4), rng.random_range(0.02..0.4), rng.random_range(0.0..6.3)))
         .collect();
     let data = (0..width * height)
         .map(|i| {
             let (x, y) = ((i % width) as f32, (i / width) as f32);
-            let v: f32 = waves
-                .iter()
-                .map(|(a, b, p)| (a * x + b * y + p).sin())
-                .sum();
+            let v: f32 = waves.iter().map(|(a, b, p)| (a * x + b * y + p).sin()).sum();
             0.5 + v / 12.0
         })
         .collect();
@@ -42,12 +33,7 @@ pub fn image(width: usize, height: usize, seed: u64) -> GrayImage {
 pub fn keypoints(count: usize, width: usize, height: usize, seed: u64) -> Vec<[f32; 2]> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..count)
-        .map(|_| {
-            [
-                rng.random_range(-0.5..width as f32 - 0.5),
-                rng.random_range(-0.5..height as f32 - 0.5),
-            ]
-        })
+        .map(|_| [rng.random_range(-0.5..width as f32 - 0.5), rng.random_range(-0.5..height as f32 - 0.5)])
         .collect()
 }
 
@@ -55,27 +41,18 @@ pub fn keypoints(count: usize, width: usize, height: usize, seed: u64) -> Vec<[f
 pub fn python() -> PathBuf {
     let from_env = std::env::var_os("MAN_PYTHON").map(PathBuf::from);
     let local = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
-    from_env.or_else(|| local.exists().then_some(local)).expect(
-        "no test Python: run the suite with `bash tests/run-all.sh`, which installs onnx and onnxruntime",
-    )
+    from_env
+        .or_else(|| local.exists().then_some(local))
+        .expect("no test Python: run the suite with `bash tests/run-all.sh`, which installs onnx and onnxruntime")
 }
 
 pub fn run_python(args: &[&std::ffi::OsStr]) -> String {
-    let out = Command::new(python())
-        .args(args)
-        .output()
-        .expect("python runs");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = Command::new(python()).args(args).output().expect("python runs");
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "python {args:?} failed:\n{text}");
     text
 }
 
 pub fn script(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/python")
-        .join(name)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/python").join(name)
 }

@@ -1,0 +1,3 @@
+//! Geometry of correspondences. Knows nothing of the model: it takes points and matches.
+
+pub mod homography;

@@ -1,0 +1,170 @@
+//! The main job: two image files in, correspondences out. Loads and resizes the images,
+//! detects or reads keypoints, runs the model, and reports everything in original pixels.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::error::{write_atomic, Error, Result};
+use crate::graph::{build_graph, encode, ExportOptions, GraphKind};
+use crate::image::GrayImage;
+use crate::runtime::{Model, RuntimeKind};
+use crate::vision::detect::{detect, Detector};
+use crate::vision::keypoints::read_keypoints;
+use crate::vision::load::{load_gray, resize_longest};
+use crate::weights::{load_model_dir, Weights};
+
+/// The model shipped in the binary: `model/man-default/`.
+pub const DEFAULT_WEIGHTS: &[u8] = include_bytes!("../model/man-default/weights.safetensors");
+
+/// Where the matching graph comes from.
+pub enum ModelSource<'a> {
+    /// The model embedded in the binary.
+    Default,
+    /// A model directory (config + weights); its full graph is built on the fly.
+    Dir(&'a Path),
+    /// An exported full graph.
+    Onnx(&'a Path),
+}
+
+/// Loads the full graph of a model source into a runtime.
+pub fn load_model(source: ModelSource, runtime: RuntimeKind, threads: usize) -> Result<Model> {
+    let weights = match source {
+        ModelSource::Onnx(path) => {
+            let model = Model::load(path, runtime, threads)?;
+            if model.kind != GraphKind::Full {
+                return Err(Error::Input(format!(
+                    "{}: a {} graph; matching images needs a full graph (man export --graph full)",
+                    path.display(),
+                    model.kind.name()
+                )));
+            }
+            return Ok(model);
+        }
+        ModelSource::Dir(dir) => load_model_dir(dir)?,
+        ModelSource::Default => Weights::from_safetensors(DEFAULT_WEIGHTS, "the embedded default model")?,
+    };
+    let bytes = encode(&build_graph(&weights, &ExportOptions::new(GraphKind::Full))?);
+    Model::from_bytes(&bytes, "the model's full graph", runtime, threads)
+}
+
+/// Where keypoints come from.
+pub enum KeypointSource<'a> {
+    Files([&'a Path; 2]),
+    Detector { detector: Detector, max_keypoints: usize },
+}
+
+/// Timings of one pair, in milliseconds.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Timings {
+    pub load_ms: f64,
+    pub keypoints_ms: f64,
+    pub match_ms: f64,
+}
+
+/// Everything `man match` reports, in original pixels.
+#[derive(Clone, Debug, Serialize)]
+pub struct MatchReport {
+    pub image0: PathBuf,
+    pub image1: PathBuf,
+    /// (W, H) of the original images.
+    pub size0: [usize; 2],
+    pub size1: [usize; 2],
+    pub keypoints0: Vec<[f32; 2]>,
+    pub keypoints1: Vec<[f32; 2]>,
+    /// Matched pairs (i, j): keypoints0[i] ↔ keypoints1[j].
+    pub matches: Vec<[usize; 2]>,
+    pub scores: Vec<f32>,
+    /// Per keypoint of image 0: its match in image 1 or −1 (SuperGlue's `matches`).
+    pub matches0: Vec<i64>,
+    pub matching_scores0: Vec<f32>,
+    pub timings: Timings,
+}
+
+fn ms(since: Instant) -> f64 {
+    since.elapsed().as_secs_f64() * 1e3
+}
+
+/// Matches two image files. Returns the report and the original images (for drawing).
+pub fn match_files(
+    model: &Model,
+    images: [&Path; 2],
+    keypoints: &KeypointSource,
+    resize: Option<usize>,
+) -> Result<(MatchReport, [GrayImage; 2])> {
+    let start = Instant::now();
+    let originals = [load_gray(images[0])?, load_gray(images[1])?];
+    for (image, path) in originals.iter().zip(images) {
+        image.validate(&path.display().to_string())?;
+    }
+    let resized = [resize_longest(&originals[0], resize)?, resize_longest(&originals[1], resize)?];
+    let load_ms = ms(start);
+
+    let start = Instant::now();
+    let original_kp: [Vec<[f32; 2]>; 2] = match keypoints {
+        KeypointSource::Files(files) => [
+            read_keypoints(files[0], (originals[0].width, originals[0].height))?,
+            read_keypoints(files[1], (originals[1].width, originals[1].height))?,
+        ],
+        KeypointSource::Detector { detector, max_keypoints } => {
+            let mut found = Vec::new();
+            for r in &resized {
+                let points = detect(&r.image, *detector, *max_keypoints)?;
+                found.push(points.into_iter().map(|p| r.to_original(p)).collect());
+            }
+            found.try_into().expect("two images")
+        }
+    };
+    let model_kp: Vec<Vec<[f32; 2]>> =
+        original_kp.iter().zip(&resized).map(|(kp, r)| kp.iter().map(|&p| r.to_resized(p)).collect()).collect();
+    let keypoints_ms = ms(start);
+
+    let start = Instant::now();
+    let out = model.match_images([&resized[0].image, &resized[1].image], [&model_kp[0], &model_kp[1]])?;
+    let match_ms = ms(start);
+
+    let pairs = out.matches.pairs();
+    let [kp0, kp1] = original_kp;
+    let report = MatchReport {
+        image0: images[0].to_path_buf(),
+        image1: images[1].to_path_buf(),
+        size0: [originals[0].width, originals[0].height],
+        size1: [originals[1].width, originals[1].height],
+        keypoints0: kp0,
+        keypoints1: kp1,
+        matches: pairs.iter().map(|&(i, j, _)| [i, j]).collect(),
+        scores: pairs.iter().map(|&(_, _, s)| s).collect(),
+        matches0: out.matches.matches0,
+        matching_scores0: out.matches.scores0,
+        timings: Timings { load_ms, keypoints_ms, match_ms },
+    };
+    Ok((report, originals))
+}
+
+impl MatchReport {
+    /// Writes JSON, or SuperGlue's `.npz` (keypoints0, keypoints1, matches, match_confidence)
+    /// when the path ends in `.npz`. Atomic either way.
+    pub fn write(&self, path: &Path) -> Result<()> {
+        let is_npz = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("npz"));
+        let bytes = if is_npz { self.to_npz()? } else { self.to_json().into_bytes() };
+        write_atomic(path, &bytes)
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).expect("a report always serialises")
+    }
+
+    fn to_npz(&self) -> Result<Vec<u8>> {
+        let points = |kp: &[[f32; 2]]| {
+            ndarray::Array2::from_shape_vec((kp.len(), 2), kp.iter().flatten().copied().collect()).expect("K×2")
+        };
+        let fail = |e: ndarray_npy::WriteNpzError| Error::Input(format!("cannot write npz: {e}"));
+        let mut npz = ndarray_npy::NpzWriter::new(std::io::Cursor::new(Vec::new()));
+        npz.add_array("keypoints0", &points(&self.keypoints0)).map_err(fail)?;
+        npz.add_array("keypoints1", &points(&self.keypoints1)).map_err(fail)?;
+        npz.add_array("matches", &ndarray::Array1::from(self.matches0.clone())).map_err(fail)?;
+        npz.add_array("match_confidence", &ndarray::Array1::from(self.matching_scores0.clone())).map_err(fail)?;
+        Ok(npz.finish().map_err(fail)?.into_inner())
+    }
+}

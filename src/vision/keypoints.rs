@@ -1,0 +1,140 @@
+//! Keypoints from any detector, as files: JSON (`[[x, y], …]` or `{"keypoints": [[x, y], …]}`),
+//! CSV (x, y per row, optional header) or `.npy` (float [K, 2]). Coordinates are pixels of the
+//! original image, (0, 0) the centre of the top-left pixel.
+
+use std::path::Path;
+
+use ndarray::Array2;
+use ndarray_npy::ReadNpyExt;
+
+use crate::error::{Error, Result};
+
+/// Reads a keypoint file and checks every coordinate against the image size (W, H).
+pub fn read_keypoints(path: &Path, image_size: (usize, usize)) -> Result<Vec<[f32; 2]>> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let name = path.display();
+    if bytes.is_empty() {
+        return Err(Error::Input(format!("{name}: empty keypoint file")));
+    }
+    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+    let points = match ext.as_str() {
+        "json" => parse_json(&bytes),
+        "csv" | "txt" => parse_csv(&bytes),
+        "npy" => parse_npy(&bytes),
+        _ => Err(format!("unknown keypoint format `.{ext}` (use .json, .csv or .npy)")),
+    }
+    .map_err(|e| Error::Input(format!("{name}: {e}")))?;
+    check_inside(&points, image_size).map_err(|e| Error::Input(format!("{name}: {e}")))?;
+    Ok(points)
+}
+
+/// Every keypoint must be finite and inside the image: 0 ≤ x < W, 0 ≤ y < H.
+pub fn check_inside(points: &[[f32; 2]], (w, h): (usize, usize)) -> Result<(), String> {
+    for (i, &[x, y]) in points.iter().enumerate() {
+        if !(x.is_finite() && y.is_finite()) {
+            return Err(format!("keypoint {i} has a non-finite coordinate ({x}, {y})"));
+        }
+        if x < 0.0 || y < 0.0 || x >= w as f32 || y >= h as f32 {
+            return Err(format!("keypoint {i} at ({x}, {y}) is outside the {w}x{h} image"));
+        }
+    }
+    Ok(())
+}
+
+fn rows_to_points(rows: Vec<Vec<f64>>) -> Result<Vec<[f32; 2]>, String> {
+    rows.into_iter()
+        .enumerate()
+        .map(|(i, row)| match row.as_slice() {
+            [x, y] => Ok([*x as f32, *y as f32]),
+            _ => Err(format!("row {i} has {} columns, expected 2 (x, y)", row.len())),
+        })
+        .collect()
+}
+
+fn parse_json(bytes: &[u8]) -> Result<Vec<[f32; 2]>, String> {
+    let value: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| format!("invalid JSON ({e})"))?;
+    let list = match &value {
+        serde_json::Value::Object(map) => map.get("keypoints").ok_or("a JSON object needs a `keypoints` field")?,
+        other => other,
+    };
+    let rows: Vec<Vec<serde_json::Value>> =
+        serde_json::from_value(list.clone()).map_err(|_| "keypoints must be a list of [x, y] rows".to_string())?;
+    let rows = rows
+        .into_iter()
+        .enumerate()
+        .map(|(i, row)| {
+            row.iter()
+                .map(|v| v.as_f64().ok_or_else(|| format!("row {i}: `{v}` is not a number")))
+                .collect::<Result<Vec<f64>, String>>()
+        })
+        .collect::<Result<_, _>>()?;
+    rows_to_points(rows)
+}
+
+fn parse_csv(bytes: &[u8]) -> Result<Vec<[f32; 2]>, String> {
+    let text = std::str::from_utf8(bytes).map_err(|_| "not UTF-8 text".to_string())?;
+    let mut rows = Vec::new();
+    for (line_no, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let fields: Vec<&str> = line.split([',', ';', ' ', '\t']).filter(|f| !f.is_empty()).collect();
+        let parsed: Result<Vec<f64>, _> = fields.iter().map(|f| f.parse::<f64>()).collect();
+        match parsed {
+            Ok(values) => rows.push(values),
+            // A header is allowed on the first line only.
+            Err(_) if line_no == 0 && rows.is_empty() => continue,
+            Err(_) => return Err(format!("line {}: `{line}` is not numbers", line_no + 1)),
+        }
+    }
+    rows_to_points(rows)
+}
+
+fn parse_npy(bytes: &[u8]) -> Result<Vec<[f32; 2]>, String> {
+    let array = match Array2::<f32>::read_npy(bytes) {
+        Ok(a) => a,
+        Err(_) => Array2::<f64>::read_npy(bytes)
+            .map_err(|e| format!("not a 2-D float32/float64 .npy array ({e})"))?
+            .mapv(|v| v as f32),
+    };
+    rows_to_points(array.outer_iter().map(|row| row.iter().map(|&v| v as f64).collect()).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn read(name: &str, content: &[u8]) -> Result<Vec<[f32; 2]>> {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(name);
+        std::fs::write(&path, content).unwrap();
+        read_keypoints(&path, (100, 50))
+    }
+
+    #[test]
+    fn reads_every_format() {
+        let expected = vec![[1.5, 2.0], [99.0, 49.5]];
+        assert_eq!(read("k.json", b"[[1.5, 2], [99, 49.5]]").unwrap(), expected);
+        assert_eq!(read("k.json", br#"{"keypoints": [[1.5, 2], [99, 49.5]]}"#).unwrap(), expected);
+        assert_eq!(read("k.csv", b"x,y\n1.5,2\n99,49.5\n").unwrap(), expected);
+        let mut npy = Vec::new();
+        ndarray_npy::WriteNpyExt::write_npy(&ndarray::arr2(&[[1.5f64, 2.0], [99.0, 49.5]]), &mut npy).unwrap();
+        assert_eq!(read("k.npy", &npy).unwrap(), expected);
+        assert_eq!(read("k.json", b"[]").unwrap(), Vec::<[f32; 2]>::new());
+    }
+
+    #[test]
+    fn bad_files_are_named() {
+        let err = |name, content: &[u8]| read(name, content).unwrap_err().to_string();
+        assert!(err("k.json", b"").contains("empty keypoint file"));
+        assert!(err("k.csv", b"1,2,3\n").contains("row 0 has 3 columns"));
+        assert!(err("k.csv", b"1,2\nfoo,bar\n").contains("line 2"));
+        assert!(err("k.json", b"[[1, NaN]]").contains("invalid JSON"));
+        assert!(err("k.csv", b"1,nan\n").contains("non-finite"));
+        assert!(err("k.csv", b"-1,2\n").contains("outside the 100x50 image"));
+        assert!(err("k.csv", b"3,50\n").contains("keypoint 0 at (3, 50)"));
+        assert!(err("k.npy", b"\x93NUMPY garbage").contains("not a 2-D"));
+        assert!(err("k.xyz", b"1,2").contains("unknown keypoint format"));
+    }
+}

@@ -1,0 +1,239 @@
+//! The `man` command line end to end: init, export, inspect, match; bad input of every kind;
+//! the exported graphs in export/ and the onnxruntime-python script that consumes them.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use man::geometry::homography::Homography;
+use man::graph::{build_graph, encode, ExportOptions, GraphKind};
+use man::image::GrayImage;
+use man::vision::synthetic::{texture, warp};
+
+fn man(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_man")).args(args).output().expect("man runs")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = man(args);
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "man {args:?} failed:\n{text}");
+    text
+}
+
+/// Runs man expecting failure; returns stderr.
+fn fails(args: &[&str]) -> String {
+    let out = man(args);
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(!out.status.success(), "man {args:?} should fail");
+    assert!(!err.contains("panicked"), "man {args:?} panicked:\n{err}");
+    err
+}
+
+fn save_png(image: &GrayImage, path: &Path) {
+    let data = image.data.iter().map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
+    image::GrayImage::from_raw(image.width as u32, image.height as u32, data).unwrap().save(path).unwrap();
+}
+
+/// A textured image and its warp by a known homography, written as PNGs plus H.txt.
+fn pair(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let h = Homography([[1.02, 0.08, -6.0], [-0.06, 0.98, 5.0], [1e-4, 5e-5, 1.0]]);
+    let source = texture(160, 120, 5);
+    let target = warp(&source, &h, 150, 130);
+    let (a, b, ht) = (dir.join("a.png"), dir.join("b.png"), dir.join("H.txt"));
+    save_png(&source, &a);
+    save_png(&target, &b);
+    let text: Vec<String> = h.0.iter().map(|r| r.map(|v| v.to_string()).join(" ")).collect();
+    std::fs::write(&ht, text.join("\n")).unwrap();
+    (a, b, ht)
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn init_is_deterministic_and_export_inspect_describe_the_graph() {
+    let dir = tempfile::tempdir().unwrap();
+    let (d1, d2, d3) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("c"));
+    ok(&["init", "--preset", "tiny", "--seed", "7", "-o", s(&d1)]);
+    ok(&["init", "--preset", "tiny", "--seed", "7", "-o", s(&d2)]);
+    ok(&["init", "--preset", "tiny", "--seed", "8", "-o", s(&d3)]);
+    let read = |d: &Path| std::fs::read(d.join("weights.safetensors")).unwrap();
+    assert_eq!(read(&d1), read(&d2));
+    assert_ne!(read(&d1), read(&d3));
+    assert!(std::fs::read_to_string(d1.join("MODEL_CARD.md")).unwrap().contains("untrained"));
+
+    let onnx = dir.path().join("m.onnx");
+    ok(&[
+        "export",
+        s(&d1),
+        "--graph",
+        "matcher",
+        "--opset",
+        "19",
+        "--sinkhorn-iters",
+        "5",
+        "--with-aux",
+        "-o",
+        s(&onnx),
+    ]);
+    let summary = ok(&["inspect", s(&onnx)]);
+    for expected in [
+        "opset      ai.onnx 19",
+        "descriptors0",
+        "float [1, M, 64]",
+        "depth_b1",
+        "man.sinkhorn_iterations = 5",
+        "man.config",
+    ] {
+        assert!(summary.contains(expected), "inspect lacks `{expected}`:\n{summary}");
+    }
+    let e = fails(&["export", s(&d1), "--opset", "12", "-o", s(&onnx)]);
+    assert!(e.contains("opset 12 is not supported"), "{e}");
+    let e = fails(&["init", "--preset", "enormous", "-o", s(&d3)]);
+    assert!(e.contains("unknown preset `enormous`"), "{e}");
+    std::fs::write(dir.path().join("bad.json"), r#"{"descriptor_dim": 64}"#).unwrap();
+    let e = fails(&["init", "--config", s(&dir.path().join("bad.json")), "-o", s(&d3)]);
+    assert!(e.contains("bad.json") && e.contains("missing field"), "{e}");
+    let e = fails(&["inspect", s(&d1.join("MODEL_CARD.md"))]);
+    assert!(e.contains("not an ONNX file"), "{e}");
+}
+
+#[test]
+fn match_writes_json_npz_and_a_picture() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, h) = pair(dir.path());
+    let (json, npz, viz) = (dir.path().join("m.json"), dir.path().join("m.npz"), dir.path().join("v.png"));
+    let said =
+        ok(&["match", s(&a), s(&b), "--max-keypoints", "300", "-o", s(&json), "--viz", s(&viz), "--homography", s(&h)]);
+    assert!(said.contains("correct within 3 px"), "{said}");
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let (k0, k1) = (report["keypoints0"].as_array().unwrap().len(), report["keypoints1"].as_array().unwrap().len());
+    assert!(k0 > 50 && k0 <= 300 && k1 > 50 && k1 <= 300, "{k0} {k1}");
+    assert_eq!(report["size1"], serde_json::json!([150, 130]));
+    for m in report["matches"].as_array().unwrap() {
+        let (i, j) = (m[0].as_u64().unwrap() as usize, m[1].as_u64().unwrap() as usize);
+        assert!(i < k0 && j < k1);
+    }
+    let picture = image::open(&viz).unwrap();
+    assert_eq!((picture.width(), picture.height()), (310, 130));
+
+    for detector in ["fast", "shi-tomasi", "grid"] {
+        ok(&["match", s(&a), s(&b), "--detector", detector, "--resize", "96", "-o", s(&npz)]);
+        let mut archive = ndarray_npy::NpzReader::new(std::fs::File::open(&npz).unwrap()).unwrap();
+        let kp0: ndarray::Array2<f32> = archive.by_name("keypoints0").unwrap();
+        let matches: ndarray::Array1<i64> = archive.by_name("matches").unwrap();
+        let conf: ndarray::Array1<f32> = archive.by_name("match_confidence").unwrap();
+        assert_eq!((kp0.ncols(), matches.len(), conf.len()), (2, kp0.nrows(), kp0.nrows()));
+        // Keypoints are reported in original pixels even though matching ran at 96 px.
+        assert!(kp0.column(0).iter().all(|&x| (0.0..160.0).contains(&x)));
+        assert!(kp0.column(0).iter().any(|&x| x > 100.0), "{detector}: coordinates look unscaled");
+    }
+}
+
+#[test]
+fn bad_input_gets_a_clear_error_or_an_empty_result() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, _) = pair(dir.path());
+    let file = |name: &str, content: &[u8]| {
+        let p = dir.path().join(name);
+        std::fs::write(&p, content).unwrap();
+        p
+    };
+    let good = file("good.csv", b"10,10\n20,30\n");
+    let missing = dir.path().join("missing.png");
+    let e = fails(&["match", s(&missing), s(&b)]);
+    assert!(e.contains("missing.png"), "{e}");
+    let corrupt = file("corrupt.png", b"\x89PNG\r\n\x1a\nthis is not a png");
+    let e = fails(&["match", s(&a), s(&corrupt)]);
+    assert!(e.contains("corrupt.png") && e.contains("cannot decode"), "{e}");
+
+    let cases: [(&str, &[u8], &str); 6] = [
+        ("nan.csv", b"10,10\nnan,3\n", "non-finite"),
+        ("negative.csv", b"-3,10\n", "outside the 160x120 image"),
+        ("outside.json", b"[[10, 10], [160, 5]]", "keypoint 1 at (160, 5) is outside"),
+        ("columns.csv", b"1,2,3\n", "3 columns"),
+        ("empty.csv", b"", "empty keypoint file"),
+        ("text.json", b"{\"points\": []}", "`keypoints` field"),
+    ];
+    for (name, content, expected) in cases {
+        let bad = file(name, content);
+        let e = fails(&["match", s(&a), s(&b), "--keypoints0", s(&bad), "--keypoints1", s(&good)]);
+        assert!(e.contains(name) && e.contains(expected), "{name}: {e}");
+    }
+    let zero = file("zero.json", b"[]");
+    let out = dir.path().join("zero-out.json");
+    ok(&["match", s(&a), s(&b), "--keypoints0", s(&zero), "--keypoints1", s(&good), "-o", s(&out)]);
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!(report["matches"], serde_json::json!([]));
+    assert_eq!(report["matches0"], serde_json::json!([]));
+    assert_eq!(report["keypoints1"].as_array().unwrap().len(), 2);
+
+    let e = fails(&["match", s(&a), s(&b), "--model", s(dir.path())]);
+    assert!(e.contains("weights.safetensors"), "{e}");
+    let e = fails(&["match", s(&a), s(&b), "--max-keypoints", "0"]);
+    assert!(e.contains("--max-keypoints"), "{e}");
+}
+
+fn repo(path: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(path)
+}
+
+#[test]
+fn export_folder_holds_the_shipped_models_current_graphs() {
+    let weights = man::weights::load_model_dir(&repo("model/man-default")).unwrap();
+    for graph in [GraphKind::Full, GraphKind::Matcher, GraphKind::Backbone] {
+        let path = repo(&format!("export/man-default-{}.onnx", graph.name()));
+        let shipped = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let current = encode(&build_graph(&weights, &ExportOptions::new(graph)).unwrap());
+        assert!(shipped == current, "{} is stale: re-export with `bash export/export.sh`", path.display());
+    }
+}
+
+#[test]
+fn onnxruntime_python_script_prints_what_man_match_prints() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, _) = pair(dir.path());
+    let (k0, k1) = (dir.path().join("k0.json"), dir.path().join("k1.json"));
+    let detect = |image: &Path, out: &Path| {
+        let json = dir.path().join("detect.json");
+        ok(&["match", s(image), s(image), "--max-keypoints", "200", "-o", s(&json)]);
+        let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        std::fs::write(out, report["keypoints0"].to_string()).unwrap();
+    };
+    detect(&a, &k0);
+    detect(&b, &k1);
+    // A model whose match logits are large (single arm, final_proj scaled) gives many
+    // confident matches, so the comparison has something to compare.
+    let mut weights = common::weights("tiny-single", 3);
+    for v in &mut weights.get_mut("final_proj.weight").data {
+        *v *= 4.0;
+    }
+    let onnx = dir.path().join("full.onnx");
+    std::fs::write(&onnx, encode(&build_graph(&weights, &ExportOptions::new(GraphKind::Full)).unwrap())).unwrap();
+    let ours = dir.path().join("ours.json");
+    ok(&["match", s(&a), s(&b), "--onnx", s(&onnx), "--keypoints0", s(&k0), "--keypoints1", s(&k1), "-o", s(&ours)]);
+    let script = repo("export/run_onnxruntime.py");
+    let printed = common::run_python(&[
+        script.as_os_str(),
+        onnx.as_os_str(),
+        a.as_os_str(),
+        b.as_os_str(),
+        k0.as_os_str(),
+        k1.as_os_str(),
+    ]);
+    let theirs: serde_json::Value = serde_json::from_str(&printed).unwrap();
+    let ours: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&ours).unwrap()).unwrap();
+    assert!(ours["matches"].as_array().unwrap().len() >= 10, "too few matches to compare: {}", ours["matches"]);
+    for key in ["size0", "size1", "matches", "matches0"] {
+        assert_eq!(theirs[key], ours[key], "{key} differs");
+    }
+    let scores = |v: &serde_json::Value| -> Vec<f64> {
+        v["matching_scores0"].as_array().unwrap().iter().map(|s| s.as_f64().unwrap()).collect()
+    };
+    for (x, y) in scores(&theirs).iter().zip(scores(&ours)) {
+        assert!((x - y).abs() < 1e-5, "scores differ: {x} vs {y}");
+    }
+}
