@@ -6,7 +6,9 @@ pub mod config;
 pub mod error;
 pub mod weights;
 
+pub mod bench;
 pub mod eager;
+pub mod eval;
 pub mod graph;
 pub mod runtime;
 

@@ -7,8 +7,12 @@ use clap::{Parser, Subcommand};
 
 use man::config::{ModelConfig, PRESETS};
 use man::error::write_atomic;
+use man::eval::pairs::read_pairs;
+use man::eval::report::{summarize_homography, summarize_pose, table, Summary};
+use man::eval::run::{evaluate_homography, evaluate_pose, MatcherKind, PairMatcher};
 use man::geometry::homography::Homography;
 use man::graph::builder::DEFAULT_OPSET;
+use man::graph::sinkhorn::SinkhornForm;
 use man::graph::{build_graph, encode, inspect, ExportOptions, GraphKind};
 use man::pipeline::{load_model, match_files, KeypointSource, ModelSource};
 use man::runtime::RuntimeKind;
@@ -55,6 +59,12 @@ enum Command {
         /// Also output the auxiliary heads (overlap, depth regions).
         #[arg(long)]
         with_aux: bool,
+        /// Sinkhorn as written in the spec (log) or in the stabilised scaling form (faster).
+        #[arg(long, value_enum, default_value_t = FormArg::Scaling)]
+        sinkhorn_form: FormArg,
+        /// Iterations per exp in the scaling form.
+        #[arg(long, default_value_t = SinkhornForm::DEFAULT_BLOCK)]
+        sinkhorn_block: usize,
         #[arg(short, long)]
         out: PathBuf,
     },
@@ -62,6 +72,75 @@ enum Command {
     Inspect { file: PathBuf },
     /// Match two images: keypoints from a built-in detector or from files, then MAN.
     Match(MatchArgs),
+    /// Relative-pose evaluation on a SuperGlue pairs file (AUC@5/10/20, P, M).
+    Eval {
+        #[arg(long)]
+        pairs: PathBuf,
+        /// Folder the pairs file's image names are relative to.
+        #[arg(long)]
+        images: PathBuf,
+        /// Stop after this many pairs.
+        #[arg(long)]
+        max_pairs: Option<usize>,
+        #[command(flatten)]
+        common: EvalArgs,
+    },
+    /// Inference speed side by side: matcher and full graphs, single vs multi arm, tract vs
+    /// onnxruntime, log vs scaling Sinkhorn, against the machine's sgemm rate.
+    Bench {
+        #[arg(long, value_delimiter = ',', default_value = "superglue-size,tiny")]
+        presets: Vec<String>,
+        #[arg(long, value_delimiter = ',', default_value = "512,1024,2048")]
+        keypoints: Vec<usize>,
+        /// Image sizes WxH for the full graph.
+        #[arg(long, value_delimiter = ',', default_value = "640x480,1600x1200")]
+        images: Vec<String>,
+        #[arg(long, default_value_t = 100)]
+        sinkhorn_iters: usize,
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        #[arg(long, value_enum, value_delimiter = ',', default_value = "tract,ort")]
+        runtimes: Vec<RuntimeKind>,
+        /// Print JSON instead of the table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Homography evaluation on Oxford/HPatches-style folders (img1..imgK, H1toKp).
+    EvalHomography {
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        #[command(flatten)]
+        common: EvalArgs,
+    },
+}
+
+#[derive(clap::Args)]
+struct EvalArgs {
+    /// Matchers to compare, each a row of the table.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "man")]
+    matcher: Vec<MatcherKind>,
+    /// Model directory (default: the embedded model).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    #[arg(long, value_enum, default_value_t = Detector::Harris)]
+    detector: Detector,
+    #[arg(long, default_value_t = 1024)]
+    max_keypoints: usize,
+    #[arg(long)]
+    resize: Option<usize>,
+    #[arg(long, value_enum, default_value_t = RuntimeKind::Tract)]
+    runtime: RuntimeKind,
+    /// Write the summaries and per-pair results as JSON.
+    #[arg(short, long)]
+    out: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum FormArg {
+    Log,
+    Scaling,
 }
 
 #[derive(clap::Args)]
@@ -130,15 +209,73 @@ fn run(cli: Cli) -> man::Result<()> {
             save_model_dir(&out, &weights, &card)?;
             println!("wrote {} ({} parameters, {source}, seed {seed})", out.display(), weights.parameter_count());
         }
-        Command::Export { model, graph, opset, sinkhorn_iters, with_log_assignment, with_aux, out } => {
+        Command::Export {
+            model,
+            graph,
+            opset,
+            sinkhorn_iters,
+            with_log_assignment,
+            with_aux,
+            sinkhorn_form,
+            sinkhorn_block,
+            out,
+        } => {
             let weights = load_model_dir(&model)?;
-            let options =
-                ExportOptions { graph, opset, sinkhorn_iterations: sinkhorn_iters, with_log_assignment, with_aux };
+            let sinkhorn_form = match sinkhorn_form {
+                FormArg::Log => SinkhornForm::Log,
+                FormArg::Scaling => SinkhornForm::Scaling { block: sinkhorn_block },
+            };
+            let options = ExportOptions {
+                graph,
+                opset,
+                sinkhorn_iterations: sinkhorn_iters,
+                with_log_assignment,
+                with_aux,
+                sinkhorn_form,
+            };
             let bytes = encode(&build_graph(&weights, &options)?);
             write_atomic(&out, &bytes)?;
             println!("wrote {} ({} graph, opset {opset}, {} bytes)", out.display(), graph.name(), bytes.len());
         }
         Command::Match(args) => match_images(args)?,
+        Command::Bench { presets, keypoints, images, sinkhorn_iters, repeats, threads, runtimes, json } => {
+            let images = images
+                .iter()
+                .map(|s| {
+                    let parsed = s.split_once('x').and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)));
+                    parsed.ok_or_else(|| man::Error::Input(format!("--images: `{s}` is not WxH")))
+                })
+                .collect::<man::Result<_>>()?;
+            let options = man::bench::BenchOptions {
+                presets,
+                keypoints,
+                images,
+                iterations: sinkhorn_iters,
+                repeats,
+                threads,
+                runtimes,
+            };
+            let report = man::bench::run(&options, &|case| eprintln!("bench: {case}"))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report).expect("serialisable"));
+            } else {
+                print!("{}", man::bench::table(&report));
+            }
+        }
+        Command::Eval { pairs, images, max_pairs, common } => {
+            let mut pairs = read_pairs(&pairs)?;
+            pairs.truncate(max_pairs.unwrap_or(usize::MAX));
+            evaluate(&common, false, |matcher| {
+                let results = evaluate_pose(matcher, &pairs, &images)?;
+                Ok((summarize_pose(matcher.kind, &results), serde_json::to_value(results).expect("serialisable")))
+            })?;
+        }
+        Command::EvalHomography { dirs, common } => {
+            evaluate(&common, true, |matcher| {
+                let results = evaluate_homography(matcher, &dirs)?;
+                Ok((summarize_homography(matcher.kind, &results), serde_json::to_value(results).expect("serialisable")))
+            })?;
+        }
         Command::Inspect { file } => {
             let bytes = std::fs::read(&file).map_err(|e| man::Error::io(&file, e))?;
             print!("{}", inspect::summarize(&bytes, &file.display().to_string())?);
@@ -156,7 +293,7 @@ fn match_images(args: MatchArgs) -> man::Result<()> {
         (None, Some(file)) => ModelSource::Onnx(file),
         (None, None) => ModelSource::Default,
     };
-    let model = load_model(source, args.runtime, args.threads)?;
+    let model = load_model(source, GraphKind::Full, args.runtime, args.threads)?;
     let keypoints = match (&args.keypoints0, &args.keypoints1) {
         (Some(k0), Some(k1)) => KeypointSource::Files([k0, k1]),
         _ => KeypointSource::Detector { detector: args.detector, max_keypoints: args.max_keypoints },
@@ -195,5 +332,32 @@ fn match_images(args: MatchArgs) -> man::Result<()> {
         " ({:?}: load {:.0} ms, keypoints {:.0} ms, match {:.0} ms)",
         args.runtime, t.load_ms, t.keypoints_ms, t.match_ms
     );
+    Ok(())
+}
+
+/// Runs `run` once per matcher, prints the table and writes the JSON report.
+fn evaluate(
+    args: &EvalArgs,
+    homography: bool,
+    run: impl Fn(&PairMatcher) -> man::Result<(Summary, serde_json::Value)>,
+) -> man::Result<()> {
+    let mut summaries = Vec::new();
+    let mut details = serde_json::Map::new();
+    for &kind in &args.matcher {
+        let source = match &args.model {
+            Some(dir) => ModelSource::Dir(dir),
+            None => ModelSource::Default,
+        };
+        let keypoints = KeypointSource::Detector { detector: args.detector, max_keypoints: args.max_keypoints };
+        let matcher = PairMatcher::new(kind, source, args.runtime, keypoints, args.resize)?;
+        let (summary, results) = run(&matcher)?;
+        details.insert(serde_json::to_value(kind).expect("serialisable").as_str().unwrap_or("?").into(), results);
+        summaries.push(summary);
+    }
+    print!("{}", table(&summaries, homography));
+    if let Some(path) = &args.out {
+        let report = serde_json::json!({ "summaries": summaries, "pairs": details });
+        write_atomic(path, serde_json::to_string_pretty(&report).expect("serialisable").as_bytes())?;
+    }
     Ok(())
 }

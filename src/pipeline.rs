@@ -12,7 +12,7 @@ use crate::image::GrayImage;
 use crate::runtime::{Model, RuntimeKind};
 use crate::vision::detect::{detect, Detector};
 use crate::vision::keypoints::read_keypoints;
-use crate::vision::load::{load_gray, resize_longest};
+use crate::vision::load::{load_gray, resize_longest, Resized};
 use crate::weights::{load_model_dir, Weights};
 
 /// The model shipped in the binary: `model/man-default/`.
@@ -28,16 +28,19 @@ pub enum ModelSource<'a> {
     Onnx(&'a Path),
 }
 
-/// Loads the full graph of a model source into a runtime.
-pub fn load_model(source: ModelSource, runtime: RuntimeKind, threads: usize) -> Result<Model> {
+/// Loads one graph of a model source into a runtime (`man match` uses the full graph, the
+/// nearest-neighbour baselines the backbone).
+pub fn load_model(source: ModelSource, graph: GraphKind, runtime: RuntimeKind, threads: usize) -> Result<Model> {
     let weights = match source {
         ModelSource::Onnx(path) => {
             let model = Model::load(path, runtime, threads)?;
-            if model.kind != GraphKind::Full {
+            if model.kind != graph {
                 return Err(Error::Input(format!(
-                    "{}: a {} graph; matching images needs a full graph (man export --graph full)",
+                    "{}: a {} graph; this needs a {} graph (man export --graph {})",
                     path.display(),
-                    model.kind.name()
+                    model.kind.name(),
+                    graph.name(),
+                    graph.name()
                 )));
             }
             return Ok(model);
@@ -45,8 +48,8 @@ pub fn load_model(source: ModelSource, runtime: RuntimeKind, threads: usize) -> 
         ModelSource::Dir(dir) => load_model_dir(dir)?,
         ModelSource::Default => Weights::from_safetensors(DEFAULT_WEIGHTS, "the embedded default model")?,
     };
-    let bytes = encode(&build_graph(&weights, &ExportOptions::new(GraphKind::Full))?);
-    Model::from_bytes(&bytes, "the model's full graph", runtime, threads)
+    let bytes = encode(&build_graph(&weights, &ExportOptions::new(graph))?);
+    Model::from_bytes(&bytes, &format!("the model's {} graph", graph.name()), runtime, threads)
 }
 
 /// Where keypoints come from.
@@ -56,7 +59,7 @@ pub enum KeypointSource<'a> {
 }
 
 /// Timings of one pair, in milliseconds.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Copy, Debug, Default, Serialize)]
 pub struct Timings {
     pub load_ms: f64,
     pub keypoints_ms: f64,
@@ -86,13 +89,20 @@ fn ms(since: Instant) -> f64 {
     since.elapsed().as_secs_f64() * 1e3
 }
 
-/// Matches two image files. Returns the report and the original images (for drawing).
-pub fn match_files(
-    model: &Model,
-    images: [&Path; 2],
-    keypoints: &KeypointSource,
-    resize: Option<usize>,
-) -> Result<(MatchReport, [GrayImage; 2])> {
+/// A pair made ready for a matcher: the images as loaded and as resized, and the keypoints in
+/// both pixel grids.
+pub struct PreparedPair {
+    pub originals: [GrayImage; 2],
+    pub resized: [Resized; 2],
+    /// Keypoints in original pixels (what reports give).
+    pub keypoints: [Vec<[f32; 2]>; 2],
+    /// The same keypoints in resized pixels (what the model sees).
+    pub model_keypoints: [Vec<[f32; 2]>; 2],
+    pub timings: Timings,
+}
+
+/// Loads, checks and resizes two images and gets their keypoints.
+pub fn prepare_pair(images: [&Path; 2], keypoints: &KeypointSource, resize: Option<usize>) -> Result<PreparedPair> {
     let start = Instant::now();
     let originals = [load_gray(images[0])?, load_gray(images[1])?];
     for (image, path) in originals.iter().zip(images) {
@@ -116,30 +126,40 @@ pub fn match_files(
             found.try_into().expect("two images")
         }
     };
-    let model_kp: Vec<Vec<[f32; 2]>> =
-        original_kp.iter().zip(&resized).map(|(kp, r)| kp.iter().map(|&p| r.to_resized(p)).collect()).collect();
-    let keypoints_ms = ms(start);
+    let model_keypoints = [0, 1].map(|i| original_kp[i].iter().map(|&p| resized[i].to_resized(p)).collect::<Vec<_>>());
+    let timings = Timings { load_ms, keypoints_ms: ms(start), match_ms: 0.0 };
+    Ok(PreparedPair { originals, resized, keypoints: original_kp, model_keypoints, timings })
+}
 
+/// Matches two image files. Returns the report and the original images (for drawing).
+pub fn match_files(
+    model: &Model,
+    images: [&Path; 2],
+    keypoints: &KeypointSource,
+    resize: Option<usize>,
+) -> Result<(MatchReport, [GrayImage; 2])> {
+    let pair = prepare_pair(images, keypoints, resize)?;
     let start = Instant::now();
-    let out = model.match_images([&resized[0].image, &resized[1].image], [&model_kp[0], &model_kp[1]])?;
-    let match_ms = ms(start);
+    let model_kp = &pair.model_keypoints;
+    let out = model.match_images([&pair.resized[0].image, &pair.resized[1].image], [&model_kp[0], &model_kp[1]])?;
+    let timings = Timings { match_ms: ms(start), ..pair.timings };
 
     let pairs = out.matches.pairs();
-    let [kp0, kp1] = original_kp;
+    let [kp0, kp1] = pair.keypoints;
     let report = MatchReport {
         image0: images[0].to_path_buf(),
         image1: images[1].to_path_buf(),
-        size0: [originals[0].width, originals[0].height],
-        size1: [originals[1].width, originals[1].height],
+        size0: [pair.originals[0].width, pair.originals[0].height],
+        size1: [pair.originals[1].width, pair.originals[1].height],
         keypoints0: kp0,
         keypoints1: kp1,
         matches: pairs.iter().map(|&(i, j, _)| [i, j]).collect(),
         scores: pairs.iter().map(|&(_, _, s)| s).collect(),
         matches0: out.matches.matches0,
         matching_scores0: out.matches.scores0,
-        timings: Timings { load_ms, keypoints_ms, match_ms },
+        timings,
     };
-    Ok((report, originals))
+    Ok((report, pair.originals))
 }
 
 impl MatchReport {

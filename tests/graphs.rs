@@ -7,13 +7,26 @@ use std::ffi::OsStr;
 
 use man::eager::man::image_tensor;
 use man::eager::Man;
+use man::graph::sinkhorn::SinkhornForm;
 use man::graph::{build_graph, encode, ExportOptions, GraphKind};
 use man::image::GrayImage;
 use man::runtime::{GraphOutputs, Model, RuntimeKind};
 use man::Weights;
 
 fn export(weights: &Weights, graph: GraphKind, opset: i64, extras: bool, iterations: usize) -> Vec<u8> {
+    export_form(weights, graph, opset, extras, iterations, ExportOptions::new(graph).sinkhorn_form)
+}
+
+fn export_form(
+    weights: &Weights,
+    graph: GraphKind,
+    opset: i64,
+    extras: bool,
+    iterations: usize,
+    sinkhorn_form: SinkhornForm,
+) -> Vec<u8> {
     let options = ExportOptions {
+        sinkhorn_form,
         graph,
         opset,
         sinkhorn_iterations: Some(iterations),
@@ -102,33 +115,45 @@ fn every_graph_passes_the_onnx_checker_and_runs_in_tract() {
     assert_eq!(report.lines().filter(|l| l.starts_with("ok ")).count(), files.len(), "{report}");
 }
 
-/// Runs eager and tract on the same pair and holds them to the parity tolerances.
-/// Returns (largest |score|, number of matches) so callers can check the case means something.
+/// Runs eager and tract (log and scaling Sinkhorn) on the same pair and holds them to the
+/// parity tolerances. Returns (largest |score|, number of matches) so callers can check the
+/// case means something.
 fn assert_parity(weights: &Weights, images: [&GrayImage; 2], kp: [&[[f32; 2]]; 2], iterations: usize) -> (f32, usize) {
     let eager = Man::from_weights(weights).unwrap();
     let (matches, forward, aux) = eager.match_images(images, kp, iterations).unwrap();
-    let graph = tract(&export(weights, GraphKind::Full, 17, true, iterations));
-    let out = graph.match_images(images, kp).unwrap();
-
-    let expected: Vec<f32> = forward.log_assignment.flatten_all().unwrap().to_vec1().unwrap();
-    let (shape, got) = out.log_assignment.unwrap();
-    assert_eq!(shape[1..], forward.log_assignment.dims()[..]);
-    let worst = expected.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-    assert!(worst <= 1e-4, "log_assignment differs by {worst}");
-    assert!(got.iter().all(|v| v.is_finite()), "non-finite log assignment");
-    assert_eq!(out.matches.matches0, matches.matches0);
-    assert_eq!(out.matches.matches1, matches.matches1);
-    for (a, b) in [(&out.matches.scores0, &matches.scores0), (&out.matches.scores1, &matches.scores1)] {
-        let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-        assert!(worst <= 1e-5, "scores differ by {worst}");
-    }
-    assert_eq!(out.aux.len(), aux.len());
-    for (name, values) in &aux {
-        let worst = values.iter().zip(&out.aux[*name]).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-        assert!(worst <= 1e-5, "{name} differs by {worst}");
+    for form in [SinkhornForm::Log, SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK }] {
+        let graph = tract(&export_form(weights, GraphKind::Full, 17, true, iterations, form));
+        let out = graph.match_images(images, kp).unwrap();
+        assert_same_as_eager(&out, &matches, &forward, &aux, form);
     }
     let max_score = forward.scores.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
     (max_score, matches.pairs().len())
+}
+
+fn assert_same_as_eager(
+    out: &GraphOutputs,
+    matches: &man::matches::Matches,
+    forward: &man::eager::man::Forward,
+    aux: &man::eager::man::AuxByName,
+    form: SinkhornForm,
+) {
+    let expected: Vec<f32> = forward.log_assignment.flatten_all().unwrap().to_vec1().unwrap();
+    let (shape, got) = out.log_assignment.as_ref().unwrap();
+    assert_eq!(shape[1..], forward.log_assignment.dims()[..]);
+    let worst = expected.iter().zip(got).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(worst <= 1e-4, "{form:?}: log_assignment differs by {worst}");
+    assert!(got.iter().all(|v| v.is_finite()), "non-finite log assignment");
+    assert_eq!(out.matches.matches0, matches.matches0, "{form:?}");
+    assert_eq!(out.matches.matches1, matches.matches1, "{form:?}");
+    for (a, b) in [(&out.matches.scores0, &matches.scores0), (&out.matches.scores1, &matches.scores1)] {
+        let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(worst <= 1e-5, "{form:?}: scores differ by {worst}");
+    }
+    assert_eq!(out.aux.len(), aux.len());
+    for (name, values) in aux {
+        let worst = values.iter().zip(&out.aux[*name]).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(worst <= 1e-5, "{name} differs by {worst}");
+    }
 }
 
 #[test]

@@ -4,12 +4,18 @@
 
 mod common;
 
+use man::graph::sinkhorn::SinkhornForm;
 use man::graph::{build_graph, encode, ExportOptions, GraphKind};
 use man::runtime::{GraphOutputs, Model, RuntimeKind};
 use man::Weights;
 
 fn both(weights: &Weights, graph: GraphKind, iterations: usize) -> [Model; 2] {
+    both_form(weights, graph, iterations, ExportOptions::new(graph).sinkhorn_form)
+}
+
+fn both_form(weights: &Weights, graph: GraphKind, iterations: usize, sinkhorn_form: SinkhornForm) -> [Model; 2] {
     let options = ExportOptions {
+        sinkhorn_form,
         graph,
         opset: 17,
         sinkhorn_iterations: Some(iterations),
@@ -35,9 +41,10 @@ fn assert_same(tract: &GraphOutputs, ort: &GraphOutputs, case: &str) {
 
 #[test]
 fn full_graph_agrees_across_runtimes() {
-    for preset in ["tiny", "tiny-single"] {
+    let forms = [SinkhornForm::Log, SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK }];
+    for (preset, form) in ["tiny", "tiny-single"].into_iter().flat_map(|p| forms.map(|f| (p, f))) {
         let weights = common::weights(preset, 4);
-        let [tract, ort] = both(&weights, GraphKind::Full, 20);
+        let [tract, ort] = both_form(&weights, GraphKind::Full, 20, form);
         for (case, (m, n, w0, h0, w1, h1)) in
             [(1, 1, 32, 32, 32, 32), (7, 300, 96, 64, 72, 120), (300, 7, 64, 96, 120, 72), (400, 350, 128, 96, 96, 128)]
                 .into_iter()
@@ -47,7 +54,7 @@ fn full_graph_agrees_across_runtimes() {
             let images = [common::image(w0, h0, seed), common::image(w1, h1, seed + 1)];
             let kp = [common::keypoints(m, w0, h0, seed + 2), common::keypoints(n, w1, h1, seed + 3)];
             let run = |model: &Model| model.match_images([&images[0], &images[1]], [&kp[0], &kp[1]]).unwrap();
-            assert_same(&run(&tract), &run(&ort), &format!("{preset} full ({m}, {n})"));
+            assert_same(&run(&tract), &run(&ort), &format!("{preset} {form:?} full ({m}, {n})"));
         }
     }
 }

@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
 # The whole test suite. Installs what it needs when missing (a Python venv with onnx,
-# onnxruntime, numpy and Pillow from tests/requirements.txt), points the `ort` feature at the
+# onnxruntime, numpy, Pillow and OpenCV from tests/requirements.txt), points the `ort` feature at the
 # onnxruntime library of that wheel, then runs every Rust test.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 venv="${MAN_VENV:-$PWD/.venv}"
-if ! "$venv/bin/python" -c "import onnx, onnxruntime, numpy, PIL" 2>/dev/null; then
-  echo "setting up $venv (onnx, onnxruntime, numpy, Pillow)"
+if ! "$venv/bin/python" -c "import onnx, onnxruntime, numpy, PIL, cv2" 2>/dev/null; then
+  echo "setting up $venv (onnx, onnxruntime, numpy, Pillow, OpenCV)"
   python3 -m venv "$venv"
   "$venv/bin/pip" install --quiet --disable-pip-version-check -r tests/requirements.txt
 fi

@@ -13,8 +13,19 @@ pub fn sample_descriptors(dense: &Tensor, keypoints: &[[f32; 2]], stride: usize)
     let m = keypoints.len();
     let device = dense.device();
     let rows = dense.reshape((d, h * w))?.t()?.contiguous()?; // [h·w, D]
-    let mut indices = Vec::with_capacity(4 * m);
-    let mut weights = Vec::with_capacity(4 * m);
+    let (indices, weights) = bilinear_taps(keypoints, (w, h), stride);
+    let indices = Tensor::from_vec(indices, 4 * m, device)?;
+    let weights = Tensor::from_vec(weights, (4, m, 1), device)?;
+    let corners = rows.index_select(&indices, 0)?.reshape((4, m, d))?;
+    let sampled = corners.broadcast_mul(&weights)?.sum(0)?;
+    Ok(l2_normalize(&sampled, 1)?)
+}
+
+/// The four bilinear taps of every keypoint on a w×h map: flat map indices and weights,
+/// corner-major ((x0, y0), (x0, y1), (x1, y0), (x1, y1)), weight 0 where a corner is outside.
+pub fn bilinear_taps(keypoints: &[[f32; 2]], (w, h): (usize, usize), stride: usize) -> (Vec<u32>, Vec<f32>) {
+    let mut indices = Vec::with_capacity(4 * keypoints.len());
+    let mut weights = Vec::with_capacity(4 * keypoints.len());
     for corner in 0..4 {
         for &[x, y] in keypoints {
             let (u, v) = ((x + 0.5) / stride as f32 - 0.5, (y + 0.5) / stride as f32 - 0.5);
@@ -28,11 +39,25 @@ pub fn sample_descriptors(dense: &Tensor, keypoints: &[[f32; 2]], stride: usize)
             weights.push(if inside { wx * wy } else { 0.0 });
         }
     }
-    let indices = Tensor::from_vec(indices, 4 * m, device)?;
-    let weights = Tensor::from_vec(weights, (4, m, 1), device)?;
-    let corners = rows.index_select(&indices, 0)?.reshape((4, m, d))?;
-    let sampled = corners.broadcast_mul(&weights)?.sum(0)?;
-    Ok(l2_normalize(&sampled, 1)?)
+    (indices, weights)
+}
+
+/// The same sampling on a host dense map [D, h·w] (row-major): descriptors [M·D], L2-normalised.
+pub fn sample_host(dense: &[f32], d: usize, (w, h): (usize, usize), keypoints: &[[f32; 2]], stride: usize) -> Vec<f32> {
+    let m = keypoints.len();
+    let (indices, weights) = bilinear_taps(keypoints, (w, h), stride);
+    let mut out = vec![0.0f32; m * d];
+    for (tap, (&index, &weight)) in indices.iter().zip(&weights).enumerate() {
+        let row = &mut out[(tap % m) * d..(tap % m + 1) * d];
+        for (c, value) in row.iter_mut().enumerate() {
+            *value += weight * dense[c * w * h + index as usize];
+        }
+    }
+    for row in out.chunks_mut(d) {
+        let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+        row.iter_mut().for_each(|v| *v /= norm);
+    }
+    out
 }
 
 /// Keypoints as a [M, 2] tensor.

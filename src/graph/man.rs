@@ -4,6 +4,7 @@
 use tract_onnx::pb;
 
 use super::builder::{Dim, Elem, GraphBuilder, Value, DEFAULT_OPSET};
+use super::sinkhorn::SinkhornForm;
 use super::{arms, aux, backbone, gnn, kenc, matcher, sampler, sinkhorn};
 use crate::config::ArmMode;
 use crate::error::{Error, Result};
@@ -38,17 +39,26 @@ pub struct ExportOptions {
     pub sinkhorn_iterations: Option<usize>,
     pub with_log_assignment: bool,
     pub with_aux: bool,
+    pub sinkhorn_form: SinkhornForm,
 }
 
 impl ExportOptions {
     pub fn new(graph: GraphKind) -> Self {
-        Self { graph, opset: DEFAULT_OPSET, sinkhorn_iterations: None, with_log_assignment: false, with_aux: false }
+        Self {
+            graph,
+            opset: DEFAULT_OPSET,
+            sinkhorn_iterations: None,
+            with_log_assignment: false,
+            with_aux: false,
+            sinkhorn_form: SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK },
+        }
     }
 }
 
 /// Metadata keys besides the config.
 pub const GRAPH_KEY: &str = "man.graph";
 pub const ITERATIONS_KEY: &str = "man.sinkhorn_iterations";
+pub const FORM_KEY: &str = "man.sinkhorn_form";
 
 /// Builds the ONNX model of `options.graph` for these weights.
 pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::ModelProto> {
@@ -118,6 +128,7 @@ pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::Mod
         (CONFIG_KEY.to_string(), serde_json::to_string(config).expect("serialisable")),
         (GRAPH_KEY.to_string(), options.graph.name().to_string()),
         (ITERATIONS_KEY.to_string(), iterations.to_string()),
+        (FORM_KEY.to_string(), serde_json::to_string(&options.sinkhorn_form).expect("serialisable")),
     ];
     Ok(g.finish(&format!("man_{}", options.graph.name()), &doc, metadata))
 }
@@ -157,7 +168,7 @@ fn matcher_core(
     let features = arms::arms(g, &f0, &f1);
     let scores = arms::score_matrices(g, &features);
     let transport = sinkhorn::add_dustbins(g, &scores);
-    let log_assignment = sinkhorn::log_sinkhorn(g, &transport, iterations);
+    let log_assignment = sinkhorn::sinkhorn(g, &transport, iterations, options.sinkhorn_form);
     let per_arm = matcher::mutual_matches(g, &log_assignment);
     let matches = match config.arms {
         ArmMode::Single => per_arm,

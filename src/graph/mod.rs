@@ -12,6 +12,7 @@ pub mod matcher;
 pub mod sampler;
 pub mod sinkhorn;
 
+pub mod flops;
 pub mod inspect;
 pub mod man;
 

@@ -1,6 +1,9 @@
-//! Dustbins and the unrolled log-domain Sinkhorn (SPEC §3), all arms at once on the stacked
-//! [arms, M+1, N+1] tensor. Both half-steps reduce over the last axis (one on Z, one on Zᵀ):
-//! tract is much slower on other axes (RUNTIME-NOTES).
+//! Dustbins and the unrolled Sinkhorn (SPEC §3), all arms at once on the stacked
+//! [arms, M+1, N+1] tensor, in one of two equal forms:
+//! - log form, as the spec writes it; both half-steps reduce over the last axis (one on Z,
+//!   one on Zᵀ), since tract is much slower on other axes (RUNTIME-NOTES);
+//! - scaling form, stabilised: in blocks of k iterations, one exp per block and then only
+//!   matrix-vector products, the scalings absorbed into the log potentials after each block.
 
 use super::builder::{GraphBuilder, Value};
 
@@ -66,6 +69,91 @@ fn marginal(g: &mut GraphBuilder, norm: &Value, count: &Value, other: &Value) ->
     let log_other = g.reshape(&log_other, &[1, 1, 1]);
     let bin = g.add(&log_other, norm);
     g.concat(&[&inner, &bin], 1)
+}
+
+/// How the Sinkhorn iterations are written into the graph.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SinkhornForm {
+    /// Two max-shifted log-sum-exp passes per iteration.
+    Log,
+    /// Blocks of `block` iterations on exp(Z + v − rowmax): one exp per block, then matrix-vector
+    /// products. A single global shift breaks in f32 once logits pass ~40; the per-row shift with
+    /// absorption every 10 iterations stayed within 4e-5 of the log form at logits of 80
+    /// (RUNTIME-NOTES).
+    Scaling { block: usize },
+}
+
+impl SinkhornForm {
+    pub const DEFAULT_BLOCK: usize = 10;
+}
+
+/// Transport → log assignment, in the chosen form.
+pub fn sinkhorn(g: &mut GraphBuilder, transport: &Transport, iterations: usize, form: SinkhornForm) -> Value {
+    match form {
+        SinkhornForm::Log => log_sinkhorn(g, transport, iterations),
+        SinkhornForm::Scaling { block } => scaling_sinkhorn(g, transport, iterations, block.max(1)),
+    }
+}
+
+/// The scaling form. With potentials (u, v) and c = rowmax(Z + v0), K = exp(Z + v0 − c), the
+/// log updates become a = mu / (K·b), b = nu / (Kᵀ·a) with u = log a − c, v = v0 + log b:
+/// the same iterates as the log form, exactly in real arithmetic.
+pub fn scaling_sinkhorn(g: &mut GraphBuilder, transport: &Transport, iterations: usize, block: usize) -> Value {
+    let arms = g.weights().config.arm_names().len() as i64;
+    let Transport { z, log_mu, log_nu, norm } = transport;
+    g.scoped("sinkhorn", |g| {
+        let mu = g.unary("Exp", log_mu); // [1, M+1, 1]
+        let log_nu_row = g.reshape(log_nu, &[1, 1, -1]);
+        let nu_row = g.unary("Exp", &log_nu_row); // [1, 1, N+1]
+        let mut v0: Option<Value> = None; // [A, 1, N+1]
+        let mut u = None;
+        let mut done = 0;
+        while done < iterations {
+            let steps = block.min(iterations - done);
+            let (u_b, v_b) = g.scoped(format!("block{}", done / block), |g| {
+                let zv = match &v0 {
+                    Some(v) => g.add(z, v),
+                    None => z.clone(),
+                };
+                let c = g.reduce("ReduceMax", &zv, &[-1], true); // [A, M+1, 1]
+                let shifted = g.sub(&zv, &c);
+                let kernel = g.unary("Exp", &shifted);
+                let mut b_row: Option<Value> = None; // [A, 1, N+1], 1 at the block start
+                let mut a_col = None;
+                for _ in 0..steps {
+                    let kb = match &b_row {
+                        Some(b) => {
+                            let b_col = g.reshape(b, &[arms, -1, 1]);
+                            g.matmul(&kernel, &b_col)
+                        }
+                        None => g.reduce("ReduceSum", &kernel, &[-1], true),
+                    };
+                    let a = g.div(&mu, &kb); // [A, M+1, 1]
+                    let a_row = g.reshape(&a, &[arms, 1, -1]);
+                    let kta = g.matmul(&a_row, &kernel); // [A, 1, N+1]
+                    b_row = Some(g.div(&nu_row, &kta));
+                    a_col = Some(a);
+                }
+                let log_a = g.unary("Log", &a_col.expect("steps >= 1"));
+                let u = g.sub(&log_a, &c);
+                let log_b = g.unary("Log", &b_row.expect("steps >= 1"));
+                let v = match &v0 {
+                    Some(v) => g.add(v, &log_b),
+                    None => log_b,
+                };
+                (u, v)
+            });
+            u = Some(u_b);
+            v0 = Some(v_b);
+            done += steps;
+        }
+        let u = u.expect("at least one iteration (validated)");
+        let v_row = v0.expect("at least one iteration (validated)");
+        let p = g.add(z, &u);
+        let p = g.add(&p, &v_row);
+        g.sub(&p, norm)
+    })
 }
 
 /// Transport → log assignment P = Z + u + v + log(M+N) [A, M+1, N+1] after `iterations`

@@ -1,0 +1,312 @@
+//! `man bench`: inference speed measured side by side in one process, so that ratios are
+//! meaningful on a noisy machine. Every case runs `repeats` times after one warm-up run; the
+//! machine's practical limit is faer's f32 matmul rate on the same threads, in the same run.
+
+use std::time::Instant;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::config::{ArmMode, ModelConfig};
+use crate::error::Result;
+use crate::graph::sinkhorn::SinkhornForm;
+use crate::graph::{build_graph, encode, flops, ExportOptions, GraphKind};
+use crate::image::GrayImage;
+use crate::runtime::{Model, RuntimeKind};
+use crate::weights::Weights;
+
+#[derive(Clone, Debug)]
+pub struct BenchOptions {
+    pub presets: Vec<String>,
+    pub keypoints: Vec<usize>,
+    pub images: Vec<(usize, usize)>,
+    pub iterations: usize,
+    pub repeats: usize,
+    pub threads: usize,
+    pub runtimes: Vec<RuntimeKind>,
+}
+
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct Timing {
+    pub median_ms: f64,
+    pub min_ms: f64,
+    pub max_ms: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Row {
+    pub graph: &'static str,
+    pub preset: String,
+    pub arms: &'static str,
+    pub sinkhorn: String,
+    pub iterations: usize,
+    pub runtime: &'static str,
+    pub keypoints: usize,
+    pub image: Option<[usize; 2]>,
+    pub time: Timing,
+    pub gflop: f64,
+    pub gflops_per_s: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Ratio {
+    pub name: String,
+    pub value: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchReport {
+    pub threads: usize,
+    pub sgemm_gflops_per_s: f64,
+    pub rows: Vec<Row>,
+    pub ratios: Vec<Ratio>,
+}
+
+fn time(repeats: usize, mut run: impl FnMut() -> Result<()>) -> Result<Timing> {
+    run()?; // warm-up: plan building and caches
+    let mut times = Vec::with_capacity(repeats);
+    for _ in 0..repeats.max(1) {
+        let start = Instant::now();
+        run()?;
+        times.push(start.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(Timing { median_ms: times[times.len() / 2], min_ms: times[0], max_ms: times[times.len() - 1] })
+}
+
+/// faer's f32 matmul rate on 1024³ with `threads` threads, in GFLOP/s.
+pub fn sgemm_rate(threads: usize, repeats: usize) -> Result<f64> {
+    let n = 1024;
+    let a = faer::Mat::<f32>::from_fn(n, n, |i, j| ((i * 7 + j * 3) % 11) as f32 * 0.1);
+    let b = faer::Mat::<f32>::from_fn(n, n, |i, j| ((i * 5 + j) % 13) as f32 * 0.1);
+    let mut c = faer::Mat::<f32>::zeros(n, n);
+    let par = if threads > 1 { faer::Par::rayon(threads) } else { faer::Par::Seq };
+    let t = time(repeats, || {
+        faer::linalg::matmul::matmul(&mut c, faer::Accum::Replace, &a, &b, 1.0, par);
+        Ok(())
+    })?;
+    Ok(2.0 * (n * n * n) as f64 / (t.median_ms * 1e-3) / 1e9)
+}
+
+fn form_name(form: SinkhornForm) -> String {
+    match form {
+        SinkhornForm::Log => "log".into(),
+        SinkhornForm::Scaling { block } => format!("scaling/{block}"),
+    }
+}
+
+fn runtime_name(r: RuntimeKind) -> &'static str {
+    match r {
+        RuntimeKind::Tract => "tract",
+        RuntimeKind::Ort => "ort",
+    }
+}
+
+fn keypoints(count: usize, (w, h): (usize, usize), rng: &mut ChaCha8Rng) -> Vec<[f32; 2]> {
+    (0..count).map(|_| [rng.random_range(0.0..w as f32 - 1.0), rng.random_range(0.0..h as f32 - 1.0)]).collect()
+}
+
+struct Case<'a> {
+    weights: &'a Weights,
+    preset: &'a str,
+    form: SinkhornForm,
+    iterations: usize,
+    runtime: RuntimeKind,
+}
+
+impl Case<'_> {
+    fn model(&self, graph: GraphKind, threads: usize) -> Result<Model> {
+        let mut options = ExportOptions::new(graph);
+        options.sinkhorn_iterations = Some(self.iterations);
+        options.sinkhorn_form = self.form;
+        let bytes = encode(&build_graph(self.weights, &options)?);
+        Model::from_bytes(&bytes, "bench graph", self.runtime, threads)
+    }
+
+    fn row(&self, graph: &'static str, keypoints: usize, image: Option<[usize; 2]>, time: Timing, flop: u64) -> Row {
+        let arms = match self.weights.config.arms {
+            ArmMode::Single => "single",
+            ArmMode::Multi => "multi",
+        };
+        Row {
+            graph,
+            preset: self.preset.to_string(),
+            arms,
+            sinkhorn: form_name(self.form),
+            iterations: self.iterations,
+            runtime: runtime_name(self.runtime),
+            keypoints,
+            image,
+            time,
+            gflop: flop as f64 / 1e9,
+            gflops_per_s: flop as f64 / (time.median_ms * 1e-3) / 1e9,
+        }
+    }
+}
+
+fn matcher_flops(config: &ModelConfig, k: usize, iterations: usize, form: SinkhornForm) -> u64 {
+    flops::matcher_without_sinkhorn(config, k, k) + flops::sinkhorn(config, k, k, iterations, form)
+}
+
+/// Runs every case and derives the ratios the speed goals are stated in.
+pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchReport> {
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut rows = Vec::new();
+    let scaling = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };
+    let sgemm = sgemm_rate(options.threads, options.repeats)?;
+    for preset in &options.presets {
+        for arms_preset in [preset.clone(), format!("{preset}-single")] {
+            let weights = Weights::init(&ModelConfig::preset(&arms_preset)?, 0)?;
+            let d = weights.config.descriptor_dim;
+            for &runtime in &options.runtimes {
+                for form in [scaling, SinkhornForm::Log] {
+                    // Sinkhorn's share is read off the difference to a 1-iteration graph.
+                    for iterations in [options.iterations, 1] {
+                        if iterations == 1 && form == SinkhornForm::Log {
+                            continue;
+                        }
+                        let case = Case { weights: &weights, preset: &arms_preset, form, iterations, runtime };
+                        let model = case.model(GraphKind::Matcher, options.threads)?;
+                        for &k in &options.keypoints {
+                            progress(&format!(
+                                "matcher {arms_preset} {} {} {k}",
+                                form_name(form),
+                                runtime_name(runtime)
+                            ));
+                            let kp = [keypoints(k, (640, 480), &mut rng), keypoints(k, (640, 480), &mut rng)];
+                            let desc: Vec<f32> = (0..k * d).map(|_| rng.random_range(-1.0..1.0)).collect();
+                            let t = time(options.repeats, || {
+                                model
+                                    .match_descriptors([&kp[0], &kp[1]], [&desc, &desc], [(640.0, 480.0); 2])
+                                    .map(|_| ())
+                            })?;
+                            let flop = matcher_flops(&weights.config, k, iterations, form);
+                            rows.push(case.row("matcher", k, None, t, flop));
+                        }
+                    }
+                }
+                let case = Case {
+                    weights: &weights,
+                    preset: &arms_preset,
+                    form: scaling,
+                    iterations: options.iterations,
+                    runtime,
+                };
+                let model = case.model(GraphKind::Full, options.threads)?;
+                let k = 1024;
+                for &(w, h) in &options.images {
+                    progress(&format!("full {arms_preset} {} {w}x{h}", runtime_name(runtime)));
+                    let image = GrayImage::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
+                    let kp = [keypoints(k, (w, h), &mut rng), keypoints(k, (w, h), &mut rng)];
+                    let t =
+                        time(options.repeats, || model.match_images([&image, &image], [&kp[0], &kp[1]]).map(|_| ()))?;
+                    let flop = 2 * flops::backbone(&weights.config, h, w)
+                        + matcher_flops(&weights.config, k, options.iterations, scaling);
+                    rows.push(case.row("full", k, Some([w, h]), t, flop));
+                }
+            }
+        }
+    }
+    let ratios = ratios(&rows, options, sgemm);
+    Ok(BenchReport { threads: options.threads, sgemm_gflops_per_s: sgemm, rows, ratios })
+}
+
+fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
+    let find = |preset: &str, form: &str, runtime: &str, iterations: usize, k: usize| {
+        rows.iter()
+            .find(|r| {
+                r.graph == "matcher"
+                    && r.preset == preset
+                    && r.sinkhorn == form
+                    && r.runtime == runtime
+                    && r.iterations == iterations
+                    && r.keypoints == k
+            })
+            .map(|r| r.time.median_ms)
+    };
+    let scaling = form_name(SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK });
+    let t = options.iterations;
+    let mut out = Vec::new();
+    let mut push = |name: String, value: Option<f64>| {
+        if let Some(value) = value {
+            out.push(Ratio { name, value });
+        }
+    };
+    for preset in &options.presets {
+        let single = format!("{preset}-single");
+        for &k in &options.keypoints {
+            let multi_s = find(preset, &scaling, "tract", t, k);
+            push(
+                format!("{preset} multi/single arm, tract, scaling, {k} kp"),
+                multi_s.zip(find(&single, &scaling, "tract", t, k)).map(|(a, b)| a / b),
+            );
+            push(
+                format!("{preset} tract/ort, multi, scaling, {k} kp"),
+                multi_s.zip(find(preset, &scaling, "ort", t, k)).map(|(a, b)| a / b),
+            );
+            push(
+                format!("{preset} log/scaling Sinkhorn, tract, multi, {k} kp"),
+                find(preset, "log", "tract", t, k).zip(multi_s).map(|(a, b)| a / b),
+            );
+            push(
+                format!("{preset} Sinkhorn share of matcher time, tract, scaling, {k} kp"),
+                multi_s.zip(find(preset, &scaling, "tract", 1, k)).map(|(full, one)| (full - one) / full),
+            );
+            let config = ModelConfig::preset(preset).ok();
+            push(
+                format!("{preset} matcher without Sinkhorn GFLOP/s / sgemm GFLOP/s, tract, {k} kp"),
+                config
+                    .zip(find(preset, &scaling, "tract", 1, k))
+                    .map(|(c, ms)| flops::matcher_without_sinkhorn(&c, k, k) as f64 / (ms * 1e-3) / 1e9 / sgemm),
+            );
+        }
+    }
+    out
+}
+
+/// The report as a table.
+pub fn table(report: &BenchReport) -> String {
+    let mut s = format!(
+        "threads {}, faer sgemm 1024³: {:.1} GFLOP/s\n\n{:<8} {:<22} {:<6} {:<11} {:>5} {:<6} {:>6} {:>10} {:>10} {:>10} {:>10} {:>8} {:>8}\n",
+        report.threads,
+        report.sgemm_gflops_per_s,
+        "graph",
+        "preset",
+        "arms",
+        "sinkhorn",
+        "T",
+        "rt",
+        "K",
+        "image",
+        "median ms",
+        "min ms",
+        "max ms",
+        "GFLOP",
+        "GFLOP/s"
+    );
+    for r in &report.rows {
+        let image = r.image.map(|[w, h]| format!("{w}x{h}")).unwrap_or_else(|| "-".into());
+        s.push_str(&format!(
+            "{:<8} {:<22} {:<6} {:<11} {:>5} {:<6} {:>6} {:>10} {:>10.1} {:>10.1} {:>10.1} {:>8.2} {:>8.1}\n",
+            r.graph,
+            r.preset,
+            r.arms,
+            r.sinkhorn,
+            r.iterations,
+            r.runtime,
+            r.keypoints,
+            image,
+            r.time.median_ms,
+            r.time.min_ms,
+            r.time.max_ms,
+            r.gflop,
+            r.gflops_per_s
+        ));
+    }
+    s.push_str("\nratios\n");
+    for r in &report.ratios {
+        s.push_str(&format!("  {:<75} {:>7.3}\n", r.name, r.value));
+    }
+    s
+}
