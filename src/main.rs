@@ -124,17 +124,31 @@ struct EvalArgs {
     /// Model directory (default: the embedded model).
     #[arg(long)]
     model: Option<PathBuf>,
+    #[command(flatten)]
+    pipeline: PipelineArgs,
+    /// Write the summaries and per-pair results as JSON.
+    #[arg(short, long)]
+    out: Option<PathBuf>,
+}
+
+/// Detection, resizing and runtime, shared by `match` and the evaluations.
+#[derive(clap::Args)]
+struct PipelineArgs {
     #[arg(long, value_enum, default_value_t = Detector::Harris)]
     detector: Detector,
     #[arg(long, default_value_t = 1024)]
     max_keypoints: usize,
+    /// Resize so the longest side is this many pixels (the paper: 1600 outdoors, 640 indoors).
     #[arg(long)]
     resize: Option<usize>,
     #[arg(long, value_enum, default_value_t = RuntimeKind::Tract)]
     runtime: RuntimeKind,
-    /// Write the summaries and per-pair results as JSON.
-    #[arg(short, long)]
-    out: Option<PathBuf>,
+}
+
+impl PipelineArgs {
+    fn detector(&self) -> KeypointSource<'static> {
+        KeypointSource::Detector { detector: self.detector, max_keypoints: self.max_keypoints }
+    }
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -158,15 +172,8 @@ struct MatchArgs {
     keypoints0: Option<PathBuf>,
     #[arg(long, requires = "keypoints0")]
     keypoints1: Option<PathBuf>,
-    #[arg(long, value_enum, default_value_t = Detector::Harris)]
-    detector: Detector,
-    #[arg(long, default_value_t = 1024)]
-    max_keypoints: usize,
-    /// Resize so the longest side is this many pixels (the paper: 1600 outdoors, 640 indoors).
-    #[arg(long)]
-    resize: Option<usize>,
-    #[arg(long, value_enum, default_value_t = RuntimeKind::Tract)]
-    runtime: RuntimeKind,
+    #[command(flatten)]
+    pipeline: PipelineArgs,
     #[arg(long, default_value_t = 2)]
     threads: usize,
     /// Write the result: JSON, or SuperGlue's .npz when the name ends in .npz.
@@ -293,12 +300,12 @@ fn match_images(args: MatchArgs) -> man::Result<()> {
         (None, Some(file)) => ModelSource::Onnx(file),
         (None, None) => ModelSource::Default,
     };
-    let model = load_model(source, GraphKind::Full, args.runtime, args.threads)?;
+    let model = load_model(source, GraphKind::Full, args.pipeline.runtime, args.threads)?;
     let keypoints = match (&args.keypoints0, &args.keypoints1) {
         (Some(k0), Some(k1)) => KeypointSource::Files([k0, k1]),
-        _ => KeypointSource::Detector { detector: args.detector, max_keypoints: args.max_keypoints },
+        _ => args.pipeline.detector(),
     };
-    let (report, images) = match_files(&model, [&args.image0, &args.image1], &keypoints, args.resize)?;
+    let (report, images) = match_files(&model, [&args.image0, &args.image1], &keypoints, args.pipeline.resize)?;
     let pairs: Vec<([f32; 2], [f32; 2])> =
         report.matches.iter().map(|&[i, j]| (report.keypoints0[i], report.keypoints1[j])).collect();
     let correct = match &args.homography {
@@ -330,7 +337,7 @@ fn match_images(args: MatchArgs) -> man::Result<()> {
     }
     println!(
         " ({:?}: load {:.0} ms, keypoints {:.0} ms, match {:.0} ms)",
-        args.runtime, t.load_ms, t.keypoints_ms, t.match_ms
+        args.pipeline.runtime, t.load_ms, t.keypoints_ms, t.match_ms
     );
     Ok(())
 }
@@ -348,8 +355,8 @@ fn evaluate(
             Some(dir) => ModelSource::Dir(dir),
             None => ModelSource::Default,
         };
-        let keypoints = KeypointSource::Detector { detector: args.detector, max_keypoints: args.max_keypoints };
-        let matcher = PairMatcher::new(kind, source, args.runtime, keypoints, args.resize)?;
+        let p = &args.pipeline;
+        let matcher = PairMatcher::new(kind, source, p.runtime, p.detector(), p.resize)?;
         let (summary, results) = run(&matcher)?;
         details.insert(serde_json::to_value(kind).expect("serialisable").as_str().unwrap_or("?").into(), results);
         summaries.push(summary);
