@@ -162,6 +162,15 @@ impl<'w> GraphBuilder<'w> {
         Value(name.to_string())
     }
 
+    /// An initializer computed from parameters at build time (e.g. stacked projections),
+    /// named after them; built once.
+    pub fn derived(&mut self, name: &str, shape: &[usize], data: &[f32]) -> Value {
+        if !self.initializers.iter().any(|t| t.name == name) {
+            self.initializers.push(float_tensor(name, shape, data));
+        }
+        Value(name.to_string())
+    }
+
     pub fn const_f32(&mut self, shape: &[usize], data: &[f32]) -> Value {
         let name = self.fresh_name("const");
         self.initializers.push(float_tensor(&name, shape, data));

@@ -12,45 +12,66 @@ pub fn gnn(g: &mut GraphBuilder, x0: &Value, x1: &Value) -> (Value, Value) {
     for (l, kind) in layers.into_iter().enumerate() {
         let prefix = format!("gnn.{l}");
         (x0, x1) = g.scoped(prefix.clone(), |g| {
+            // Each image's q, k and v come from one matmul: in a self layer the image uses its
+            // own k, v; in a cross layer the other image's.
+            let p0 = g.scoped("image0", |g| project(g, &prefix, &x0));
+            let p1 = g.scoped("image1", |g| project(g, &prefix, &x1));
             let (s0, s1) = match kind {
-                LayerKind::SelfAttention => (x0.clone(), x1.clone()),
-                LayerKind::CrossAttention => (x1.clone(), x0.clone()),
+                LayerKind::SelfAttention => (&p0, &p1),
+                LayerKind::CrossAttention => (&p1, &p0),
             };
-            let y0 = g.scoped("image0", |g| update(g, &prefix, &x0, &s0));
-            let y1 = g.scoped("image1", |g| update(g, &prefix, &x1, &s1));
+            let y0 = g.scoped("image0", |g| update(g, &prefix, &x0, &p0.q, s0));
+            let y1 = g.scoped("image1", |g| update(g, &prefix, &x1, &p1.q, s1));
             (y0, y1)
         });
     }
     (x0, x1)
 }
 
-/// x ← x + Wm2 · ReLU(Wm1 · [x ; attention(x, source)]).
-fn update(g: &mut GraphBuilder, prefix: &str, x: &Value, source: &Value) -> Value {
-    let message = attention(g, prefix, x, source);
+/// q, k, v of one image in head layout: q [h, K, dh], k [h, dh, K], v [h, K, dh].
+struct Projections {
+    q: Value,
+    k: Value,
+    v: Value,
+}
+
+/// x [K, D] → its q, k, v by one Gemm with the stacked weights [Wq; Wk; Wv] (a constant
+/// derived from the three spec parameters).
+fn project(g: &mut GraphBuilder, prefix: &str, x: &Value) -> Projections {
+    let config = &g.weights().config;
+    let (d, h) = (config.descriptor_dim, config.heads);
+    let dh = (d / h) as i64;
+    let part = |name: &str| g.weights().get(&format!("{prefix}.{name}")).data.clone();
+    let weight: Vec<f32> = ["q.weight", "k.weight", "v.weight"].iter().flat_map(|n| part(n)).collect();
+    let bias: Vec<f32> = ["q.bias", "k.bias", "v.bias"].iter().flat_map(|n| part(n)).collect();
+    let weight = g.derived(&format!("{prefix}.qkv.weight"), &[3 * d, d], &weight);
+    let bias = g.derived(&format!("{prefix}.qkv.bias"), &[3 * d], &bias);
+    let qkv = g.op("Gemm", &[x, &weight, &bias], vec![("transB", Attr::Int(1))]); // [K, 3D]
+    let heads = g.reshape(&qkv, &[-1, 3, h as i64, dh]);
+    let [q, k, v] = [0, 1, 2].map(|i| {
+        let part = g.slice(&heads, &[i], &[i + 1], &[1]);
+        g.reshape(&part, &[-1, h as i64, dh]) // [K, h, dh]
+    });
+    Projections { q: g.transpose(&q, &[1, 0, 2]), k: g.transpose(&k, &[1, 2, 0]), v: g.transpose(&v, &[1, 0, 2]) }
+}
+
+/// x ← x + Wm2 · ReLU(Wm1 · [x ; attention(q, source)]).
+fn update(g: &mut GraphBuilder, prefix: &str, x: &Value, q: &Value, source: &Projections) -> Value {
+    let message = attention(g, prefix, q, source);
     let both = g.concat(&[x, &message], -1);
     let delta = g.mlp(&both, &format!("{prefix}.mlp"), 2);
     g.add(x, &delta)
 }
 
-/// Multi-head attention of x [M, D] over source [N, D], merged: [M, D].
-fn attention(g: &mut GraphBuilder, prefix: &str, x: &Value, source: &Value) -> Value {
+/// Multi-head attention of q over the source's k, v, heads merged: [M, D].
+fn attention(g: &mut GraphBuilder, prefix: &str, q: &Value, source: &Projections) -> Value {
     let config = &g.weights().config;
     let (d, h) = (config.descriptor_dim as i64, config.heads as i64);
-    let dh = d / h;
-    let q = g.linear(x, &format!("{prefix}.q"));
-    let k = g.linear(source, &format!("{prefix}.k"));
-    let v = g.linear(source, &format!("{prefix}.v"));
-    let q = g.reshape(&q, &[-1, h, dh]);
-    let q = g.transpose(&q, &[1, 0, 2]); // [h, M, dh]
-    let k = g.reshape(&k, &[-1, h, dh]);
-    let k = g.transpose(&k, &[1, 2, 0]); // [h, dh, N]
-    let v = g.reshape(&v, &[-1, h, dh]);
-    let v = g.transpose(&v, &[1, 0, 2]); // [h, N, dh]
-    let logits = g.matmul(&q, &k);
-    let scale = g.scalar(1.0 / (dh as f32).sqrt());
+    let logits = g.matmul(q, &source.k);
+    let scale = g.scalar(1.0 / ((d / h) as f32).sqrt());
     let logits = g.mul(&logits, &scale);
     let prob = g.op("Softmax", &[&logits], vec![("axis", Attr::Int(-1))]);
-    let heads = g.matmul(&prob, &v); // [h, M, dh]
+    let heads = g.matmul(&prob, &source.v); // [h, M, dh]
     let heads = g.transpose(&heads, &[1, 0, 2]);
     let merged = g.reshape(&heads, &[-1, d]);
     g.linear(&merged, &format!("{prefix}.merge"))
