@@ -16,6 +16,7 @@ pub mod geometry;
 pub mod image;
 pub mod matches;
 pub mod pipeline;
+pub mod train;
 pub mod vision;
 
 pub use config::ModelConfig;

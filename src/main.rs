@@ -1,5 +1,6 @@
 //! The `man` command line: parses, calls the library, prints.
 
+use std::ops::ControlFlow;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -16,6 +17,9 @@ use man::graph::sinkhorn::SinkhornForm;
 use man::graph::{build_graph, encode, inspect, ExportOptions, GraphKind};
 use man::pipeline::{load_model, match_files, KeypointSource, ModelSource};
 use man::runtime::RuntimeKind;
+use man::train::holdout::write_holdout;
+use man::train::scene::SceneParams;
+use man::train::trainer::{Event, TrainConfig, Trainer, CHECKPOINT_FILE};
 use man::vision::detect::Detector;
 use man::vision::viz::{render, save_png, Colouring};
 use man::weights::{load_model_dir, save_model_dir, Weights};
@@ -106,6 +110,34 @@ enum Command {
         /// Print JSON instead of the table.
         #[arg(long)]
         json: bool,
+    },
+    /// Train a model on generated scenes with the paper's objective (SPEC §6).
+    Train {
+        /// Training config JSON (model config, data, optimiser); see model/train/.
+        #[arg(long)]
+        config: PathBuf,
+        /// Train up to this step (also the learning-rate schedule's horizon).
+        #[arg(long)]
+        steps: usize,
+        /// Model directory to write: weights, config, TRAINING.md, and the checkpoint.
+        #[arg(long)]
+        out: PathBuf,
+        /// Continue from OUT/checkpoint.safetensors.
+        #[arg(long)]
+        resume: bool,
+    },
+    /// Write held-out generated pairs (images + SuperGlue pairs file) for `man eval`.
+    Generate {
+        /// The training config whose image size and textures the pairs use.
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long, default_value_t = 100)]
+        pairs: usize,
+        /// A stream seed; use one no training run uses.
+        #[arg(long, default_value_t = 1_000_003)]
+        seed: u64,
+        #[arg(short, long)]
+        out: PathBuf,
     },
     /// Homography evaluation on Oxford/HPatches-style folders (img1..imgK, H1toKp).
     EvalHomography {
@@ -283,6 +315,13 @@ fn run(cli: Cli) -> man::Result<()> {
                 Ok((summarize_homography(matcher.kind, &results), serde_json::to_value(results).expect("serialisable")))
             })?;
         }
+        Command::Train { config, steps, out, resume } => train(&config, steps, &out, resume)?,
+        Command::Generate { config, pairs, seed, out } => {
+            let config = TrainConfig::load(&config)?;
+            let params = SceneParams { width: config.image_width, height: config.image_height };
+            write_holdout(&out, &params, &config.texture_pool()?, seed, pairs)?;
+            println!("wrote {pairs} pairs to {} (pairs.txt, images/)", out.display());
+        }
         Command::Inspect { file } => {
             let bytes = std::fs::read(&file).map_err(|e| man::Error::io(&file, e))?;
             print!("{}", inspect::summarize(&bytes, &file.display().to_string())?);
@@ -339,6 +378,58 @@ fn match_images(args: MatchArgs) -> man::Result<()> {
         " ({:?}: load {:.0} ms, keypoints {:.0} ms, match {:.0} ms)",
         args.pipeline.runtime, t.load_ms, t.keypoints_ms, t.match_ms
     );
+    Ok(())
+}
+
+/// Steps between progress lines when no terminal shows the bar.
+const LOG_EVERY: usize = 25;
+
+fn train(config: &std::path::Path, steps: usize, out: &std::path::Path, resume: bool) -> man::Result<()> {
+    let config = TrainConfig::load(config)?;
+    let checkpoint = out.join(CHECKPOINT_FILE);
+    let mut trainer = if resume { Trainer::resume(config, &checkpoint)? } else { Trainer::new(config)? };
+    let bar = indicatif::ProgressBar::new(steps as u64).with_position(trainer.history.step as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {elapsed_precise} eta {eta} {msg}")
+            .expect("a valid template"),
+    );
+    trainer.run(steps, out, |event| match event {
+        Event::Step(r) => {
+            let aux = |name: &str, v: Option<f64>| v.map_or(String::new(), |v| format!(" {name} {v:.3}"));
+            let message = format!(
+                "loss {:.3} match {:.3}{}{} lr {:.1e} {:.2} pairs/s",
+                r.loss,
+                r.matching,
+                aux("ove", r.overlap),
+                aux("dee", r.depth),
+                r.learning_rate,
+                r.pairs_per_second
+            );
+            // Without a terminal (a background run into a log) the bar is hidden: print lines.
+            if bar.is_hidden() && r.step % LOG_EVERY == 0 {
+                eprintln!("step {}/{}: {message}", r.step, r.total_steps);
+            }
+            bar.set_message(message);
+            bar.set_position(r.step as u64);
+            ControlFlow::Continue(())
+        }
+        Event::Validation(v) => {
+            bar.suspend(|| {
+                eprintln!(
+                    "step {}: validation loss {:.3} (L_match {:.3}), precision {:.3}, recall {:.3}",
+                    v.step, v.loss, v.matching, v.precision, v.recall
+                )
+            });
+            ControlFlow::Continue(())
+        }
+        Event::Checkpoint(path) => {
+            bar.suspend(|| eprintln!("step {}: checkpoint {}", bar.position(), path.display()));
+            ControlFlow::Continue(())
+        }
+    })?;
+    bar.finish();
+    trainer.save_model(out)?;
+    println!("wrote {} (step {}, {:.0} s)", out.display(), trainer.history.step, trainer.history.elapsed_seconds);
     Ok(())
 }
 

@@ -229,47 +229,17 @@ impl Weights {
     /// Parses safetensors bytes; `origin` names the source in errors.
     pub fn from_safetensors(bytes: &[u8], origin: &str) -> Result<Self> {
         let bad = |what: String| Error::Weights(format!("{origin}: {what}"));
-        let (_, metadata) =
-            SafeTensors::read_metadata(bytes).map_err(|e| bad(format!("not a valid safetensors file ({e})")))?;
+        let (metadata, given) = read_f32_tensors(bytes, origin)?;
         let config_json = metadata
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get(CONFIG_KEY))
+            .get(CONFIG_KEY)
             .ok_or_else(|| bad(format!("no `{CONFIG_KEY}` entry in the safetensors metadata")))?;
         let config = ModelConfig::from_json(config_json).map_err(|e| bad(e.to_string()))?;
-        let tensors =
-            SafeTensors::deserialize(bytes).map_err(|e| bad(format!("not a valid safetensors file ({e})")))?;
-        let mut given = BTreeMap::new();
-        for (name, view) in tensors.tensors() {
-            if view.dtype() != Dtype::F32 {
-                return Err(bad(format!("tensor `{name}` is {:?}, expected F32", view.dtype())));
-            }
-            let data = view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
-            given.insert(name, Param { shape: view.shape().to_vec(), data });
-        }
         Self::from_params(config, given).map_err(|e| bad(e.to_string()))
     }
 
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
-        let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = self
-            .params
-            .iter()
-            .map(|(name, p)| {
-                let raw = p.data.iter().flat_map(|v| v.to_le_bytes()).collect();
-                (name.clone(), raw, p.shape.clone())
-            })
-            .collect();
-        let views = bytes
-            .iter()
-            .map(|(name, raw, shape)| TensorView::new(Dtype::F32, shape.clone(), raw).map(|view| (name.as_str(), view)))
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| Error::Weights(format!("cannot serialise weights: {e}")))?;
-        // One entry only: safetensors writes the metadata map in hash order, and a single
-        // key keeps the file byte-for-byte deterministic.
         let config = serde_json::to_string(&self.config).expect("serialisable");
-        let metadata = HashMap::from([(CONFIG_KEY.to_string(), config)]);
-        safetensors::serialize(views, Some(metadata))
-            .map_err(|e| Error::Weights(format!("cannot serialise weights: {e}")))
+        write_f32_tensors(&self.params, CONFIG_KEY, config)
     }
 
     pub fn load(path: &Path) -> Result<Self> {
@@ -280,6 +250,41 @@ impl Weights {
     pub fn save(&self, path: &Path) -> Result<()> {
         write_atomic(path, &self.to_safetensors()?)
     }
+}
+
+/// f32 tensors and one metadata entry as safetensors bytes. One entry only: safetensors
+/// writes the metadata map in hash order, and a single key keeps files byte-for-byte
+/// deterministic.
+pub fn write_f32_tensors(tensors: &BTreeMap<String, Param>, key: &str, value: String) -> Result<Vec<u8>> {
+    let bytes: Vec<(&str, Vec<u8>, &[usize])> = tensors
+        .iter()
+        .map(|(name, p)| (name.as_str(), p.data.iter().flat_map(|v| v.to_le_bytes()).collect(), p.shape.as_slice()))
+        .collect();
+    let views = bytes
+        .iter()
+        .map(|(name, raw, shape)| TensorView::new(Dtype::F32, shape.to_vec(), raw).map(|view| (*name, view)))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| Error::Weights(format!("cannot serialise tensors: {e}")))?;
+    safetensors::serialize(views, Some(HashMap::from([(key.to_string(), value)])))
+        .map_err(|e| Error::Weights(format!("cannot serialise tensors: {e}")))
+}
+
+/// The metadata and f32 tensors of safetensors bytes; `origin` names the source in errors.
+pub fn read_f32_tensors(bytes: &[u8], origin: &str) -> Result<(HashMap<String, String>, BTreeMap<String, Param>)> {
+    let bad = |what: String| Error::Weights(format!("{origin}: {what}"));
+    let (_, metadata) =
+        SafeTensors::read_metadata(bytes).map_err(|e| bad(format!("not a valid safetensors file ({e})")))?;
+    let metadata = metadata.metadata().clone().unwrap_or_default();
+    let tensors = SafeTensors::deserialize(bytes).map_err(|e| bad(format!("not a valid safetensors file ({e})")))?;
+    let mut out = BTreeMap::new();
+    for (name, view) in tensors.tensors() {
+        if view.dtype() != Dtype::F32 {
+            return Err(bad(format!("tensor `{name}` is {:?}, expected F32", view.dtype())));
+        }
+        let data = view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        out.insert(name, Param { shape: view.shape().to_vec(), data });
+    }
+    Ok((metadata, out))
 }
 
 /// A model directory: `weights.safetensors` (the truth, config in its metadata), a readable

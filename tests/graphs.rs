@@ -280,3 +280,25 @@ fn bad_graph_requests_and_inputs_are_named() {
     let e = Model::from_bytes(b"not onnx at all", "junk.onnx", RuntimeKind::Tract, 1).err().unwrap().to_string();
     assert!(e.contains("junk.onnx"), "{e}");
 }
+
+/// The shipped (trained) default model on a generated scene pair with harris keypoints: the
+/// exported graph reproduces the candle forward, and the trained model does find matches.
+#[test]
+fn shipped_model_exports_and_matches_eager_on_a_generated_pair() {
+    use man::train::data::{Sample, SampleParams};
+    use man::train::scene::{SceneParams, TexturePool};
+    let weights =
+        man::weights::load_model_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("model/man-default"))
+            .unwrap();
+    let params = SampleParams {
+        scene: SceneParams { width: 160, height: 120 },
+        keypoints: 160,
+        random_fraction: 0.25,
+        detector: man::vision::detect::Detector::Harris,
+        augment: false,
+    };
+    let sample = Sample::generate(&params, &TexturePool::new(Vec::new(), 8, 77), 4242, 0).unwrap();
+    let images = [&sample.images[0], &sample.images[1]];
+    let (_, matches) = assert_parity(&weights, images, [&sample.keypoints[0], &sample.keypoints[1]], 20);
+    assert!(matches > 0, "the shipped model matches nothing on a generated pair");
+}

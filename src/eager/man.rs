@@ -112,6 +112,11 @@ impl Man {
         Ok(Forward { scores, log_assignment, arms, aux })
     }
 
+    /// The auxiliary heads' logits (before the sigmoid), for the training losses.
+    pub fn aux_logits(&self, arms: &ArmFeatures) -> Result<AuxOutputs> {
+        self.aux.logits(arms)
+    }
+
     /// Matches from a log assignment [arms, M+1, N+1]: per arm, then intersected.
     pub fn matches(&self, log_assignment: &Tensor) -> Result<Matches> {
         let (a, m1, n1) = log_assignment.dims3()?;

@@ -18,8 +18,9 @@ pub struct Transport {
 }
 
 pub struct Sinkhorn {
-    /// bin_score of each arm, [A, 1, 1].
-    bins: Tensor,
+    /// bin_score of each arm, [1, 1, 1] each. Kept apart and concatenated per forward: a
+    /// copy made at load time would not see the training's in-place updates.
+    bins: Vec<Tensor>,
 }
 
 impl Sinkhorn {
@@ -29,16 +30,22 @@ impl Sinkhorn {
             .iter()
             .map(|arm| params.tensor(&format!("sinkhorn.{arm}.bin_score"))?.reshape((1, 1, 1)).map_err(Into::into))
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self { bins: Tensor::cat(&bins, 0)? })
+        Ok(Self::from_bins(bins))
+    }
+
+    /// From the bin scores of the arms, [1, 1, 1] each.
+    pub fn from_bins(bins: Vec<Tensor>) -> Self {
+        Self { bins }
     }
 
     /// scores [A, M, N] → Z [A, M+1, N+1] with each arm's bin score in the extra row, column
     /// and corner, and the marginals.
     pub fn add_dustbins(&self, scores: &Tensor) -> Result<Transport> {
         let (a, m, n) = scores.dims3()?;
-        let column = self.bins.broadcast_as((a, m, 1))?;
+        let bins = Tensor::cat(&self.bins, 0)?;
+        let column = bins.broadcast_as((a, m, 1))?;
         let with_column = Tensor::cat(&[scores, &column], 2)?;
-        let row = self.bins.broadcast_as((a, 1, n + 1))?;
+        let row = bins.broadcast_as((a, 1, n + 1))?;
         let z = Tensor::cat(&[&with_column, &row], 1)?;
         let norm = -((m + n) as f64).ln();
         let marginal = |count: usize, other: usize| {
@@ -49,8 +56,8 @@ impl Sinkhorn {
         let device = scores.device();
         Ok(Transport {
             z,
-            log_mu: Tensor::from_vec(marginal(m, n), (1, m + 1, 1), device)?,
-            log_nu: Tensor::from_vec(marginal(n, m), (1, 1, n + 1), device)?,
+            log_mu: Tensor::from_vec(marginal(m, n), (1, m + 1, 1), device)?.to_dtype(scores.dtype())?,
+            log_nu: Tensor::from_vec(marginal(n, m), (1, 1, n + 1), device)?.to_dtype(scores.dtype())?,
             norm,
         })
     }

@@ -5,7 +5,7 @@
 pub mod error;
 pub mod essential;
 pub mod homography;
-mod linalg;
+pub(crate) mod linalg;
 pub mod metrics;
 mod ransac;
 #[cfg(test)]

@@ -1,0 +1,59 @@
+//! Held-out generated pairs in SuperGlue's pairs format, so `man eval` scores them like any
+//! relative-pose benchmark.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use super::scene::{relative_pose, ScenePair, SceneParams, TexturePool};
+use crate::error::{write_atomic, Error, Result};
+use crate::vision::load::to_u8;
+
+/// Writes `count` pairs of stream `seed` as `images/NNNN_{0,1}.png` and `pairs.txt` under `dir`.
+pub fn write_holdout(dir: &Path, params: &SceneParams, textures: &TexturePool, seed: u64, count: usize) -> Result<()> {
+    let images = dir.join("images");
+    std::fs::create_dir_all(&images).map_err(|e| Error::io(&images, e))?;
+    let mut lines = String::new();
+    for index in 0..count {
+        let pair = ScenePair::generate(params, textures, seed.wrapping_mul(0xD1B5_4A32_D192_ED03) ^ index as u64);
+        let names = [0, 1].map(|v| format!("{index:04}_{v}.png"));
+        for (view, name) in pair.views.iter().zip(&names) {
+            let path = images.join(name);
+            let mut png = Vec::new();
+            to_u8(&view.image)
+                .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+                .map_err(|e| Error::Input(format!("{}: cannot encode ({e})", path.display())))?;
+            write_atomic(&path, &png)?;
+        }
+        let (r, t) = relative_pose(&pair.views[0].camera, &pair.views[1].camera);
+        let mut line = format!("{} {} 0 0", names[0], names[1]);
+        for k in [&pair.views[0].camera.k, &pair.views[1].camera.k] {
+            k.iter().flatten().for_each(|v| write!(line, " {v}").expect("string"));
+        }
+        for row in 0..3 {
+            (0..3).for_each(|c| write!(line, " {}", r[row][c]).expect("string"));
+            write!(line, " {}", t[row]).expect("string");
+        }
+        lines += &(line + " 0 0 0 1\n");
+    }
+    write_atomic(&dir.join("pairs.txt"), lines.as_bytes())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::pairs::read_pairs;
+
+    #[test]
+    fn holdout_pairs_read_back_with_their_pose() {
+        let dir = std::env::temp_dir().join(format!("man-holdout-{}", std::process::id()));
+        let params = SceneParams { width: 64, height: 48 };
+        let textures = TexturePool::new(Vec::new(), 2, 0);
+        write_holdout(&dir, &params, &textures, 3, 2).unwrap();
+        let pairs = read_pairs(&dir.join("pairs.txt")).unwrap();
+        let scene = ScenePair::generate(&params, &textures, 3u64.wrapping_mul(0xD1B5_4A32_D192_ED03) ^ 1);
+        let (r, t) = relative_pose(&scene.views[0].camera, &scene.views[1].camera);
+        assert_eq!((pairs.len(), pairs[1].r, pairs[1].t, pairs[1].k0), (2, r, t, scene.views[0].camera.k));
+        assert!(dir.join("images/0001_1.png").is_file());
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}

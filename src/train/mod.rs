@@ -1,0 +1,11 @@
+//! Training MAN with the paper's multi-task objective (SPEC §6) on generated scenes: the
+//! world and its rendering, the ground truth, the samples, the losses, the optimiser and the
+//! training loop, in the order data flows through them.
+
+pub mod data;
+pub mod holdout;
+pub mod labels;
+pub mod loss;
+pub mod optim;
+pub mod scene;
+pub mod trainer;

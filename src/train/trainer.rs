@@ -1,0 +1,366 @@
+//! `man train`: the whole MAN (backbone and matcher) trained end to end on generated pairs
+//! with AdamW, checkpointed so a run can span sessions.
+
+use std::collections::BTreeMap;
+use std::ops::ControlFlow;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use clap::ValueEnum;
+use serde::{Deserialize, Serialize};
+
+use super::data::{load_photos, Sample, SampleParams};
+use super::loss::{aux_losses, match_loss, Losses};
+use super::optim::{learning_rate, to_param, AdamW, AdamWConfig, VarParams};
+use super::scene::{SceneParams, TexturePool};
+use crate::config::ModelConfig;
+use crate::eager::man::{image_tensor, Man, Side};
+use crate::error::{write_atomic, Error, Result};
+use crate::vision::detect::Detector;
+use crate::weights::{read_f32_tensors, write_f32_tensors, Param, Weights};
+
+pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
+const CHECKPOINT_KEY: &str = "man.checkpoint";
+/// Validation pairs come from their own stream, never seen in training.
+const VALIDATION_STREAM: u64 = 0x5EED_0F7E_5700;
+
+/// Everything a training run depends on, in one JSON file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub model: ModelConfig,
+    /// Seeds the initialisation and the sample stream.
+    pub seed: u64,
+    pub image_width: usize,
+    pub image_height: usize,
+    /// Keypoints per image.
+    pub keypoints: usize,
+    pub random_fraction: f64,
+    /// The one training detector (`harris`, `shi-tomasi`, `fast`, `grid`).
+    pub detector: String,
+    pub learning_rate: f64,
+    pub warmup_steps: usize,
+    /// The cosine schedule ends at this share of the peak rate.
+    pub final_lr_fraction: f64,
+    pub weight_decay: f64,
+    pub clip_norm: f64,
+    pub validation_every: usize,
+    pub validation_pairs: usize,
+    pub checkpoint_every: usize,
+    /// Folder of photo textures, relative to the working directory; none: procedural only.
+    pub textures: Option<PathBuf>,
+    pub procedural_textures: usize,
+}
+
+impl TrainConfig {
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let config: Self =
+            serde_json::from_str(&text).map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
+        config.model.validate().map_err(|e| Error::Config(format!("{}: model: {e}", path.display())))?;
+        config.detector()?;
+        let positive =
+            [("image_width", config.image_width.min(config.image_height) >= 32), ("keypoints", config.keypoints >= 2)];
+        if let Some((field, _)) = positive.iter().find(|(_, ok)| !ok) {
+            return Err(Error::Config(format!("{}: `{field}` is too small", path.display())));
+        }
+        if !(0.0..1.0).contains(&config.random_fraction) {
+            return Err(Error::Config(format!("{}: `random_fraction` must be in [0, 1)", path.display())));
+        }
+        Ok(config)
+    }
+
+    fn detector(&self) -> Result<Detector> {
+        Detector::from_str(&self.detector, true)
+            .map_err(|_| Error::Config(format!("unknown detector `{}` in the training config", self.detector)))
+    }
+
+    fn sample_params(&self, augment: bool) -> Result<SampleParams> {
+        Ok(SampleParams {
+            scene: SceneParams { width: self.image_width, height: self.image_height },
+            keypoints: self.keypoints,
+            random_fraction: self.random_fraction,
+            detector: self.detector()?,
+            augment,
+        })
+    }
+
+    pub fn texture_pool(&self) -> Result<TexturePool> {
+        let photos = match &self.textures {
+            Some(dir) => load_photos(dir)?,
+            None => Vec::new(),
+        };
+        if photos.is_empty() && self.procedural_textures == 0 {
+            return Err(Error::Config("the training config gives no textures at all".into()));
+        }
+        Ok(TexturePool::new(photos, self.procedural_textures, self.seed))
+    }
+}
+
+/// Mean losses and match quality over the validation pairs.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct Validation {
+    pub step: usize,
+    pub loss: f64,
+    pub matching: f64,
+    /// Share of the model's matches that are ground-truth positives.
+    pub precision: f64,
+    /// Share of the positives the model finds.
+    pub recall: f64,
+}
+
+/// Progress of one step, for the caller's display.
+pub struct StepReport {
+    pub step: usize,
+    pub total_steps: usize,
+    pub loss: f64,
+    pub matching: f64,
+    pub overlap: Option<f64>,
+    pub depth: Option<f64>,
+    pub learning_rate: f64,
+    pub pairs_per_second: f64,
+}
+
+pub enum Event<'a> {
+    Step(&'a StepReport),
+    Validation(&'a Validation),
+    Checkpoint(&'a Path),
+}
+
+/// What a checkpoint carries besides the tensors.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct History {
+    pub config: TrainConfig,
+    pub step: usize,
+    pub elapsed_seconds: f64,
+    pub validations: Vec<Validation>,
+    /// Mean training loss over each block of `validation_every` steps.
+    pub train_loss: Vec<(usize, f64)>,
+}
+
+pub struct Trainer {
+    pub config: TrainConfig,
+    params: VarParams,
+    man: Man,
+    optimizer: AdamW,
+    textures: TexturePool,
+    pub history: History,
+}
+
+impl Trainer {
+    /// A fresh run from the config's seed.
+    pub fn new(config: TrainConfig) -> Result<Self> {
+        let weights = Weights::init(&config.model, config.seed)?;
+        let params = VarParams::from_weights(&weights, &Device::Cpu)?;
+        let optimizer = AdamW::new(adamw_config(&config), &params)?;
+        let history = History {
+            config: config.clone(),
+            step: 0,
+            elapsed_seconds: 0.0,
+            validations: Vec::new(),
+            train_loss: Vec::new(),
+        };
+        Self::assemble(config, params, optimizer, history)
+    }
+
+    fn assemble(config: TrainConfig, params: VarParams, optimizer: AdamW, history: History) -> Result<Self> {
+        let man = Man::load(&params, &config.model)?;
+        let textures = config.texture_pool()?;
+        Ok(Self { config, params, man, optimizer, textures, history })
+    }
+
+    /// Continues the run saved in `path`; its config must equal `config`.
+    pub fn resume(config: TrainConfig, path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let origin = path.display().to_string();
+        let (metadata, mut tensors) = read_f32_tensors(&bytes, &origin)?;
+        let history: History = metadata
+            .get(CHECKPOINT_KEY)
+            .and_then(|h| serde_json::from_str(h).ok())
+            .ok_or_else(|| Error::Weights(format!("{origin}: not a training checkpoint (no `{CHECKPOINT_KEY}`)")))?;
+        if history.config != config {
+            return Err(Error::Config(format!(
+                "{origin} was trained with a different config; resume with the same config file, or start anew"
+            )));
+        }
+        let mut take = |prefix: &str, names: &[String]| -> Result<BTreeMap<String, Param>> {
+            names
+                .iter()
+                .map(|name| {
+                    let key = format!("{prefix}.{name}");
+                    tensors
+                        .remove(&key)
+                        .map(|p| (name.clone(), p))
+                        .ok_or_else(|| Error::Weights(format!("{origin}: missing `{key}`")))
+                })
+                .collect()
+        };
+        let names: Vec<String> = Weights::init(&config.model, 0)?.params().map(|(n, _)| n.to_string()).collect();
+        let weights = Weights::from_params(config.model.clone(), take("param", &names)?)?;
+        let params = VarParams::from_weights(&weights, &Device::Cpu)?;
+        let mut optimizer = AdamW::new(adamw_config(&config), &params)?;
+        optimizer.step = history.step;
+        let (first, second) = (take("adam_m", &names)?, take("adam_v", &names)?);
+        for name in &names {
+            let tensor = |p: &Param| Tensor::from_slice(&p.data, p.shape.as_slice(), &Device::Cpu);
+            optimizer.moments.insert(name.clone(), (tensor(&first[name])?, tensor(&second[name])?));
+        }
+        Self::assemble(config, params, optimizer, history)
+    }
+
+    pub fn weights(&self) -> Result<Weights> {
+        Weights::from_params(self.config.model.clone(), self.params.to_params()?)
+    }
+
+    /// Forward and losses of one sample.
+    fn losses(&self, sample: &Sample) -> Result<(Losses, Tensor)> {
+        let iterations = self.config.model.sinkhorn_iterations;
+        let describe = |i: usize| self.man.describe(&image_tensor(&sample.images[i])?, &sample.keypoints[i]);
+        let descriptors = [describe(0)?, describe(1)?];
+        let sides = [0, 1].map(|i| Side { keypoints: &sample.keypoints[i], image_size: sample.images[i].size() });
+        let forward = self.man.forward_matcher(sides, [&descriptors[0], &descriptors[1]], iterations)?;
+        let matching = match_loss(&forward.log_assignment, &sample.truth.targets)?;
+        let (overlap, depth) = aux_losses(&self.man.aux_logits(&forward.arms)?, &sample.truth, &Device::Cpu)?;
+        Ok((Losses { matching, overlap, depth }, forward.log_assignment))
+    }
+
+    /// Trains up to step `total_steps` (the schedule's horizon), checkpointing into `out`.
+    /// `report` sees every event; a `Break` from it ends the run after the current step,
+    /// with a checkpoint, as an interruption would (the run can be resumed).
+    pub fn run(
+        &mut self,
+        total_steps: usize,
+        out: &Path,
+        mut report: impl FnMut(Event) -> ControlFlow<()>,
+    ) -> Result<()> {
+        std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+        let params = self.config.sample_params(true)?;
+        let c = &self.config;
+        let (peak, warmup, floor) = (c.learning_rate, c.warmup_steps, c.final_lr_fraction);
+        let (validation_every, checkpoint_every) = (c.validation_every.max(1), c.checkpoint_every.max(1));
+        let started = Instant::now();
+        let elapsed_before = self.history.elapsed_seconds;
+        let first_step = self.history.step;
+        let mut block = Vec::new();
+        while self.history.step < total_steps {
+            let step = self.history.step;
+            let sample = Sample::generate(&params, &self.textures, self.config.seed, step as u64)?;
+            let (losses, _) = self.losses(&sample)?;
+            let total = losses.total()?;
+            let lr = learning_rate(step, total_steps, peak, warmup, floor);
+            self.optimizer.step(&self.params, &total.backward()?, lr)?;
+            self.history.step += 1;
+            self.history.elapsed_seconds = elapsed_before + started.elapsed().as_secs_f64();
+            let scalar = |t: &Tensor| t.to_scalar::<f32>().map(f64::from);
+            let loss = scalar(&total)?;
+            block.push(loss);
+            let mut stop = report(Event::Step(&StepReport {
+                step: step + 1,
+                total_steps,
+                loss,
+                matching: scalar(&losses.matching)?,
+                overlap: losses.overlap.as_ref().map(scalar).transpose()?,
+                depth: losses.depth.as_ref().map(scalar).transpose()?,
+                learning_rate: lr,
+                pairs_per_second: (step + 1 - first_step) as f64 / started.elapsed().as_secs_f64(),
+            }))
+            .is_break();
+            let done = self.history.step == total_steps;
+            if self.history.step.is_multiple_of(validation_every) || done {
+                self.history.train_loss.push((self.history.step, block.iter().sum::<f64>() / block.len() as f64));
+                block.clear();
+                let validation = self.validate()?;
+                stop |= report(Event::Validation(&validation)).is_break();
+                self.history.validations.push(validation);
+            }
+            if self.history.step.is_multiple_of(checkpoint_every) || done || stop {
+                let path = out.join(CHECKPOINT_FILE);
+                self.save_checkpoint(&path)?;
+                stop |= report(Event::Checkpoint(&path)).is_break();
+            }
+            if stop {
+                break;
+            }
+        }
+        Ok(())
+    }
+
+    /// Mean loss, precision and recall of the intersected matches on held-out pairs.
+    pub fn validate(&self) -> Result<Validation> {
+        let params = self.config.sample_params(true)?;
+        let count = self.config.validation_pairs.max(1);
+        let mut v = Validation { step: self.history.step, ..Default::default() };
+        let (mut correct, mut predicted, mut positives) = (0usize, 0usize, 0usize);
+        for index in 0..count {
+            let sample = Sample::generate(&params, &self.textures, self.config.seed ^ VALIDATION_STREAM, index as u64)?;
+            let (losses, log_assignment) = self.losses(&sample)?;
+            v.loss += losses.total()?.to_scalar::<f32>()? as f64 / count as f64;
+            v.matching += losses.matching.to_scalar::<f32>()? as f64 / count as f64;
+            let truth: std::collections::HashSet<_> = sample.truth.targets.positives.iter().copied().collect();
+            let pairs = self.man.matches(&log_assignment)?.pairs();
+            correct += pairs.iter().filter(|(i, j, _)| truth.contains(&(*i, *j))).count();
+            predicted += pairs.len();
+            positives += truth.len();
+        }
+        v.precision = correct as f64 / predicted.max(1) as f64;
+        v.recall = correct as f64 / positives.max(1) as f64;
+        Ok(v)
+    }
+
+    /// Parameters, AdamW moments and history in one safetensors file, written atomically.
+    pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
+        let mut tensors = BTreeMap::new();
+        for (name, p) in self.params.to_params()? {
+            let (m, v) = &self.optimizer.moments[&name];
+            tensors.insert(format!("adam_m.{name}"), to_param(m)?);
+            tensors.insert(format!("adam_v.{name}"), to_param(v)?);
+            tensors.insert(format!("param.{name}"), p);
+        }
+        let history = serde_json::to_string(&self.history).expect("serialisable");
+        write_atomic(path, &write_f32_tensors(&tensors, CHECKPOINT_KEY, history)?)
+    }
+}
+
+impl Trainer {
+    /// The trained model as a model directory: weights, config.json, TRAINING.md with the
+    /// run's facts, and a MODEL_CARD.md stub when the folder has no card yet.
+    pub fn save_model(&self, out: &Path) -> Result<()> {
+        let weights = self.weights()?;
+        weights.save(&out.join(crate::weights::WEIGHTS_FILE))?;
+        write_atomic(&out.join(crate::weights::CONFIG_FILE), weights.config.to_json().as_bytes())?;
+        write_atomic(&out.join("TRAINING.md"), training_report(&self.history, weights.parameter_count()).as_bytes())?;
+        let card = out.join("MODEL_CARD.md");
+        if !card.exists() {
+            let stub = "# Model card\n\nTrained by `man train`; not yet evaluated. See TRAINING.md for the run.\n";
+            write_atomic(&card, stub.as_bytes())?;
+        }
+        Ok(())
+    }
+}
+
+/// The facts of a run, as markdown.
+pub fn training_report(history: &History, parameters: usize) -> String {
+    let threads = candle_core::utils::get_num_threads();
+    let mut text = format!(
+        "# Training run\n\nWritten by `man train` (man {}). Config:\n\n```json\n{}\n```\n\n         - steps: {} (one generated pair per step)\n- wall time: {:.0} s ({:.2} pairs/s)\n         - parameters: {parameters}\n- machine: {} CPU threads available, candle on {threads} threads\n\n         | step | train loss (block mean) | val loss | val L_match | val precision | val recall |\n|---|---|---|---|---|---|\n",
+        env!("CARGO_PKG_VERSION"),
+        serde_json::to_string_pretty(&history.config).expect("serialisable"),
+        history.step,
+        history.elapsed_seconds,
+        history.step as f64 / history.elapsed_seconds.max(1e-9),
+        std::thread::available_parallelism().map_or(1, |n| n.get()),
+    );
+    for v in &history.validations {
+        let train = history.train_loss.iter().find(|(s, _)| *s == v.step).map_or(f64::NAN, |(_, l)| *l);
+        text += &format!(
+            "| {} | {train:.3} | {:.3} | {:.3} | {:.3} | {:.3} |\n",
+            v.step, v.loss, v.matching, v.precision, v.recall
+        );
+    }
+    text
+}
+
+fn adamw_config(config: &TrainConfig) -> AdamWConfig {
+    AdamWConfig { beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: config.weight_decay, clip_norm: config.clip_norm }
+}
