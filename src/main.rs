@@ -387,6 +387,15 @@ const LOG_EVERY: usize = 25;
 fn train(config: &std::path::Path, steps: usize, out: &std::path::Path, resume: bool) -> man::Result<()> {
     let config = TrainConfig::load(config)?;
     let checkpoint = out.join(CHECKPOINT_FILE);
+    if steps == 0 {
+        return Err(man::Error::Input("--steps must be at least 1".into()));
+    }
+    if !resume && checkpoint.exists() {
+        return Err(man::Error::Input(format!(
+            "{} exists: pass --resume to continue that run, or choose another --out",
+            checkpoint.display()
+        )));
+    }
     let mut trainer = if resume { Trainer::resume(config, &checkpoint)? } else { Trainer::new(config)? };
     let bar = indicatif::ProgressBar::new(steps as u64).with_position(trainer.history.step as u64);
     bar.set_style(
@@ -423,7 +432,8 @@ fn train(config: &std::path::Path, steps: usize, out: &std::path::Path, resume: 
             ControlFlow::Continue(())
         }
         Event::Checkpoint(path) => {
-            bar.suspend(|| eprintln!("step {}: checkpoint {}", bar.position(), path.display()));
+            let step = bar.position(); // not inside `suspend`, which holds the bar's lock
+            bar.suspend(|| eprintln!("step {step}: checkpoint {}", path.display()));
             ControlFlow::Continue(())
         }
     })?;

@@ -237,3 +237,54 @@ fn onnxruntime_python_script_prints_what_man_match_prints() {
         assert!((x - y).abs() < 1e-5, "scores differ: {x} vs {y}");
     }
 }
+
+#[test]
+fn train_generate_and_eval_from_the_command_line() {
+    let dir = std::env::temp_dir().join(format!("man-cli-train-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(repo("model/train/man-default.json")).unwrap()).unwrap();
+    for (key, value) in [
+        ("image_width", serde_json::json!(64)),
+        ("image_height", serde_json::json!(48)),
+        ("keypoints", serde_json::json!(32)),
+        ("validation_pairs", serde_json::json!(2)),
+        ("textures", serde_json::Value::Null),
+        ("procedural_textures", serde_json::json!(2)),
+    ] {
+        config[key] = value;
+    }
+    let path = dir.join("train.json");
+    std::fs::write(&path, config.to_string()).unwrap();
+    let out = dir.join("model");
+    let text = ok(&["train", "--config", s(&path), "--steps", "2", "--out", s(&out)]);
+    assert!(text.contains("validation loss"), "{text}");
+    for file in ["weights.safetensors", "config.json", "TRAINING.md", "MODEL_CARD.md", "checkpoint.safetensors"] {
+        assert!(out.join(file).is_file(), "{file} missing");
+    }
+    let err = fails(&["train", "--config", s(&path), "--steps", "3", "--out", s(&out)]);
+    assert!(err.contains("checkpoint.safetensors exists") && err.contains("--resume"), "{err}");
+    ok(&["train", "--config", s(&path), "--steps", "3", "--out", s(&out), "--resume"]);
+    assert!(std::fs::read_to_string(out.join("TRAINING.md")).unwrap().contains("steps: 3"));
+
+    let holdout = dir.join("holdout");
+    ok(&["generate", "--config", s(&path), "--pairs", "2", "-o", s(&holdout)]);
+    let pairs = holdout.join("pairs.txt");
+    let images = holdout.join("images");
+    let table =
+        ok(&["eval", "--pairs", s(&pairs), "--images", s(&images), "--model", s(&out), "--matcher", "nn-mutual"]);
+    assert!(table.contains("nn-mutual") && table.contains("AUC@10"), "{table}");
+
+    // Bad configs are named with the field or folder at fault.
+    config["learning_rat"] = serde_json::json!(1.0);
+    std::fs::write(&path, config.to_string()).unwrap();
+    let err = fails(&["train", "--config", s(&path), "--steps", "1", "--out", s(&dir.join("m2"))]);
+    assert!(err.contains("train.json") && err.contains("learning_rat"), "{err}");
+    config.as_object_mut().unwrap().remove("learning_rat");
+    config["textures"] = serde_json::json!(s(&dir.join("no-such-folder")));
+    std::fs::write(&path, config.to_string()).unwrap();
+    let err = fails(&["train", "--config", s(&path), "--steps", "1", "--out", s(&dir.join("m3"))]);
+    assert!(err.contains("no-such-folder") && err.contains("fetch-textures.sh"), "{err}");
+    std::fs::remove_dir_all(dir).unwrap();
+}

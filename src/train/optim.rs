@@ -90,7 +90,9 @@ impl AdamW {
         let (c1, c2) = (1.0 - beta1.powi(self.step as i32), 1.0 - beta2.powi(self.step as i32));
         for (name, var) in &params.vars {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
-            let g = (g * clip)?;
+            // Detached: a gradient can carry the step's graph, and moments built from it would
+            // keep every step's graph alive.
+            let g = (g.detach() * clip)?;
             let (m, v) = self.moments.get_mut(name).expect("moments for every variable");
             *m = ((&*m * beta1)? + (&g * (1.0 - beta1))?)?;
             *v = ((&*v * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
