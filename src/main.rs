@@ -406,11 +406,12 @@ fn train(config: &std::path::Path, steps: usize, out: &std::path::Path, resume: 
         Event::Step(r) => {
             let aux = |name: &str, v: Option<f64>| v.map_or(String::new(), |v| format!(" {name} {v:.3}"));
             let message = format!(
-                "loss {:.3} match {:.3}{}{} lr {:.1e} {:.2} pairs/s",
+                "loss {:.3} match {:.3}{}{}{} lr {:.1e} {:.2} pairs/s",
                 r.loss,
                 r.matching,
                 aux("ove", r.overlap),
                 aux("dee", r.depth),
+                aux("desc", r.descriptor),
                 r.learning_rate,
                 r.pairs_per_second
             );

@@ -25,6 +25,7 @@ fn config(checkpoint_every: usize) -> TrainConfig {
         checkpoint_every,
         textures: None,
         procedural_textures: 6,
+        descriptor_loss: 1.0,
     }
 }
 

@@ -11,12 +11,14 @@ pub struct Losses {
     pub matching: Tensor,
     pub overlap: Option<Tensor>,
     pub depth: Option<Tensor>,
+    /// The weighted descriptor loss on γ's sampled descriptors, when the config asks for it.
+    pub descriptor: Option<Tensor>,
 }
 
 impl Losses {
     pub fn total(&self) -> Result<Tensor> {
         let mut total = self.matching.clone();
-        for term in [&self.overlap, &self.depth].into_iter().flatten() {
+        for term in [&self.overlap, &self.depth, &self.descriptor].into_iter().flatten() {
             total = (total + term)?;
         }
         Ok(total)
@@ -44,6 +46,31 @@ pub fn match_loss(log_assignment: &Tensor, targets: &MatchTargets) -> Result<Ten
     let indices = Tensor::from_vec(flat, count, log_assignment.device())?;
     let picked = log_assignment.reshape((arms, m1 * n1))?.index_select(&indices, 1)?;
     Ok((picked.mean(1)?.sum_all()? * -1.0)?)
+}
+
+/// A contrastive loss on the sampled descriptors d0 [M, D], d1 [N, D] (before the GNN), to
+/// train the description network γ from scratch, where the paper starts from a pretrained
+/// one: at each positive i↔j, the cross-entropy of softmax(d0·d1ᵀ/τ) towards j over row i and
+/// towards i over column j, averaged. `None` without positives.
+pub fn descriptor_loss(
+    d0: &Tensor,
+    d1: &Tensor,
+    positives: &[(usize, usize)],
+    temperature: f64,
+) -> Result<Option<Tensor>> {
+    if positives.is_empty() {
+        return Ok(None);
+    }
+    let logits = (d0.matmul(&d1.t()?)? / temperature)?;
+    let n = logits.dim(1)?;
+    let flat: Vec<u32> = positives.iter().map(|&(i, j)| (i * n + j) as u32).collect();
+    let index = Tensor::from_vec(flat, positives.len(), logits.device())?;
+    let mut sum = Tensor::zeros((), logits.dtype(), logits.device())?;
+    for dim in [1, 0] {
+        let log_p = candle_nn::ops::log_softmax(&logits, dim)?.flatten_all()?.index_select(&index, 0)?;
+        sum = (sum - log_p.mean_all()?)?;
+    }
+    Ok(Some((sum * 0.5)?))
 }
 
 /// Mean binary cross-entropy of sigmoid(logits) against targets in {0, 1}, in the stable
@@ -102,6 +129,30 @@ mod tests {
 
     use super::*;
     use crate::eager::sinkhorn::{log_sinkhorn, Sinkhorn, Transport};
+
+    #[test]
+    fn descriptor_loss_gradient_matches_finite_differences() {
+        let device = Device::Cpu;
+        let values: Vec<f64> = (0..12).map(|k| ((k * 29 % 13) as f64 - 6.0) * 0.2).collect();
+        let d1 =
+            Tensor::from_vec((0..16).map(|k| ((k * 7 % 5) as f64 - 2.0) * 0.4).collect::<Vec<_>>(), (4, 4), &device)
+                .unwrap();
+        let positives = [(0, 2), (2, 0)];
+        let loss = |d0: &Tensor| descriptor_loss(d0, &d1, &positives, 0.5).unwrap().unwrap();
+        let d0 = Var::from_vec(values.clone(), (3, 4), &device).unwrap();
+        let grads = loss(d0.as_tensor()).backward().unwrap();
+        let analytic: Vec<f64> = grads.get(d0.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        for k in 0..values.len() {
+            let shifted = |delta: f64| {
+                let mut v = values.clone();
+                v[k] += delta;
+                loss(&Tensor::from_vec(v, (3, 4), &device).unwrap()).to_scalar::<f64>().unwrap()
+            };
+            let numeric = (shifted(1e-6) - shifted(-1e-6)) / 2e-6;
+            assert!((numeric - analytic[k]).abs() < 1e-6, "d0 {k}: {numeric} vs {}", analytic[k]);
+        }
+        assert!(descriptor_loss(d0.as_tensor(), &d1, &[], 0.5).unwrap().is_none());
+    }
 
     /// The 2×2 case by hand: Z = [[s00, s01, b], [s10, s11, b], [b, b, b]] with M = N = 2, one
     /// Sinkhorn iteration, positive (0, 0), dustbins for A's 1 and B's 1.

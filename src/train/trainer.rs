@@ -11,7 +11,7 @@ use clap::ValueEnum;
 use serde::{Deserialize, Serialize};
 
 use super::data::{load_photos, Sample, SampleParams};
-use super::loss::{aux_losses, match_loss, Losses};
+use super::loss::{aux_losses, descriptor_loss, match_loss, Losses};
 use super::optim::{learning_rate, to_param, AdamW, AdamWConfig, VarParams};
 use super::scene::{SceneParams, TexturePool};
 use crate::config::ModelConfig;
@@ -22,6 +22,8 @@ use crate::weights::{read_f32_tensors, write_f32_tensors, Param, Weights};
 
 pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
 const CHECKPOINT_KEY: &str = "man.checkpoint";
+/// Temperature of the descriptor loss: unit descriptors give logits in [−10, 10].
+const DESCRIPTOR_TEMPERATURE: f64 = 0.1;
 /// Validation pairs come from their own stream, never seen in training.
 const VALIDATION_STREAM: u64 = 0x5EED_0F7E_5700;
 
@@ -51,6 +53,9 @@ pub struct TrainConfig {
     /// Folder of photo textures, relative to the working directory; none: procedural only.
     pub textures: Option<PathBuf>,
     pub procedural_textures: usize,
+    /// Weight of the descriptor loss on γ (0: the paper's objective only).
+    #[serde(default)]
+    pub descriptor_loss: f64,
 }
 
 impl TrainConfig {
@@ -118,6 +123,7 @@ pub struct StepReport {
     pub matching: f64,
     pub overlap: Option<f64>,
     pub depth: Option<f64>,
+    pub descriptor: Option<f64>,
     pub learning_rate: f64,
     pub pairs_per_second: f64,
 }
@@ -222,7 +228,16 @@ impl Trainer {
         let forward = self.man.forward_matcher(sides, [&descriptors[0], &descriptors[1]], iterations)?;
         let matching = match_loss(&forward.log_assignment, &sample.truth.targets)?;
         let (overlap, depth) = aux_losses(&self.man.aux_logits(&forward.arms)?, &sample.truth, &Device::Cpu)?;
-        Ok((Losses { matching, overlap, depth }, forward.log_assignment))
+        let descriptor = match self.config.descriptor_loss {
+            w if w > 0.0 => {
+                let positives = &sample.truth.targets.positives;
+                descriptor_loss(&descriptors[0], &descriptors[1], positives, DESCRIPTOR_TEMPERATURE)?
+                    .map(|l| l * w)
+                    .transpose()?
+            }
+            _ => None,
+        };
+        Ok((Losses { matching, overlap, depth, descriptor }, forward.log_assignment))
     }
 
     /// Trains up to step `total_steps` (the schedule's horizon), checkpointing into `out`.
@@ -262,6 +277,7 @@ impl Trainer {
                 matching: scalar(&losses.matching)?,
                 overlap: losses.overlap.as_ref().map(scalar).transpose()?,
                 depth: losses.depth.as_ref().map(scalar).transpose()?,
+                descriptor: losses.descriptor.as_ref().map(scalar).transpose()?,
                 learning_rate: lr,
                 pairs_per_second: (step + 1 - first_step) as f64 / started.elapsed().as_secs_f64(),
             }))
