@@ -359,7 +359,7 @@ impl Trainer {
 pub fn training_report(history: &History, parameters: usize) -> String {
     let threads = candle_core::utils::get_num_threads();
     let mut text = format!(
-        "# Training run\n\nWritten by `man train` (man {}). Config:\n\n```json\n{}\n```\n\n         - steps: {} (one generated pair per step)\n- wall time: {:.0} s ({:.2} pairs/s)\n         - parameters: {parameters}\n- machine: {} CPU threads available, candle on {threads} threads\n\n         | step | train loss (block mean) | val loss | val L_match | val precision | val recall |\n|---|---|---|---|---|---|\n",
+        "# Training run\n\nWritten by `man train` (man {}). Config:\n\n```json\n{}\n```\n\n- steps: {} (one generated pair per step)\n- wall time: {:.0} s ({:.2} pairs/s)\n- parameters: {parameters}\n- machine: {} CPU threads available, candle on {threads} threads\n\n| step | train loss (block mean) | val loss | val L_match | val precision | val recall |\n|---|---|---|---|---|---|\n",
         env!("CARGO_PKG_VERSION"),
         serde_json::to_string_pretty(&history.config).expect("serialisable"),
         history.step,
