@@ -281,15 +281,15 @@ fn bad_graph_requests_and_inputs_are_named() {
     assert!(e.contains("junk.onnx"), "{e}");
 }
 
-/// The shipped (trained) default model on a generated scene pair with harris keypoints: the
-/// exported graph reproduces the candle forward, and the trained model does find matches.
+/// The shipped (trained) default model on generated scene pairs with harris keypoints: the
+/// exported graph reproduces the candle forward, and the trained model's matches are mostly
+/// ground-truth positives.
 #[test]
-fn shipped_model_exports_and_matches_eager_on_a_generated_pair() {
+fn shipped_model_exports_matches_eager_and_matches_correctly() {
     use man::train::data::{Sample, SampleParams};
     use man::train::scene::{SceneParams, TexturePool};
-    let weights =
-        man::weights::load_model_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("model/man-default"))
-            .unwrap();
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("model/man-default");
+    let weights = man::weights::load_model_dir(&dir).unwrap();
     let params = SampleParams {
         scene: SceneParams { width: 160, height: 120 },
         keypoints: 160,
@@ -297,8 +297,21 @@ fn shipped_model_exports_and_matches_eager_on_a_generated_pair() {
         detector: man::vision::detect::Detector::Harris,
         augment: false,
     };
-    let sample = Sample::generate(&params, &TexturePool::new(Vec::new(), 8, 77), 4242, 0).unwrap();
-    let images = [&sample.images[0], &sample.images[1]];
-    let (_, matches) = assert_parity(&weights, images, [&sample.keypoints[0], &sample.keypoints[1]], 20);
-    assert!(matches > 0, "the shipped model matches nothing on a generated pair");
+    let textures = TexturePool::new(Vec::new(), 8, 77);
+    let eager = Man::from_weights(&weights).unwrap();
+    let (mut correct, mut total) = (0, 0);
+    for index in 0..6 {
+        let sample = Sample::generate(&params, &textures, 4242, index).unwrap();
+        let images = [&sample.images[0], &sample.images[1]];
+        let keypoints = [sample.keypoints[0].as_slice(), sample.keypoints[1].as_slice()];
+        if index == 0 {
+            assert_parity(&weights, images, keypoints, weights.config.sinkhorn_iterations);
+        }
+        let pairs = eager.match_images(images, keypoints, weights.config.sinkhorn_iterations).unwrap().0.pairs();
+        let positives = &sample.truth.targets.positives;
+        correct += pairs.iter().filter(|(i, j, _)| positives.contains(&(*i, *j))).count();
+        total += pairs.len();
+    }
+    assert!(total >= 6, "the shipped model found only {total} matches in 6 generated pairs");
+    assert!(correct * 2 >= total, "only {correct} of {total} matches are ground-truth positives");
 }
