@@ -125,6 +125,10 @@ enum Command {
         /// Continue from OUT/checkpoint.safetensors.
         #[arg(long)]
         resume: bool,
+        /// Stop after this many minutes of wall time (with a checkpoint and the model written),
+        /// even before --steps; resume later to go on.
+        #[arg(long)]
+        minutes: Option<f64>,
     },
     /// Write held-out generated pairs (images + SuperGlue pairs file) for `man eval`.
     Generate {
@@ -315,7 +319,7 @@ fn run(cli: Cli) -> man::Result<()> {
                 Ok((summarize_homography(matcher.kind, &results), serde_json::to_value(results).expect("serialisable")))
             })?;
         }
-        Command::Train { config, steps, out, resume } => train(&config, steps, &out, resume)?,
+        Command::Train { config, steps, out, resume, minutes } => train(&config, steps, &out, resume, minutes)?,
         Command::Generate { config, pairs, seed, out } => {
             let config = TrainConfig::load(&config)?;
             let params = SceneParams { width: config.image_width, height: config.image_height };
@@ -384,7 +388,13 @@ fn match_images(args: MatchArgs) -> man::Result<()> {
 /// Steps between progress lines when no terminal shows the bar.
 const LOG_EVERY: usize = 25;
 
-fn train(config: &std::path::Path, steps: usize, out: &std::path::Path, resume: bool) -> man::Result<()> {
+fn train(
+    config: &std::path::Path,
+    steps: usize,
+    out: &std::path::Path,
+    resume: bool,
+    minutes: Option<f64>,
+) -> man::Result<()> {
     let config = TrainConfig::load(config)?;
     let checkpoint = out.join(CHECKPOINT_FILE);
     if steps == 0 {
@@ -397,6 +407,7 @@ fn train(config: &std::path::Path, steps: usize, out: &std::path::Path, resume: 
         )));
     }
     let mut trainer = if resume { Trainer::resume(config, &checkpoint)? } else { Trainer::new(config)? };
+    let started = std::time::Instant::now();
     let bar = indicatif::ProgressBar::new(steps as u64).with_position(trainer.history.step as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {elapsed_precise} eta {eta} {msg}")
@@ -421,7 +432,10 @@ fn train(config: &std::path::Path, steps: usize, out: &std::path::Path, resume: 
             }
             bar.set_message(message);
             bar.set_position(r.step as u64);
-            ControlFlow::Continue(())
+            match minutes {
+                Some(limit) if started.elapsed().as_secs_f64() > 60.0 * limit => ControlFlow::Break(()),
+                _ => ControlFlow::Continue(()),
+            }
         }
         Event::Validation(v) => {
             bar.suspend(|| {
