@@ -13,7 +13,7 @@ use crate::error::Result;
 use crate::graph::sinkhorn::SinkhornForm;
 use crate::graph::{build_graph, encode, flops, ExportOptions, GraphKind};
 use crate::image::GrayImage;
-use crate::runtime::{Model, RuntimeKind};
+use crate::runtime::{Model, NodeTime, RuntimeKind};
 use crate::weights::Weights;
 
 #[derive(Clone, Debug)]
@@ -29,6 +29,8 @@ pub struct BenchOptions {
 
 #[derive(Clone, Copy, Debug, Serialize)]
 pub struct Timing {
+    /// The first run, which pays for optimising a plan for a new shape.
+    pub first_ms: f64,
     pub median_ms: f64,
     pub min_ms: f64,
     pub max_ms: f64,
@@ -64,7 +66,9 @@ pub struct BenchReport {
 }
 
 fn time(repeats: usize, mut run: impl FnMut() -> Result<()>) -> Result<Timing> {
+    let start = Instant::now();
     run()?; // warm-up: plan building and caches
+    let first_ms = start.elapsed().as_secs_f64() * 1e3;
     let mut times = Vec::with_capacity(repeats);
     for _ in 0..repeats.max(1) {
         let start = Instant::now();
@@ -72,7 +76,7 @@ fn time(repeats: usize, mut run: impl FnMut() -> Result<()>) -> Result<Timing> {
         times.push(start.elapsed().as_secs_f64() * 1e3);
     }
     times.sort_by(f64::total_cmp);
-    Ok(Timing { median_ms: times[times.len() / 2], min_ms: times[0], max_ms: times[times.len() - 1] })
+    Ok(Timing { first_ms, median_ms: times[times.len() / 2], min_ms: times[0], max_ms: times[times.len() - 1] })
 }
 
 /// faer's f32 matmul rate on 1024³ with `threads` threads, in GFLOP/s.
@@ -265,10 +269,116 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
     out
 }
 
+/// Where one tract run of a graph goes: node times summed by spec component (the node's
+/// top-level scope) and by tract operator.
+#[derive(Clone, Debug, Serialize)]
+pub struct Profile {
+    /// What ran: the multi-arm matcher graph at K keypoints, or the backbone graph at W×H.
+    pub case: String,
+    pub preset: String,
+    pub total_ms: f64,
+    pub by_component: Vec<(String, f64)>,
+    pub by_op: Vec<(String, f64)>,
+    /// The costliest nodes: (node, operator, ms).
+    pub slowest: Vec<(String, String, f64)>,
+}
+
+/// Profiles the tract matcher graph (scaling form) for each preset and keypoint count, and the
+/// backbone graph for each image size.
+pub fn profile(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<Vec<Profile>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut profiles = Vec::new();
+    for preset in &options.presets {
+        let weights = Weights::init(&ModelConfig::preset(preset)?, 0)?;
+        let case = Case {
+            weights: &weights,
+            preset,
+            form: SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK },
+            iterations: options.iterations,
+            runtime: RuntimeKind::Tract,
+        };
+        let model = case.model(GraphKind::Matcher, options.threads)?;
+        for &k in &options.keypoints {
+            progress(&format!("profile {preset} {k}"));
+            let kp = [keypoints(k, (640, 480), &mut rng), keypoints(k, (640, 480), &mut rng)];
+            let desc: Vec<f32> = (0..k * weights.config.descriptor_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let run = || model.profile_descriptors([&kp[0], &kp[1]], [&desc, &desc], [(640.0, 480.0); 2]);
+            run()?; // warm-up: the plan for this shape
+            profiles.push(Profile::new(format!("matcher, {k} kp"), preset, &run()?));
+        }
+        let backbone = case.model(GraphKind::Backbone, options.threads)?;
+        for &(w, h) in &options.images {
+            progress(&format!("profile {preset} backbone {w}x{h}"));
+            let image = GrayImage::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
+            backbone.profile_dense(&image)?; // warm-up: the plan for this size
+            profiles.push(Profile::new(format!("backbone, {w}x{h}"), preset, &backbone.profile_dense(&image)?));
+        }
+    }
+    Ok(profiles)
+}
+
+impl Profile {
+    fn new(case: String, preset: &str, times: &[NodeTime]) -> Self {
+        Self {
+            case,
+            preset: preset.to_string(),
+            total_ms: times.iter().map(|t| t.ms).sum(),
+            by_component: summed(times, |t| component(&t.node)),
+            by_op: summed(times, |t| t.op.clone()),
+            slowest: slowest(times, 20),
+        }
+    }
+}
+
+/// The spec component of a node: its top-level scope without a layer index (`gnn.3/…` → `gnn`).
+fn component(node: &str) -> String {
+    match node.split_once('/') {
+        Some((scope, _)) => scope.trim_end_matches(|c: char| c.is_ascii_digit()).trim_end_matches('.').to_string(),
+        None => "(top level)".into(),
+    }
+}
+
+/// Node times summed by a key, largest first.
+fn summed(times: &[NodeTime], key: impl Fn(&NodeTime) -> String) -> Vec<(String, f64)> {
+    let mut sums = std::collections::BTreeMap::<String, f64>::new();
+    for t in times {
+        *sums.entry(key(t)).or_default() += t.ms;
+    }
+    let mut sums: Vec<_> = sums.into_iter().collect();
+    sums.sort_by(|a, b| b.1.total_cmp(&a.1));
+    sums
+}
+
+fn slowest(times: &[NodeTime], count: usize) -> Vec<(String, String, f64)> {
+    let mut sorted: Vec<_> = times.iter().map(|t| (t.node.clone(), t.op.clone(), t.ms)).collect();
+    sorted.sort_by(|a, b| b.2.total_cmp(&a.2));
+    sorted.truncate(count);
+    sorted
+}
+
+/// Profiles as text: the components, the ten costliest operators, the slowest nodes.
+pub fn profile_table(profiles: &[Profile]) -> String {
+    let mut s = String::new();
+    for p in profiles {
+        s.push_str(&format!("tract, {} multi-arm, {}: {:.1} ms in nodes\n", p.preset, p.case, p.total_ms));
+        for (title, rows) in [("component", &p.by_component), ("operator", &p.by_op)] {
+            s.push_str(&format!("  by {title}\n"));
+            for (name, ms) in rows.iter().take(10) {
+                s.push_str(&format!("    {name:<40} {ms:>10.1} ms {:>6.1}%\n", 100.0 * ms / p.total_ms));
+            }
+        }
+        s.push_str("  slowest nodes\n");
+        for (node, op, ms) in &p.slowest {
+            s.push_str(&format!("    {node:<60} {op:<20} {ms:>8.1} ms\n"));
+        }
+    }
+    s
+}
+
 /// The report as a table.
 pub fn table(report: &BenchReport) -> String {
     let mut s = format!(
-        "threads {}, faer sgemm 1024³: {:.1} GFLOP/s\n\n{:<8} {:<22} {:<6} {:<11} {:>5} {:<6} {:>6} {:>10} {:>10} {:>10} {:>10} {:>8} {:>8}\n",
+        "threads {}, faer sgemm 1024³: {:.1} GFLOP/s\n\n{:<8} {:<22} {:<6} {:<11} {:>5} {:<6} {:>6} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8} {:>8}\n",
         report.threads,
         report.sgemm_gflops_per_s,
         "graph",
@@ -279,6 +389,7 @@ pub fn table(report: &BenchReport) -> String {
         "rt",
         "K",
         "image",
+        "first ms",
         "median ms",
         "min ms",
         "max ms",
@@ -288,7 +399,7 @@ pub fn table(report: &BenchReport) -> String {
     for r in &report.rows {
         let image = r.image.map(|[w, h]| format!("{w}x{h}")).unwrap_or_else(|| "-".into());
         s.push_str(&format!(
-            "{:<8} {:<22} {:<6} {:<11} {:>5} {:<6} {:>6} {:>10} {:>10.1} {:>10.1} {:>10.1} {:>8.2} {:>8.1}\n",
+            "{:<8} {:<22} {:<6} {:<11} {:>5} {:<6} {:>6} {:>10} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>8.2} {:>8.1}\n",
             r.graph,
             r.preset,
             r.arms,
@@ -297,6 +408,7 @@ pub fn table(report: &BenchReport) -> String {
             r.runtime,
             r.keypoints,
             image,
+            r.time.first_ms,
             r.time.median_ms,
             r.time.min_ms,
             r.time.max_ms,
@@ -309,4 +421,17 @@ pub fn table(report: &BenchReport) -> String {
         s.push_str(&format!("  {:<75} {:>7.3}\n", r.name, r.value));
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::component;
+
+    #[test]
+    fn nodes_belong_to_their_top_level_scope() {
+        assert_eq!(component("gnn.13/image0/MatMul_1099.pack_a"), "gnn");
+        assert_eq!(component("sinkhorn/block2/Add_1619"), "sinkhorn");
+        assert_eq!(component("arm.own/Gemm_3"), "arm.own");
+        assert_eq!(component("keypoints0"), "(top level)");
+    }
 }

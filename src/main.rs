@@ -110,6 +110,11 @@ enum Command {
         /// Print JSON instead of the table.
         #[arg(long)]
         json: bool,
+        /// Instead of timing, profile one tract run of each preset's multi-arm matcher graph
+        /// (per keypoint count) and backbone graph (per image size): node times by spec
+        /// component, by operator, and the slowest nodes.
+        #[arg(long)]
+        profile: bool,
     },
     /// Train a model on generated scenes with the paper's objective (SPEC §6).
     Train {
@@ -281,7 +286,7 @@ fn run(cli: Cli) -> man::Result<()> {
             println!("wrote {} ({} graph, opset {opset}, {} bytes)", out.display(), graph.name(), bytes.len());
         }
         Command::Match(args) => match_images(args)?,
-        Command::Bench { presets, keypoints, images, sinkhorn_iters, repeats, threads, runtimes, json } => {
+        Command::Bench { presets, keypoints, images, sinkhorn_iters, repeats, threads, runtimes, json, profile } => {
             let images = images
                 .iter()
                 .map(|s| {
@@ -298,7 +303,17 @@ fn run(cli: Cli) -> man::Result<()> {
                 threads,
                 runtimes,
             };
-            let report = man::bench::run(&options, &|case| eprintln!("bench: {case}"))?;
+            let progress = |case: &str| eprintln!("bench: {case}");
+            if profile {
+                let profiles = man::bench::profile(&options, &progress)?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&profiles).expect("serialisable"));
+                } else {
+                    print!("{}", man::bench::profile_table(&profiles));
+                }
+                return Ok(());
+            }
+            let report = man::bench::run(&options, &progress)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report).expect("serialisable"));
             } else {

@@ -213,6 +213,53 @@ fn eager_and_tract_agree_when_logits_exceed_80() {
 }
 
 #[test]
+fn one_tract_model_serves_many_shapes_in_any_order() {
+    // tract plans are optimised per concrete shape and the cache is emptied when full: one
+    // loaded model must give the eager answer for every shape, new or seen before.
+    let weights = common::weights("tiny", 21);
+    let eager = Man::from_weights(&weights).unwrap();
+    let form = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };
+    let graph = tract(&export_form(&weights, GraphKind::Full, 17, true, 20, form));
+    let small = [common::image(96, 64, 1), common::image(72, 120, 2)];
+    let large = [common::image(128, 96, 3), common::image(96, 128, 4)];
+    let cases = [(&small, 5, 9), (&small, 9, 5), (&large, 30, 30), (&small, 1, 40), (&large, 40, 1), (&small, 5, 9)];
+    for (case, (images, m, n)) in cases.into_iter().enumerate() {
+        let kp0 = common::keypoints(m, images[0].width, images[0].height, 10 + case as u64);
+        let kp1 = common::keypoints(n, images[1].width, images[1].height, 20 + case as u64);
+        let (matches, forward, aux) = eager.match_images([&images[0], &images[1]], [&kp0, &kp1], 20).unwrap();
+        let out = graph.match_images([&images[0], &images[1]], [&kp0, &kp1]).unwrap();
+        assert_same_as_eager(&out, &matches, &forward, &aux, form);
+    }
+}
+
+#[test]
+fn tract_profiles_account_for_every_component() {
+    let options = man::bench::BenchOptions {
+        presets: vec!["tiny".into()],
+        keypoints: vec![24],
+        images: vec![(40, 32)],
+        iterations: 20,
+        repeats: 1,
+        threads: 2,
+        runtimes: vec![RuntimeKind::Tract],
+    };
+    let profiles = man::bench::profile(&options, &|_| {}).unwrap();
+    assert_eq!(profiles.len(), 2, "one matcher and one backbone profile");
+    let components = |i: usize| profiles[i].by_component.iter().map(|(c, _)| c.as_str()).collect::<Vec<_>>();
+    for component in ["kenc", "gnn", "arm.own", "arm.cross", "arm.match", "dustbins", "sinkhorn", "intersection"] {
+        assert!(components(0).contains(&component), "matcher profile lacks {component}: {:?}", components(0));
+    }
+    assert!(components(1).contains(&"backbone"), "{:?}", components(1));
+    for p in &profiles {
+        let by_component: f64 = p.by_component.iter().map(|(_, ms)| ms).sum();
+        let by_op: f64 = p.by_op.iter().map(|(_, ms)| ms).sum();
+        assert!(p.total_ms > 0.0 && p.total_ms.is_finite());
+        assert!((by_component - p.total_ms).abs() < 1e-6 * p.total_ms.max(1.0));
+        assert!((by_op - p.total_ms).abs() < 1e-6 * p.total_ms.max(1.0));
+    }
+}
+
+#[test]
 fn matcher_and_backbone_graphs_agree_with_eager() {
     let weights = common::weights("tiny", 21);
     let eager = Man::from_weights(&weights).unwrap();

@@ -35,13 +35,19 @@ struct Projections {
     v: Value,
 }
 
-/// x [K, D] → its q, k, v by one Gemm with the stacked weights [Wq; Wk; Wv] (a constant
-/// derived from the three spec parameters).
+/// x [K, D] → its q, k, v by one Gemm with the stacked weights [Wq/√dh; Wk; Wv] (a constant
+/// derived from the three spec parameters; the attention scale folded into Wq saves a pass
+/// over every [h, M, N] logit tensor).
 fn project(g: &mut GraphBuilder, prefix: &str, x: &Value) -> Projections {
     let config = &g.weights().config;
     let (d, h) = (config.descriptor_dim, config.heads);
     let dh = (d / h) as i64;
-    let part = |name: &str| g.weights().get(&format!("{prefix}.{name}")).data.clone();
+    let scale = 1.0 / (dh as f32).sqrt();
+    let part = |name: &str| {
+        let data = &g.weights().get(&format!("{prefix}.{name}")).data;
+        let factor = if name.starts_with("q.") { scale } else { 1.0 };
+        data.iter().map(|v| v * factor).collect::<Vec<f32>>()
+    };
     let weight: Vec<f32> = ["q.weight", "k.weight", "v.weight"].iter().flat_map(|n| part(n)).collect();
     let bias: Vec<f32> = ["q.bias", "k.bias", "v.bias"].iter().flat_map(|n| part(n)).collect();
     let weight = g.derived(&format!("{prefix}.qkv.weight"), &[3 * d, d], &weight);
@@ -63,13 +69,10 @@ fn update(g: &mut GraphBuilder, prefix: &str, x: &Value, q: &Value, source: &Pro
     g.add(x, &delta)
 }
 
-/// Multi-head attention of q over the source's k, v, heads merged: [M, D].
+/// Multi-head attention of q (pre-scaled) over the source's k, v, heads merged: [M, D].
 fn attention(g: &mut GraphBuilder, prefix: &str, q: &Value, source: &Projections) -> Value {
-    let config = &g.weights().config;
-    let (d, h) = (config.descriptor_dim as i64, config.heads as i64);
-    let logits = g.matmul(q, &source.k);
-    let scale = g.scalar(1.0 / ((d / h) as f32).sqrt());
-    let logits = g.mul(&logits, &scale);
+    let d = g.weights().config.descriptor_dim as i64;
+    let logits = g.matmul(q, &source.k); // already scaled by 1/√dh through Wq
     let prob = g.op("Softmax", &[&logits], vec![("axis", Attr::Int(-1))]);
     let heads = g.matmul(&prob, &source.v); // [h, M, dh]
     let heads = g.transpose(&heads, &[1, 0, 2]);

@@ -33,10 +33,25 @@ pub enum Output {
     I64(Vec<usize>, Vec<i64>),
 }
 
+/// Time one node of a graph took in one run.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct NodeTime {
+    /// The runtime's name for the node's operator.
+    pub op: String,
+    /// The node's name, which starts with the spec component's scope (e.g. `gnn.3/image0/…`).
+    pub node: String,
+    pub ms: f64,
+}
+
 /// Runs one loaded ONNX graph.
 pub trait Engine: Send + Sync {
     /// Runs the graph on inputs in graph order; returns outputs by name.
     fn run(&self, inputs: Vec<Input>) -> Result<BTreeMap<String, Output>>;
+
+    /// Runs the graph once, timing every node.
+    fn profile(&self, _inputs: Vec<Input>) -> Result<Vec<NodeTime>> {
+        Err(Error::Runtime("per-node profiles are only available with tract".into()))
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -143,6 +158,32 @@ impl Model {
         descriptors: [&[f32]; 2],
         image_sizes: [(f32, f32); 2],
     ) -> Result<GraphOutputs> {
+        match self.descriptor_inputs(keypoints, descriptors, image_sizes)? {
+            Some(inputs) => self.collect(self.engine.run(inputs)?),
+            None => Ok(self.empty_result(keypoints).expect("empty keypoints")),
+        }
+    }
+
+    /// Matcher graph, as `match_descriptors`, timing every node (tract only).
+    pub fn profile_descriptors(
+        &self,
+        keypoints: [&[[f32; 2]]; 2],
+        descriptors: [&[f32]; 2],
+        image_sizes: [(f32, f32); 2],
+    ) -> Result<Vec<NodeTime>> {
+        match self.descriptor_inputs(keypoints, descriptors, image_sizes)? {
+            Some(inputs) => self.engine.profile(inputs),
+            None => Ok(Vec::new()),
+        }
+    }
+
+    /// The checked matcher-graph inputs, or None when a side has no keypoints.
+    fn descriptor_inputs(
+        &self,
+        keypoints: [&[[f32; 2]]; 2],
+        descriptors: [&[f32]; 2],
+        image_sizes: [(f32, f32); 2],
+    ) -> Result<Option<Vec<Input>>> {
         self.expect_kind(GraphKind::Matcher)?;
         let d = self.config.descriptor_dim;
         for (i, (kp, desc)) in keypoints.iter().zip(descriptors).enumerate() {
@@ -155,8 +196,8 @@ impl Model {
                 )));
             }
         }
-        if let Some(empty) = self.empty_result(keypoints) {
-            return Ok(empty);
+        if keypoints[0].is_empty() || keypoints[1].is_empty() {
+            return Ok(None);
         }
         let desc =
             |name, i: usize| Input { name, shape: vec![1, keypoints[i].len(), d], data: descriptors[i].to_vec() };
@@ -169,7 +210,7 @@ impl Model {
             size("image_size0", image_sizes[0]),
             size("image_size1", image_sizes[1]),
         ];
-        self.collect(self.engine.run(inputs)?)
+        Ok(Some(inputs))
     }
 
     /// Backbone graph: image → dense map ([1, D, h, w], values).
@@ -181,6 +222,13 @@ impl Model {
             Some(Output::F32(shape, values)) => Ok((shape, values)),
             _ => Err(Error::Runtime("the backbone graph gave no f32 `dense` output".into())),
         }
+    }
+
+    /// Backbone graph, as `dense`, timing every node (tract only).
+    pub fn profile_dense(&self, image: &GrayImage) -> Result<Vec<NodeTime>> {
+        self.expect_kind(GraphKind::Backbone)?;
+        image.validate("image")?;
+        self.engine.profile(vec![image_input("image", image)])
     }
 
     /// M = 0 or N = 0: nothing can match, and ArgMax over an empty axis would fail.

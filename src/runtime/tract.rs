@@ -1,17 +1,20 @@
-//! tract as the runtime: the graph is loaded once, plans are cached per concrete image size
-//! (symbolic image plans are several times slower for the CNN, RUNTIME-NOTES), keypoint
-//! counts stay symbolic, and matmuls run multithreaded.
+//! tract as the runtime: the graph is loaded once, plans are optimised and cached per
+//! concrete input shape (image sizes and keypoint counts), and matmuls run multithreaded.
 
 use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex};
+use std::time::Instant;
 
 use tract_onnx::pb;
 use tract_onnx::prelude::*;
 
-use super::{Engine, Input, Output};
+use super::{Engine, Input, NodeTime, Output};
 use crate::error::{Error, Result};
 
 type Plan = Arc<TypedRunnableModel>;
+
+/// Plans kept at once; each holds its packed weights, so the cache is bounded.
+const MAX_PLANS: usize = 4;
 
 pub struct TractEngine {
     typed: TypedModel,
@@ -24,12 +27,6 @@ pub struct TractEngine {
 
 fn tract_err(context: &str) -> impl Fn(TractError) -> Error + '_ {
     move |e| Error::Runtime(format!("{context}: {e:#}"))
-}
-
-/// The symbols of an image input's H and W: `image0` → (H0, W0), `image` → (H, W).
-fn image_symbols(input: &str) -> Option<(String, String)> {
-    let suffix = input.strip_prefix("image").filter(|s| s.chars().all(|c| c.is_ascii_digit()))?;
-    Some((format!("H{suffix}"), format!("W{suffix}")))
 }
 
 impl TractEngine {
@@ -54,18 +51,23 @@ impl TractEngine {
         Ok(Self { typed, outputs, threads: threads.max(1), plans: Mutex::new(HashMap::new()) })
     }
 
-    /// The plan for the image sizes of these inputs, optimised once per size.
+    /// The plan for the shapes of these inputs, optimised once per shape: every symbolic dim
+    /// (image sizes, keypoint counts) is made concrete, because tract picks its matmul kernels
+    /// and packing by cost only for concrete sizes, and a symbolic plan falls back to generic
+    /// ones (several times slower, measured in `man bench`).
     fn plan(&self, inputs: &[Input]) -> Result<Plan> {
-        let images: Vec<(&Input, (String, String))> =
-            inputs.iter().filter_map(|i| image_symbols(i.name).map(|s| (i, s))).collect();
-        let key: Vec<usize> = images.iter().flat_map(|(i, _)| i.shape[2..].to_vec()).collect();
+        let key: Vec<usize> = inputs.iter().flat_map(|i| i.shape.iter().copied()).collect();
         if let Some(plan) = self.plans.lock().expect("plan cache").get(&key) {
             return Ok(plan.clone());
         }
         let mut subs = HashMap::new();
-        for (input, (h, w)) in &images {
-            subs.insert(self.typed.sym(h), TDim::Val(input.shape[2] as i64));
-            subs.insert(self.typed.sym(w), TDim::Val(input.shape[3] as i64));
+        for (index, input) in inputs.iter().enumerate() {
+            let fact = self.typed.input_fact(index).map_err(tract_err("reading an input's shape"))?;
+            for (dim, &value) in fact.shape.iter().zip(&input.shape) {
+                if let TDim::Sym(symbol) = dim {
+                    subs.insert(symbol.clone(), TDim::Val(value as i64));
+                }
+            }
         }
         let options = RunOptions {
             executor: Some(tract_linalg::multithread::Executor::multithread(self.threads)),
@@ -77,7 +79,12 @@ impl TractEngine {
             .and_then(|m| m.into_optimized())
             .and_then(|m| m.into_runnable_with_options(&options))
             .map_err(tract_err("optimising the graph"))?;
-        self.plans.lock().expect("plan cache").insert(key, plan.clone());
+        let mut plans = self.plans.lock().expect("plan cache");
+        if plans.len() >= MAX_PLANS {
+            // Shapes rarely repeat once the cache is full (e.g. an evaluation over many pairs).
+            plans.clear();
+        }
+        plans.insert(key, plan.clone());
         Ok(plan)
     }
 }
@@ -85,14 +92,38 @@ impl TractEngine {
 impl Engine for TractEngine {
     fn run(&self, inputs: Vec<Input>) -> Result<BTreeMap<String, Output>> {
         let plan = self.plan(&inputs)?;
-        let values = inputs
-            .into_iter()
-            .map(|i| Tensor::from_shape(&i.shape, &i.data).map(|t| t.into_tvalue()))
-            .collect::<TractResult<TVec<_>>>()
-            .map_err(tract_err("building an input tensor"))?;
+        let values = input_values(inputs)?;
         let outputs = plan.run(values).map_err(tract_err("running the graph"))?;
         self.outputs.iter().zip(outputs).map(|((name, is_i64), t)| Ok((name.clone(), output(&t, *is_i64)?))).collect()
     }
+
+    fn profile(&self, inputs: Vec<Input>) -> Result<Vec<NodeTime>> {
+        let plan = self.plan(&inputs)?;
+        let values = input_values(inputs)?;
+        let mut state = plan.spawn().map_err(tract_err("starting a run"))?;
+        let mut times = Vec::new();
+        state
+            .run_plan_with_eval(values, |context, op_state, node, inputs| {
+                let start = Instant::now();
+                let outputs = tract_onnx::tract_core::plan::eval(context, op_state, node, inputs);
+                times.push(NodeTime {
+                    op: node.op().name().to_string(),
+                    node: node.name.clone(),
+                    ms: start.elapsed().as_secs_f64() * 1e3,
+                });
+                outputs
+            })
+            .map_err(tract_err("running the graph"))?;
+        Ok(times)
+    }
+}
+
+fn input_values(inputs: Vec<Input>) -> Result<TVec<TValue>> {
+    inputs
+        .into_iter()
+        .map(|i| Tensor::from_shape(&i.shape, &i.data).map(|t| t.into_tvalue()))
+        .collect::<TractResult<TVec<_>>>()
+        .map_err(tract_err("building an input tensor"))
 }
 
 fn output(t: &Tensor, is_i64: bool) -> Result<Output> {
