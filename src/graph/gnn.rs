@@ -28,11 +28,12 @@ pub fn gnn(g: &mut GraphBuilder, x0: &Value, x1: &Value) -> (Value, Value) {
     (x0, x1)
 }
 
-/// q, k, v of one image in head layout: q [h, K, dh], k [h, dh, K], v [h, K, dh].
+/// q, k, v of one image in head layout: q [h, K, dh], k [h, dh, K], and v transposed,
+/// vt [h, dh, K].
 struct Projections {
     q: Value,
     k: Value,
-    v: Value,
+    vt: Value,
 }
 
 /// x [K, D] → its q, k, v by one Gemm with the stacked weights [Wq/√dh; Wk; Wv] (a constant
@@ -58,7 +59,7 @@ fn project(g: &mut GraphBuilder, prefix: &str, x: &Value) -> Projections {
         let part = g.slice(&heads, &[i], &[i + 1], &[1]);
         g.reshape(&part, &[-1, h as i64, dh]) // [K, h, dh]
     });
-    Projections { q: g.transpose(&q, &[1, 0, 2]), k: g.transpose(&k, &[1, 2, 0]), v: g.transpose(&v, &[1, 0, 2]) }
+    Projections { q: g.transpose(&q, &[1, 0, 2]), k: g.transpose(&k, &[1, 2, 0]), vt: g.transpose(&v, &[1, 2, 0]) }
 }
 
 /// x ← x + Wm2 · ReLU(Wm1 · [x ; attention(q, source)]).
@@ -74,8 +75,11 @@ fn attention(g: &mut GraphBuilder, prefix: &str, q: &Value, source: &Projections
     let d = g.weights().config.descriptor_dim as i64;
     let logits = g.matmul(q, &source.k); // already scaled by 1/√dh through Wq
     let prob = g.op("Softmax", &[&logits], vec![("axis", Attr::Int(-1))]);
-    let heads = g.matmul(&prob, &source.v); // [h, M, dh]
-    let heads = g.transpose(&heads, &[1, 0, 2]);
+    // vᵀ·probᵀ rather than prob·v: tract then packs the [h, M, N] probabilities as the
+    // right-hand operand, which it reads contiguously (~25% faster on this product alone).
+    let prob_t = g.transpose(&prob, &[0, 2, 1]);
+    let heads_t = g.matmul(&source.vt, &prob_t); // [h, dh, M]
+    let heads = g.transpose(&heads_t, &[2, 0, 1]); // [M, h, dh]
     let merged = g.reshape(&heads, &[-1, d]);
     g.linear(&merged, &format!("{prefix}.merge"))
 }
