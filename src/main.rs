@@ -69,6 +69,9 @@ enum Command {
         /// Iterations per exp in the scaling form.
         #[arg(long, default_value_t = SinkhornForm::DEFAULT_BLOCK)]
         sinkhorn_block: usize,
+        /// Match threshold built into the graph (default: the model's).
+        #[arg(long)]
+        match_threshold: Option<f32>,
         #[arg(short, long)]
         out: PathBuf,
     },
@@ -184,6 +187,10 @@ struct PipelineArgs {
     resize: Option<usize>,
     #[arg(long, value_enum, default_value_t = RuntimeKind::Tract)]
     runtime: RuntimeKind,
+    /// Keep a match only where every arm's probability exceeds this, in [0, 1) (default: the
+    /// model's `match_threshold`).
+    #[arg(long)]
+    match_threshold: Option<f32>,
 }
 
 impl PipelineArgs {
@@ -266,9 +273,13 @@ fn run(cli: Cli) -> man::Result<()> {
             with_aux,
             sinkhorn_form,
             sinkhorn_block,
+            match_threshold,
             out,
         } => {
-            let weights = load_model_dir(&model)?;
+            let mut weights = load_model_dir(&model)?;
+            if let Some(threshold) = match_threshold {
+                weights.set_match_threshold(threshold)?;
+            }
             let sinkhorn_form = match sinkhorn_form {
                 FormArg::Log => SinkhornForm::Log,
                 FormArg::Scaling => SinkhornForm::Scaling { block: sinkhorn_block },
@@ -358,7 +369,8 @@ fn match_images(args: MatchArgs) -> man::Result<()> {
         (None, Some(file)) => ModelSource::Onnx(file),
         (None, None) => ModelSource::Default,
     };
-    let model = load_model(source, GraphKind::Full, args.pipeline.runtime, args.threads)?;
+    let p = &args.pipeline;
+    let model = load_model(source, GraphKind::Full, p.runtime, args.threads, p.match_threshold)?;
     let keypoints = match (&args.keypoints0, &args.keypoints1) {
         (Some(k0), Some(k1)) => KeypointSource::Files([k0, k1]),
         _ => args.pipeline.detector(),
@@ -487,7 +499,7 @@ fn evaluate(
             None => ModelSource::Default,
         };
         let p = &args.pipeline;
-        let matcher = PairMatcher::new(kind, source, p.runtime, p.detector(), p.resize)?;
+        let matcher = PairMatcher::new(kind, source, p.runtime, p.detector(), p.resize, p.match_threshold)?;
         let (summary, results) = run(&matcher)?;
         details.insert(serde_json::to_value(kind).expect("serialisable").as_str().unwrap_or("?").into(), results);
         summaries.push(summary);

@@ -29,9 +29,22 @@ pub enum ModelSource<'a> {
 }
 
 /// Loads one graph of a model source into a runtime (`man match` uses the full graph, the
-/// nearest-neighbour baselines the backbone).
-pub fn load_model(source: ModelSource, graph: GraphKind, runtime: RuntimeKind, threads: usize) -> Result<Model> {
-    let weights = match source {
+/// nearest-neighbour baselines the backbone), with the model's match threshold or `threshold`.
+pub fn load_model(
+    source: ModelSource,
+    graph: GraphKind,
+    runtime: RuntimeKind,
+    threads: usize,
+    threshold: Option<f32>,
+) -> Result<Model> {
+    let mut weights = match source {
+        ModelSource::Onnx(path) if threshold.is_some() => {
+            return Err(Error::Input(format!(
+                "{}: an exported graph has its match threshold built in; re-export it with \
+                 `man export --match-threshold`, or pass the model directory",
+                path.display()
+            )))
+        }
         ModelSource::Onnx(path) => {
             let model = Model::load(path, runtime, threads)?;
             if model.kind != graph {
@@ -48,6 +61,9 @@ pub fn load_model(source: ModelSource, graph: GraphKind, runtime: RuntimeKind, t
         ModelSource::Dir(dir) => load_model_dir(dir)?,
         ModelSource::Default => Weights::from_safetensors(DEFAULT_WEIGHTS, "the embedded default model")?,
     };
+    if let Some(threshold) = threshold {
+        weights.set_match_threshold(threshold)?;
+    }
     let bytes = encode(&build_graph(&weights, &ExportOptions::new(graph))?);
     Model::from_bytes(&bytes, &format!("the model's {} graph", graph.name()), runtime, threads)
 }

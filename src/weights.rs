@@ -157,6 +157,16 @@ pub struct Weights {
 }
 
 impl Weights {
+    /// Sets the match threshold, the one config value that needs no retraining (it only
+    /// filters the arms' assignments).
+    pub fn set_match_threshold(&mut self, threshold: f32) -> Result<()> {
+        let mut config = self.config.clone();
+        config.match_threshold = threshold;
+        config.validate()?;
+        self.config = config;
+        Ok(())
+    }
+
     /// Deterministic random initialisation from a seed.
     pub fn init(config: &ModelConfig, seed: u64) -> Result<Self> {
         config.validate()?;

@@ -133,6 +133,36 @@ fn match_writes_json_npz_and_a_picture() {
     }
 }
 
+/// Matches and scores of `man match` on `pair` with the embedded model at `threshold`.
+fn matches_at(dir: &Path, threshold: &str) -> Vec<((u64, u64), f64)> {
+    let (a, b, _) = pair(dir);
+    let out = dir.join(format!("at-{threshold}.json"));
+    ok(&["match", s(&a), s(&b), "--max-keypoints", "300", "--match-threshold", threshold, "-o", s(&out)]);
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let matches =
+        report["matches"].as_array().unwrap().iter().map(|m| (m[0].as_u64().unwrap(), m[1].as_u64().unwrap()));
+    matches.zip(report["scores"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap())).collect()
+}
+
+#[test]
+fn match_threshold_keeps_the_matches_whose_lowest_arm_score_exceeds_it() {
+    let dir = tempfile::tempdir().unwrap();
+    // A match survives when every arm keeps it, with the lowest arm's score, so raising the
+    // threshold must keep exactly the mutual matches scored above it.
+    let all = matches_at(dir.path(), "0");
+    let strict = matches_at(dir.path(), "0.3");
+    let expected: Vec<_> = all.iter().filter(|(_, score)| *score > 0.3).collect();
+    assert!(!expected.is_empty() && expected.len() < all.len(), "{} of {} above 0.3", expected.len(), all.len());
+    assert_eq!(strict.iter().collect::<Vec<_>>(), expected);
+
+    let (a, b, _) = pair(dir.path());
+    let e = fails(&["match", s(&a), s(&b), "--match-threshold", "1.5"]);
+    assert!(e.contains("match_threshold") && e.contains("1.5"), "{e}");
+    let onnx = repo("export/man-default-full.onnx");
+    let e = fails(&["match", s(&a), s(&b), "--onnx", s(&onnx), "--match-threshold", "0.1"]);
+    assert!(e.contains("man-default-full.onnx") && e.contains("built in"), "{e}");
+}
+
 #[test]
 fn bad_input_gets_a_clear_error_or_an_empty_result() {
     let dir = tempfile::tempdir().unwrap();

@@ -60,9 +60,10 @@ impl PairMatcher {
         runtime: RuntimeKind,
         keypoints: KeypointSource<'static>,
         resize: Option<usize>,
+        threshold: Option<f32>,
     ) -> Result<Self> {
         let graph = if kind == MatcherKind::Man { GraphKind::Full } else { GraphKind::Backbone };
-        Ok(Self { kind, model: load_model(source, graph, runtime, 2)?, keypoints, resize })
+        Ok(Self { kind, model: load_model(source, graph, runtime, 2, threshold)?, keypoints, resize })
     }
 
     pub fn match_pair(&self, images: [&Path; 2]) -> Result<PairMatches> {
