@@ -6,10 +6,10 @@
 use std::path::Path;
 
 use man::geometry::homography::Homography;
-use man::image::GrayImage;
+use man::image::Image;
 use man::vision::synthetic::{texture, warp};
 
-fn save(image: &GrayImage, path: &Path) {
+fn save(image: &Image, path: &Path) {
     let data = image.data.iter().map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
     let buffer = image::GrayImage::from_raw(image.width as u32, image.height as u32, data).expect("sized");
     buffer.save(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));

@@ -4,5 +4,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 for graph in full matcher backbone; do
-  cargo run --release --quiet -- export model/man-default --graph "$graph" -o "export/man-default-$graph.onnx"
+  cargo run --quiet -- export model/man-default --graph "$graph" -o "export/man-default-$graph.onnx"
 done

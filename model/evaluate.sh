@@ -6,7 +6,7 @@
 # Usage: bash model/evaluate.sh [MAN_BINARY [models|detectors]] (both parts by default)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-man=${1:-target/release/man}
+man=${1:-target/debug/man}
 part=${2:-all}
 out=target/eval
 mkdir -p "$out"

@@ -12,7 +12,8 @@ use crate::config::{ArmMode, ModelConfig};
 use crate::error::Result;
 use crate::graph::sinkhorn::SinkhornForm;
 use crate::graph::{build_graph, encode, flops, ExportOptions, GraphKind};
-use crate::image::GrayImage;
+use crate::image::Image;
+use crate::layout::Layout;
 use crate::runtime::{Model, NodeTime, RuntimeKind};
 use crate::weights::Weights;
 
@@ -25,6 +26,8 @@ pub struct BenchOptions {
     pub repeats: usize,
     pub threads: usize,
     pub runtimes: Vec<RuntimeKind>,
+    /// ALIKE variants (t, s, n, l) whose backbones are timed beside the presets' VGG ones.
+    pub alike: Vec<String>,
 }
 
 #[derive(Clone, Copy, Debug, Serialize)]
@@ -63,6 +66,15 @@ pub struct BenchReport {
     pub sgemm_gflops_per_s: f64,
     pub rows: Vec<Row>,
     pub ratios: Vec<Ratio>,
+}
+
+/// An image size written `WxH` (e.g. `640x480`) as (W, H).
+pub fn parse_image_size(text: &str) -> Result<(usize, usize)> {
+    let parsed = text.split_once('x').and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)));
+    match parsed {
+        Some((w, h)) if w > 0 && h > 0 => Ok((w, h)),
+        _ => Err(crate::error::Error::Argument(format!("`{text}` is not an image size WxH, e.g. 640x480"))),
+    }
 }
 
 fn time(repeats: usize, mut run: impl FnMut() -> Result<()>) -> Result<Timing> {
@@ -149,8 +161,9 @@ impl Case<'_> {
     }
 }
 
-fn matcher_flops(config: &ModelConfig, k: usize, iterations: usize, form: SinkhornForm) -> u64 {
-    flops::matcher_without_sinkhorn(config, k, k) + flops::sinkhorn(config, k, k, iterations, form)
+fn matcher_flops(weights: &Weights, k: usize, iterations: usize, form: SinkhornForm) -> u64 {
+    let (layout, d) = (&weights.layout, weights.config.descriptor_dim);
+    flops::matcher_without_sinkhorn(layout, d, k, k) + flops::sinkhorn(layout, k, k, iterations, form)
 }
 
 /// Runs every case and derives the ratios the speed goals are stated in.
@@ -185,7 +198,7 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                                     .match_descriptors([&kp[0], &kp[1]], [&desc, &desc], [(640.0, 480.0); 2])
                                     .map(|_| ())
                             })?;
-                            let flop = matcher_flops(&weights.config, k, iterations, form);
+                            let flop = matcher_flops(&weights, k, iterations, form);
                             rows.push(case.row("matcher", k, None, t, flop));
                         }
                     }
@@ -201,19 +214,50 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                 let k = 1024;
                 for &(w, h) in &options.images {
                     progress(&format!("full {arms_preset} {} {w}x{h}", runtime_name(runtime)));
-                    let image = GrayImage::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
+                    let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
                     let kp = [keypoints(k, (w, h), &mut rng), keypoints(k, (w, h), &mut rng)];
                     let t =
                         time(options.repeats, || model.match_images([&image, &image], [&kp[0], &kp[1]]).map(|_| ()))?;
-                    let flop = 2 * flops::backbone(&weights.config, h, w)
-                        + matcher_flops(&weights.config, k, options.iterations, scaling);
+                    let flop = 2 * flops::backbone(&weights.layout, h, w)
+                        + matcher_flops(&weights, k, options.iterations, scaling);
                     rows.push(case.row("full", k, Some([w, h]), t, flop));
                 }
             }
         }
     }
+    rows.extend(backbones(options, &mut rng, progress)?);
     let ratios = ratios(&rows, options, sgemm);
     Ok(BenchReport { threads: options.threads, sgemm_gflops_per_s: sgemm, rows, ratios })
+}
+
+/// The backbone graphs alone at each image size: the presets' VGG and the ALIKE variants
+/// (random weights of the published shapes; speed does not depend on the values).
+fn backbones(options: &BenchOptions, rng: &mut ChaCha8Rng, progress: &dyn Fn(&str)) -> Result<Vec<Row>> {
+    let mut cases = Vec::new();
+    for preset in &options.presets {
+        cases.push((preset.clone(), Weights::init(&ModelConfig::preset(preset)?, 0)?));
+    }
+    for name in &options.alike {
+        let variant = crate::import::alike::Variant::by_name(name)?;
+        let mut config = ModelConfig::preset("tiny")?;
+        (config.backbone, config.descriptor_dim) = (variant.backbone(), variant.dim);
+        cases.push((format!("alike-{name}"), Weights::init(&config, 0)?));
+    }
+    let mut rows = Vec::new();
+    for (name, weights) in &cases {
+        for &runtime in &options.runtimes {
+            let scaling = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };
+            let case = Case { weights, preset: name, form: scaling, iterations: 1, runtime };
+            let model = case.model(GraphKind::Backbone, options.threads)?;
+            for &(w, h) in &options.images {
+                progress(&format!("backbone {name} {} {w}x{h}", runtime_name(runtime)));
+                let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
+                let t = time(options.repeats, || model.dense(&image).map(|_| ()))?;
+                rows.push(case.row("backbone", 0, Some([w, h]), t, flops::backbone(&weights.layout, h, w)));
+            }
+        }
+    }
+    Ok(rows)
 }
 
 fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
@@ -237,6 +281,31 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
             out.push(Ratio { name, value });
         }
     };
+    let backbone = |preset: &str, runtime: &str, image: [usize; 2]| {
+        rows.iter()
+            .find(|r| r.graph == "backbone" && r.preset == preset && r.runtime == runtime && r.image == Some(image))
+            .map(|r| r.time.median_ms)
+    };
+    for (w, h) in &options.images {
+        for variant in &options.alike {
+            for preset in &options.presets {
+                for runtime in ["tract", "ort"] {
+                    let alike = format!("alike-{variant}");
+                    push(
+                        format!("{alike} / {preset} (vgg) backbone, {runtime}, {w}x{h}"),
+                        backbone(&alike, runtime, [*w, *h])
+                            .zip(backbone(preset, runtime, [*w, *h]))
+                            .map(|(a, b)| a / b),
+                    );
+                }
+            }
+            let alike = format!("alike-{variant}");
+            push(
+                format!("{alike} backbone tract/ort, {w}x{h}"),
+                backbone(&alike, "tract", [*w, *h]).zip(backbone(&alike, "ort", [*w, *h])).map(|(a, b)| a / b),
+            );
+        }
+    }
     for preset in &options.presets {
         let single = format!("{preset}-single");
         for &k in &options.keypoints {
@@ -260,9 +329,10 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
             let config = ModelConfig::preset(preset).ok();
             push(
                 format!("{preset} matcher without Sinkhorn GFLOP/s / sgemm GFLOP/s, tract, {k} kp"),
-                config
-                    .zip(find(preset, &scaling, "tract", 1, k))
-                    .map(|(c, ms)| flops::matcher_without_sinkhorn(&c, k, k) as f64 / (ms * 1e-3) / 1e9 / sgemm),
+                config.zip(find(preset, &scaling, "tract", 1, k)).map(|(c, ms)| {
+                    let flop = flops::matcher_without_sinkhorn(&Layout::new(&c), c.descriptor_dim, k, k);
+                    flop as f64 / (ms * 1e-3) / 1e9 / sgemm
+                }),
             );
         }
     }
@@ -309,7 +379,7 @@ pub fn profile(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<Vec<Pr
         let backbone = case.model(GraphKind::Backbone, options.threads)?;
         for &(w, h) in &options.images {
             progress(&format!("profile {preset} backbone {w}x{h}"));
-            let image = GrayImage::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
+            let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
             backbone.profile_dense(&image)?; // warm-up: the plan for this size
             profiles.push(Profile::new(format!("backbone, {w}x{h}"), preset, &backbone.profile_dense(&image)?));
         }

@@ -12,25 +12,28 @@ use crate::error::{Error, Result};
 pub enum BackboneKind {
     /// SuperPoint-style VGG: conv1a/b … conv4a/b, max-pool after stages 1–3, convDa, convDb.
     Vgg,
+    /// ALIKE's ALNet (SPEC §3a): stride 1, RGB input, a keypoint score map beside the dense map.
+    Alike,
+}
+
+impl std::fmt::Display for BackboneKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            BackboneKind::Vgg => "vgg",
+            BackboneKind::Alike => "alike",
+        })
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BackboneConfig {
     pub kind: BackboneKind,
-    /// Channel widths of the four conv stages (conv1 … conv4).
+    /// Channel widths of the four stages (vgg: conv1 … conv4; alike: c1 … c4 of block1 … block4).
     pub widths: [usize; 4],
-    /// Width of the descriptor head's hidden layer (convDa).
+    /// Width of the descriptor head's hidden layer: vgg's convDa; alike's convhead1, 0 for the
+    /// variants without it (t, s, n).
     pub head_width: usize,
-}
-
-impl BackboneConfig {
-    /// Output stride of the dense map.
-    pub fn stride(&self) -> usize {
-        match self.kind {
-            BackboneKind::Vgg => 8,
-        }
-    }
 }
 
 /// Type of one GNN layer: attention over the own keypoints or the other image's.
@@ -96,7 +99,7 @@ impl ModelConfig {
             "superglue-size-single" => Self::superglue_size().single_arm(),
             "tiny" => Self::tiny(),
             "tiny-single" => Self::tiny().single_arm(),
-            _ => return Err(Error::Config(format!("unknown preset `{name}` (known: {})", PRESETS.join(", ")))),
+            _ => return Err(Error::config("", format!("unknown preset `{name}` (known: {})", PRESETS.join(", ")))),
         };
         config.validate()?;
         Ok(config)
@@ -143,9 +146,15 @@ impl ModelConfig {
         self
     }
 
+    /// Reads a config JSON file; errors name the file.
+    pub fn load(path: &std::path::Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        Self::from_json(&text).map_err(|e| Error::config(path.display(), "invalid model config").caused_by(e))
+    }
+
     pub fn from_json(text: &str) -> Result<Self> {
         let config: Self =
-            serde_json::from_str(text).map_err(|e| Error::Config(format!("invalid model config JSON: {e}")))?;
+            serde_json::from_str(text).map_err(|e| Error::config("", format!("invalid model config JSON: {e}")))?;
         config.validate()?;
         Ok(config)
     }
@@ -155,7 +164,7 @@ impl ModelConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
-        let fail = |msg: String| Err(Error::Config(msg));
+        let fail = |msg: String| Err(Error::config("", msg));
         let d = self.descriptor_dim;
         if d == 0 {
             return fail("descriptor_dim must be positive".into());
@@ -163,10 +172,16 @@ impl ModelConfig {
         if self.heads == 0 || !d.is_multiple_of(self.heads) {
             return fail(format!("heads = {} must be positive and divide descriptor_dim = {d}", self.heads));
         }
-        if self.backbone.widths.contains(&0) || self.backbone.head_width == 0 {
+        let b = &self.backbone;
+        if b.widths.contains(&0) || (b.kind == BackboneKind::Vgg && b.head_width == 0) {
             return fail(format!(
-                "backbone widths must be positive (widths {:?}, head_width {})",
-                self.backbone.widths, self.backbone.head_width
+                "backbone widths must be positive (backbone.widths {:?}, backbone.head_width {})",
+                b.widths, b.head_width
+            ));
+        }
+        if b.kind == BackboneKind::Alike && !d.is_multiple_of(4) {
+            return fail(format!(
+                "an alike backbone concatenates four D/4 maps: descriptor_dim = {d} must be a multiple of 4"
             ));
         }
         if self.kenc_widths.contains(&0) {
@@ -192,31 +207,6 @@ impl ModelConfig {
         }
         Ok(())
     }
-
-    /// The arms in graph order (match, alpha, beta), as named by `sinkhorn.<arm>.bin_score`.
-    pub fn arm_names(&self) -> &'static [&'static str] {
-        match self.arms {
-            ArmMode::Single => &["match"],
-            ArmMode::Multi => &["match", "alpha", "beta"],
-        }
-    }
-
-    /// Full widths of the keypoint encoder: [2, hidden…, D].
-    pub fn kenc_dims(&self) -> Vec<usize> {
-        std::iter::once(2).chain(self.kenc_widths.iter().copied()).chain(std::iter::once(self.descriptor_dim)).collect()
-    }
-
-    /// Full widths of an arm MLP: [D, hidden…, D].
-    pub fn arm_dims(&self) -> Vec<usize> {
-        let d = self.descriptor_dim;
-        std::iter::once(d).chain(self.arm_widths.iter().copied()).chain(std::iter::once(d)).collect()
-    }
-
-    /// Widths of an auxiliary head: D → D/2 → D/4 → 1.
-    pub fn aux_dims(&self) -> Vec<usize> {
-        let d = self.descriptor_dim;
-        vec![d, d / 2, d / 4, 1]
-    }
 }
 
 fn alternating_layers(pairs: usize) -> Vec<LayerKind> {
@@ -240,7 +230,7 @@ mod tests {
         let c = ModelConfig::preset("superglue-size").unwrap();
         assert_eq!((c.descriptor_dim, c.heads, c.layers.len()), (256, 4, 18));
         assert_eq!(c.backbone.widths, [64, 64, 128, 128]);
-        assert_eq!(c.kenc_dims(), vec![2, 32, 64, 128, 256, 256]);
+        assert_eq!(c.kenc_widths, vec![32, 64, 128, 256]);
     }
 
     #[test]

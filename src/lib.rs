@@ -2,8 +2,10 @@
 //! keypoint matching. See SPEC.md for the model; the modules follow the data flow:
 //! config and weights → graph (ONNX) or eager model → runtime → matches → geometry.
 
+pub mod choice;
 pub mod config;
 pub mod error;
+pub mod layout;
 pub mod weights;
 
 pub mod bench;
@@ -14,7 +16,9 @@ pub mod runtime;
 
 pub mod geometry;
 pub mod image;
+pub mod import;
 pub mod matches;
+pub mod output;
 pub mod pipeline;
 pub mod train;
 pub mod vision;

@@ -4,25 +4,29 @@ use std::ops::ControlFlow;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Parser, Subcommand};
 
+use man::choice::Choice;
 use man::config::{ModelConfig, PRESETS};
-use man::error::write_atomic;
 use man::eval::pairs::read_pairs;
-use man::eval::report::{summarize_homography, summarize_pose, table, Summary};
-use man::eval::run::{evaluate_homography, evaluate_pose, MatcherKind, PairMatcher};
+use man::eval::report::{summarize_homography, summarize_pose, table, Report};
+use man::eval::run::{evaluate_homography, evaluate_pose, PairMatcher};
+use man::eval::MatcherKind;
 use man::geometry::homography::Homography;
 use man::graph::builder::DEFAULT_OPSET;
 use man::graph::sinkhorn::SinkhornForm;
 use man::graph::{build_graph, encode, inspect, ExportOptions, GraphKind};
+use man::import::alike::{self, MatcherSource};
+use man::output::write_atomic;
 use man::pipeline::{load_model, match_files, KeypointSource, ModelSource};
 use man::runtime::RuntimeKind;
 use man::train::holdout::write_holdout;
 use man::train::scene::SceneParams;
-use man::train::trainer::{Event, TrainConfig, Trainer, CHECKPOINT_FILE};
+use man::train::trainer::{Event, TrainConfig, Trainer};
 use man::vision::detect::Detector;
 use man::vision::viz::{render, save_png, Colouring};
-use man::weights::{load_model_dir, save_model_dir, Weights};
+use man::weights::{check_new_model_dir, load_model_dir, save_model_dir, Weights};
 
 #[derive(Parser)]
 #[command(name = "man", version, about = "MAN: detector-oblivious multi-arm keypoint matching")]
@@ -43,14 +47,20 @@ enum Command {
         config: Option<PathBuf>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Replace a model already in OUT (its checkpoint and card would no longer match).
+        #[arg(long)]
+        force: bool,
         /// Output model directory.
         #[arg(short, long)]
         out: PathBuf,
     },
+    /// Import a pretrained network as a model's backbone γ.
+    #[command(subcommand)]
+    Import(ImportCommand),
     /// Export a graph of a model as ONNX.
     Export {
         model: PathBuf,
-        #[arg(long, value_enum, default_value_t = GraphKind::Full)]
+        #[arg(long, value_parser = choice::<GraphKind>(), default_value_t = GraphKind::Full)]
         graph: GraphKind,
         #[arg(long, default_value_t = DEFAULT_OPSET)]
         opset: i64,
@@ -100,16 +110,20 @@ enum Command {
         #[arg(long, value_delimiter = ',', default_value = "512,1024,2048")]
         keypoints: Vec<usize>,
         /// Image sizes WxH for the full graph.
-        #[arg(long, value_delimiter = ',', default_value = "640x480,1600x1200")]
-        images: Vec<String>,
+        #[arg(long, value_delimiter = ',', default_value = "640x480,1600x1200", value_parser = man::bench::parse_image_size)]
+        images: Vec<(usize, usize)>,
         #[arg(long, default_value_t = 100)]
         sinkhorn_iters: usize,
         #[arg(long, default_value_t = 3)]
         repeats: usize,
         #[arg(long, default_value_t = 2)]
         threads: usize,
-        #[arg(long, value_enum, value_delimiter = ',', default_value = "tract,ort")]
+        #[arg(long, value_parser = choice::<RuntimeKind>(), value_delimiter = ',', default_value = "tract,ort")]
         runtimes: Vec<RuntimeKind>,
+        /// ALIKE variants whose backbones are timed beside the presets' (t, s, n, l; `none`
+        /// for none).
+        #[arg(long, value_delimiter = ',', default_value = "t,n")]
+        alike: Vec<String>,
         /// Print JSON instead of the table.
         #[arg(long)]
         json: bool,
@@ -125,8 +139,8 @@ enum Command {
         #[arg(long)]
         config: PathBuf,
         /// Train up to this step (also the learning-rate schedule's horizon).
-        #[arg(long)]
-        steps: usize,
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+        steps: u64,
         /// Model directory to write: weights, config, TRAINING.md, and the checkpoint.
         #[arg(long)]
         out: PathBuf,
@@ -160,10 +174,40 @@ enum Command {
     },
 }
 
+#[derive(Subcommand)]
+enum ImportCommand {
+    /// ALIKE (Zhao et al., 2022; BSD-3) from its PyTorch checkpoint, read without executing
+    /// it: every BatchNorm folded, the `alike` backbone, and a matcher initialised or copied.
+    Alike {
+        /// The checkpoint (`alike-t.pth`, `alike-n.pth`, …).
+        #[arg(long)]
+        pth: PathBuf,
+        /// t, s, n or l (default: inferred from the tensor shapes; given, it is checked).
+        #[arg(long)]
+        variant: Option<String>,
+        /// The matcher's structure, initialised as `man init` does.
+        #[arg(long, default_value = "tiny", conflicts_with = "matcher_from")]
+        preset: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Copy the matcher from this model instead (same descriptor width).
+        #[arg(long)]
+        matcher_from: Option<PathBuf>,
+        /// ALIKE's license text (default: LICENSE beside the checkpoint).
+        #[arg(long)]
+        license: Option<PathBuf>,
+        /// Replace a model already in OUT.
+        #[arg(long)]
+        force: bool,
+        #[arg(short, long)]
+        out: PathBuf,
+    },
+}
+
 #[derive(clap::Args)]
 struct EvalArgs {
     /// Matchers to compare, each a row of the table.
-    #[arg(long, value_enum, value_delimiter = ',', default_value = "man")]
+    #[arg(long, value_parser = choice::<MatcherKind>(), value_delimiter = ',', default_value = "man")]
     matcher: Vec<MatcherKind>,
     /// Model directory (default: the embedded model).
     #[arg(long)]
@@ -178,19 +222,22 @@ struct EvalArgs {
 /// Detection, resizing and runtime, shared by `match` and the evaluations.
 #[derive(clap::Args)]
 struct PipelineArgs {
-    #[arg(long, value_enum, default_value_t = Detector::Harris)]
+    #[arg(long, value_parser = choice::<Detector>(), default_value_t = Detector::Harris)]
     detector: Detector,
     #[arg(long, default_value_t = 1024)]
     max_keypoints: usize,
     /// Resize so the longest side is this many pixels (the paper: 1600 outdoors, 640 indoors).
     #[arg(long)]
     resize: Option<usize>,
-    #[arg(long, value_enum, default_value_t = RuntimeKind::Tract)]
+    #[arg(long, value_parser = choice::<RuntimeKind>(), default_value_t = RuntimeKind::Tract)]
     runtime: RuntimeKind,
     /// Keep a match only where every arm's probability exceeds this, in [0, 1) (default: the
     /// model's `match_threshold`).
     #[arg(long)]
     match_threshold: Option<f32>,
+    /// Threads of the graph runtime.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
 }
 
 impl PipelineArgs {
@@ -199,6 +246,7 @@ impl PipelineArgs {
     }
 }
 
+/// The Sinkhorn form's name on the command line (its block size is its own flag).
 #[derive(Clone, Copy, clap::ValueEnum)]
 enum FormArg {
     Log,
@@ -222,8 +270,6 @@ struct MatchArgs {
     keypoints1: Option<PathBuf>,
     #[command(flatten)]
     pipeline: PipelineArgs,
-    #[arg(long, default_value_t = 2)]
-    threads: usize,
     /// Write the result: JSON, or SuperGlue's .npz when the name ends in .npz.
     #[arg(short, long)]
     out: Option<PathBuf>,
@@ -236,11 +282,17 @@ struct MatchArgs {
     homography: Option<PathBuf>,
 }
 
+/// A parser for a library enum: its names are the possible values `--help` lists.
+fn choice<T: Choice>() -> impl TypedValueParser<Value = T> {
+    PossibleValuesParser::new(T::ALL.iter().map(|v| v.name()))
+        .map(|name| *T::ALL.iter().find(|v| v.name() == name).expect("a listed value"))
+}
+
 fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}");
+            eprintln!("error: {}", man::error::report(&e));
             ExitCode::FAILURE
         }
     }
@@ -248,17 +300,38 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> man::Result<()> {
     match cli.command {
-        Command::Init { preset, config, seed, out } => {
+        Command::Import(ImportCommand::Alike { pth, variant, preset, seed, matcher_from, license, force, out }) => {
+            check_new_model_dir(&out, force)?;
+            let preset_config = ModelConfig::preset(&preset)?;
+            let (matcher, described) = match &matcher_from {
+                Some(dir) => (MatcherSource::Model(dir), format!("copied from `{}`", dir.display())),
+                None => (
+                    MatcherSource::Init { config: &preset_config, seed },
+                    format!("`{preset}` initialised (seed {seed})"),
+                ),
+            };
+            let imported = alike::import(&pth, variant.as_deref(), matcher)?;
+            let license = license.unwrap_or_else(|| alike::license_beside(&pth));
+            alike::save(&imported, &out, &license, &alike::card(&imported, &pth, &described))?;
+            println!(
+                "wrote {} (ALIKE-{} backbone, matcher {described}, {} parameters)",
+                out.display(),
+                imported.variant.name,
+                imported.weights.parameter_count()
+            );
+        }
+        Command::Init { preset, config, seed, force, out } => {
             let (config, source) = match (preset, config) {
                 (Some(name), None) => (ModelConfig::preset(&name)?, format!("preset `{name}`")),
                 (None, Some(path)) => {
                     let text = std::fs::read_to_string(&path).map_err(|e| man::Error::io(&path, e))?;
                     let config = ModelConfig::from_json(&text)
-                        .map_err(|e| man::Error::Config(format!("{}: {e}", path.display())))?;
+                        .map_err(|e| man::Error::config("", format!("{}: {e}", path.display())))?;
                     (config, format!("config `{}`", path.display()))
                 }
-                _ => return Err(man::Error::Input("give --preset NAME or --config FILE".into())),
+                _ => return Err(man::Error::Argument("give --preset NAME or --config FILE".into())),
             };
+            check_new_model_dir(&out, force)?;
             let weights = Weights::init(&config, seed)?;
             let card = man::weights::random_init_card(&weights, &source, seed);
             save_model_dir(&out, &weights, &card)?;
@@ -294,17 +367,21 @@ fn run(cli: Cli) -> man::Result<()> {
             };
             let bytes = encode(&build_graph(&weights, &options)?);
             write_atomic(&out, &bytes)?;
-            println!("wrote {} ({} graph, opset {opset}, {} bytes)", out.display(), graph.name(), bytes.len());
+            println!("wrote {} ({graph} graph, opset {opset}, {} bytes)", out.display(), bytes.len());
         }
         Command::Match(args) => match_images(args)?,
-        Command::Bench { presets, keypoints, images, sinkhorn_iters, repeats, threads, runtimes, json, profile } => {
-            let images = images
-                .iter()
-                .map(|s| {
-                    let parsed = s.split_once('x').and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)));
-                    parsed.ok_or_else(|| man::Error::Input(format!("--images: `{s}` is not WxH")))
-                })
-                .collect::<man::Result<_>>()?;
+        Command::Bench {
+            presets,
+            keypoints,
+            images,
+            sinkhorn_iters,
+            repeats,
+            threads,
+            runtimes,
+            alike,
+            json,
+            profile,
+        } => {
             let options = man::bench::BenchOptions {
                 presets,
                 keypoints,
@@ -313,6 +390,7 @@ fn run(cli: Cli) -> man::Result<()> {
                 repeats,
                 threads,
                 runtimes,
+                alike: alike.into_iter().filter(|v| v != "none").collect(),
             };
             let progress = |case: &str| eprintln!("bench: {case}");
             if profile {
@@ -334,18 +412,22 @@ fn run(cli: Cli) -> man::Result<()> {
         Command::Eval { pairs, images, max_pairs, common } => {
             let mut pairs = read_pairs(&pairs)?;
             pairs.truncate(max_pairs.unwrap_or(usize::MAX));
-            evaluate(&common, false, |matcher| {
+            evaluate(&common, false, |report, matcher| {
                 let results = evaluate_pose(matcher, &pairs, &images)?;
-                Ok((summarize_pose(matcher.kind, &results), serde_json::to_value(results).expect("serialisable")))
+                report.add(matcher.kind, summarize_pose(matcher.kind, &results), &results);
+                Ok(())
             })?;
         }
         Command::EvalHomography { dirs, common } => {
-            evaluate(&common, true, |matcher| {
+            evaluate(&common, true, |report, matcher| {
                 let results = evaluate_homography(matcher, &dirs)?;
-                Ok((summarize_homography(matcher.kind, &results), serde_json::to_value(results).expect("serialisable")))
+                report.add(matcher.kind, summarize_homography(matcher.kind, &results), &results);
+                Ok(())
             })?;
         }
-        Command::Train { config, steps, out, resume, minutes } => train(&config, steps, &out, resume, minutes)?,
+        Command::Train { config, steps, out, resume, minutes } => {
+            train(&config, steps as usize, &out, resume, minutes)?
+        }
         Command::Generate { config, pairs, seed, out } => {
             let config = TrainConfig::load(&config)?;
             let params = SceneParams { width: config.image_width, height: config.image_height };
@@ -370,10 +452,10 @@ fn match_images(args: MatchArgs) -> man::Result<()> {
         (None, None) => ModelSource::Default,
     };
     let p = &args.pipeline;
-    let model = load_model(source, GraphKind::Full, p.runtime, args.threads, p.match_threshold)?;
+    let model = load_model(source, GraphKind::Full, p.runtime, p.threads, p.match_threshold)?;
     let keypoints = match (&args.keypoints0, &args.keypoints1) {
         (Some(k0), Some(k1)) => KeypointSource::Files([k0, k1]),
-        _ => args.pipeline.detector(),
+        _ => args.pipeline.detector().resolve(&source, p.runtime, p.threads)?,
     };
     let (report, images) = match_files(&model, [&args.image0, &args.image1], &keypoints, args.pipeline.resize)?;
     let pairs: Vec<([f32; 2], [f32; 2])> =
@@ -406,7 +488,7 @@ fn match_images(args: MatchArgs) -> man::Result<()> {
         print!(", {good} correct within {CORRECT_PX} px");
     }
     println!(
-        " ({:?}: load {:.0} ms, keypoints {:.0} ms, match {:.0} ms)",
+        " ({}: load {:.0} ms, keypoints {:.0} ms, match {:.0} ms)",
         args.pipeline.runtime, t.load_ms, t.keypoints_ms, t.match_ms
     );
     Ok(())
@@ -422,18 +504,7 @@ fn train(
     resume: bool,
     minutes: Option<f64>,
 ) -> man::Result<()> {
-    let config = TrainConfig::load(config)?;
-    let checkpoint = out.join(CHECKPOINT_FILE);
-    if steps == 0 {
-        return Err(man::Error::Input("--steps must be at least 1".into()));
-    }
-    if !resume && checkpoint.exists() {
-        return Err(man::Error::Input(format!(
-            "{} exists: pass --resume to continue that run, or choose another --out",
-            checkpoint.display()
-        )));
-    }
-    let mut trainer = if resume { Trainer::resume(config, &checkpoint)? } else { Trainer::new(config)? };
+    let mut trainer = Trainer::open(TrainConfig::load(config)?, out, resume)?;
     let started = std::time::Instant::now();
     let bar = indicatif::ProgressBar::new(steps as u64).with_position(trainer.history.step as u64);
     bar.set_style(
@@ -489,25 +560,21 @@ fn train(
 fn evaluate(
     args: &EvalArgs,
     homography: bool,
-    run: impl Fn(&PairMatcher) -> man::Result<(Summary, serde_json::Value)>,
+    run: impl Fn(&mut Report, &PairMatcher) -> man::Result<()>,
 ) -> man::Result<()> {
-    let mut summaries = Vec::new();
-    let mut details = serde_json::Map::new();
+    let mut report = Report::default();
     for &kind in &args.matcher {
         let source = match &args.model {
             Some(dir) => ModelSource::Dir(dir),
             None => ModelSource::Default,
         };
         let p = &args.pipeline;
-        let matcher = PairMatcher::new(kind, source, p.runtime, p.detector(), p.resize, p.match_threshold)?;
-        let (summary, results) = run(&matcher)?;
-        details.insert(serde_json::to_value(kind).expect("serialisable").as_str().unwrap_or("?").into(), results);
-        summaries.push(summary);
+        let matcher = PairMatcher::new(kind, source, p.runtime, p.threads, p.detector(), p.resize, p.match_threshold)?;
+        run(&mut report, &matcher)?;
     }
-    print!("{}", table(&summaries, homography));
+    print!("{}", table(&report.summaries, homography));
     if let Some(path) = &args.out {
-        let report = serde_json::json!({ "summaries": summaries, "pairs": details });
-        write_atomic(path, serde_json::to_string_pretty(&report).expect("serialisable").as_bytes())?;
+        report.write(path)?;
     }
     Ok(())
 }

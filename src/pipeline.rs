@@ -6,19 +6,22 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::error::{write_atomic, Error, Result};
+use crate::choice::Choice;
+use crate::error::{Error, Result};
 use crate::graph::{build_graph, encode, ExportOptions, GraphKind};
-use crate::image::GrayImage;
+use crate::image::Image;
+use crate::output::write_atomic;
 use crate::runtime::{Model, RuntimeKind};
-use crate::vision::detect::{detect, Detector};
+use crate::vision::detect::{detect, score_map_keypoints, Detector};
 use crate::vision::keypoints::read_keypoints;
-use crate::vision::load::{load_gray, resize_longest, Resized};
+use crate::vision::load::{load_image, resize_longest, Resized};
 use crate::weights::{load_model_dir, Weights};
 
 /// The model shipped in the binary: `model/man-default/`.
 pub const DEFAULT_WEIGHTS: &[u8] = include_bytes!("../model/man-default/weights.safetensors");
 
 /// Where the matching graph comes from.
+#[derive(Clone, Copy, Debug)]
 pub enum ModelSource<'a> {
     /// The model embedded in the binary.
     Default,
@@ -39,22 +42,24 @@ pub fn load_model(
 ) -> Result<Model> {
     let mut weights = match source {
         ModelSource::Onnx(path) if threshold.is_some() => {
-            return Err(Error::Input(format!(
-                "{}: an exported graph has its match threshold built in; re-export it with \
+            return Err(Error::graph(
+                path.display(),
+                "an exported graph has its match threshold built in; re-export it with \
                  `man export --match-threshold`, or pass the model directory",
-                path.display()
-            )))
+            ))
         }
         ModelSource::Onnx(path) => {
             let model = Model::load(path, runtime, threads)?;
             if model.kind != graph {
-                return Err(Error::Input(format!(
-                    "{}: a {} graph; this needs a {} graph (man export --graph {})",
+                return Err(Error::graph(
                     path.display(),
-                    model.kind.name(),
-                    graph.name(),
-                    graph.name()
-                )));
+                    format!(
+                        "a {} graph; this needs a {} graph (man export --graph {})",
+                        model.kind.name(),
+                        graph.name(),
+                        graph.name()
+                    ),
+                ));
             }
             return Ok(model);
         }
@@ -71,7 +76,32 @@ pub fn load_model(
 /// Where keypoints come from.
 pub enum KeypointSource<'a> {
     Files([&'a Path; 2]),
-    Detector { detector: Detector, max_keypoints: usize },
+    Detector {
+        detector: Detector,
+        max_keypoints: usize,
+    },
+    /// The score map of the model's own backbone (`alike`), from its backbone graph: what
+    /// `Detector::Alike` becomes once `resolve`d.
+    ScoreMap {
+        backbone: std::sync::Arc<Model>,
+        max_keypoints: usize,
+    },
+}
+
+impl KeypointSource<'_> {
+    /// Turns `Detector::Alike` into the score map of `source`'s backbone; every other
+    /// source stays as it is.
+    pub fn resolve(self, source: &ModelSource, runtime: RuntimeKind, threads: usize) -> Result<Self> {
+        let KeypointSource::Detector { detector: Detector::Alike, max_keypoints } = self else { return Ok(self) };
+        let backbone = load_model(*source, GraphKind::Backbone, runtime, threads, None)?;
+        if !backbone.layout.backbone.has_score() {
+            return Err(Error::Argument(format!(
+                "the alike detector reads the backbone's score map, and this model's backbone ({}) has none",
+                backbone.config.backbone.kind
+            )));
+        }
+        Ok(KeypointSource::ScoreMap { backbone: std::sync::Arc::new(backbone), max_keypoints })
+    }
 }
 
 /// Timings of one pair, in milliseconds.
@@ -108,7 +138,7 @@ fn ms(since: Instant) -> f64 {
 /// A pair made ready for a matcher: the images as loaded and as resized, and the keypoints in
 /// both pixel grids.
 pub struct PreparedPair {
-    pub originals: [GrayImage; 2],
+    pub originals: [Image; 2],
     pub resized: [Resized; 2],
     /// Keypoints in original pixels (what reports give).
     pub keypoints: [Vec<[f32; 2]>; 2],
@@ -117,10 +147,16 @@ pub struct PreparedPair {
     pub timings: Timings,
 }
 
-/// Loads, checks and resizes two images and gets their keypoints.
-pub fn prepare_pair(images: [&Path; 2], keypoints: &KeypointSource, resize: Option<usize>) -> Result<PreparedPair> {
+/// Loads (in `channels`: 1 gray, 3 RGB), checks and resizes two images and gets their
+/// keypoints.
+pub fn prepare_pair(
+    images: [&Path; 2],
+    channels: usize,
+    keypoints: &KeypointSource,
+    resize: Option<usize>,
+) -> Result<PreparedPair> {
     let start = Instant::now();
-    let originals = [load_gray(images[0])?, load_gray(images[1])?];
+    let originals = [load_image(images[0], channels)?, load_image(images[1], channels)?];
     for (image, path) in originals.iter().zip(images) {
         image.validate(&path.display().to_string())?;
     }
@@ -141,6 +177,16 @@ pub fn prepare_pair(images: [&Path; 2], keypoints: &KeypointSource, resize: Opti
             }
             found.try_into().expect("two images")
         }
+        KeypointSource::ScoreMap { backbone, max_keypoints } => {
+            let mut found = Vec::new();
+            for r in &resized {
+                let score = backbone.dense(&r.image)?.score;
+                let score = score.ok_or_else(|| Error::runtime("the backbone graph", "gave no score map"))?;
+                let points = score_map_keypoints(&score, (r.image.width, r.image.height), *max_keypoints)?;
+                found.push(points.into_iter().map(|p| r.to_original(p)).collect());
+            }
+            found.try_into().expect("two images")
+        }
     };
     let model_keypoints = [0, 1].map(|i| original_kp[i].iter().map(|&p| resized[i].to_resized(p)).collect::<Vec<_>>());
     let timings = Timings { load_ms, keypoints_ms: ms(start), match_ms: 0.0 };
@@ -153,8 +199,8 @@ pub fn match_files(
     images: [&Path; 2],
     keypoints: &KeypointSource,
     resize: Option<usize>,
-) -> Result<(MatchReport, [GrayImage; 2])> {
-    let pair = prepare_pair(images, keypoints, resize)?;
+) -> Result<(MatchReport, [Image; 2])> {
+    let pair = prepare_pair(images, model.layout.backbone.input_channels(), keypoints, resize)?;
     let start = Instant::now();
     let model_kp = &pair.model_keypoints;
     let out = model.match_images([&pair.resized[0].image, &pair.resized[1].image], [&model_kp[0], &model_kp[1]])?;
@@ -195,7 +241,7 @@ impl MatchReport {
         let points = |kp: &[[f32; 2]]| {
             ndarray::Array2::from_shape_vec((kp.len(), 2), kp.iter().flatten().copied().collect()).expect("K×2")
         };
-        let fail = |e: ndarray_npy::WriteNpzError| Error::Input(format!("cannot write npz: {e}"));
+        let fail = |e: ndarray_npy::WriteNpzError| Error::output("", "cannot encode the npz").caused_by(e);
         let mut npz = ndarray_npy::NpzWriter::new(std::io::Cursor::new(Vec::new()));
         npz.add_array("keypoints0", &points(&self.keypoints0)).map_err(fail)?;
         npz.add_array("keypoints1", &points(&self.keypoints1)).map_err(fail)?;

@@ -10,8 +10,10 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Uniform};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
-use crate::config::{ArmMode, ModelConfig};
-use crate::error::{write_atomic, Error, Result};
+use crate::config::ModelConfig;
+use crate::error::{Error, Result};
+use crate::layout::{Conv, GnnLayer, Layout, Mlp};
+use crate::output::write_atomic;
 
 /// Metadata key under which the model config is stored in the safetensors header.
 pub const CONFIG_KEY: &str = "man.config";
@@ -54,92 +56,54 @@ impl SpecList {
         self.0.push(ParamSpec { name, shape, init });
     }
 
-    /// A Linear layer (`weight` [out, in], `bias` [out]) or, with a kernel size, a Conv2d.
-    fn layer(&mut self, prefix: &str, out: usize, inp: usize, kernel: Option<usize>, init: Init) {
-        let shape = match kernel {
-            Some(k) => vec![out, inp, k, k],
-            None => vec![out, inp],
-        };
-        self.push(format!("{prefix}.weight"), shape, init);
+    /// A Linear layer: `weight` [out, in], `bias` [out].
+    fn linear(&mut self, prefix: &str, out: usize, inp: usize, init: Init) {
+        self.push(format!("{prefix}.weight"), vec![out, inp], init);
         self.push(format!("{prefix}.bias"), vec![out], Init::Constant(0.0));
     }
 
-    /// An MLP `prefix.0 … prefix.{n-1}` with ReLU between layers.
-    fn mlp(&mut self, prefix: &str, dims: &[usize], last: Init) {
-        for (i, w) in dims.windows(2).enumerate() {
-            let init = if i + 2 == dims.len() { last } else { Init::Relu };
-            self.layer(&format!("{prefix}.{i}"), w[1], w[0], None, init);
+    fn conv(&mut self, conv: &Conv) {
+        let init = if conv.relu { Init::Relu } else { Init::Linear(1.0) };
+        self.push(format!("{}.weight", conv.name), vec![conv.out, conv.inp, conv.kernel, conv.kernel], init);
+        if conv.bias {
+            self.push(format!("{}.bias", conv.name), vec![conv.out], Init::Constant(0.0));
+        }
+    }
+
+    /// An MLP with ReLU between layers; `last` initialises the last layer.
+    fn mlp(&mut self, mlp: &Mlp, last: Init) {
+        let depth = mlp.depth();
+        for (i, (prefix, inp, out)) in mlp.layers().enumerate() {
+            self.linear(&prefix, out, inp, if i + 1 == depth { last } else { Init::Relu });
         }
     }
 }
 
-/// The backbone's convolutions in order: (SuperPoint layer name, out, in, kernel).
-pub fn backbone_convs(config: &ModelConfig) -> Vec<(&'static str, usize, usize, usize)> {
-    let [c1, c2, c3, c4] = config.backbone.widths;
-    let h = config.backbone.head_width;
-    vec![
-        ("conv1a", c1, 1, 3),
-        ("conv1b", c1, c1, 3),
-        ("conv2a", c2, c1, 3),
-        ("conv2b", c2, c2, 3),
-        ("conv3a", c3, c2, 3),
-        ("conv3b", c3, c3, 3),
-        ("conv4a", c4, c3, 3),
-        ("conv4b", c4, c4, 3),
-        ("convDa", h, c4, 3),
-        ("convDb", config.descriptor_dim, h, 1),
-    ]
-}
-
-/// The parameters a config implies, in SPEC order (backbone, kenc, gnn, final_proj, arms,
+/// The parameters a layout implies, in SPEC order (backbone, kenc, gnn, final_proj, arms,
 /// sinkhorn, aux).
-fn parameter_specs(config: &ModelConfig) -> Vec<ParamSpec> {
-    let d = config.descriptor_dim;
+fn parameter_specs(layout: &Layout, d: usize) -> Vec<ParamSpec> {
     let mut specs = SpecList::default();
-    for (name, out, inp, k) in backbone_convs(config) {
-        let init = if name == "convDb" { Init::Linear(1.0) } else { Init::Relu };
-        specs.layer(&format!("backbone.{name}"), out, inp, Some(k), init);
+    for (conv, _) in layout.backbone.convs() {
+        specs.conv(conv);
     }
-    specs.mlp("kenc", &config.kenc_dims(), Init::Linear(1.0));
-    for l in 0..config.layers.len() {
-        for proj in ["q", "k", "v", "merge"] {
-            specs.layer(&format!("gnn.{l}.{proj}"), d, d, None, Init::Linear(1.0));
+    specs.mlp(&layout.kenc, Init::Linear(1.0));
+    for layer in &layout.gnn {
+        for proj in GnnLayer::PROJECTIONS {
+            specs.linear(&layer.projection(proj), d, d, Init::Linear(1.0));
         }
-        let residual = Init::Linear(RESIDUAL_INIT_GAIN);
-        specs.mlp(&format!("gnn.{l}.mlp"), &[2 * d, 2 * d, d], residual);
+        specs.mlp(&layer.mlp, Init::Linear(RESIDUAL_INIT_GAIN));
     }
-    specs.layer("final_proj", d, d, None, Init::Linear(FINAL_PROJ_INIT_GAIN));
-    for arm in arm_mlps(config) {
-        specs.mlp(&format!("arm.{arm}"), &config.arm_dims(), Init::Linear(1.0));
+    specs.linear(&layout.final_proj, d, d, Init::Linear(FINAL_PROJ_INIT_GAIN));
+    for (_, mlp) in &layout.arm_mlps {
+        specs.mlp(mlp, Init::Linear(1.0));
     }
-    for arm in config.arm_names() {
-        specs.push(format!("sinkhorn.{arm}.bin_score"), vec![], Init::Constant(BIN_SCORE_INIT));
+    for arm in &layout.arms {
+        specs.push(arm.bin_score(), vec![], Init::Constant(BIN_SCORE_INIT));
     }
-    for head in aux_heads(config) {
-        specs.mlp(&format!("aux.{head}"), &config.aux_dims(), Init::Linear(1.0));
+    for head in &layout.aux {
+        specs.mlp(&head.mlp, Init::Linear(1.0));
     }
     specs.0
-}
-
-/// The arm MLPs a config has, in SPEC order.
-pub fn arm_mlps(config: &ModelConfig) -> Vec<&'static str> {
-    match (config.arms, config.match_arm) {
-        (ArmMode::Multi, _) => vec!["match", "own", "cross"],
-        (ArmMode::Single, true) => vec!["match"],
-        (ArmMode::Single, false) => vec![],
-    }
-}
-
-/// The auxiliary heads a config has, in SPEC order.
-pub fn aux_heads(config: &ModelConfig) -> Vec<&'static str> {
-    let mut heads = Vec::new();
-    if config.aux.overlap {
-        heads.push("overlap");
-    }
-    if config.aux.depth {
-        heads.extend(["depth_a", "depth_b"]);
-    }
-    heads
 }
 
 /// One parameter tensor, row-major.
@@ -153,6 +117,8 @@ pub struct Param {
 #[derive(Clone, Debug)]
 pub struct Weights {
     pub config: ModelConfig,
+    /// The structure `config` implies.
+    pub layout: Layout,
     params: BTreeMap<String, Param>,
 }
 
@@ -172,7 +138,8 @@ impl Weights {
         config.validate()?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut params = BTreeMap::new();
-        for spec in parameter_specs(config) {
+        let layout = Layout::new(config);
+        for spec in parameter_specs(&layout, config.descriptor_dim) {
             let count: usize = spec.shape.iter().product();
             // fan_in: every dimension but the output one (Linear [out, in], Conv [out, in, k, k]).
             let fan_in: usize = spec.shape.iter().skip(1).product::<usize>().max(1);
@@ -190,34 +157,36 @@ impl Weights {
             };
             params.insert(spec.name, Param { shape: spec.shape, data });
         }
-        Ok(Self { config: config.clone(), params })
+        Ok(Self { config: config.clone(), layout, params })
     }
 
     /// Builds weights from named tensors, checking them against what the config implies.
     pub fn from_params(config: ModelConfig, mut given: BTreeMap<String, Param>) -> Result<Self> {
         config.validate()?;
         let mut params = BTreeMap::new();
-        for spec in parameter_specs(&config) {
-            let param =
-                given.remove(&spec.name).ok_or_else(|| Error::Weights(format!("missing tensor `{}`", spec.name)))?;
+        let layout = Layout::new(&config);
+        for spec in parameter_specs(&layout, config.descriptor_dim) {
+            let param = given
+                .remove(&spec.name)
+                .ok_or_else(|| Error::weights("", format!("missing tensor `{}`", spec.name)))?;
             if param.shape != spec.shape {
-                return Err(Error::Weights(format!(
-                    "tensor `{}` has shape {:?}, the config needs {:?}",
-                    spec.name, param.shape, spec.shape
-                )));
+                return Err(Error::weights(
+                    "",
+                    format!("tensor `{}` has shape {:?}, the config needs {:?}", spec.name, param.shape, spec.shape),
+                ));
             }
             if let Some(bad) = param.data.iter().position(|v| !v.is_finite()) {
-                return Err(Error::Weights(format!(
-                    "tensor `{}` holds a non-finite value at flat index {bad}",
-                    spec.name
-                )));
+                return Err(Error::weights(
+                    "",
+                    format!("tensor `{}` holds a non-finite value at flat index {bad}", spec.name),
+                ));
             }
             params.insert(spec.name, param);
         }
         if let Some(extra) = given.keys().next() {
-            return Err(Error::Weights(format!("unexpected tensor `{extra}`: the config has no such parameter")));
+            return Err(Error::weights("", format!("unexpected tensor `{extra}`: the config has no such parameter")));
         }
-        Ok(Self { config, params })
+        Ok(Self { config, layout, params })
     }
 
     pub fn get(&self, name: &str) -> &Param {
@@ -238,7 +207,7 @@ impl Weights {
 
     /// Parses safetensors bytes; `origin` names the source in errors.
     pub fn from_safetensors(bytes: &[u8], origin: &str) -> Result<Self> {
-        let bad = |what: String| Error::Weights(format!("{origin}: {what}"));
+        let bad = |what: String| Error::weights("", format!("{origin}: {what}"));
         let (metadata, given) = read_f32_tensors(bytes, origin)?;
         let config_json = metadata
             .get(CONFIG_KEY)
@@ -274,14 +243,14 @@ pub fn write_f32_tensors(tensors: &BTreeMap<String, Param>, key: &str, value: St
         .iter()
         .map(|(name, raw, shape)| TensorView::new(Dtype::F32, shape.to_vec(), raw).map(|view| (*name, view)))
         .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| Error::Weights(format!("cannot serialise tensors: {e}")))?;
+        .map_err(|e| Error::weights("", format!("cannot serialise tensors: {e}")))?;
     safetensors::serialize(views, Some(HashMap::from([(key.to_string(), value)])))
-        .map_err(|e| Error::Weights(format!("cannot serialise tensors: {e}")))
+        .map_err(|e| Error::weights("", format!("cannot serialise tensors: {e}")))
 }
 
 /// The metadata and f32 tensors of safetensors bytes; `origin` names the source in errors.
 pub fn read_f32_tensors(bytes: &[u8], origin: &str) -> Result<(HashMap<String, String>, BTreeMap<String, Param>)> {
-    let bad = |what: String| Error::Weights(format!("{origin}: {what}"));
+    let bad = |what: String| Error::weights("", format!("{origin}: {what}"));
     let (_, metadata) =
         SafeTensors::read_metadata(bytes).map_err(|e| bad(format!("not a valid safetensors file ({e})")))?;
     let metadata = metadata.metadata().clone().unwrap_or_default();
@@ -301,23 +270,39 @@ pub fn read_f32_tensors(bytes: &[u8], origin: &str) -> Result<(HashMap<String, S
 /// `config.json` copy and a `MODEL_CARD.md`.
 pub fn load_model_dir(dir: &Path) -> Result<Weights> {
     if !dir.is_dir() {
-        return Err(Error::Input(format!("{}: not a model directory", dir.display())));
+        return Err(Error::weights("", format!("{}: not a model directory", dir.display())));
     }
     let weights = Weights::load(&dir.join(WEIGHTS_FILE))?;
     let config_path = dir.join(CONFIG_FILE);
     if config_path.exists() {
         let text = std::fs::read_to_string(&config_path).map_err(|e| Error::io(&config_path, e))?;
         let config =
-            ModelConfig::from_json(&text).map_err(|e| Error::Config(format!("{}: {e}", config_path.display())))?;
+            ModelConfig::from_json(&text).map_err(|e| Error::config("", format!("{}: {e}", config_path.display())))?;
         if config != weights.config {
-            return Err(Error::Config(format!(
-                "{} disagrees with the config stored in {WEIGHTS_FILE}; the weights file is the \
+            return Err(Error::config(
+                "",
+                format!(
+                    "{} disagrees with the config stored in {WEIGHTS_FILE}; the weights file is the \
                  truth: delete or regenerate config.json",
-                config_path.display()
-            )));
+                    config_path.display()
+                ),
+            ));
         }
     }
     Ok(weights)
+}
+
+/// Refuses to write a model into `dir` when one is already there, unless `force`: a trained
+/// model's weights, config, card and checkpoint belong together.
+pub fn check_new_model_dir(dir: &Path, force: bool) -> Result<()> {
+    let weights = dir.join(WEIGHTS_FILE);
+    if !force && weights.exists() {
+        return Err(Error::output(
+            dir.display(),
+            format!("already holds a model ({WEIGHTS_FILE}); choose another directory, or force to replace it"),
+        ));
+    }
+    Ok(())
 }
 
 /// Writes a model directory atomically file by file; `card` is the MODEL_CARD.md text.

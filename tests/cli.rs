@@ -8,7 +8,7 @@ use std::process::{Command, Output};
 
 use man::geometry::homography::Homography;
 use man::graph::{build_graph, encode, ExportOptions, GraphKind};
-use man::image::GrayImage;
+use man::image::Image;
 use man::vision::synthetic::{texture, warp};
 
 fn man(args: &[&str]) -> Output {
@@ -31,7 +31,7 @@ fn fails(args: &[&str]) -> String {
     err
 }
 
-fn save_png(image: &GrayImage, path: &Path) {
+fn save_png(image: &Image, path: &Path) {
     let data = image.data.iter().map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
     image::GrayImage::from_raw(image.width as u32, image.height as u32, data).unwrap().save(path).unwrap();
 }
@@ -215,7 +215,7 @@ fn repo(path: &str) -> PathBuf {
 fn export_folder_holds_the_shipped_models_current_graphs() {
     let weights = man::weights::load_model_dir(&repo("model/man-default")).unwrap();
     for graph in [GraphKind::Full, GraphKind::Matcher, GraphKind::Backbone] {
-        let path = repo(&format!("export/man-default-{}.onnx", graph.name()));
+        let path = repo(&format!("export/man-default-{graph}.onnx"));
         let shipped = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         let current = encode(&build_graph(&weights, &ExportOptions::new(graph)).unwrap());
         assert!(shipped == current, "{} is stale: re-export with `bash export/export.sh`", path.display());
@@ -294,7 +294,7 @@ fn train_generate_and_eval_from_the_command_line() {
         assert!(out.join(file).is_file(), "{file} missing");
     }
     let err = fails(&["train", "--config", s(&path), "--steps", "3", "--out", s(&out)]);
-    assert!(err.contains("checkpoint.safetensors exists") && err.contains("--resume"), "{err}");
+    assert!(err.contains("checkpoint.safetensors: exists") && err.contains("resume"), "{err}");
     ok(&["train", "--config", s(&path), "--steps", "3", "--out", s(&out), "--resume"]);
     assert!(std::fs::read_to_string(out.join("TRAINING.md")).unwrap().contains("steps: 3"));
 

@@ -125,7 +125,7 @@ fn eval_homography_reports_a_table_and_json() {
     let seq = dir.path().join("seq");
     std::fs::create_dir(&seq).unwrap();
     let source = texture(200, 150, 11);
-    let save = |image: &man::image::GrayImage, name: &str| {
+    let save = |image: &man::image::Image, name: &str| {
         let data = image.data.iter().map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
         image::GrayImage::from_raw(image.width as u32, image.height as u32, data)
             .unwrap()

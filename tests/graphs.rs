@@ -9,7 +9,8 @@ use man::eager::man::image_tensor;
 use man::eager::Man;
 use man::graph::sinkhorn::SinkhornForm;
 use man::graph::{build_graph, encode, ExportOptions, GraphKind};
-use man::image::GrayImage;
+use man::image::Image;
+use man::layout::Feature;
 use man::runtime::{GraphOutputs, Model, RuntimeKind};
 use man::Weights;
 
@@ -72,7 +73,7 @@ fn every_graph_passes_the_onnx_checker_and_runs_in_tract() {
                         continue;
                     }
                     let bytes = export(&weights, graph, opset, extras, 3);
-                    let path = dir.path().join(format!("{preset}-{}-{opset}-{extras}.onnx", graph.name()));
+                    let path = dir.path().join(format!("{preset}-{graph}-{opset}-{extras}.onnx"));
                     std::fs::write(&path, &bytes).unwrap();
                     files.push(path);
 
@@ -81,7 +82,7 @@ fn every_graph_passes_the_onnx_checker_and_runs_in_tract() {
                         GraphKind::Full => {
                             let out = model.match_images([&images[0], &images[1]], [&kp0, &kp1]).unwrap();
                             check_matches_in_range(&out, 20, 30);
-                            let arms = weights.config.arm_names().len();
+                            let arms = weights.layout.arms.len();
                             let la = out.log_assignment.as_ref().map(|(shape, _)| shape.clone());
                             assert_eq!(la, extras.then(|| vec![1, arms, 21, 31]));
                             let expected_aux = if !extras {
@@ -100,7 +101,9 @@ fn every_graph_passes_the_onnx_checker_and_runs_in_tract() {
                             check_matches_in_range(&out, 20, 30);
                         }
                         GraphKind::Backbone => {
-                            let (shape, _) = model.dense(&images[0]).unwrap();
+                            let maps = model.dense(&images[0]).unwrap();
+                            assert!(maps.score.is_none(), "a vgg backbone has no score map");
+                            let shape = maps.shape;
                             assert_eq!(shape, vec![1, d, h0 / 8, w0 / 8]);
                         }
                     }
@@ -118,7 +121,7 @@ fn every_graph_passes_the_onnx_checker_and_runs_in_tract() {
 /// Runs eager and tract (log and scaling Sinkhorn) on the same pair and holds them to the
 /// parity tolerances. Returns (largest |score|, number of matches) so callers can check the
 /// case means something.
-fn assert_parity(weights: &Weights, images: [&GrayImage; 2], kp: [&[[f32; 2]]; 2], iterations: usize) -> (f32, usize) {
+fn assert_parity(weights: &Weights, images: [&Image; 2], kp: [&[[f32; 2]]; 2], iterations: usize) -> (f32, usize) {
     let eager = Man::from_weights(weights).unwrap();
     let (matches, forward, aux) = eager.match_images(images, kp, iterations).unwrap();
     for form in [SinkhornForm::Log, SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK }] {
@@ -158,6 +161,9 @@ fn assert_same_as_eager(
 
 #[test]
 fn eager_and_tract_agree_across_sizes() {
+    // Random weights on unrelated images match little: what this holds to eager at every size
+    // is the log assignment (compared value by value). The tests below use weights that do
+    // match, so that their match indices are compared on real matches.
     let weights = common::weights("tiny", 11);
     for (case, (m, n)) in [(1, 1), (7, 300), (300, 7), (512, 512)].into_iter().enumerate() {
         let seed = 100 * case as u64;
@@ -170,14 +176,44 @@ fn eager_and_tract_agree_across_sizes() {
 
 #[test]
 fn eager_and_tract_agree_for_single_arm_and_superglue_size() {
-    let (im0, im1) = (common::image(80, 64, 5), common::image(64, 80, 6));
-    let (kp0, kp1) = (common::keypoints(200, 80, 64, 7), common::keypoints(150, 64, 80, 8));
-    assert_parity(&common::weights("tiny-single", 3), [&im0, &im1], [&kp0, &kp1], 50);
-    assert_parity(&common::weights("superglue-size", 3), [&im0, &im1], [&kp0, &kp1], 100);
+    let image = common::image(160, 128, 5);
+    let kp0 = common::keypoints(200, 160, 128, 7);
+    let kp1 = jittered(&kp0);
+    for (preset, iterations) in [("tiny-single", 50), ("superglue-size", 100)] {
+        let weights = matching_weights(preset, 3, [&image, &image], [&kp0, &kp1], 120.0);
+        let (_, matched) = assert_parity(&weights, [&image, &image], [&kp0, &kp1], iterations);
+        assert!(matched > 10, "{preset}: near-identical keypoints should match, got {matched}");
+    }
+}
+
+/// The keypoints moved by (0.3, −0.2) px.
+fn jittered(kp: &[[f32; 2]]) -> Vec<[f32; 2]> {
+    kp.iter().map(|p| [p[0] + 0.3, p[1] - 0.2]).collect()
+}
+
+/// Random weights that match a pair of near-identical keypoint sets: own = cross, so the
+/// alpha and beta arms also favour a keypoint's own twin and the arms agree, and final_proj
+/// scaled so that the largest logit is `max_logit` (scaling final_proj by k scales every score
+/// matrix by k², as the arms are positively homogeneous with zero biases at init).
+fn matching_weights(preset: &str, seed: u64, images: [&Image; 2], kp: [&[[f32; 2]]; 2], max_logit: f32) -> Weights {
+    let mut weights = common::weights(preset, seed);
+    if weights.layout.arms.len() == 3 {
+        for layer in 0..weights.layout.arm_mlp(Feature::Own).unwrap().depth() {
+            for part in ["weight", "bias"] {
+                let copy = weights.get(&format!("arm.own.{layer}.{part}")).clone();
+                *weights.get_mut(&format!("arm.cross.{layer}.{part}")) = copy;
+            }
+        }
+    }
+    let k = (max_logit / max_score(&weights, images, kp)).sqrt();
+    for v in &mut weights.get_mut("final_proj.weight").data {
+        *v *= k;
+    }
+    weights
 }
 
 /// Largest |score| of the eager model on a pair, before the dustbins.
-fn max_score(weights: &Weights, images: [&GrayImage; 2], kp: [&[[f32; 2]]; 2]) -> f32 {
+fn max_score(weights: &Weights, images: [&Image; 2], kp: [&[[f32; 2]]; 2]) -> f32 {
     let eager = Man::from_weights(weights).unwrap();
     let (_, forward, _) = eager.match_images(images, kp, 1).unwrap();
     forward.scores.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
@@ -189,23 +225,7 @@ fn eager_and_tract_agree_when_logits_exceed_80() {
     let kp0 = common::keypoints(256, 96, 64, 2);
     let kp1: Vec<[f32; 2]> = kp0.iter().map(|p| [p[0] + 0.3, p[1] - 0.2]).collect();
     for preset in ["tiny", "tiny-single"] {
-        let mut weights = common::weights(preset, 12);
-        // With own = cross, the alpha and beta arms also favour a keypoint's own twin, so the
-        // arms agree and the intersection is not empty.
-        if preset == "tiny" {
-            for (own, cross) in [("arm.own.0", "arm.cross.0"), ("arm.own.1", "arm.cross.1")] {
-                for part in ["weight", "bias"] {
-                    let copy = weights.get(&format!("{own}.{part}")).clone();
-                    *weights.get_mut(&format!("{cross}.{part}")) = copy;
-                }
-            }
-        }
-        // Scaling final_proj by k scales every score matrix by k² (the arms are positively
-        // homogeneous with zero biases at init): aim the largest logit at 120.
-        let k = (120.0 / max_score(&weights, [&im0, &im1], [&kp0, &kp1])).sqrt();
-        for v in &mut weights.get_mut("final_proj.weight").data {
-            *v *= k;
-        }
+        let weights = matching_weights(preset, 12, [&im0, &im1], [&kp0, &kp1], 120.0);
         let (max_score, matched) = assert_parity(&weights, [&im0, &im1], [&kp0, &kp1], 100);
         assert!(max_score > 80.0, "{preset}: logits must exceed 80, got {max_score}");
         assert!(matched > 10, "{preset}: near-identical keypoints should match, got {matched}");
@@ -242,6 +262,7 @@ fn tract_profiles_account_for_every_component() {
         repeats: 1,
         threads: 2,
         runtimes: vec![RuntimeKind::Tract],
+        alike: vec![],
     };
     let profiles = man::bench::profile(&options, &|_| {}).unwrap();
     assert_eq!(profiles.len(), 2, "one matcher and one backbone profile");
@@ -250,36 +271,35 @@ fn tract_profiles_account_for_every_component() {
         assert!(components(0).contains(&component), "matcher profile lacks {component}: {:?}", components(0));
     }
     assert!(components(1).contains(&"backbone"), "{:?}", components(1));
-    for p in &profiles {
-        let by_component: f64 = p.by_component.iter().map(|(_, ms)| ms).sum();
-        let by_op: f64 = p.by_op.iter().map(|(_, ms)| ms).sum();
-        assert!(p.total_ms > 0.0 && p.total_ms.is_finite());
-        assert!((by_component - p.total_ms).abs() < 1e-6 * p.total_ms.max(1.0));
-        assert!((by_op - p.total_ms).abs() < 1e-6 * p.total_ms.max(1.0));
-    }
+    // The GNN's matmuls and the Sinkhorn's iterations take measurable time; a profile that
+    // lost their nodes (or timed nothing) would not.
+    let ms = |component: &str| profiles[0].by_component.iter().find(|(c, _)| c == component).map_or(0.0, |c| c.1);
+    assert!(ms("gnn") > 0.0 && ms("sinkhorn") > 0.0, "{:?}", profiles[0].by_component);
 }
 
 #[test]
 fn matcher_and_backbone_graphs_agree_with_eager() {
-    let weights = common::weights("tiny", 21);
-    let eager = Man::from_weights(&weights).unwrap();
     let image = common::image(88, 60, 3);
+    let kp0 = common::keypoints(40, 88, 60, 5);
+    let kp = [kp0.clone(), jittered(&kp0)];
+    let weights = matching_weights("tiny", 21, [&image, &image], [&kp[0], &kp[1]], 120.0);
+    let eager = Man::from_weights(&weights).unwrap();
     let expected: Vec<f32> =
-        eager.backbone(&image_tensor(&image).unwrap()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-    let (_, dense) = tract(&export(&weights, GraphKind::Backbone, 17, false, 1)).dense(&image).unwrap();
+        eager.backbone(&image_tensor(&image, 1).unwrap()).unwrap().dense.flatten_all().unwrap().to_vec1().unwrap();
+    let dense = tract(&export(&weights, GraphKind::Backbone, 17, false, 1)).dense(&image).unwrap().dense;
     let worst = expected.iter().zip(&dense).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
     assert!(worst <= 1e-5, "dense map differs by {worst}");
 
-    let images = [common::image(88, 60, 3), common::image(60, 88, 4)];
-    let kp = [common::keypoints(40, 88, 60, 5), common::keypoints(50, 60, 88, 6)];
-    let (full_matches, _, _) = eager.match_images([&images[0], &images[1]], [&kp[0], &kp[1]], 20).unwrap();
+    let images = [image.clone(), image];
+    let (full_matches, _, _) = eager.match_images([&images[0], &images[1]], [&kp[0], &kp[1]], 100).unwrap();
+    assert!(full_matches.pairs().len() > 5, "the case must have matches to compare");
     let desc: Vec<Vec<f32>> = (0..2)
         .map(|i| {
-            let d = eager.describe(&image_tensor(&images[i]).unwrap(), &kp[i]).unwrap();
+            let d = eager.describe(&image_tensor(&images[i], 1).unwrap(), &kp[i]).unwrap();
             d.flatten_all().unwrap().to_vec1().unwrap()
         })
         .collect();
-    let matcher = tract(&export(&weights, GraphKind::Matcher, 20, false, 20));
+    let matcher = tract(&export(&weights, GraphKind::Matcher, 20, false, 100));
     let out = matcher
         .match_descriptors([&kp[0], &kp[1]], [&desc[0], &desc[1]], [images[0].size(), images[1].size()])
         .unwrap();

@@ -80,8 +80,8 @@ fn matcher_and_backbone_graphs_agree_across_runtimes() {
         let [tract, ort] = both(&weights, GraphKind::Backbone, 1);
         for (w, h) in [(8, 8), (123, 77), (320, 240)] {
             let image = common::image(w, h, 9);
-            let (shape_t, dense_t) = tract.dense(&image).unwrap();
-            let (shape_o, dense_o) = ort.dense(&image).unwrap();
+            let (shape_t, dense_t) = tract.dense(&image).map(|m| (m.shape, m.dense)).unwrap();
+            let (shape_o, dense_o) = ort.dense(&image).map(|m| (m.shape, m.dense)).unwrap();
             assert_eq!(shape_t, shape_o);
             let worst = dense_t.iter().zip(&dense_o).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
             assert!(worst <= 1e-5, "{preset} backbone {w}x{h}: dense differs by {worst}");

@@ -3,64 +3,55 @@
 use candle_core::{Module, Tensor};
 
 use super::layers::{Linear, Mlp, Params};
-use crate::config::{ArmMode, ModelConfig};
 use crate::error::Result;
-
-/// The arm features of both images. `own`/`cross` are present for multi-arm models.
-pub struct ArmFeatures {
-    pub matched: [Tensor; 2],
-    pub own: Option<[Tensor; 2]>,
-    pub cross: Option<[Tensor; 2]>,
-}
+use crate::layout::{ArmFeatures, Feature, Layout};
 
 pub struct Arms {
     final_proj: Linear,
     matched: Option<Mlp>,
-    own_cross: Option<(Mlp, Mlp)>,
+    own: Option<Mlp>,
+    cross: Option<Mlp>,
+    /// The two sides of each score matrix, in arm order.
+    pairings: Vec<[Feature; 2]>,
     descriptor_dim: usize,
 }
 
 impl Arms {
-    pub fn load(params: &dyn Params, config: &ModelConfig) -> Result<Self> {
-        let layers = config.arm_dims().len() - 1;
-        let arm = |name: &str| Mlp::load(params, &format!("arm.{name}"), layers);
+    pub fn load(params: &dyn Params, layout: &Layout, descriptor_dim: usize) -> Result<Self> {
+        let arm = |feature| layout.arm_mlp(feature).map(|mlp| Mlp::load(params, mlp)).transpose();
         Ok(Self {
-            final_proj: Linear::load(params, "final_proj")?,
-            matched: if config.match_arm { Some(arm("match")?) } else { None },
-            own_cross: match config.arms {
-                ArmMode::Single => None,
-                ArmMode::Multi => Some((arm("own")?, arm("cross")?)),
-            },
-            descriptor_dim: config.descriptor_dim,
+            final_proj: Linear::load(params, &layout.final_proj)?,
+            matched: arm(Feature::Matched)?,
+            own: arm(Feature::Own)?,
+            cross: arm(Feature::Cross)?,
+            pairings: layout.arms.iter().map(|a| a.sides).collect(),
+            descriptor_dim,
         })
     }
 
     /// GNN outputs f0 [M, D], f1 [N, D] → final_proj → the arm features.
-    pub fn forward(&self, f0: &Tensor, f1: &Tensor) -> Result<ArmFeatures> {
+    pub fn forward(&self, f0: &Tensor, f1: &Tensor) -> Result<ArmFeatures<Tensor>> {
         let f0 = self.final_proj.forward(f0)?;
         let f1 = self.final_proj.forward(f1)?;
-        let both = |mlp: &Mlp| -> Result<[Tensor; 2]> { Ok([mlp.forward(&f0)?, mlp.forward(&f1)?]) };
-        let matched = match &self.matched {
-            Some(mlp) => both(mlp)?,
-            None => [f0.clone(), f1.clone()],
+        let both = |mlp: &Option<Mlp>| -> Result<Option<[Tensor; 2]>> {
+            mlp.as_ref().map(|m| Ok([m.forward(&f0)?, m.forward(&f1)?])).transpose()
         };
-        let (own, cross) = match &self.own_cross {
-            Some((own, cross)) => (Some(both(own)?), Some(both(cross)?)),
-            None => (None, None),
-        };
-        Ok(ArmFeatures { matched, own, cross })
+        let matched = both(&self.matched)?.unwrap_or_else(|| [f0.clone(), f1.clone()]);
+        Ok(ArmFeatures { matched, own: both(&self.own)?, cross: both(&self.cross)? })
     }
 
-    /// S_match = f~A·f~Bᵀ, S_alpha = ownA·crossBᵀ, S_beta = crossA·ownBᵀ, each / √D → [arms, M, N].
-    pub fn score_matrices(&self, arms: &ArmFeatures) -> Result<Tensor> {
-        let mut pairs = vec![(&arms.matched[0], &arms.matched[1])];
-        if let (Some(own), Some(cross)) = (&arms.own, &arms.cross) {
-            pairs.push((&own[0], &cross[1]));
-            pairs.push((&cross[0], &own[1]));
-        }
+    /// S = left(image 0) · right(image 1)ᵀ / √D per arm (match: f~A·f~Bᵀ, alpha: ownA·crossBᵀ,
+    /// beta: crossA·ownBᵀ) → [arms, M, N].
+    pub fn score_matrices(&self, features: &ArmFeatures<Tensor>) -> Result<Tensor> {
         let scale = 1.0 / (self.descriptor_dim as f64).sqrt();
-        let scores =
-            pairs.into_iter().map(|(a, b)| a.matmul(&b.t()?)? * scale).collect::<candle_core::Result<Vec<_>>>()?;
+        let scores = self
+            .pairings
+            .iter()
+            .map(|&sides| {
+                let [a, b] = features.pair(sides);
+                a.matmul(&b.t()?)? * scale
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Tensor::stack(&scores, 0)?)
     }
 }

@@ -1,19 +1,19 @@
 //! The auxiliary heads (SPEC §3): φ overlap on the match-arm features, ψ_A depth region on
-//! the alpha features, ψ_B on the beta features. Sigmoid probabilities per keypoint.
+//! the alpha features, ψ_B on the beta features. Logits per keypoint; the sigmoid is applied
+//! where probabilities are wanted (the losses take logits).
 
 use candle_core::{Module, Tensor};
 
-use super::arms::ArmFeatures;
 use super::layers::{Mlp, Params};
-use crate::config::ModelConfig;
 use crate::error::Result;
+use crate::layout::{self, ArmFeatures, AuxKind, Layout};
 
 pub struct AuxHeads {
-    overlap: Option<Mlp>,
-    depth: Option<(Mlp, Mlp)>,
+    heads: Vec<(layout::AuxHead, Mlp)>,
 }
 
-/// Head outputs as probabilities [K]; absent heads are `None`.
+/// Head logits [K] for image 0 and image 1; absent heads are `None`.
+#[derive(Default)]
 pub struct AuxOutputs {
     pub overlap: Option<[Tensor; 2]>,
     /// ψ_A(ownA), ψ_A(crossB): region of image A.
@@ -23,41 +23,39 @@ pub struct AuxOutputs {
 }
 
 impl AuxHeads {
-    pub fn load(params: &dyn Params, config: &ModelConfig) -> Result<Self> {
-        let head = |name: &str| Mlp::load(params, &format!("aux.{name}"), 3);
-        Ok(Self {
-            overlap: if config.aux.overlap { Some(head("overlap")?) } else { None },
-            depth: if config.aux.depth { Some((head("depth_a")?, head("depth_b")?)) } else { None },
-        })
+    pub fn load(params: &dyn Params, layout: &Layout) -> Result<Self> {
+        let heads = layout.aux.iter().map(|h| Ok((h.clone(), Mlp::load(params, &h.mlp)?))).collect::<Result<_>>()?;
+        Ok(Self { heads })
     }
 
-    /// Logits (before the sigmoid) of every head, for losses that want them.
-    pub fn logits(&self, arms: &ArmFeatures) -> Result<AuxOutputs> {
-        let run = |mlp: &Mlp, a: &Tensor, b: &Tensor| -> Result<[Tensor; 2]> {
-            Ok([mlp.forward(a)?.flatten_all()?, mlp.forward(b)?.flatten_all()?])
-        };
-        let overlap = match &self.overlap {
-            Some(mlp) => Some(run(mlp, &arms.matched[0], &arms.matched[1])?),
-            None => None,
-        };
-        let (depth_a, depth_b) = match (&self.depth, &arms.own, &arms.cross) {
-            (Some((psi_a, psi_b)), Some(own), Some(cross)) => {
-                (Some(run(psi_a, &own[0], &cross[1])?), Some(run(psi_b, &cross[0], &own[1])?))
+    /// The logits of every head, and (graph output name, probabilities) for each image.
+    pub fn forward(&self, features: &ArmFeatures<Tensor>) -> Result<AuxOutputs> {
+        let mut out = AuxOutputs::default();
+        for (head, mlp) in &self.heads {
+            let [a, b] = features.pair(head.sides);
+            let logits = Some([mlp.forward(a)?.flatten_all()?, mlp.forward(b)?.flatten_all()?]);
+            match head.kind {
+                AuxKind::Overlap => out.overlap = logits,
+                AuxKind::DepthA => out.depth_a = logits,
+                AuxKind::DepthB => out.depth_b = logits,
             }
-            _ => (None, None),
-        };
-        Ok(AuxOutputs { overlap, depth_a, depth_b })
+        }
+        Ok(out)
     }
 
-    pub fn forward(&self, arms: &ArmFeatures) -> Result<AuxOutputs> {
-        let sigmoid = |x: Option<[Tensor; 2]>| -> Result<Option<[Tensor; 2]>> {
-            x.map(|[a, b]| Ok([candle_nn::ops::sigmoid(&a)?, candle_nn::ops::sigmoid(&b)?])).transpose()
-        };
-        let logits = self.logits(arms)?;
-        Ok(AuxOutputs {
-            overlap: sigmoid(logits.overlap)?,
-            depth_a: sigmoid(logits.depth_a)?,
-            depth_b: sigmoid(logits.depth_b)?,
-        })
+    /// Sigmoid probabilities by graph output name (`overlap0`, `depth_a1`, …).
+    pub fn probabilities(&self, logits: &AuxOutputs) -> Result<Vec<(&'static str, Vec<f32>)>> {
+        let mut out = Vec::new();
+        for (head, _) in &self.heads {
+            let values = match head.kind {
+                AuxKind::Overlap => &logits.overlap,
+                AuxKind::DepthA => &logits.depth_a,
+                AuxKind::DepthB => &logits.depth_b,
+            };
+            for (name, t) in head.outputs.iter().zip(values.iter().flatten()) {
+                out.push((*name, candle_nn::ops::sigmoid(t)?.to_vec1()?));
+            }
+        }
+        Ok(out)
     }
 }

@@ -4,8 +4,9 @@
 use candle_core::{Module, Tensor, D};
 
 use super::layers::{Linear, Mlp, Params};
-use crate::config::{LayerKind, ModelConfig};
+use crate::config::LayerKind;
 use crate::error::Result;
+use crate::layout::{GnnLayer, Layout};
 
 pub struct AttentionalLayer {
     kind: LayerKind,
@@ -18,16 +19,16 @@ pub struct AttentionalLayer {
 }
 
 impl AttentionalLayer {
-    fn load(params: &dyn Params, prefix: &str, kind: LayerKind, heads: usize) -> Result<Self> {
-        let linear = |name: &str| Linear::load(params, &format!("{prefix}.{name}"));
+    fn load(params: &dyn Params, layer: &GnnLayer, heads: usize) -> Result<Self> {
+        let linear = |name: &str| Linear::load(params, &layer.projection(name));
         Ok(Self {
-            kind,
+            kind: layer.kind,
             heads,
             q: linear("q")?,
             k: linear("k")?,
             v: linear("v")?,
             merge: linear("merge")?,
-            mlp: Mlp::load(params, &format!("{prefix}.mlp"), 2)?,
+            mlp: Mlp::load(params, &layer.mlp)?,
         })
     }
 
@@ -69,13 +70,9 @@ pub struct Gnn {
 }
 
 impl Gnn {
-    pub fn load(params: &dyn Params, config: &ModelConfig) -> Result<Self> {
-        let layers = config
-            .layers
-            .iter()
-            .enumerate()
-            .map(|(l, &kind)| AttentionalLayer::load(params, &format!("gnn.{l}"), kind, config.heads))
-            .collect::<Result<_>>()?;
+    pub fn load(params: &dyn Params, layout: &Layout, heads: usize) -> Result<Self> {
+        let layers =
+            layout.gnn.iter().map(|layer| AttentionalLayer::load(params, layer, heads)).collect::<Result<_>>()?;
         Ok(Self { layers })
     }
 

@@ -5,9 +5,9 @@ use std::collections::BTreeMap;
 
 use candle_core::{Device, Tensor};
 
-use super::arms::{ArmFeatures, Arms};
+use super::arms::Arms;
 use super::aux::{AuxHeads, AuxOutputs};
-use super::backbone::Backbone;
+use super::backbone::{Backbone, BackboneOutputs};
 use super::gnn::Gnn;
 use super::kenc::{normalize_keypoints, KeypointEncoder};
 use super::layers::Params;
@@ -16,7 +16,8 @@ use super::sampler::{keypoint_tensor, sample_descriptors};
 use super::sinkhorn::{log_sinkhorn, Sinkhorn};
 use crate::config::ModelConfig;
 use crate::error::{Error, Result};
-use crate::image::GrayImage;
+use crate::image::Image;
+use crate::layout::{ArmFeatures, Layout};
 use crate::matches::Matches;
 use crate::weights::Weights;
 
@@ -48,12 +49,14 @@ pub struct Forward {
     pub scores: Tensor,
     /// Log assignment [arms, M+1, N+1].
     pub log_assignment: Tensor,
-    pub arms: ArmFeatures,
+    pub arms: ArmFeatures<Tensor>,
+    /// The auxiliary heads' logits (before the sigmoid).
     pub aux: AuxOutputs,
 }
 
 pub struct Man {
     pub config: ModelConfig,
+    pub layout: Layout,
     backbone: Backbone,
     kenc: KeypointEncoder,
     gnn: Gnn,
@@ -64,14 +67,16 @@ pub struct Man {
 
 impl Man {
     pub fn load(params: &dyn Params, config: &ModelConfig) -> Result<Self> {
+        let layout = Layout::new(config);
         Ok(Self {
             config: config.clone(),
-            backbone: Backbone::load(params, config)?,
-            kenc: KeypointEncoder::load(params, config)?,
-            gnn: Gnn::load(params, config)?,
-            arms: Arms::load(params, config)?,
-            sinkhorn: Sinkhorn::load(params, config)?,
-            aux: AuxHeads::load(params, config)?,
+            backbone: Backbone::load(params, &layout.backbone)?,
+            kenc: KeypointEncoder::load(params, &layout)?,
+            gnn: Gnn::load(params, &layout, config.heads)?,
+            arms: Arms::load(params, &layout, config.descriptor_dim)?,
+            sinkhorn: Sinkhorn::load(params, &layout)?,
+            aux: AuxHeads::load(params, &layout)?,
+            layout,
         })
     }
 
@@ -80,21 +85,21 @@ impl Man {
         Self::load(&params, &weights.config)
     }
 
-    /// image [1, 1, H, W] → dense [1, D, H/8, W/8].
-    pub fn backbone(&self, image: &Tensor) -> Result<Tensor> {
+    /// image [1, C, H, W] → dense [1, D, H/s, W/s] (and the score map of `alike`).
+    pub fn backbone(&self, image: &Tensor) -> Result<BackboneOutputs> {
         self.backbone.forward(image)
     }
 
     /// Descriptors of the keypoints in an image: backbone, then sampling.
     pub fn describe(&self, image: &Tensor, keypoints: &[[f32; 2]]) -> Result<Tensor> {
-        let dense = self.backbone(image)?;
-        sample_descriptors(&dense, keypoints, self.config.backbone.stride())
+        let dense = self.backbone(image)?.dense;
+        sample_descriptors(&dense, keypoints, self.layout.backbone.stride())
     }
 
     /// descriptors [M, D], [N, D] → everything after them (the matcher graph's work).
     pub fn forward_matcher(&self, sides: [Side; 2], descriptors: [&Tensor; 2], iterations: usize) -> Result<Forward> {
         if sides.iter().any(|s| s.keypoints.is_empty()) {
-            return Err(Error::Input("the eager forward needs at least one keypoint per image".into()));
+            return Err(Error::keypoints("", "the eager forward needs at least one keypoint per image"));
         }
         let device = descriptors[0].device();
         let mut x = Vec::new();
@@ -112,11 +117,6 @@ impl Man {
         Ok(Forward { scores, log_assignment, arms, aux })
     }
 
-    /// The auxiliary heads' logits (before the sigmoid), for the training losses.
-    pub fn aux_logits(&self, arms: &ArmFeatures) -> Result<AuxOutputs> {
-        self.aux.logits(arms)
-    }
-
     /// Matches from a log assignment [arms, M+1, N+1]: per arm, then intersected.
     pub fn matches(&self, log_assignment: &Tensor) -> Result<Matches> {
         let (a, m1, n1) = log_assignment.dims3()?;
@@ -129,35 +129,27 @@ impl Man {
         Ok(if per_arm.len() == 1 { per_arm.into_iter().next().expect("one arm") } else { intersect(&per_arm) })
     }
 
-    /// Both images and keypoint sets → matches, the forward pass and aux outputs by name.
+    /// Both images and keypoint sets → matches, the forward pass and aux probabilities by
+    /// graph output name.
     pub fn match_images(
         &self,
-        images: [&GrayImage; 2],
+        images: [&Image; 2],
         keypoints: [&[[f32; 2]]; 2],
         iterations: usize,
     ) -> Result<(Matches, Forward, AuxByName)> {
-        let describe = |i: usize| self.describe(&image_tensor(images[i])?, keypoints[i]);
+        let channels = self.layout.backbone.input_channels();
+        let describe = |i: usize| self.describe(&image_tensor(images[i], channels)?, keypoints[i]);
         let (desc0, desc1) = (describe(0)?, describe(1)?);
         let sides = [0, 1].map(|i| Side { keypoints: keypoints[i], image_size: images[i].size() });
         let forward = self.forward_matcher(sides, [&desc0, &desc1], iterations)?;
         let matches = self.matches(&forward.log_assignment)?;
-        let mut aux = BTreeMap::new();
-        let mut put = |names: [&'static str; 2], heads: &Option<[Tensor; 2]>| -> Result<()> {
-            if let Some(heads) = heads {
-                for (name, t) in names.into_iter().zip(heads) {
-                    aux.insert(name, t.to_vec1()?);
-                }
-            }
-            Ok(())
-        };
-        put(["overlap0", "overlap1"], &forward.aux.overlap)?;
-        put(["depth_a0", "depth_a1"], &forward.aux.depth_a)?;
-        put(["depth_b0", "depth_b1"], &forward.aux.depth_b)?;
+        let aux = self.aux.probabilities(&forward.aux)?.into_iter().collect();
         Ok((matches, forward, aux))
     }
 }
 
-/// A grayscale image as a [1, 1, H, W] tensor.
-pub fn image_tensor(image: &GrayImage) -> Result<Tensor> {
-    Ok(Tensor::from_slice(&image.data, (1, 1, image.height, image.width), &Device::Cpu)?)
+/// An image as a [1, C, H, W] tensor in the backbone's channels.
+pub fn image_tensor(image: &Image, channels: usize) -> Result<Tensor> {
+    let planes = image.planes(channels);
+    Ok(Tensor::from_slice(&planes, (1, channels, image.height, image.width), &Device::Cpu)?)
 }

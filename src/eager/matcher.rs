@@ -44,3 +44,37 @@ pub fn intersect(arms: &[Matches]) -> Matches {
     let (matches1, scores1) = side(&|a| &a.matches1, &|a| &a.scores1);
     Matches { matches0, matches1, scores0, scores1 }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The case of the graph's test: with threshold 0.5, 1↔1 falls below it in the second
+    /// arm, so only 0↔0 survives, scored by the arms' minimum 0.55.
+    #[test]
+    fn mutual_matches_above_threshold_in_every_arm_survive() {
+        let arms = [[[0.7f32, 0.1], [0.1, 0.6]], [[0.8, 0.1], [0.1, 0.4]], [[0.55, 0.2], [0.1, 0.9]]];
+        let per_arm: Vec<Matches> = arms
+            .iter()
+            .map(|arm| {
+                let p: Vec<f32> = (0..9)
+                    .map(|k| if k / 3 < 2 && k % 3 < 2 { arm[k / 3][k % 3] } else { 0.01 })
+                    .map(f32::ln)
+                    .collect();
+                mutual_matches(&p, 2, 2, 0.5)
+            })
+            .collect();
+        assert_eq!(per_arm[1].matches0, vec![0, -1], "0.4 is below the threshold");
+        let m = intersect(&per_arm);
+        assert_eq!((m.matches0, m.matches1), (vec![0, -1], vec![0, -1]));
+        assert!((m.scores0[0] - 0.55).abs() < 1e-6 && m.scores0[1] == 0.0);
+    }
+
+    #[test]
+    fn a_row_maximum_that_is_not_a_column_maximum_is_no_match() {
+        // Row 0 prefers column 0, but column 0 prefers row 1.
+        let p: Vec<f32> = [0.6, 0.5, 0.01, 0.9, 0.3, 0.01, 0.01, 0.01, 0.01].iter().map(|v: &f32| v.ln()).collect();
+        let m = mutual_matches(&p, 2, 2, 0.2);
+        assert_eq!((m.matches0, m.matches1), (vec![-1, 0], vec![1, -1]));
+    }
+}

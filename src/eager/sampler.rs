@@ -65,3 +65,31 @@ pub fn keypoint_tensor(keypoints: &[[f32; 2]], device: &Device) -> Result<Tensor
     let flat: Vec<f32> = keypoints.iter().flatten().copied().collect();
     Ok(Tensor::from_vec(flat, (keypoints.len(), 2), device)?)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Stride 8: pixel (7.5, 3.5) sits at map position (0.5, 0), halfway between map pixels
+    /// (0, 0) and (1, 0); at stride 1 a pixel is its own map position.
+    #[test]
+    fn bilinear_taps_follow_the_pixel_centre_convention() {
+        let (indices, weights) = bilinear_taps(&[[7.5, 3.5]], (3, 2), 8);
+        // Corners (x0, y0), (x0, y1), (x1, y0), (x1, y1) = (0, 0), (0, 1), (1, 0), (1, 1).
+        assert_eq!(indices, vec![0, 3, 1, 4]);
+        assert_eq!(weights, vec![0.5, 0.0, 0.5, 0.0]);
+        let (indices, weights) = bilinear_taps(&[[2.0, 1.0]], (3, 2), 1);
+        assert_eq!((indices[0], weights[0]), (5, 1.0));
+        assert!(weights[1..].iter().all(|&w| w == 0.0));
+    }
+
+    #[test]
+    fn sampled_descriptors_are_the_interpolated_normalised_map() {
+        let dense = [0f32, 4.0, 9.0, 9.0, 9.0, 9.0, 3.0, 3.0, 9.0, 9.0, 9.0, 9.0];
+        let dense = Tensor::from_slice(&dense, (1, 2, 2, 3), &Device::Cpu).unwrap();
+        let d: Vec<f32> =
+            sample_descriptors(&dense, &[[7.5, 3.5]], 8).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let norm = 13f32.sqrt();
+        assert!((d[0] - 2.0 / norm).abs() < 1e-6 && (d[1] - 3.0 / norm).abs() < 1e-6, "{d:?}");
+    }
+}

@@ -3,8 +3,8 @@
 use candle_core::{Tensor, D};
 
 use super::layers::Params;
-use crate::config::ModelConfig;
 use crate::error::Result;
+use crate::layout::Layout;
 
 /// The transport problem of one pair: the score matrix with dustbins and its marginals.
 pub struct Transport {
@@ -24,11 +24,11 @@ pub struct Sinkhorn {
 }
 
 impl Sinkhorn {
-    pub fn load(params: &dyn Params, config: &ModelConfig) -> Result<Self> {
-        let bins = config
-            .arm_names()
+    pub fn load(params: &dyn Params, layout: &Layout) -> Result<Self> {
+        let bins = layout
+            .arms
             .iter()
-            .map(|arm| params.tensor(&format!("sinkhorn.{arm}.bin_score"))?.reshape((1, 1, 1)).map_err(Into::into))
+            .map(|arm| params.tensor(&arm.bin_score())?.reshape((1, 1, 1)).map_err(Into::into))
             .collect::<Result<Vec<_>>>()?;
         Ok(Self::from_bins(bins))
     }
@@ -81,4 +81,32 @@ pub fn log_sinkhorn(transport: &Transport, iterations: usize) -> Result<Tensor> 
 pub fn log_sum_exp(x: &Tensor, dim: D) -> candle_core::Result<Tensor> {
     let max = x.max_keepdim(dim)?.detach();
     max.broadcast_add(&x.broadcast_sub(&max)?.exp()?.sum_keepdim(dim)?.log()?)
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::Device;
+
+    use super::*;
+
+    /// Rows of exp(P) / (M + N) sum to μ and columns to ν (SPEC §3).
+    #[test]
+    fn assignments_have_the_spec_marginals() {
+        let (m, n) = (3usize, 4usize);
+        let scores: Vec<f32> = (0..m * n).map(|k| ((k * 7) % 5) as f32 - 2.0).collect();
+        let scores = Tensor::from_vec(scores, (1, m, n), &Device::Cpu).unwrap();
+        let bin = Tensor::new(&[[[1f32]]], &Device::Cpu).unwrap();
+        let transport = Sinkhorn::from_bins(vec![bin]).add_dustbins(&scores).unwrap();
+        let p: Vec<f32> = log_sinkhorn(&transport, 200).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let k = (m + n) as f32;
+        let prob = |i: usize, j: usize| p[i * (n + 1) + j].exp() / k;
+        for i in 0..=m {
+            let expected = if i < m { 1.0 / k } else { n as f32 / k };
+            assert!(((0..=n).map(|j| prob(i, j)).sum::<f32>() - expected).abs() < 1e-5, "row {i}");
+        }
+        for j in 0..=n {
+            let expected = if j < n { 1.0 / k } else { m as f32 / k };
+            assert!(((0..=m).map(|i| prob(i, j)).sum::<f32>() - expected).abs() < 1e-5, "column {j}");
+        }
+    }
 }

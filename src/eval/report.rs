@@ -2,7 +2,7 @@
 
 use serde::Serialize;
 
-use super::run::MatcherKind;
+use super::MatcherKind;
 use crate::geometry::metrics::{accuracy_at, homography_auc, matching_score, pose_auc, POSE_AUC_THRESHOLDS};
 
 #[derive(Clone, Debug, Serialize)]
@@ -92,6 +92,26 @@ pub fn summarize_homography(matcher: MatcherKind, results: &[HomographyResult]) 
     let rows: Vec<_> = results.iter().map(|r| (r.matches, r.correct, r.keypoints[0], r.ms)).collect();
     let accuracy = [1.0, 3.0, 5.0].iter().map(|&t| accuracy_at(&errors, t)).collect();
     common(matcher, &rows, homography_auc(&errors), accuracy)
+}
+
+/// The summaries and per-pair results of an evaluation run, one entry per matcher.
+#[derive(Debug, Default, Serialize)]
+pub struct Report {
+    pub summaries: Vec<Summary>,
+    /// Per-pair results by matcher name.
+    pub pairs: std::collections::BTreeMap<String, serde_json::Value>,
+}
+
+impl Report {
+    pub fn add(&mut self, kind: MatcherKind, summary: Summary, results: &impl Serialize) {
+        self.pairs.insert(kind.to_string(), serde_json::to_value(results).expect("results serialise"));
+        self.summaries.push(summary);
+    }
+
+    /// Writes the report as JSON, atomically.
+    pub fn write(&self, path: &std::path::Path) -> crate::error::Result<()> {
+        crate::output::write_atomic(path, serde_json::to_string_pretty(self).expect("serialisable").as_bytes())
+    }
 }
 
 /// The table, shaped like the paper's.

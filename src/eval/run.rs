@@ -8,7 +8,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use super::baselines::{nn_mutual, nn_ratio, Descriptors};
 use super::pairs::PosePair;
 use super::report::{HomographyResult, PoseResult};
-use crate::eager::sampler::sample_host;
+use super::MatcherKind;
 use crate::error::{Error, Result};
 use crate::geometry::essential::{pose_error, ransac_essential, recover_pose, symmetric_epipolar_distance};
 use crate::geometry::homography::{mean_corner_error, ransac_homography, transfer_error, Homography};
@@ -17,17 +17,6 @@ use crate::geometry::Mat3;
 use crate::graph::GraphKind;
 use crate::pipeline::{load_model, prepare_pair, KeypointSource, ModelSource, PreparedPair};
 use crate::runtime::{Model, RuntimeKind};
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum MatcherKind {
-    /// MAN (the model's full graph).
-    Man,
-    /// Mutual nearest neighbours on the model's own descriptors.
-    NnMutual,
-    /// Mutual nearest neighbours with Lowe's ratio test (0.8).
-    NnRatio,
-}
 
 /// Lowe's ratio for `nn-ratio`.
 pub const NN_RATIO: f32 = 0.8;
@@ -58,16 +47,18 @@ impl PairMatcher {
         kind: MatcherKind,
         source: ModelSource,
         runtime: RuntimeKind,
+        threads: usize,
         keypoints: KeypointSource<'static>,
         resize: Option<usize>,
         threshold: Option<f32>,
     ) -> Result<Self> {
         let graph = if kind == MatcherKind::Man { GraphKind::Full } else { GraphKind::Backbone };
-        Ok(Self { kind, model: load_model(source, graph, runtime, 2, threshold)?, keypoints, resize })
+        let keypoints = keypoints.resolve(&source, runtime, threads)?;
+        Ok(Self { kind, model: load_model(source, graph, runtime, threads, threshold)?, keypoints, resize })
     }
 
     pub fn match_pair(&self, images: [&Path; 2]) -> Result<PairMatches> {
-        let prepared = prepare_pair(images, &self.keypoints, self.resize)?;
+        let prepared = prepare_pair(images, self.model.layout.backbone.input_channels(), &self.keypoints, self.resize)?;
         let start = Instant::now();
         let [i0, i1] = [&prepared.resized[0].image, &prepared.resized[1].image];
         let kp = &prepared.model_keypoints;
@@ -75,12 +66,7 @@ impl PairMatcher {
             MatcherKind::Man => self.model.match_images([i0, i1], [&kp[0], &kp[1]])?.matches.pairs(),
             MatcherKind::NnMutual | MatcherKind::NnRatio => {
                 let d = self.model.config.descriptor_dim;
-                let stride = self.model.config.backbone.stride();
-                let describe = |image, kp: &[[f32; 2]]| -> Result<Vec<f32>> {
-                    let (shape, dense) = self.model.dense(image)?;
-                    Ok(sample_host(&dense, d, (shape[3], shape[2]), kp, stride))
-                };
-                let (d0, d1) = (describe(i0, &kp[0])?, describe(i1, &kp[1])?);
+                let (d0, d1) = (self.model.describe(i0, &kp[0])?, self.model.describe(i1, &kp[1])?);
                 let (a, b) = (Descriptors { values: &d0, dim: d }, Descriptors { values: &d1, dim: d });
                 let pairs =
                     if self.kind == MatcherKind::NnMutual { nn_mutual(&a, &b) } else { nn_ratio(&a, &b, NN_RATIO) };
@@ -156,17 +142,17 @@ pub fn sequence_pairs(dir: &Path) -> Result<Vec<(PathBuf, PathBuf, PathBuf)>> {
     let find_image = |k: usize| -> Option<PathBuf> {
         ["png", "ppm", "jpg", "pgm"].iter().map(|ext| dir.join(format!("img{k}.{ext}"))).find(|p| p.exists())
     };
-    let first = find_image(1).ok_or_else(|| Error::Input(format!("{}: no img1.* in the folder", dir.display())))?;
+    let first = find_image(1).ok_or_else(|| Error::data("", format!("{}: no img1.* in the folder", dir.display())))?;
     let mut pairs = Vec::new();
     for k in 2.. {
         let (Some(image), h) = (find_image(k), dir.join(format!("H1to{k}p"))) else { break };
         if !h.exists() {
-            return Err(Error::Input(format!("{}: img{k} has no H1to{k}p", dir.display())));
+            return Err(Error::data("", format!("{}: img{k} has no H1to{k}p", dir.display())));
         }
         pairs.push((first.clone(), image, h));
     }
     if pairs.is_empty() {
-        return Err(Error::Input(format!("{}: no img2.* with H1to2p", dir.display())));
+        return Err(Error::data("", format!("{}: no img2.* with H1to2p", dir.display())));
     }
     Ok(pairs)
 }

@@ -135,13 +135,12 @@ impl Homography {
             .split_whitespace()
             .map(|t| t.parse::<f64>())
             .collect::<std::result::Result<_, _>>()
-            .map_err(|e| crate::Error::Input(format!("{}: not a 3x3 homography ({e})", path.display())))?;
+            .map_err(|e| crate::Error::data("", format!("{}: not a 3x3 homography ({e})", path.display())))?;
         if values.len() != 9 || values.iter().any(|v| !v.is_finite()) {
-            return Err(crate::Error::Input(format!(
-                "{}: a homography needs 9 finite numbers, found {}",
-                path.display(),
-                values.len()
-            )));
+            return Err(crate::Error::data(
+                "",
+                format!("{}: a homography needs 9 finite numbers, found {}", path.display(), values.len()),
+            ));
         }
         let mut h = [[0.0; 3]; 3];
         for (i, v) in values.into_iter().enumerate() {

@@ -1,48 +1,34 @@
 //! final_proj and the three feature arms (SPEC §3), and the score matrices they give.
 
 use super::builder::{GraphBuilder, Value};
-use crate::config::ArmMode;
-
-/// The arm features of both images. `own`/`cross` are present for multi-arm models.
-pub struct ArmFeatures {
-    pub matched: [Value; 2],
-    pub own: Option<[Value; 2]>,
-    pub cross: Option<[Value; 2]>,
-}
+use crate::layout::{ArmFeatures, Feature};
 
 pub fn final_proj(g: &mut GraphBuilder, f: &Value) -> Value {
-    g.scoped("final_proj", |g| g.linear(f, "final_proj"))
+    let name = &g.layout().final_proj;
+    g.scoped(name.clone(), |g| g.linear(f, name))
 }
 
 /// f0 [M, D], f1 [N, D] (after final_proj) → the arm features.
-pub fn arms(g: &mut GraphBuilder, f0: &Value, f1: &Value) -> ArmFeatures {
-    let config = g.weights().config.clone();
-    let layers = config.arm_dims().len() - 1;
-    let arm = |g: &mut GraphBuilder, name: &str| -> [Value; 2] {
-        let prefix = format!("arm.{name}");
-        g.scoped(prefix.clone(), |g| [g.mlp(f0, &prefix, layers), g.mlp(f1, &prefix, layers)])
+pub fn arms(g: &mut GraphBuilder, f0: &Value, f1: &Value) -> ArmFeatures<Value> {
+    let layout = g.layout();
+    let arm = |g: &mut GraphBuilder, feature: Feature| -> Option<[Value; 2]> {
+        let mlp = layout.arm_mlp(feature)?;
+        Some(g.scoped(mlp.name.clone(), |g| [g.mlp(f0, mlp), g.mlp(f1, mlp)]))
     };
-    let matched = if config.match_arm { arm(g, "match") } else { [f0.clone(), f1.clone()] };
-    let (own, cross) = match config.arms {
-        ArmMode::Single => (None, None),
-        ArmMode::Multi => (Some(arm(g, "own")), Some(arm(g, "cross"))),
-    };
-    ArmFeatures { matched, own, cross }
+    let matched = arm(g, Feature::Matched).unwrap_or_else(|| [f0.clone(), f1.clone()]);
+    ArmFeatures { matched, own: arm(g, Feature::Own), cross: arm(g, Feature::Cross) }
 }
 
-/// The score matrices, stacked in arm order: S_match = f~A·f~Bᵀ, S_alpha = ownA·crossBᵀ,
-/// S_beta = crossA·ownBᵀ, each divided by √D → [arms, M, N].
-pub fn score_matrices(g: &mut GraphBuilder, arms: &ArmFeatures) -> Value {
+/// The score matrices, stacked in arm order: S = left(image 0) · right(image 1)ᵀ / √D for
+/// each arm of the layout (match: f~A·f~Bᵀ, alpha: ownA·crossBᵀ, beta: crossA·ownBᵀ) → [arms, M, N].
+pub fn score_matrices(g: &mut GraphBuilder, features: &ArmFeatures<Value>) -> Value {
     let d = g.weights().config.descriptor_dim;
+    let arms = &g.layout().arms;
     g.scoped("scores", |g| {
-        let mut pairs = vec![(&arms.matched[0], &arms.matched[1])];
-        if let (Some(own), Some(cross)) = (&arms.own, &arms.cross) {
-            pairs.push((&own[0], &cross[1]));
-            pairs.push((&cross[0], &own[1]));
-        }
         let mut left = Vec::new();
         let mut right = Vec::new();
-        for (a, b) in pairs {
+        for arm in arms {
+            let [a, b] = features.pair(arm.sides);
             left.push(g.unsqueeze(a, &[0]));
             right.push(g.unsqueeze(b, &[0]));
         }

@@ -8,6 +8,7 @@ use tract_onnx::pb::tensor_proto::DataType;
 use tract_onnx::pb::tensor_shape_proto::{dimension, Dimension};
 
 use crate::error::{Error, Result};
+use crate::layout::{Layout, Mlp};
 use crate::weights::{Param, Weights};
 
 /// Opsets the builder can emit. Only the reduce ops differ in this range (axes moved from an
@@ -30,7 +31,6 @@ pub enum Dim {
 pub enum Elem {
     F32,
     I64,
-    Bool,
 }
 
 impl Elem {
@@ -38,7 +38,6 @@ impl Elem {
         match self {
             Elem::F32 => DataType::Float as i32,
             Elem::I64 => DataType::Int64 as i32,
-            Elem::Bool => DataType::Bool as i32,
         }
     }
 }
@@ -47,7 +46,7 @@ impl Elem {
 pub enum Attr {
     Int(i64),
     Ints(Vec<i64>),
-    Float(f32),
+    Str(&'static str),
 }
 
 pub struct GraphBuilder<'w> {
@@ -97,11 +96,10 @@ fn ir_version(opset: i64) -> i64 {
 impl<'w> GraphBuilder<'w> {
     pub fn new(weights: &'w Weights, opset: i64) -> Result<Self> {
         if !OPSETS.contains(&opset) {
-            return Err(Error::Graph(format!(
-                "opset {opset} is not supported: choose {} to {}",
-                OPSETS.start(),
-                OPSETS.end()
-            )));
+            return Err(Error::graph(
+                "",
+                format!("opset {opset} is not supported: choose {} to {}", OPSETS.start(), OPSETS.end()),
+            ));
         }
         Ok(Self {
             opset,
@@ -117,6 +115,11 @@ impl<'w> GraphBuilder<'w> {
 
     pub fn weights(&self) -> &'w Weights {
         self.weights
+    }
+
+    /// The model's structure (SPEC §3), as `layout` derives it from the config.
+    pub fn layout(&self) -> &'w Layout {
+        &self.weights.layout
     }
 
     /// Runs `body` with every node it adds named under `name` (e.g. `gnn.3/MatMul_17`).
@@ -202,15 +205,11 @@ impl<'w> GraphBuilder<'w> {
         Value(name)
     }
 
-    /// Adds a node with one output.
+    /// Adds a node (every node here has one output). An input `Value("")` is an omitted
+    /// optional input.
     pub fn op(&mut self, op_type: &str, inputs: &[&Value], attrs: Vec<(&str, Attr)>) -> Value {
-        self.op_n(op_type, inputs, attrs, 1).remove(0)
-    }
-
-    /// Adds a node with `n` outputs.
-    pub fn op_n(&mut self, op_type: &str, inputs: &[&Value], attrs: Vec<(&str, Attr)>, n: usize) -> Vec<Value> {
         let name = self.fresh_name(op_type);
-        let outputs: Vec<String> = (0..n).map(|i| format!("{name}:{i}")).collect();
+        let output = format!("{name}:0");
         let attribute = attrs
             .into_iter()
             .map(|(key, attr)| {
@@ -218,20 +217,20 @@ impl<'w> GraphBuilder<'w> {
                 match attr {
                     Attr::Int(i) => (a.r#type, a.i) = (AttributeType::Int as i32, i),
                     Attr::Ints(v) => (a.r#type, a.ints) = (AttributeType::Ints as i32, v),
-                    Attr::Float(f) => (a.r#type, a.f) = (AttributeType::Float as i32, f),
+                    Attr::Str(s) => (a.r#type, a.s) = (AttributeType::String as i32, s.as_bytes().to_vec()),
                 }
                 a
             })
             .collect();
         self.nodes.push(pb::NodeProto {
             input: inputs.iter().map(|v| v.0.clone()).collect(),
-            output: outputs.clone(),
+            output: vec![output.clone()],
             name,
             op_type: op_type.to_string(),
             attribute,
             ..Default::default()
         });
-        outputs.into_iter().map(Value).collect()
+        Value(output)
     }
 
     pub fn finish(self, name: &str, doc: &str, metadata: Vec<(String, String)>) -> pb::ModelProto {
@@ -346,14 +345,14 @@ impl<'w> GraphBuilder<'w> {
         self.op("Gemm", &[x, &w, &b], vec![("transB", Attr::Int(1))])
     }
 
-    /// The MLP `prefix.0 … prefix.{layers-1}` with ReLU between layers, none after the last.
-    pub fn mlp(&mut self, x: &Value, prefix: &str, layers: usize) -> Value {
+    /// An MLP of the layout: ReLU between layers, none after the last.
+    pub fn mlp(&mut self, x: &Value, mlp: &Mlp) -> Value {
         let mut h = x.clone();
-        for i in 0..layers {
-            h = self.linear(&h, &format!("{prefix}.{i}"));
-            if i + 1 < layers {
+        for (i, (prefix, _, _)) in mlp.layers().enumerate() {
+            if i > 0 {
                 h = self.unary("Relu", &h);
             }
+            h = self.linear(&h, &prefix);
         }
         h
     }
@@ -366,5 +365,54 @@ fn float_tensor(name: &str, shape: &[usize], data: &[f32]) -> pb::TensorProto {
         raw_data: data.iter().flat_map(|v| v.to_le_bytes()).collect(),
         name: name.to_string(),
         ..Default::default()
+    }
+}
+
+/// Runs small graphs in tract, for the components' own tests.
+#[cfg(test)]
+pub(crate) mod testing {
+    use tract_onnx::prelude::*;
+
+    use super::{Dim, Elem, GraphBuilder, Value, DEFAULT_OPSET};
+    use crate::weights::Weights;
+
+    const DIMS: [&str; 4] = ["d0", "d1", "d2", "d3"];
+
+    /// Builds a graph on f32 `inputs` (name, shape, values) whose outputs `body` returns as
+    /// (value, rank), runs it in tract, and returns every output as f32 with its shape.
+    pub fn run(
+        weights: &Weights,
+        inputs: &[(&str, &[usize], &[f32])],
+        body: impl FnOnce(&mut GraphBuilder, &[Value]) -> Vec<(Value, usize)>,
+    ) -> Vec<(Vec<usize>, Vec<f32>)> {
+        let mut g = GraphBuilder::new(weights, DEFAULT_OPSET).unwrap();
+        let values: Vec<Value> = inputs
+            .iter()
+            .map(|(name, shape, _)| {
+                let dims: Vec<Dim> = shape.iter().map(|&d| Dim::Fixed(d as i64)).collect();
+                g.input(name, Elem::F32, &dims, "")
+            })
+            .collect();
+        for (i, (value, rank)) in body(&mut g, &values).into_iter().enumerate() {
+            let value = g.cast(&value, Elem::F32);
+            let dims: Vec<Dim> = DIMS[..rank].iter().map(|&d| Dim::Named(d)).collect();
+            g.output(&value, &format!("out{i}"), Elem::F32, &dims, "");
+        }
+        let proto = g.finish("test", "", Vec::new());
+        let plan = tract_onnx::onnx()
+            .model_for_proto_model(&proto)
+            .and_then(|m| m.into_optimized())
+            .and_then(|m| m.into_runnable())
+            .unwrap();
+        let tensors = inputs.iter().map(|(_, shape, data)| Tensor::from_shape(shape, data).unwrap().into()).collect();
+        plan.run(tensors)
+            .unwrap()
+            .iter()
+            .map(|t| (t.shape().to_vec(), t.to_plain_array_view::<f32>().unwrap().iter().copied().collect()))
+            .collect()
+    }
+
+    pub fn close(got: &[f32], expected: &[f32], tolerance: f32) -> bool {
+        got.len() == expected.len() && got.iter().zip(expected).all(|(a, b)| (a - b).abs() <= tolerance)
     }
 }

@@ -3,25 +3,24 @@
 
 use super::builder::{Attr, GraphBuilder, Value};
 use crate::config::LayerKind;
+use crate::layout::GnnLayer;
 
 /// x0 [M, D], x1 [N, D] → the features after every layer. Both images are updated from the
 /// values before the layer.
 pub fn gnn(g: &mut GraphBuilder, x0: &Value, x1: &Value) -> (Value, Value) {
-    let layers = g.weights().config.layers.clone();
     let (mut x0, mut x1) = (x0.clone(), x1.clone());
-    for (l, kind) in layers.into_iter().enumerate() {
-        let prefix = format!("gnn.{l}");
-        (x0, x1) = g.scoped(prefix.clone(), |g| {
+    for layer in &g.layout().gnn {
+        (x0, x1) = g.scoped(layer.name.clone(), |g| {
             // Each image's q, k and v come from one matmul: in a self layer the image uses its
             // own k, v; in a cross layer the other image's.
-            let p0 = g.scoped("image0", |g| project(g, &prefix, &x0));
-            let p1 = g.scoped("image1", |g| project(g, &prefix, &x1));
-            let (s0, s1) = match kind {
+            let p0 = g.scoped("image0", |g| project(g, layer, &x0));
+            let p1 = g.scoped("image1", |g| project(g, layer, &x1));
+            let (s0, s1) = match layer.kind {
                 LayerKind::SelfAttention => (&p0, &p1),
                 LayerKind::CrossAttention => (&p1, &p0),
             };
-            let y0 = g.scoped("image0", |g| update(g, &prefix, &x0, &p0.q, s0));
-            let y1 = g.scoped("image1", |g| update(g, &prefix, &x1, &p1.q, s1));
+            let y0 = g.scoped("image0", |g| update(g, layer, &x0, &p0.q, s0));
+            let y1 = g.scoped("image1", |g| update(g, layer, &x1, &p1.q, s1));
             (y0, y1)
         });
     }
@@ -39,20 +38,20 @@ struct Projections {
 /// x [K, D] → its q, k, v by one Gemm with the stacked weights [Wq/√dh; Wk; Wv] (a constant
 /// derived from the three spec parameters; the attention scale folded into Wq saves a pass
 /// over every [h, M, N] logit tensor).
-fn project(g: &mut GraphBuilder, prefix: &str, x: &Value) -> Projections {
+fn project(g: &mut GraphBuilder, layer: &GnnLayer, x: &Value) -> Projections {
     let config = &g.weights().config;
     let (d, h) = (config.descriptor_dim, config.heads);
     let dh = (d / h) as i64;
     let scale = 1.0 / (dh as f32).sqrt();
-    let part = |name: &str| {
-        let data = &g.weights().get(&format!("{prefix}.{name}")).data;
-        let factor = if name.starts_with("q.") { scale } else { 1.0 };
+    let weights = g.weights();
+    let part = |proj: &str, tensor: &str| {
+        let data = &weights.get(&format!("{}.{tensor}", layer.projection(proj))).data;
+        let factor = if proj == "q" { scale } else { 1.0 };
         data.iter().map(|v| v * factor).collect::<Vec<f32>>()
     };
-    let weight: Vec<f32> = ["q.weight", "k.weight", "v.weight"].iter().flat_map(|n| part(n)).collect();
-    let bias: Vec<f32> = ["q.bias", "k.bias", "v.bias"].iter().flat_map(|n| part(n)).collect();
-    let weight = g.derived(&format!("{prefix}.qkv.weight"), &[3 * d, d], &weight);
-    let bias = g.derived(&format!("{prefix}.qkv.bias"), &[3 * d], &bias);
+    let stacked = |tensor| ["q", "k", "v"].iter().flat_map(|proj| part(proj, tensor)).collect::<Vec<f32>>();
+    let weight = g.derived(&format!("{}.qkv.weight", layer.name), &[3 * d, d], &stacked("weight"));
+    let bias = g.derived(&format!("{}.qkv.bias", layer.name), &[3 * d], &stacked("bias"));
     let qkv = g.op("Gemm", &[x, &weight, &bias], vec![("transB", Attr::Int(1))]); // [K, 3D]
     let heads = g.reshape(&qkv, &[-1, 3, h as i64, dh]);
     let [q, k, v] = [0, 1, 2].map(|i| {
@@ -63,15 +62,15 @@ fn project(g: &mut GraphBuilder, prefix: &str, x: &Value) -> Projections {
 }
 
 /// x ← x + Wm2 · ReLU(Wm1 · [x ; attention(q, source)]).
-fn update(g: &mut GraphBuilder, prefix: &str, x: &Value, q: &Value, source: &Projections) -> Value {
-    let message = attention(g, prefix, q, source);
+fn update(g: &mut GraphBuilder, layer: &GnnLayer, x: &Value, q: &Value, source: &Projections) -> Value {
+    let message = attention(g, layer, q, source);
     let both = g.concat(&[x, &message], -1);
-    let delta = g.mlp(&both, &format!("{prefix}.mlp"), 2);
+    let delta = g.mlp(&both, &layer.mlp);
     g.add(x, &delta)
 }
 
 /// Multi-head attention of q (pre-scaled) over the source's k, v, heads merged: [M, D].
-fn attention(g: &mut GraphBuilder, prefix: &str, q: &Value, source: &Projections) -> Value {
+fn attention(g: &mut GraphBuilder, layer: &GnnLayer, q: &Value, source: &Projections) -> Value {
     let d = g.weights().config.descriptor_dim as i64;
     let logits = g.matmul(q, &source.k); // already scaled by 1/√dh through Wq
     let prob = g.op("Softmax", &[&logits], vec![("axis", Attr::Int(-1))]);
@@ -81,5 +80,5 @@ fn attention(g: &mut GraphBuilder, prefix: &str, q: &Value, source: &Projections
     let heads_t = g.matmul(&source.vt, &prob_t); // [h, dh, M]
     let heads = g.transpose(&heads_t, &[2, 0, 1]); // [M, h, dh]
     let merged = g.reshape(&heads, &[-1, d]);
-    g.linear(&merged, &format!("{prefix}.merge"))
+    g.linear(&merged, &layer.projection("merge"))
 }

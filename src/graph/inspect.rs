@@ -42,7 +42,8 @@ fn type_string(info: &pb::ValueInfoProto) -> String {
 }
 
 pub fn summarize(bytes: &[u8], origin: &str) -> Result<Summary> {
-    let model = pb::ModelProto::decode(bytes).map_err(|e| Error::Graph(format!("{origin}: not an ONNX file ({e})")))?;
+    let model =
+        pb::ModelProto::decode(bytes).map_err(|e| Error::graph("", format!("{origin}: not an ONNX file ({e})")))?;
     let graph = model.graph.unwrap_or_default();
     let mut op_counts = BTreeMap::new();
     for node in &graph.node {

@@ -6,12 +6,14 @@ use tract_onnx::pb;
 use super::builder::{Dim, Elem, GraphBuilder, Value, DEFAULT_OPSET};
 use super::sinkhorn::SinkhornForm;
 use super::{arms, aux, backbone, gnn, kenc, matcher, sampler, sinkhorn};
+use crate::choice::{named_choices, Choice};
 use crate::config::ArmMode;
 use crate::error::{Error, Result};
-use crate::weights::{aux_heads, Weights, CONFIG_KEY};
+use crate::layout::io;
+use crate::weights::{Weights, CONFIG_KEY};
 
 /// Which graph of SPEC §4 to emit.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum GraphKind {
     /// Images and keypoints in, matches out.
     Full,
@@ -21,15 +23,7 @@ pub enum GraphKind {
     Backbone,
 }
 
-impl GraphKind {
-    pub fn name(self) -> &'static str {
-        match self {
-            GraphKind::Full => "full",
-            GraphKind::Matcher => "matcher",
-            GraphKind::Backbone => "backbone",
-        }
-    }
-}
+named_choices!(GraphKind, "graph kind", { Full => "full", Matcher => "matcher", Backbone => "backbone" });
 
 #[derive(Clone, Debug)]
 pub struct ExportOptions {
@@ -65,34 +59,46 @@ pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::Mod
     let config = &weights.config;
     let iterations = options.sinkhorn_iterations.unwrap_or(config.sinkhorn_iterations);
     if iterations == 0 {
-        return Err(Error::Graph("--sinkhorn-iters must be at least 1".into()));
+        return Err(Error::graph("", "--sinkhorn-iters must be at least 1"));
     }
     if options.graph == GraphKind::Backbone && (options.with_aux || options.with_log_assignment) {
-        return Err(Error::Graph("the backbone graph has no log_assignment or auxiliary outputs".into()));
+        return Err(Error::graph("", "the backbone graph has no log_assignment or auxiliary outputs"));
     }
-    if options.with_aux && aux_heads(config).is_empty() {
-        return Err(Error::Graph("--with-aux: this model has no auxiliary heads".into()));
+    if options.with_aux && weights.layout.aux.is_empty() {
+        return Err(Error::graph("", "--with-aux: this model has no auxiliary heads"));
     }
     let mut g = GraphBuilder::new(weights, options.opset)?;
     let d = config.descriptor_dim as i64;
-    let image_dims = |h, w| [Dim::Fixed(1), Dim::Fixed(1), Dim::Named(h), Dim::Named(w)];
+    let backbone_layout = &weights.layout.backbone;
+    let channels = backbone_layout.input_channels() as i64;
+    let stride = backbone_layout.stride();
+    let image_dims = |h, w| [Dim::Fixed(1), Dim::Fixed(channels), Dim::Named(h), Dim::Named(w)];
     let keypoint_doc = "keypoint coordinates (x, y) in pixels, (0, 0) the centre of the top-left pixel";
-    let image_doc = "grayscale image in [0, 1]";
+    let image_doc = if channels == 1 { "grayscale image in [0, 1]" } else { "RGB image in [0, 1]" };
+    let min_side = stride.max(1);
     let doc = match options.graph {
         GraphKind::Backbone => {
-            let image = g.input("image", Elem::F32, &image_dims("H", "W"), image_doc);
-            let dense = backbone::backbone(&mut g, &image);
+            let image = g.input(io::IMAGE, Elem::F32, &image_dims("H", "W"), image_doc);
+            let out = backbone::backbone(&mut g, &image);
             let dims = [Dim::Fixed(1), Dim::Fixed(d), Dim::Named("Hs"), Dim::Named("Ws")];
-            g.output(&dense, "dense", Elem::F32, &dims, "dense descriptors, L2-normalised per pixel");
-            "MAN backbone graph: image [1, 1, H, W] -> dense [1, D, H/8, W/8]. Needs H, W >= 8.".to_string()
+            g.output(&out.dense, io::DENSE, Elem::F32, &dims, "dense descriptors, L2-normalised per pixel");
+            if let Some(score) = &out.score {
+                let dims = [Dim::Fixed(1), Dim::Fixed(1), Dim::Named("H"), Dim::Named("W")];
+                g.output(score, io::SCORE, Elem::F32, &dims, "keypoint score map in [0, 1]");
+            }
+            format!(
+                "MAN backbone graph: image [1, {channels}, H, W] -> dense [1, D, H/{stride}, W/{stride}]{}. \
+                 Needs H, W >= {min_side}.",
+                if out.score.is_some() { " and score [1, 1, H, W]" } else { "" }
+            )
         }
         GraphKind::Full => {
-            let image0 = g.input("image0", Elem::F32, &image_dims("H0", "W0"), image_doc);
-            let image1 = g.input("image1", Elem::F32, &image_dims("H1", "W1"), image_doc);
-            let kp0 = keypoints_input(&mut g, "keypoints0", "M", keypoint_doc);
-            let kp1 = keypoints_input(&mut g, "keypoints1", "N", keypoint_doc);
+            let image0 = g.input(io::IMAGES[0], Elem::F32, &image_dims("H0", "W0"), image_doc);
+            let image1 = g.input(io::IMAGES[1], Elem::F32, &image_dims("H1", "W1"), image_doc);
+            let kp0 = keypoints_input(&mut g, io::KEYPOINTS[0], "M", keypoint_doc);
+            let kp1 = keypoints_input(&mut g, io::KEYPOINTS[1], "N", keypoint_doc);
             let sides = [(&image0, &kp0), (&image1, &kp1)].map(|(image, kp)| {
-                let dense = backbone::backbone(&mut g, image);
+                let dense = backbone::backbone(&mut g, image).dense;
                 let descriptors = sampler::sample_descriptors(&mut g, &dense, kp);
                 (descriptors, image_size(&mut g, image))
             });
@@ -102,18 +108,19 @@ pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::Mod
                 "MAN full graph ({iterations} Sinkhorn iterations): images and keypoints in, \
                  matches out. Needs M >= 1 and N >= 1 keypoints (ArgMax over an empty axis fails \
                  in ONNX runtimes; the man runtime answers M = 0 or N = 0 itself) and images of \
-                 at least 8x8 pixels."
+                 at least {min_side}x{min_side} pixels."
             )
         }
         GraphKind::Matcher => {
-            let kp0 = keypoints_input(&mut g, "keypoints0", "M", keypoint_doc);
-            let kp1 = keypoints_input(&mut g, "keypoints1", "N", keypoint_doc);
+            let kp0 = keypoints_input(&mut g, io::KEYPOINTS[0], "M", keypoint_doc);
+            let kp1 = keypoints_input(&mut g, io::KEYPOINTS[1], "N", keypoint_doc);
             let desc_doc = "descriptors sampled from the backbone's dense map, L2-normalised";
-            let desc0 = g.input("descriptors0", Elem::F32, &[Dim::Fixed(1), Dim::Named("M"), Dim::Fixed(d)], desc_doc);
-            let desc1 = g.input("descriptors1", Elem::F32, &[Dim::Fixed(1), Dim::Named("N"), Dim::Fixed(d)], desc_doc);
+            let desc_dims = |k| [Dim::Fixed(1), Dim::Named(k), Dim::Fixed(d)];
+            let desc0 = g.input(io::DESCRIPTORS[0], Elem::F32, &desc_dims("M"), desc_doc);
+            let desc1 = g.input(io::DESCRIPTORS[1], Elem::F32, &desc_dims("N"), desc_doc);
             let size_dims = [Dim::Fixed(1), Dim::Fixed(2)];
-            let size0 = g.input("image_size0", Elem::F32, &size_dims, "(W, H) of image 0");
-            let size1 = g.input("image_size1", Elem::F32, &size_dims, "(W, H) of image 1");
+            let size0 = g.input(io::IMAGE_SIZES[0], Elem::F32, &size_dims, "(W, H) of image 0");
+            let size1 = g.input(io::IMAGE_SIZES[1], Elem::F32, &size_dims, "(W, H) of image 1");
             let desc0 = g.reshape(&desc0, &[-1, d]);
             let desc1 = g.reshape(&desc1, &[-1, d]);
             matcher_core(&mut g, [&kp0, &kp1], [&desc0, &desc1], [&size0, &size1], iterations, options);
@@ -139,7 +146,7 @@ fn keypoints_input(g: &mut GraphBuilder, name: &str, count: &'static str, doc: &
     g.reshape(&kp, &[-1, 2])
 }
 
-/// (W, H) of an image [1, 1, H, W], as [1, 2].
+/// (W, H) of an image [1, C, H, W], as [1, 2].
 fn image_size(g: &mut GraphBuilder, image: &Value) -> Value {
     let dims = g.shape_f32(image);
     let wh = g.const_i64(&[3, 2]);
@@ -156,7 +163,7 @@ fn matcher_core(
     iterations: usize,
     options: &ExportOptions,
 ) {
-    let config = g.weights().config.clone();
+    let config = &g.weights().config;
     let [x0, x1] = [0, 1].map(|i| {
         let pn = kenc::normalize_keypoints(g, keypoints[i], image_sizes[i]);
         let encoded = kenc::keypoint_encoder(g, &pn);
@@ -178,16 +185,16 @@ fn matcher_core(
     let m = |count| [Dim::Fixed(1), Dim::Named(count)];
     let index_doc = "index of the match in the other image, -1 if unmatched";
     let score_doc = "match confidence (minimum over the arms), 0 if unmatched";
-    g.output(&matches.matches0, "matches0", Elem::I64, &m("M"), index_doc);
-    g.output(&matches.matches1, "matches1", Elem::I64, &m("N"), index_doc);
-    g.output(&matches.scores0, "matching_scores0", Elem::F32, &m("M"), score_doc);
-    g.output(&matches.scores1, "matching_scores1", Elem::F32, &m("N"), score_doc);
+    g.output(&matches.matches0, io::MATCHES[0], Elem::I64, &m("M"), index_doc);
+    g.output(&matches.matches1, io::MATCHES[1], Elem::I64, &m("N"), index_doc);
+    g.output(&matches.scores0, io::MATCHING_SCORES[0], Elem::F32, &m("M"), score_doc);
+    g.output(&matches.scores1, io::MATCHING_SCORES[1], Elem::F32, &m("N"), score_doc);
     if options.with_log_assignment {
         let p = g.unsqueeze(&log_assignment, &[0]);
-        let arms = Dim::Fixed(config.arm_names().len() as i64);
+        let arms = Dim::Fixed(g.layout().arms.len() as i64);
         let dims = [Dim::Fixed(1), arms, Dim::Named("M+1"), Dim::Named("N+1")];
         let doc = "log assignment per arm (match, alpha, beta), dustbins last";
-        g.output(&p, "log_assignment", Elem::F32, &dims, doc);
+        g.output(&p, io::LOG_ASSIGNMENT, Elem::F32, &dims, doc);
     }
     if options.with_aux {
         for (name, value) in aux::aux_heads(g, &features) {

@@ -88,3 +88,35 @@ fn intersect_side(g: &mut GraphBuilder, matches: &Value, scores: &Value) -> (Val
     let min_score = g.reduce("ReduceMin", scores, &[0], true);
     (g.op("Where", &[&keep, &index, &unmatched], vec![]), g.op("Where", &[&keep, &min_score, &zero], vec![]))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::ModelConfig;
+    use crate::graph::builder::testing::{close, run};
+    use crate::weights::Weights;
+
+    /// Three arms on M = N = 2 with threshold 0.5: 0↔0 is mutual and above it in every arm;
+    /// 1↔1 is mutual everywhere but falls below it in the second arm, so the intersection
+    /// keeps only 0↔0, scored by the arms' minimum 0.55.
+    #[test]
+    fn mutual_matches_above_threshold_in_every_arm_survive() {
+        let mut weights = Weights::init(&ModelConfig::preset("tiny").unwrap(), 0).unwrap();
+        weights.set_match_threshold(0.5).unwrap();
+        let arms = [[[0.7, 0.1], [0.1, 0.6]], [[0.8, 0.1], [0.1, 0.4]], [[0.55, 0.2], [0.1, 0.9]]];
+        let p: Vec<f32> = arms
+            .iter()
+            .flat_map(|arm| (0..9).map(move |k| if k / 3 < 2 && k % 3 < 2 { arm[k / 3][k % 3] } else { 0.01f32 }))
+            .map(f32::ln)
+            .collect();
+        let out = run(&weights, &[("p", &[3, 3, 3], &p)], |g, x| {
+            let per_arm = mutual_matches(g, &x[0]);
+            let m = intersect(g, &per_arm);
+            vec![(m.matches0, 1), (m.matches1, 1), (m.scores0, 1), (m.scores1, 1)]
+        });
+        assert_eq!(out[0].1, vec![0.0, -1.0], "matches0");
+        assert_eq!(out[1].1, vec![0.0, -1.0], "matches1");
+        assert!(close(&out[2].1, &[0.55, 0.0], 1e-6), "scores0 {:?}", out[2].1);
+        assert!(close(&out[3].1, &[0.55, 0.0], 1e-6), "scores1 {:?}", out[3].1);
+    }
+}

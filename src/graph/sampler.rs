@@ -7,9 +7,8 @@ use super::builder::{Elem, GraphBuilder, Value};
 /// dense [1, D, h, w], keypoints [M, 2] in image pixels → descriptors [M, D], L2-normalised.
 /// Map position u = (x + 0.5)/s − 0.5; corners outside the map contribute zero.
 pub fn sample_descriptors(g: &mut GraphBuilder, dense: &Value, keypoints: &Value) -> Value {
-    let config = g.weights().config.clone();
-    let d = config.descriptor_dim as i64;
-    let stride = config.backbone.stride() as f32;
+    let d = g.weights().config.descriptor_dim as i64;
+    let stride = g.layout().backbone.stride() as f32;
     g.scoped("sampler", |g| {
         let dims = g.shape_f32(dense);
         let h_idx = g.const_i64(&[2]);
@@ -70,4 +69,32 @@ fn clamp_to_map(g: &mut GraphBuilder, c: &Value, max: &Value) -> (Value, Value) 
     let inside = g.op("Equal", &[c, &clamped], vec![]);
     let inside = g.cast(&inside, Elem::F32);
     (clamped, inside)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::ModelConfig;
+    use crate::graph::builder::testing::{close, run};
+    use crate::weights::Weights;
+
+    /// Stride 8: pixel (7.5, 3.5) sits at map position u = (7.5 + 0.5)/8 − 0.5 = 0.5,
+    /// v = (3.5 + 0.5)/8 − 0.5 = 0, halfway between map pixels (0, 0) and (1, 0).
+    #[test]
+    fn bilinear_tap_at_a_known_sub_pixel_position() {
+        let weights = Weights::init(&ModelConfig::preset("tiny").unwrap(), 0).unwrap();
+        // D = 64 channels on a 2×3 map: channel 0 row 0 = [0, 4, 9], channel 1 row 0 =
+        // [3, 3, 9], every other channel 0.
+        let d = weights.config.descriptor_dim;
+        let mut dense = vec![0f32; d * 6];
+        dense[..12].copy_from_slice(&[0.0, 4.0, 9.0, 9.0, 9.0, 9.0, 3.0, 3.0, 9.0, 9.0, 9.0, 9.0]);
+        let out = run(&weights, &[("dense", &[1, d, 2, 3], &dense), ("kp", &[1, 2], &[7.5, 3.5])], |g, x| {
+            vec![(sample_descriptors(g, &x[0], &x[1]), 2)]
+        });
+        // (0.5·0 + 0.5·4, 0.5·3 + 0.5·3) = (2, 3), L2-normalised.
+        let norm = 13f32.sqrt();
+        let mut expected = vec![0f32; d];
+        (expected[0], expected[1]) = (2.0 / norm, 3.0 / norm);
+        assert!(close(&out[0].1, &expected, 1e-6), "{:?}", out[0].1);
+    }
 }

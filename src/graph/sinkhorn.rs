@@ -22,12 +22,12 @@ pub struct Transport {
 /// scores [A, M, N] → Z [A, M+1, N+1] with each arm's `bin_score` in the extra row, column
 /// and corner, and the marginals.
 pub fn add_dustbins(g: &mut GraphBuilder, scores: &Value) -> Transport {
-    let arms = g.weights().config.arm_names();
+    let arms = &g.layout().arms;
     g.scoped("dustbins", |g| {
         let bins: Vec<Value> = arms
             .iter()
             .map(|arm| {
-                let bin = g.param(&format!("sinkhorn.{arm}.bin_score"));
+                let bin = g.param(&arm.bin_score());
                 g.reshape(&bin, &[1, 1, 1])
             })
             .collect();
@@ -104,7 +104,7 @@ pub fn sinkhorn(g: &mut GraphBuilder, transport: &Transport, iterations: usize, 
 /// log updates become a = mu / (K·b), b = nu / (Kᵀ·a) with u = log a − c, v = v0 + log b:
 /// the same iterates as the log form, exactly in real arithmetic.
 pub fn scaling_sinkhorn(g: &mut GraphBuilder, transport: &Transport, iterations: usize, block: usize) -> Value {
-    let arms = g.weights().config.arm_names().len() as i64;
+    let arms = g.layout().arms.len() as i64;
     let Transport { z, log_mu, log_nu, norm } = transport;
     g.scoped("sinkhorn", |g| {
         let mu = g.unary("Exp", log_mu); // [1, M+1, 1]
@@ -163,7 +163,7 @@ pub fn scaling_sinkhorn(g: &mut GraphBuilder, transport: &Transport, iterations:
 /// Transport → log assignment P = Z + u + v + log(M+N) [A, M+1, N+1] after `iterations`
 /// updates `u = log_mu − LSE_j(Z + v)`, `v = log_nu − LSE_i(Z + u)` from u = v = 0.
 pub fn log_sinkhorn(g: &mut GraphBuilder, transport: &Transport, iterations: usize) -> Value {
-    let arms = g.weights().config.arm_names().len() as i64;
+    let arms = g.layout().arms.len() as i64;
     let Transport { z, log_mu, log_nu, norm } = transport;
     g.scoped("sinkhorn", |g| {
         let zt = g.transpose(z, &[0, 2, 1]);
@@ -192,4 +192,39 @@ pub fn log_sinkhorn(g: &mut GraphBuilder, transport: &Transport, iterations: usi
         let p = g.add(&p, &v_row);
         g.sub(&p, norm)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::ModelConfig;
+    use crate::graph::builder::testing::{close, run};
+    use crate::weights::Weights;
+
+    /// Rows of exp(P) / (M + N) sum to μ and columns to ν (SPEC §3): 1/(M+N) for keypoints,
+    /// N/(M+N) and M/(M+N) for the dustbins.
+    #[test]
+    fn assignments_have_the_spec_marginals_in_both_forms() {
+        let weights = Weights::init(&ModelConfig::preset("tiny-single").unwrap(), 0).unwrap();
+        let (m, n) = (3usize, 4usize);
+        let scores: Vec<f32> = (0..m * n).map(|k| ((k * 7) % 5) as f32 - 2.0).collect();
+        for form in [SinkhornForm::Log, SinkhornForm::Scaling { block: 7 }] {
+            let out = run(&weights, &[("scores", &[1, m, n], &scores)], |g, x| {
+                let transport = add_dustbins(g, &x[0]);
+                vec![(sinkhorn(g, &transport, 200, form), 3)]
+            });
+            let (shape, p) = &out[0];
+            assert_eq!(shape, &[1, m + 1, n + 1]);
+            let k = (m + n) as f32;
+            let prob = |i: usize, j: usize| p[i * (n + 1) + j].exp() / k;
+            let rows: Vec<f32> = (0..=m).map(|i| (0..=n).map(|j| prob(i, j)).sum()).collect();
+            let cols: Vec<f32> = (0..=n).map(|j| (0..=m).map(|i| prob(i, j)).sum()).collect();
+            let mut mu = vec![1.0 / k; m];
+            mu.push(n as f32 / k);
+            let mut nu = vec![1.0 / k; n];
+            nu.push(m as f32 / k);
+            assert!(close(&rows, &mu, 1e-5), "{form:?}: rows {rows:?}, μ {mu:?}");
+            assert!(close(&cols, &nu, 1e-5), "{form:?}: columns {cols:?}, ν {nu:?}");
+        }
+    }
 }

@@ -12,11 +12,14 @@ use std::collections::BTreeMap;
 use prost::Message;
 use tract_onnx::pb;
 
+use crate::choice::{named_choices, Choice};
 use crate::config::ModelConfig;
+use crate::eager::sampler::sample_host;
 use crate::error::{Error, Result};
 use crate::graph::man::GRAPH_KEY;
 use crate::graph::GraphKind;
-use crate::image::{validate_keypoints, GrayImage};
+use crate::image::{validate_keypoints, Image};
+use crate::layout::{io, Layout};
 use crate::matches::Matches;
 use crate::weights::CONFIG_KEY;
 
@@ -50,17 +53,19 @@ pub trait Engine: Send + Sync {
 
     /// Runs the graph once, timing every node.
     fn profile(&self, _inputs: Vec<Input>) -> Result<Vec<NodeTime>> {
-        Err(Error::Runtime("per-node profiles are only available with tract".into()))
+        Err(Error::runtime("", "per-node profiles are only available with tract"))
     }
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum RuntimeKind {
     /// tract, pure Rust.
     Tract,
     /// onnxruntime, loaded from its shared library (build with `--features ort`).
     Ort,
 }
+
+named_choices!(RuntimeKind, "runtime", { Tract => "tract", Ort => "ort" });
 
 /// What a graph run returns beyond the matches, when the graph was exported with it.
 #[derive(Clone, Debug, Default)]
@@ -72,10 +77,21 @@ pub struct GraphOutputs {
     pub aux: BTreeMap<String, Vec<f32>>,
 }
 
+/// What a backbone graph gives for one image.
+#[derive(Clone, Debug)]
+pub struct DenseMaps {
+    /// [1, D, h, w].
+    pub shape: Vec<usize>,
+    pub dense: Vec<f32>,
+    /// The keypoint score map [1, 1, H, W] of backbones that have one (`alike`).
+    pub score: Option<Vec<f32>>,
+}
+
 /// An exported MAN graph, loaded into a runtime.
 pub struct Model {
     pub kind: GraphKind,
     pub config: ModelConfig,
+    pub layout: Layout,
     output_names: Vec<String>,
     engine: Box<dyn Engine>,
 }
@@ -88,17 +104,12 @@ fn describe(proto: &pb::ModelProto, origin: &str) -> Result<(GraphKind, ModelCon
             .iter()
             .find(|p| p.key == key)
             .map(|p| p.value.clone())
-            .ok_or_else(|| Error::Graph(format!("{origin}: no `{key}` in the ONNX metadata: not a MAN graph")))
+            .ok_or_else(|| Error::graph("", format!("{origin}: no `{key}` in the ONNX metadata: not a MAN graph")))
     };
-    let kind = match meta(GRAPH_KEY)?.as_str() {
-        "full" => GraphKind::Full,
-        "matcher" => GraphKind::Matcher,
-        "backbone" => GraphKind::Backbone,
-        other => return Err(Error::Graph(format!("{origin}: unknown graph kind `{other}`"))),
-    };
+    let kind: GraphKind = meta(GRAPH_KEY)?.parse().map_err(|e: Error| Error::graph(origin, e.to_string()))?;
     let config = ModelConfig::from_json(&meta(CONFIG_KEY)?)
-        .map_err(|e| Error::Graph(format!("{origin}: embedded config: {e}")))?;
-    let graph = proto.graph.as_ref().ok_or_else(|| Error::Graph(format!("{origin}: no graph")))?;
+        .map_err(|e| Error::graph("", format!("{origin}: embedded config: {e}")))?;
+    let graph = proto.graph.as_ref().ok_or_else(|| Error::graph("", format!("{origin}: no graph")))?;
     let outputs = graph.output.iter().map(|o| o.name.clone()).collect();
     Ok((kind, config, outputs))
 }
@@ -107,13 +118,14 @@ impl Model {
     /// Loads ONNX bytes into a runtime; `origin` names the source in errors.
     pub fn from_bytes(bytes: &[u8], origin: &str, runtime: RuntimeKind, threads: usize) -> Result<Self> {
         let proto =
-            pb::ModelProto::decode(bytes).map_err(|e| Error::Graph(format!("{origin}: not an ONNX file ({e})")))?;
+            pb::ModelProto::decode(bytes).map_err(|e| Error::graph("", format!("{origin}: not an ONNX file ({e})")))?;
         let (kind, config, output_names) = describe(&proto, origin)?;
         let engine: Box<dyn Engine> = match runtime {
             RuntimeKind::Tract => Box::new(tract::TractEngine::new(&proto, origin, threads)?),
             RuntimeKind::Ort => ort_engine(bytes, origin, threads)?,
         };
-        Ok(Self { kind, config, output_names, engine })
+        let layout = Layout::new(&config);
+        Ok(Self { kind, config, layout, output_names, engine })
     }
 
     pub fn load(path: &std::path::Path, runtime: RuntimeKind, threads: usize) -> Result<Self> {
@@ -123,30 +135,29 @@ impl Model {
 
     fn expect_kind(&self, kind: GraphKind) -> Result<()> {
         if self.kind != kind {
-            return Err(Error::Input(format!(
-                "this is a {} graph; the call needs a {} graph",
-                self.kind.name(),
-                kind.name()
-            )));
+            return Err(Error::graph(
+                "",
+                format!("this is a {} graph; the call needs a {} graph", self.kind.name(), kind.name()),
+            ));
         }
         Ok(())
     }
 
     /// Full graph: images and keypoints → matches.
-    pub fn match_images(&self, images: [&GrayImage; 2], keypoints: [&[[f32; 2]]; 2]) -> Result<GraphOutputs> {
+    pub fn match_images(&self, images: [&Image; 2], keypoints: [&[[f32; 2]]; 2]) -> Result<GraphOutputs> {
         self.expect_kind(GraphKind::Full)?;
-        images[0].validate("image0")?;
-        images[1].validate("image1")?;
-        validate_keypoints(keypoints[0], "keypoints0")?;
-        validate_keypoints(keypoints[1], "keypoints1")?;
+        for i in 0..2 {
+            images[i].validate(io::IMAGES[i])?;
+            validate_keypoints(keypoints[i], io::KEYPOINTS[i])?;
+        }
         if let Some(empty) = self.empty_result(keypoints) {
             return Ok(empty);
         }
         let inputs = vec![
-            image_input("image0", images[0]),
-            image_input("image1", images[1]),
-            keypoint_input("keypoints0", keypoints[0]),
-            keypoint_input("keypoints1", keypoints[1]),
+            self.image_input(io::IMAGES[0], images[0]),
+            self.image_input(io::IMAGES[1], images[1]),
+            keypoint_input(io::KEYPOINTS[0], keypoints[0]),
+            keypoint_input(io::KEYPOINTS[1], keypoints[1]),
         ];
         self.collect(self.engine.run(inputs)?)
     }
@@ -187,13 +198,12 @@ impl Model {
         self.expect_kind(GraphKind::Matcher)?;
         let d = self.config.descriptor_dim;
         for (i, (kp, desc)) in keypoints.iter().zip(descriptors).enumerate() {
-            validate_keypoints(kp, &format!("keypoints{i}"))?;
+            validate_keypoints(kp, io::KEYPOINTS[i])?;
             if desc.len() != kp.len() * d {
-                return Err(Error::Input(format!(
-                    "descriptors{i}: {} values for {} keypoints of width {d}",
-                    desc.len(),
-                    kp.len()
-                )));
+                return Err(Error::graph(
+                    "",
+                    format!("{}: {} values for {} keypoints of width {d}", io::DESCRIPTORS[i], desc.len(), kp.len()),
+                ));
             }
         }
         if keypoints[0].is_empty() || keypoints[1].is_empty() {
@@ -203,32 +213,51 @@ impl Model {
             |name, i: usize| Input { name, shape: vec![1, keypoints[i].len(), d], data: descriptors[i].to_vec() };
         let size = |name, (w, h): (f32, f32)| Input { name, shape: vec![1, 2], data: vec![w, h] };
         let inputs = vec![
-            keypoint_input("keypoints0", keypoints[0]),
-            keypoint_input("keypoints1", keypoints[1]),
-            desc("descriptors0", 0),
-            desc("descriptors1", 1),
-            size("image_size0", image_sizes[0]),
-            size("image_size1", image_sizes[1]),
+            keypoint_input(io::KEYPOINTS[0], keypoints[0]),
+            keypoint_input(io::KEYPOINTS[1], keypoints[1]),
+            desc(io::DESCRIPTORS[0], 0),
+            desc(io::DESCRIPTORS[1], 1),
+            size(io::IMAGE_SIZES[0], image_sizes[0]),
+            size(io::IMAGE_SIZES[1], image_sizes[1]),
         ];
         Ok(Some(inputs))
     }
 
-    /// Backbone graph: image → dense map ([1, D, h, w], values).
-    pub fn dense(&self, image: &GrayImage) -> Result<(Vec<usize>, Vec<f32>)> {
+    /// Backbone graph: image → dense map and, for backbones that have one, the score map.
+    pub fn dense(&self, image: &Image) -> Result<DenseMaps> {
         self.expect_kind(GraphKind::Backbone)?;
-        image.validate("image")?;
-        let mut outputs = self.engine.run(vec![image_input("image", image)])?;
-        match outputs.remove("dense") {
-            Some(Output::F32(shape, values)) => Ok((shape, values)),
-            _ => Err(Error::Runtime("the backbone graph gave no f32 `dense` output".into())),
+        image.validate(io::IMAGE)?;
+        let mut outputs = self.engine.run(vec![self.image_input(io::IMAGE, image)])?;
+        let score = match outputs.remove(io::SCORE) {
+            Some(Output::F32(_, values)) => Some(values),
+            _ => None,
+        };
+        match outputs.remove(io::DENSE) {
+            Some(Output::F32(shape, dense)) => Ok(DenseMaps { shape, dense, score }),
+            _ => Err(Error::runtime("", format!("the backbone graph gave no f32 `{}` output", io::DENSE))),
         }
     }
 
+    /// Backbone graph: descriptors [K·D] row-major sampled at the keypoints (SPEC §2).
+    pub fn describe(&self, image: &Image, keypoints: &[[f32; 2]]) -> Result<Vec<f32>> {
+        validate_keypoints(keypoints, io::KEYPOINTS[0])?;
+        let maps = self.dense(image)?;
+        let (stride, d) = (self.layout.backbone.stride(), self.config.descriptor_dim);
+        Ok(sample_host(&maps.dense, d, (maps.shape[3], maps.shape[2]), keypoints, stride))
+    }
+
     /// Backbone graph, as `dense`, timing every node (tract only).
-    pub fn profile_dense(&self, image: &GrayImage) -> Result<Vec<NodeTime>> {
+    pub fn profile_dense(&self, image: &Image) -> Result<Vec<NodeTime>> {
         self.expect_kind(GraphKind::Backbone)?;
-        image.validate("image")?;
-        self.engine.profile(vec![image_input("image", image)])
+        image.validate(io::IMAGE)?;
+        self.engine.profile(vec![self.image_input(io::IMAGE, image)])
+    }
+
+    /// An image input [1, C, H, W] in the backbone's channels.
+    fn image_input(&self, name: &'static str, image: &Image) -> Input {
+        let channels = self.layout.backbone.input_channels();
+        let data = image.planes(channels).into_owned();
+        Input { name, shape: vec![1, channels, image.height, image.width], data }
     }
 
     /// M = 0 or N = 0: nothing can match, and ArgMax over an empty axis would fail.
@@ -240,31 +269,33 @@ impl Model {
         let aux = self
             .output_names
             .iter()
-            .filter(|name| name.starts_with("overlap") || name.starts_with("depth_"))
-            .map(|name| (name.clone(), vec![0.0; if name.ends_with('0') { m } else { n }]))
+            .flat_map(|name| {
+                self.layout.aux.iter().flat_map(|h| h.outputs.iter().zip([m, n])).find(|(o, _)| *o == name)
+            })
+            .map(|(name, count)| (name.to_string(), vec![0.0; count]))
             .collect();
         Some(GraphOutputs { matches: Matches::unmatched(m, n), log_assignment: None, aux })
     }
 
     fn collect(&self, mut outputs: BTreeMap<String, Output>) -> Result<GraphOutputs> {
         let mut take = |name: &str| {
-            outputs.remove(name).ok_or_else(|| Error::Runtime(format!("the graph has no output `{name}`")))
+            outputs.remove(name).ok_or_else(|| Error::runtime("", format!("the graph has no output `{name}`")))
         };
         let ints = |o: Output| match o {
             Output::I64(_, v) => Ok(v),
-            Output::F32(..) => Err(Error::Runtime("expected an i64 output".into())),
+            Output::F32(..) => Err(Error::runtime("", "expected an i64 output")),
         };
         let floats = |o: Output| match o {
             Output::F32(shape, v) => Ok((shape, v)),
-            Output::I64(..) => Err(Error::Runtime("expected an f32 output".into())),
+            Output::I64(..) => Err(Error::runtime("", "expected an f32 output")),
         };
         let matches = Matches {
-            matches0: ints(take("matches0")?)?,
-            matches1: ints(take("matches1")?)?,
-            scores0: floats(take("matching_scores0")?)?.1,
-            scores1: floats(take("matching_scores1")?)?.1,
+            matches0: ints(take(io::MATCHES[0])?)?,
+            matches1: ints(take(io::MATCHES[1])?)?,
+            scores0: floats(take(io::MATCHING_SCORES[0])?)?.1,
+            scores1: floats(take(io::MATCHING_SCORES[1])?)?.1,
         };
-        let log_assignment = outputs.remove("log_assignment").map(floats).transpose()?;
+        let log_assignment = outputs.remove(io::LOG_ASSIGNMENT).map(floats).transpose()?;
         let aux = outputs.into_iter().map(|(k, o)| Ok((k, floats(o)?.1))).collect::<Result<_>>()?;
         Ok(GraphOutputs { matches, log_assignment, aux })
     }
@@ -277,13 +308,7 @@ fn ort_engine(bytes: &[u8], origin: &str, threads: usize) -> Result<Box<dyn Engi
 
 #[cfg(not(feature = "ort"))]
 fn ort_engine(_: &[u8], _: &str, _: usize) -> Result<Box<dyn Engine>> {
-    Err(Error::Runtime(
-        "this man was built without onnxruntime: rebuild with `cargo build --release --features ort`".into(),
-    ))
-}
-
-fn image_input(name: &'static str, image: &GrayImage) -> Input {
-    Input { name, shape: vec![1, 1, image.height, image.width], data: image.data.clone() }
+    Err(Error::runtime("", "this man was built without onnxruntime: rebuild with `cargo build --features ort`"))
 }
 
 fn keypoint_input(name: &'static str, keypoints: &[[f32; 2]]) -> Input {

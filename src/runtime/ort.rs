@@ -31,7 +31,7 @@ fn environment() -> Result<&'static Environment> {
             .map_err(|e| format!("cannot start onnxruntime: {e}"))
     })
     .as_ref()
-    .map_err(|e| Error::Runtime(e.clone()))
+    .map_err(|e| Error::runtime("", e.clone()))
 }
 
 pub struct OrtEngine {
@@ -41,20 +41,20 @@ pub struct OrtEngine {
 impl OrtEngine {
     pub fn new(bytes: &[u8], origin: &str, threads: usize) -> Result<Self> {
         let env = environment()?;
-        let fail = |e: String| Error::Runtime(format!("{origin}: onnxruntime: {e}"));
+        let fail = |e: ort::Error| Error::runtime(origin, "onnxruntime").caused_by(e);
         let session = Session::builder(env)
-            .map_err(|e| fail(e.to_string()))?
+            .map_err(fail)?
             .with_intra_threads(threads.max(1))
-            .map_err(|e| fail(e.to_string()))?
+            .map_err(|e| fail(e.into()))?
             .commit_from_memory(bytes)
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(fail)?;
         Ok(Self { session: Mutex::new(session) })
     }
 }
 
 impl Engine for OrtEngine {
     fn run(&self, inputs: Vec<Input>) -> Result<BTreeMap<String, Output>> {
-        let fail = |e: ort::Error| Error::Runtime(format!("onnxruntime: {e}"));
+        let fail = |e: ort::Error| Error::runtime("", "onnxruntime").caused_by(e);
         let values = inputs
             .into_iter()
             .map(|i| {

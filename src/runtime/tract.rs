@@ -16,8 +16,16 @@ type Plan = Arc<TypedRunnableModel>;
 /// Plans kept at once; each holds its packed weights, so the cache is bounded.
 const MAX_PLANS: usize = 4;
 
+/// The loaded graph: typed once with symbolic dims, or, where tract can type a graph only
+/// with concrete shapes (the `alike` backbone's size-dependent Pad), kept untyped and typed
+/// per input shape.
+enum Loaded {
+    Typed(TypedModel),
+    PerShape(InferenceModel),
+}
+
 pub struct TractEngine {
-    typed: TypedModel,
+    loaded: Loaded,
     /// Output names, and whether each is declared i64 (tract may hand back another integer
     /// type, e.g. TDim, for values it derived from shapes).
     outputs: Vec<(String, bool)>,
@@ -26,16 +34,16 @@ pub struct TractEngine {
 }
 
 fn tract_err(context: &str) -> impl Fn(TractError) -> Error + '_ {
-    move |e| Error::Runtime(format!("{context}: {e:#}"))
+    move |e| Error::runtime(context, "tract").caused_by(e)
 }
 
 impl TractEngine {
     pub fn new(proto: &pb::ModelProto, origin: &str, threads: usize) -> Result<Self> {
-        let typed = tract_onnx::onnx()
-            .model_for_proto_model(proto)
-            .and_then(|m| m.into_typed())
-            .and_then(|m| m.into_decluttered())
-            .map_err(tract_err(origin))?;
+        let inference = tract_onnx::onnx().model_for_proto_model(proto).map_err(tract_err(origin))?;
+        let loaded = match inference.clone().into_typed().and_then(|m| m.into_decluttered()) {
+            Ok(typed) => Loaded::Typed(typed),
+            Err(_) => Loaded::PerShape(inference),
+        };
         let outputs = proto
             .graph
             .iter()
@@ -48,7 +56,7 @@ impl TractEngine {
                 (o.name.clone(), is_i64)
             })
             .collect();
-        Ok(Self { typed, outputs, threads: threads.max(1), plans: Mutex::new(HashMap::new()) })
+        Ok(Self { loaded, outputs, threads: threads.max(1), plans: Mutex::new(HashMap::new()) })
     }
 
     /// The plan for the shapes of these inputs, optimised once per shape: every symbolic dim
@@ -60,22 +68,33 @@ impl TractEngine {
         if let Some(plan) = self.plans.lock().expect("plan cache").get(&key) {
             return Ok(plan.clone());
         }
-        let mut subs = HashMap::new();
-        for (index, input) in inputs.iter().enumerate() {
-            let fact = self.typed.input_fact(index).map_err(tract_err("reading an input's shape"))?;
-            for (dim, &value) in fact.shape.iter().zip(&input.shape) {
-                if let TDim::Sym(symbol) = dim {
-                    subs.insert(symbol.clone(), TDim::Val(value as i64));
+        let concrete = match &self.loaded {
+            Loaded::Typed(typed) => {
+                let mut subs = HashMap::new();
+                for (index, input) in inputs.iter().enumerate() {
+                    let fact = typed.input_fact(index).map_err(tract_err("reading an input's shape"))?;
+                    for (dim, &value) in fact.shape.iter().zip(&input.shape) {
+                        if let TDim::Sym(symbol) = dim {
+                            subs.insert(symbol.clone(), TDim::Val(value as i64));
+                        }
+                    }
                 }
+                typed.set_symbols(&subs)
             }
-        }
+            Loaded::PerShape(inference) => {
+                let mut model = inference.clone();
+                for (index, input) in inputs.iter().enumerate() {
+                    let fact = InferenceFact::dt_shape(f32::datum_type(), &input.shape);
+                    model = model.with_input_fact(index, fact).map_err(tract_err("setting an input's shape"))?;
+                }
+                model.into_typed().and_then(|m| m.into_decluttered())
+            }
+        };
         let options = RunOptions {
             executor: Some(tract_linalg::multithread::Executor::multithread(self.threads)),
             ..Default::default()
         };
-        let plan = self
-            .typed
-            .set_symbols(&subs)
+        let plan = concrete
             .and_then(|m| m.into_optimized())
             .and_then(|m| m.into_runnable_with_options(&options))
             .map_err(tract_err("optimising the graph"))?;

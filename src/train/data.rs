@@ -10,7 +10,7 @@ use rand_distr::{Distribution, Normal};
 use super::labels::PairTruth;
 use super::scene::{ScenePair, SceneParams, TexturePool};
 use crate::error::{Error, Result};
-use crate::image::GrayImage;
+use crate::image::Image;
 use crate::vision::detect::{detect, Detector};
 use crate::vision::load::load_gray;
 
@@ -29,7 +29,7 @@ pub struct SampleParams {
 pub struct Sample {
     pub pair: ScenePair,
     /// The images the model sees (augmented).
-    pub images: [GrayImage; 2],
+    pub images: [Image; 2],
     pub keypoints: [Vec<[f32; 2]>; 2],
     pub truth: PairTruth,
 }
@@ -54,7 +54,7 @@ impl Sample {
     }
 }
 
-fn keypoints(image: &GrayImage, params: &SampleParams, rng: &mut ChaCha8Rng) -> Result<Vec<[f32; 2]>> {
+fn keypoints(image: &Image, params: &SampleParams, rng: &mut ChaCha8Rng) -> Result<Vec<[f32; 2]>> {
     let random = (params.keypoints as f64 * params.random_fraction).round() as usize;
     let mut points = detect(image, params.detector, (params.keypoints - random).max(1))?;
     let (w, h) = (image.width as f32, image.height as f32);
@@ -65,7 +65,7 @@ fn keypoints(image: &GrayImage, params: &SampleParams, rng: &mut ChaCha8Rng) -> 
 }
 
 /// Brightness, contrast, gamma and sensor noise, drawn per image.
-fn augment(mut image: GrayImage, rng: &mut ChaCha8Rng) -> GrayImage {
+fn augment(mut image: Image, rng: &mut ChaCha8Rng) -> Image {
     let gain: f32 = rng.random_range(0.7..1.3);
     let offset: f32 = rng.random_range(-0.12..0.12);
     let gamma: f32 = rng.random_range(0.7..1.4);
@@ -79,12 +79,12 @@ fn augment(mut image: GrayImage, rng: &mut ChaCha8Rng) -> GrayImage {
 
 /// Every image file (png, jpg) directly in `dir`, grayscale, sorted by name; cut to at most
 /// 512×512 from the centre so one photo does not dominate memory.
-pub fn load_photos(dir: &Path) -> Result<Vec<GrayImage>> {
+pub fn load_photos(dir: &Path) -> Result<Vec<Image>> {
     let entries = std::fs::read_dir(dir).map_err(|e| {
-        Error::Input(format!(
-            "texture folder {}: {e} (run `bash model/fetch-textures.sh` to fetch the photos)",
-            dir.display()
-        ))
+        Error::data(
+            "",
+            format!("texture folder {}: {e} (run `bash model/fetch-textures.sh` to fetch the photos)", dir.display()),
+        )
     })?;
     let mut paths: Vec<_> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -92,16 +92,16 @@ pub fn load_photos(dir: &Path) -> Result<Vec<GrayImage>> {
         .collect();
     paths.sort();
     if paths.is_empty() {
-        return Err(Error::Input(format!("texture folder {}: no png or jpg images in it", dir.display())));
+        return Err(Error::data("", format!("texture folder {}: no png or jpg images in it", dir.display())));
     }
     paths.iter().map(|p| load_gray(p).map(|image| centre_crop(&image, 512))).collect()
 }
 
-fn centre_crop(image: &GrayImage, side: usize) -> GrayImage {
+fn centre_crop(image: &Image, side: usize) -> Image {
     let (w, h) = (image.width.min(side), image.height.min(side));
     let (x0, y0) = ((image.width - w) / 2, (image.height - h) / 2);
     let data = (0..h).flat_map(|y| image.data[(y0 + y) * image.width + x0..][..w].iter().copied()).collect();
-    GrayImage { width: w, height: h, data }
+    Image { width: w, height: h, channels: 1, data }
 }
 
 #[cfg(test)]

@@ -5,7 +5,8 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use super::scene::{relative_pose, ScenePair, SceneParams, TexturePool};
-use crate::error::{write_atomic, Error, Result};
+use crate::error::{Error, Result};
+use crate::output::write_atomic;
 use crate::vision::load::to_u8;
 
 /// Writes `count` pairs of stream `seed` as `images/NNNN_{0,1}.png` and `pairs.txt` under `dir`.
@@ -21,7 +22,7 @@ pub fn write_holdout(dir: &Path, params: &SceneParams, textures: &TexturePool, s
             let mut png = Vec::new();
             to_u8(&view.image)
                 .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
-                .map_err(|e| Error::Input(format!("{}: cannot encode ({e})", path.display())))?;
+                .map_err(|e| Error::output("", format!("{}: cannot encode ({e})", path.display())))?;
             write_atomic(&path, &png)?;
         }
         let (r, t) = relative_pose(&pair.views[0].camera, &pair.views[1].camera);

@@ -163,7 +163,7 @@ mod tests {
     use std::sync::Arc;
 
     use super::*;
-    use crate::image::GrayImage;
+    use crate::image::Image;
     use crate::train::scene::{Plane, Texture, View};
 
     fn camera(x: f64) -> Camera {
@@ -181,7 +181,7 @@ mod tests {
             origin,
             edge_u: [width, 0.0, 0.0],
             edge_v: [0.0, height, 0.0],
-            texture: Arc::new(Texture::new(GrayImage { width: 16, height: 16, data: vec![0.5; 256] })),
+            texture: Arc::new(Texture::new(Image { width: 16, height: 16, channels: 1, data: vec![0.5; 256] })),
             texels_per_metre: 10.0,
             texture_offset: [0.0; 2],
             gain: 1.0,

@@ -36,7 +36,7 @@ impl Params for VarParams {
         self.vars
             .get(name)
             .map(|v| v.as_tensor().clone())
-            .ok_or_else(|| Error::Weights(format!("no trainable tensor `{name}`")))
+            .ok_or_else(|| Error::weights("", format!("no trainable tensor `{name}`")))
     }
 }
 
@@ -82,7 +82,7 @@ impl AdamW {
         }
         let norm = squared.sqrt();
         if !norm.is_finite() {
-            return Err(Error::Input(format!("non-finite gradient norm ({norm}) at step {}", self.step + 1)));
+            return Err(Error::Training(format!("non-finite gradient norm ({norm}) at step {}", self.step + 1)));
         }
         let clip = if norm > self.config.clip_norm { self.config.clip_norm / norm } else { 1.0 };
         self.step += 1;

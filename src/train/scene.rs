@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::geometry::linalg::{dot, mul, mul_vec, norm, rotation_from_vector, transpose};
 use crate::geometry::Mat3;
-use crate::image::GrayImage;
+use crate::image::Image;
 
 type Vec3 = [f64; 3];
 
@@ -35,11 +35,11 @@ fn add(a: &Vec3, b: &Vec3) -> Vec3 {
 
 /// A texture and its box-filtered mip levels, so far planes are not aliased.
 pub struct Texture {
-    levels: Vec<GrayImage>,
+    levels: Vec<Image>,
 }
 
 impl Texture {
-    pub fn new(image: GrayImage) -> Self {
+    pub fn new(image: Image) -> Self {
         let mut levels = vec![image];
         while let Some(last) = levels.last().filter(|l| l.width >= 16 && l.height >= 16) {
             let (w, h) = (last.width / 2, last.height / 2);
@@ -50,7 +50,7 @@ impl Texture {
                     0.25 * (at(x, y) + at(x + 1, y) + at(x, y + 1) + at(x + 1, y + 1))
                 })
                 .collect();
-            levels.push(GrayImage { width: w, height: h, data });
+            levels.push(Image { width: w, height: h, channels: 1, data });
         }
         Self { levels }
     }
@@ -213,7 +213,7 @@ impl World {
 /// One rendered view: the image and its depth map (camera z, NaN where there is no depth).
 pub struct View {
     pub camera: Camera,
-    pub image: GrayImage,
+    pub image: Image,
     pub depth: Vec<f32>,
 }
 
@@ -237,7 +237,7 @@ impl View {
                 );
             }
         }
-        Self { camera, image: GrayImage { width: w, height: h, data }, depth }
+        Self { camera, image: Image { width: w, height: h, channels: 1, data }, depth }
     }
 }
 
@@ -261,7 +261,7 @@ pub struct TexturePool {
 
 impl TexturePool {
     /// `photos` plus `procedural` generated textures of 256×256.
-    pub fn new(photos: Vec<GrayImage>, procedural: usize, seed: u64) -> Self {
+    pub fn new(photos: Vec<Image>, procedural: usize, seed: u64) -> Self {
         let generated = (0..procedural as u64).map(|i| crate::vision::synthetic::texture(256, 256, seed ^ (i << 20)));
         let textures = photos.into_iter().chain(generated).map(|t| Arc::new(Texture::new(t))).collect();
         Self { textures }
@@ -352,7 +352,7 @@ mod tests {
     use super::*;
 
     fn flat_texture() -> Arc<Texture> {
-        Arc::new(Texture::new(GrayImage { width: 16, height: 16, data: vec![0.5; 256] }))
+        Arc::new(Texture::new(Image { width: 16, height: 16, channels: 1, data: vec![0.5; 256] }))
     }
 
     fn camera(centre: Vec3) -> Camera {

@@ -7,7 +7,6 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use clap::ValueEnum;
 use serde::{Deserialize, Serialize};
 
 use super::data::{load_photos, Sample, SampleParams};
@@ -16,7 +15,8 @@ use super::optim::{learning_rate, to_param, AdamW, AdamWConfig, VarParams};
 use super::scene::{SceneParams, TexturePool};
 use crate::config::ModelConfig;
 use crate::eager::man::{image_tensor, Man, Side};
-use crate::error::{write_atomic, Error, Result};
+use crate::error::{Error, Result};
+use crate::output::write_atomic;
 use crate::vision::detect::Detector;
 use crate::weights::{read_f32_tensors, write_f32_tensors, Param, Weights};
 
@@ -62,23 +62,22 @@ impl TrainConfig {
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
         let config: Self =
-            serde_json::from_str(&text).map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
-        config.model.validate().map_err(|e| Error::Config(format!("{}: model: {e}", path.display())))?;
+            serde_json::from_str(&text).map_err(|e| Error::config("", format!("{}: {e}", path.display())))?;
+        config.model.validate().map_err(|e| Error::config("", format!("{}: model: {e}", path.display())))?;
         config.detector()?;
         let positive =
             [("image_width", config.image_width.min(config.image_height) >= 32), ("keypoints", config.keypoints >= 2)];
         if let Some((field, _)) = positive.iter().find(|(_, ok)| !ok) {
-            return Err(Error::Config(format!("{}: `{field}` is too small", path.display())));
+            return Err(Error::config("", format!("{}: `{field}` is too small", path.display())));
         }
         if !(0.0..1.0).contains(&config.random_fraction) {
-            return Err(Error::Config(format!("{}: `random_fraction` must be in [0, 1)", path.display())));
+            return Err(Error::config("", format!("{}: `random_fraction` must be in [0, 1)", path.display())));
         }
         Ok(config)
     }
 
     fn detector(&self) -> Result<Detector> {
-        Detector::from_str(&self.detector, true)
-            .map_err(|_| Error::Config(format!("unknown detector `{}` in the training config", self.detector)))
+        self.detector.parse().map_err(|e: Error| Error::config("detector", e.to_string()))
     }
 
     fn sample_params(&self, augment: bool) -> Result<SampleParams> {
@@ -97,7 +96,7 @@ impl TrainConfig {
             None => Vec::new(),
         };
         if photos.is_empty() && self.procedural_textures == 0 {
-            return Err(Error::Config("the training config gives no textures at all".into()));
+            return Err(Error::config("", "the training config gives no textures at all"));
         }
         Ok(TexturePool::new(photos, self.procedural_textures, self.seed))
     }
@@ -155,6 +154,20 @@ pub struct Trainer {
 }
 
 impl Trainer {
+    /// The run that writes into `out`: a fresh one, or with `resume` the one checkpointed
+    /// there. A checkpoint is never overwritten by a fresh run.
+    pub fn open(config: TrainConfig, out: &Path, resume: bool) -> Result<Self> {
+        let checkpoint = out.join(CHECKPOINT_FILE);
+        match (resume, checkpoint.exists()) {
+            (true, _) => Self::resume(config, &checkpoint),
+            (false, true) => Err(Error::output(
+                checkpoint.display(),
+                "exists: resume to continue that run, or write the run elsewhere",
+            )),
+            (false, false) => Self::new(config),
+        }
+    }
+
     /// A fresh run from the config's seed.
     pub fn new(config: TrainConfig) -> Result<Self> {
         let weights = Weights::init(&config.model, config.seed)?;
@@ -181,14 +194,17 @@ impl Trainer {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         let origin = path.display().to_string();
         let (metadata, mut tensors) = read_f32_tensors(&bytes, &origin)?;
-        let history: History = metadata
-            .get(CHECKPOINT_KEY)
-            .and_then(|h| serde_json::from_str(h).ok())
-            .ok_or_else(|| Error::Weights(format!("{origin}: not a training checkpoint (no `{CHECKPOINT_KEY}`)")))?;
+        let history: History =
+            metadata.get(CHECKPOINT_KEY).and_then(|h| serde_json::from_str(h).ok()).ok_or_else(|| {
+                Error::weights("", format!("{origin}: not a training checkpoint (no `{CHECKPOINT_KEY}`)"))
+            })?;
         if history.config != config {
-            return Err(Error::Config(format!(
-                "{origin} was trained with a different config; resume with the same config file, or start anew"
-            )));
+            return Err(Error::config(
+                "",
+                format!(
+                    "{origin} was trained with a different config; resume with the same config file, or start anew"
+                ),
+            ));
         }
         let mut take = |prefix: &str, names: &[String]| -> Result<BTreeMap<String, Param>> {
             names
@@ -198,7 +214,7 @@ impl Trainer {
                     tensors
                         .remove(&key)
                         .map(|p| (name.clone(), p))
-                        .ok_or_else(|| Error::Weights(format!("{origin}: missing `{key}`")))
+                        .ok_or_else(|| Error::weights("", format!("{origin}: missing `{key}`")))
                 })
                 .collect()
         };
@@ -222,12 +238,13 @@ impl Trainer {
     /// Forward and losses of one sample.
     fn losses(&self, sample: &Sample) -> Result<(Losses, Tensor)> {
         let iterations = self.config.model.sinkhorn_iterations;
-        let describe = |i: usize| self.man.describe(&image_tensor(&sample.images[i])?, &sample.keypoints[i]);
+        let channels = self.man.layout.backbone.input_channels();
+        let describe = |i: usize| self.man.describe(&image_tensor(&sample.images[i], channels)?, &sample.keypoints[i]);
         let descriptors = [describe(0)?, describe(1)?];
         let sides = [0, 1].map(|i| Side { keypoints: &sample.keypoints[i], image_size: sample.images[i].size() });
         let forward = self.man.forward_matcher(sides, [&descriptors[0], &descriptors[1]], iterations)?;
         let matching = match_loss(&forward.log_assignment, &sample.truth.targets)?;
-        let (overlap, depth) = aux_losses(&self.man.aux_logits(&forward.arms)?, &sample.truth, &Device::Cpu)?;
+        let (overlap, depth) = aux_losses(&forward.aux, &sample.truth, &Device::Cpu)?;
         let descriptor = match self.config.descriptor_loss {
             w if w > 0.0 => {
                 let positives = &sample.truth.targets.positives;

@@ -7,10 +7,11 @@ use imageproc::filter::gaussian_blur_f32;
 use imageproc::gradients::{horizontal_sobel, vertical_sobel};
 
 use super::load::to_u8;
+use crate::choice::named_choices;
 use crate::error::{Error, Result};
-use crate::image::GrayImage;
+use crate::image::Image;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Detector {
     /// FAST-9 corners (imageproc), scored by FAST's own score.
     Fast,
@@ -20,7 +21,23 @@ pub enum Detector {
     ShiTomasi,
     /// A regular grid, ignoring image content.
     Grid,
+    /// The backbone's own keypoint score map (`alike` backbones): the same network serves
+    /// as detector and γ. Needs the model, see `score_map_keypoints`.
+    Alike,
 }
+
+named_choices!(Detector, "detector", {
+    Fast => "fast",
+    Harris => "harris",
+    ShiTomasi => "shi-tomasi",
+    Grid => "grid",
+    Alike => "alike",
+});
+
+/// Radius of the score map's non-maximum suppression and of the border it ignores.
+pub const SCORE_MAP_RADIUS: usize = 2;
+/// Score-map positions below this are never keypoints (ALIKE's map is ~0 on flat regions).
+pub const SCORE_MAP_THRESHOLD: f32 = 0.01;
 
 /// Radius of non-maximum suppression, in pixels.
 const NMS_RADIUS: i64 = 4;
@@ -32,9 +49,9 @@ const TENSOR_SIGMA: f32 = 1.5;
 const RELATIVE_THRESHOLD: f32 = 1e-3;
 
 /// Detects up to `max_keypoints` keypoints, strongest first (grid: row-major).
-pub fn detect(image: &GrayImage, detector: Detector, max_keypoints: usize) -> Result<Vec<[f32; 2]>> {
+pub fn detect(image: &Image, detector: Detector, max_keypoints: usize) -> Result<Vec<[f32; 2]>> {
     if max_keypoints == 0 {
-        return Err(Error::Input("--max-keypoints must be positive".into()));
+        return Err(Error::Argument("--max-keypoints must be positive".into()));
     }
     let (w, h) = (image.width, image.height);
     let scored: Vec<(usize, usize, f32)> = match detector {
@@ -47,16 +64,46 @@ pub fn detect(image: &GrayImage, detector: Detector, max_keypoints: usize) -> Re
             let response = structure_response(image, detector);
             response.iter().enumerate().map(|(i, &r)| (i % w, i / w, r)).collect()
         }
+        Detector::Alike => {
+            return Err(Error::Argument(
+                "the alike detector reads the model's score map: get keypoints with score_map_keypoints".into(),
+            ))
+        }
     };
     let max = scored.iter().map(|c| c.2).fold(0.0f32, f32::max);
     let strong: Vec<(usize, usize, f32)> =
         scored.into_iter().filter(|c| c.2 > 0.0 && c.2 >= RELATIVE_THRESHOLD * max).collect();
-    Ok(suppress_and_pick(strong, w, h, max_keypoints))
+    Ok(suppress_and_pick(strong, w, h, max_keypoints, NMS_RADIUS))
+}
+
+/// Keypoints from a dense score map [H, W] (ALIKE's): the strongest positions above
+/// `SCORE_MAP_THRESHOLD`, at least `SCORE_MAP_RADIUS` pixels from the border, each the
+/// maximum of its (2r+1)² window, at most `max_keypoints`, strongest first.
+pub fn score_map_keypoints(score: &[f32], (w, h): (usize, usize), max_keypoints: usize) -> Result<Vec<[f32; 2]>> {
+    if max_keypoints == 0 {
+        return Err(Error::Argument("max_keypoints must be positive".into()));
+    }
+    if score.len() != w * h {
+        return Err(Error::Argument(format!("a score map of {} values is not {w}x{h}", score.len())));
+    }
+    let r = SCORE_MAP_RADIUS;
+    let candidates = (r..h.saturating_sub(r))
+        .flat_map(|y| (r..w.saturating_sub(r)).map(move |x| (x, y)))
+        .map(|(x, y)| (x, y, score[y * w + x]))
+        .filter(|c| c.2 > SCORE_MAP_THRESHOLD)
+        .collect();
+    Ok(suppress_and_pick(candidates, w, h, max_keypoints, r as i64))
 }
 
 /// Greedy non-maximum suppression: strongest first, each claims a (2r+1)² window. Ties are
 /// broken by position so results do not depend on input order.
-fn suppress_and_pick(mut candidates: Vec<(usize, usize, f32)>, w: usize, h: usize, k: usize) -> Vec<[f32; 2]> {
+fn suppress_and_pick(
+    mut candidates: Vec<(usize, usize, f32)>,
+    w: usize,
+    h: usize,
+    k: usize,
+    radius: i64,
+) -> Vec<[f32; 2]> {
     candidates.sort_by(|a, b| b.2.total_cmp(&a.2).then((a.1, a.0).cmp(&(b.1, b.0))));
     let mut taken = vec![false; w * h];
     let mut picked = Vec::new();
@@ -68,8 +115,8 @@ fn suppress_and_pick(mut candidates: Vec<(usize, usize, f32)>, w: usize, h: usiz
             continue;
         }
         picked.push([x as f32, y as f32]);
-        for yy in (y as i64 - NMS_RADIUS).max(0)..=(y as i64 + NMS_RADIUS).min(h as i64 - 1) {
-            for xx in (x as i64 - NMS_RADIUS).max(0)..=(x as i64 + NMS_RADIUS).min(w as i64 - 1) {
+        for yy in (y as i64 - radius).max(0)..=(y as i64 + radius).min(h as i64 - 1) {
+            for xx in (x as i64 - radius).max(0)..=(x as i64 + radius).min(w as i64 - 1) {
                 taken[yy as usize * w + xx as usize] = true;
             }
         }
@@ -79,7 +126,7 @@ fn suppress_and_pick(mut candidates: Vec<(usize, usize, f32)>, w: usize, h: usiz
 
 /// Harris or Shi-Tomasi response per pixel. imageproc has Sobel and Gaussian filters but no
 /// Harris detector, so the structure tensor is assembled here from its filters.
-fn structure_response(image: &GrayImage, detector: Detector) -> Vec<f32> {
+fn structure_response(image: &Image, detector: Detector) -> Vec<f32> {
     let u8_image = to_u8(image);
     let (gx, gy) = (horizontal_sobel(&u8_image), vertical_sobel(&u8_image));
     let (w, h) = (image.width as u32, image.height as u32);
@@ -129,7 +176,7 @@ mod tests {
     use super::*;
 
     /// A white square on black: its four corners are the only corners.
-    fn square() -> GrayImage {
+    fn square() -> Image {
         let (w, h) = (64, 48);
         let data = (0..w * h)
             .map(|i| {
@@ -141,7 +188,7 @@ mod tests {
                 }
             })
             .collect();
-        GrayImage::new(w, h, data).unwrap()
+        Image::new(w, h, data).unwrap()
     }
 
     #[test]
@@ -158,12 +205,9 @@ mod tests {
 
     #[test]
     fn non_maximum_suppression_keeps_points_apart_and_limits_the_count() {
-        let image = crate::image::GrayImage::new(
-            80,
-            80,
-            (0..6400).map(|i| (((i % 80) / 5 + (i / 80) / 5) % 2) as f32).collect(),
-        )
-        .unwrap();
+        let image =
+            crate::image::Image::new(80, 80, (0..6400).map(|i| (((i % 80) / 5 + (i / 80) / 5) % 2) as f32).collect())
+                .unwrap();
         let points = detect(&image, Detector::Harris, 50).unwrap();
         assert_eq!(points.len(), 50);
         for (i, a) in points.iter().enumerate() {
@@ -178,7 +222,7 @@ mod tests {
         let points = detect(&square(), Detector::Grid, 48).unwrap();
         assert_eq!(points.len(), 48);
         assert!(points.iter().all(|p| p[0] >= 0.0 && p[0] < 64.0 && p[1] >= 0.0 && p[1] < 48.0));
-        let flat = GrayImage::new(32, 32, vec![0.5; 1024]).unwrap();
+        let flat = Image::new(32, 32, vec![0.5; 1024]).unwrap();
         assert!(detect(&flat, Detector::Harris, 10).unwrap().is_empty());
         assert!(detect(&flat, Detector::Fast, 10).unwrap().is_empty());
     }

@@ -14,7 +14,7 @@ pub fn read_keypoints(path: &Path, image_size: (usize, usize)) -> Result<Vec<[f3
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let name = path.display();
     if bytes.is_empty() {
-        return Err(Error::Input(format!("{name}: empty keypoint file")));
+        return Err(Error::keypoints("", format!("{name}: empty keypoint file")));
     }
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
     let points = match ext.as_str() {
@@ -23,8 +23,8 @@ pub fn read_keypoints(path: &Path, image_size: (usize, usize)) -> Result<Vec<[f3
         "npy" => parse_npy(&bytes),
         _ => Err(format!("unknown keypoint format `.{ext}` (use .json, .csv or .npy)")),
     }
-    .map_err(|e| Error::Input(format!("{name}: {e}")))?;
-    check_inside(&points, image_size).map_err(|e| Error::Input(format!("{name}: {e}")))?;
+    .map_err(|e| Error::keypoints("", format!("{name}: {e}")))?;
+    check_inside(&points, image_size).map_err(|e| Error::keypoints("", format!("{name}: {e}")))?;
     Ok(points)
 }
 

@@ -1,5 +1,5 @@
-//! Image loading (every format the `image` crate reads) to grayscale in [0, 1], and resizing
-//! to a longest side with the coordinate maps between the two pixel grids.
+//! Image loading (every format the `image` crate reads) to gray or RGB in [0, 1], and
+//! resizing to a longest side with the coordinate maps between the two pixel grids.
 
 use std::path::Path;
 
@@ -7,43 +7,56 @@ use image::imageops::FilterType;
 use image::{ImageBuffer, Luma};
 
 use crate::error::{Error, Result};
-use crate::image::GrayImage;
+use crate::image::Image;
 
-/// Loads an image file as grayscale f32 in [0, 1].
-pub fn load_gray(path: &Path) -> Result<GrayImage> {
+/// Loads an image file as f32 in [0, 1]: gray for `channels` = 1; for 3, RGB as stored (a
+/// grayscale file is replicated, as an RGB backbone wants).
+pub fn load_image(path: &Path, channels: usize) -> Result<Image> {
     let reader = image::ImageReader::open(path).map_err(|e| Error::io(path, e))?;
     let reader = reader.with_guessed_format().map_err(|e| Error::io(path, e))?;
-    let decoded =
-        reader.decode().map_err(|e| Error::Input(format!("{}: cannot decode image ({e})", path.display())))?;
-    let luma = decoded.to_luma32f();
-    let (w, h) = luma.dimensions();
-    GrayImage::new(w as usize, h as usize, luma.into_raw())
+    let decoded = reader.decode().map_err(|e| Error::image(path.display(), "cannot decode image").caused_by(e))?;
+    let (w, h) = (decoded.width() as usize, decoded.height() as usize);
+    if channels == 1 {
+        return Image::new(w, h, decoded.to_luma32f().into_raw());
+    }
+    let rgb = decoded.to_rgb32f().into_raw();
+    let planes = (0..3).flat_map(|c| rgb.iter().skip(c).step_by(3).copied()).collect();
+    Image::with_channels(w, h, 3, planes)
+}
+
+/// Loads an image file as grayscale f32 in [0, 1].
+pub fn load_gray(path: &Path) -> Result<Image> {
+    load_image(path, 1)
 }
 
 /// An image resized so that its longest side is `long_side`, with the scale factors per axis
 /// (resized / original), or the image itself when it already fits.
 pub struct Resized {
-    pub image: GrayImage,
+    pub image: Image,
     pub scale: (f32, f32),
 }
 
 /// Resizes to a longest side (bilinear, as the paper's evaluation); `None` keeps the size.
-pub fn resize_longest(image: &GrayImage, long_side: Option<usize>) -> Result<Resized> {
+pub fn resize_longest(image: &Image, long_side: Option<usize>) -> Result<Resized> {
     let Some(long_side) = long_side.filter(|&l| l != image.width.max(image.height)) else {
         return Ok(Resized { image: image.clone(), scale: (1.0, 1.0) });
     };
     if long_side == 0 {
-        return Err(Error::Input("--resize must be positive".into()));
+        return Err(Error::Argument("resize: the longest side must be positive".into()));
     }
     let factor = long_side as f64 / image.width.max(image.height) as f64;
     let w = ((image.width as f64 * factor).round() as usize).max(1);
     let h = ((image.height as f64 * factor).round() as usize).max(1);
-    let buffer: ImageBuffer<Luma<f32>, Vec<f32>> =
-        ImageBuffer::from_raw(image.width as u32, image.height as u32, image.data.clone())
-            .expect("GrayImage holds width·height values");
-    let resized = image::imageops::resize(&buffer, w as u32, h as u32, FilterType::Triangle);
+    let plane = image.width * image.height;
+    let mut data = Vec::with_capacity(w * h * image.channels);
+    for channel in image.data.chunks_exact(plane) {
+        let buffer: ImageBuffer<Luma<f32>, Vec<f32>> =
+            ImageBuffer::from_raw(image.width as u32, image.height as u32, channel.to_vec())
+                .expect("an image plane holds width·height values");
+        data.extend(image::imageops::resize(&buffer, w as u32, h as u32, FilterType::Triangle).into_raw());
+    }
     Ok(Resized {
-        image: GrayImage::new(w, h, resized.into_raw())?,
+        image: Image::with_channels(w, h, image.channels, data)?,
         scale: (w as f32 / image.width as f32, h as f32 / image.height as f32),
     })
 }
@@ -61,8 +74,9 @@ impl Resized {
 }
 
 /// The image as 8-bit luma, for detectors and drawing.
-pub fn to_u8(image: &GrayImage) -> image::GrayImage {
-    let data = image.data.iter().map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
+pub fn to_u8(image: &Image) -> image::GrayImage {
+    let gray = image.gray();
+    let data = gray.data.iter().map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
     image::GrayImage::from_raw(image.width as u32, image.height as u32, data).expect("sized")
 }
 
@@ -72,7 +86,7 @@ mod tests {
 
     #[test]
     fn coordinate_maps_are_inverse_and_centre_aligned() {
-        let image = GrayImage::new(40, 20, vec![0.5; 800]).unwrap();
+        let image = Image::new(40, 20, vec![0.5; 800]).unwrap();
         let r = resize_longest(&image, Some(20)).unwrap();
         assert_eq!((r.image.width, r.image.height), (20, 10));
         // The outer edge of the image maps to the outer edge: −0.5 stays −0.5.

@@ -5,10 +5,10 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::geometry::homography::Homography;
-use crate::image::GrayImage;
+use crate::image::Image;
 
 /// A texture of random blobs and edges at several scales: corners everywhere, no repeats.
-pub fn texture(width: usize, height: usize, seed: u64) -> GrayImage {
+pub fn texture(width: usize, height: usize, seed: u64) -> Image {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut data = vec![0.5f32; width * height];
     let shapes = (width * height / 300).max(8);
@@ -28,12 +28,12 @@ pub fn texture(width: usize, height: usize, seed: u64) -> GrayImage {
             }
         }
     }
-    GrayImage { width, height, data }
+    Image { width, height, channels: 1, data }
 }
 
 /// Renders `image` seen through `h` (which maps source pixels to target pixels): each target
 /// pixel samples the source at h⁻¹·p, bilinearly; outside the source it is black.
-pub fn warp(image: &GrayImage, h: &Homography, width: usize, height: usize) -> GrayImage {
+pub fn warp(image: &Image, h: &Homography, width: usize, height: usize) -> Image {
     let inverse = h.inverse().expect("an invertible homography");
     let mut data = vec![0.0f32; width * height];
     for y in 0..height {
@@ -43,10 +43,10 @@ pub fn warp(image: &GrayImage, h: &Homography, width: usize, height: usize) -> G
             }
         }
     }
-    GrayImage { width, height, data }
+    Image { width, height, channels: 1, data }
 }
 
-fn bilinear(image: &GrayImage, x: f64, y: f64) -> f32 {
+fn bilinear(image: &Image, x: f64, y: f64) -> f32 {
     let (x0, y0) = (x.floor(), y.floor());
     let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
     let at = |xi: f64, yi: f64| {

@@ -7,8 +7,9 @@ use image::{Rgb, RgbImage};
 use imageproc::drawing::{draw_filled_circle_mut, draw_line_segment_mut};
 
 use super::load::to_u8;
-use crate::error::{write_atomic, Error, Result};
-use crate::image::GrayImage;
+use crate::error::{Error, Result};
+use crate::image::Image;
+use crate::output::write_atomic;
 
 /// How to colour each match line.
 pub enum Colouring<'a> {
@@ -20,7 +21,7 @@ pub enum Colouring<'a> {
 
 /// Draws both images side by side, their keypoints, and a line per match (i, j).
 pub fn render(
-    images: [&GrayImage; 2],
+    images: [&Image; 2],
     keypoints: [&[[f32; 2]]; 2],
     matches: &[(usize, usize)],
     colouring: Colouring,
@@ -65,6 +66,6 @@ pub fn save_png(image: &RgbImage, path: &Path) -> Result<()> {
     let mut bytes = Cursor::new(Vec::new());
     image
         .write_to(&mut bytes, image::ImageFormat::Png)
-        .map_err(|e| Error::Input(format!("{}: cannot encode PNG ({e})", path.display())))?;
+        .map_err(|e| Error::output("", format!("{}: cannot encode PNG ({e})", path.display())))?;
     write_atomic(path, bytes.get_ref())
 }

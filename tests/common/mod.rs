@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 use std::process::Command;
 
-use man::image::GrayImage;
+use man::image::Image;
 use man::{ModelConfig, Weights};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -14,7 +14,7 @@ pub fn weights(preset: &str, seed: u64) -> Weights {
 }
 
 /// A smooth random image with some texture, so descriptors differ across the image.
-pub fn image(width: usize, height: usize, seed: u64) -> GrayImage {
+pub fn image(width: usize, height: usize, seed: u64) -> Image {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let waves: Vec<(f32, f32, f32)> = (0..6)
         .map(|_| (rng.random_range(0.02..0.4), rng.random_range(0.02..0.4), rng.random_range(0.0..6.3)))
@@ -26,7 +26,7 @@ pub fn image(width: usize, height: usize, seed: u64) -> GrayImage {
             0.5 + v / 12.0
         })
         .collect();
-    GrayImage::new(width, height, data).unwrap()
+    Image::new(width, height, data).unwrap()
 }
 
 /// `count` keypoints inside a width×height image, sub-pixel, including the borders.
@@ -55,4 +55,14 @@ pub fn run_python(args: &[&std::ffi::OsStr]) -> String {
 
 pub fn script(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/python").join(name)
+}
+
+/// A file of ../shared/data/weights/alike, or None with a note when the shared data is absent.
+pub fn alike_file(name: &str) -> Option<PathBuf> {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/weights/alike").join(name);
+    if !path.exists() {
+        eprintln!("skipping: {} is absent (the shared evaluation data is not on this machine)", path.display());
+        return None;
+    }
+    Some(path)
 }

@@ -1,0 +1,127 @@
+//! The `alike` backbone on the real ALIKE-t and ALIKE-n weights: the eager model, the
+//! exported backbone graph in tract (and onnxruntime with `--features ort`) against an
+//! independent numpy implementation of SPEC §3a (tests/python/alike_reference.py, which runs
+//! the unfolded BatchNorms), and BN folding layer by layer.
+
+mod common;
+
+use candle_core::{Device, Tensor};
+use man::eager::man::image_tensor;
+use man::eager::Man;
+use man::graph::{build_graph, encode, ExportOptions, GraphKind};
+use man::image::Image;
+use man::import::alike::{self, MatcherSource, BN_EPS};
+use man::import::pth::{read_pth, Values};
+use man::runtime::{Model, RuntimeKind};
+use man::{ModelConfig, Weights};
+
+fn import(variant: &str) -> Option<Weights> {
+    let pth = common::alike_file(&format!("alike-{variant}.pth"))?;
+    let tiny = ModelConfig::preset("tiny").unwrap();
+    Some(alike::import(&pth, None, MatcherSource::Init { config: &tiny, seed: 0 }).unwrap().weights)
+}
+
+/// An RGB test image: three differently textured planes.
+fn rgb(width: usize, height: usize, seed: u64) -> Image {
+    let planes: Vec<f32> = (0..3).flat_map(|c| common::image(width, height, seed + c).data).collect();
+    Image::with_channels(width, height, 3, planes).unwrap()
+}
+
+fn worst(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+/// dense and score of the numpy reference on the unfolded weights.
+fn reference(variant: &str, image: &Image) -> (Vec<f32>, Vec<f32>) {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("image.npy");
+    let array = ndarray::Array4::from_shape_vec((1, 3, image.height, image.width), image.data.clone()).unwrap();
+    ndarray_npy::write_npy(&input, &array).unwrap();
+    let output = dir.path().join("out.npz");
+    let weights = common::alike_file(&format!("alike-{variant}.safetensors")).unwrap();
+    let script = common::script("alike_reference.py");
+    common::run_python(&[script.as_os_str(), weights.as_os_str(), input.as_os_str(), output.as_os_str()]);
+    let mut npz = ndarray_npy::NpzReader::new(std::fs::File::open(&output).unwrap()).unwrap();
+    let dense: ndarray::Array4<f32> = npz.by_name("dense").unwrap();
+    let score: ndarray::Array4<f32> = npz.by_name("score").unwrap();
+    (dense.into_raw_vec_and_offset().0, score.into_raw_vec_and_offset().0)
+}
+
+#[test]
+fn alike_backbone_matches_an_independent_numpy_implementation() {
+    for variant in ["t", "n"] {
+        let Some(weights) = import(variant) else { return };
+        let eager = Man::from_weights(&weights).unwrap();
+        let bytes = encode(&build_graph(&weights, &ExportOptions::new(GraphKind::Backbone)).unwrap());
+        let mut runtimes = vec![RuntimeKind::Tract];
+        if cfg!(feature = "ort") {
+            runtimes.push(RuntimeKind::Ort);
+        }
+        let runtimes: Vec<(RuntimeKind, Model)> =
+            runtimes.into_iter().map(|r| (r, Model::from_bytes(&bytes, "alike backbone", r, 2).unwrap())).collect();
+        // A multiple of 32, one that is not, and one smaller than 32.
+        for (case, (w, h)) in [(96, 64), (70, 50), (24, 20)].into_iter().enumerate() {
+            let image = rgb(w, h, 10 * case as u64);
+            let (dense, score) = reference(variant, &image);
+            let out = eager.backbone(&image_tensor(&image, 3).unwrap()).unwrap();
+            let eager_dense: Vec<f32> = out.dense.flatten_all().unwrap().to_vec1().unwrap();
+            let eager_score: Vec<f32> = out.score.unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let (dd, ds) = (worst(&eager_dense, &dense), worst(&eager_score, &score));
+            eprintln!("alike-{variant} {w}x{h} eager: max |Δ dense| {dd:.2e}, max |Δ score| {ds:.2e}");
+            assert!(dd <= 1e-4 && ds <= 1e-4, "alike-{variant} {w}x{h} eager: {dd}, {ds}");
+            for (runtime, model) in &runtimes {
+                let maps = model.dense(&image).unwrap();
+                assert_eq!(maps.shape, vec![1, weights.config.descriptor_dim, h, w]);
+                let (dd, ds) = (worst(&maps.dense, &dense), worst(&maps.score.unwrap(), &score));
+                eprintln!("alike-{variant} {w}x{h} {runtime}: max |Δ dense| {dd:.2e}, max |Δ score| {ds:.2e}");
+                assert!(dd <= 1e-4 && ds <= 1e-4, "alike-{variant} {w}x{h} {runtime}: {dd}, {ds}");
+            }
+        }
+    }
+}
+
+/// Every folded conv against conv-then-BatchNorm in candle, on a random input.
+#[test]
+fn batch_norm_folding_is_exact() {
+    let Some(pth) = common::alike_file("alike-n.pth") else { return };
+    let tensors = read_pth(&pth).unwrap();
+    let weights = import("n").unwrap();
+    let f32s = |name: &str| match &tensors[name].values {
+        Values::F32(v) => v.clone(),
+        Values::I64(_) => panic!("{name} is not f32"),
+    };
+    let cpu = &Device::Cpu;
+    let mut checked = 0;
+    for block in 1..=4 {
+        for j in 1..=2 {
+            let (conv, bn) = (format!("block{block}.conv{j}"), format!("block{block}.bn{j}"));
+            let shape = tensors[&format!("{conv}.weight")].shape.clone();
+            let (out, inp) = (shape[0], shape[1]);
+            let raw = Tensor::from_vec(f32s(&format!("{conv}.weight")), shape.as_slice(), cpu).unwrap();
+            let x = Tensor::randn(0f32, 1.0, (1, inp, 12, 10), cpu).unwrap();
+            let per_channel =
+                |name: &str| Tensor::from_vec(f32s(&format!("{bn}.{name}")), (1, out, 1, 1), cpu).unwrap();
+            let y = x.conv2d(&raw, 1, 1, 1, 1).unwrap();
+            let explicit = y
+                .broadcast_sub(&per_channel("running_mean"))
+                .unwrap()
+                .broadcast_div(&(per_channel("running_var") + BN_EPS as f64).unwrap().sqrt().unwrap())
+                .unwrap()
+                .broadcast_mul(&per_channel("weight"))
+                .unwrap()
+                .broadcast_add(&per_channel("bias"))
+                .unwrap();
+            let folded_w = weights.get(&format!("backbone.{conv}.weight"));
+            let folded_b = weights.get(&format!("backbone.{conv}.bias"));
+            let w = Tensor::from_vec(folded_w.data.clone(), folded_w.shape.as_slice(), cpu).unwrap();
+            let b = Tensor::from_vec(folded_b.data.clone(), (1, out, 1, 1), cpu).unwrap();
+            let folded = x.conv2d(&w, 1, 1, 1, 1).unwrap().broadcast_add(&b).unwrap();
+            let scale = explicit.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1.0);
+            let diff = (explicit - folded).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff <= 1e-5 * scale, "{conv}: folded differs by {diff} (scale {scale})");
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 8, "block1..4 × conv1, conv2 (block1's first conv included)");
+}
