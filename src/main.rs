@@ -212,6 +212,11 @@ struct EvalArgs {
     /// Model directory (default: the embedded model).
     #[arg(long)]
     model: Option<PathBuf>,
+    /// Also score another matcher's results: a folder of per-pair `.npz` files in SuperGlue's
+    /// format (`{stem0}_{stem1}_matches.npz`; for sequences in a subfolder per sequence), e.g.
+    /// from model/baselines/opencv_sift.py. Repeatable; each is a row.
+    #[arg(long)]
+    matches: Vec<PathBuf>,
     #[command(flatten)]
     pipeline: PipelineArgs,
     /// Write the summaries and per-pair results as JSON.
@@ -414,14 +419,14 @@ fn run(cli: Cli) -> man::Result<()> {
             pairs.truncate(max_pairs.unwrap_or(usize::MAX));
             evaluate(&common, false, |report, matcher| {
                 let results = evaluate_pose(matcher, &pairs, &images)?;
-                report.add(matcher.kind, summarize_pose(matcher.kind, &results), &results);
+                report.add(summarize_pose(&matcher.name, &results), &results);
                 Ok(())
             })?;
         }
         Command::EvalHomography { dirs, common } => {
             evaluate(&common, true, |report, matcher| {
                 let results = evaluate_homography(matcher, &dirs)?;
-                report.add(matcher.kind, summarize_homography(matcher.kind, &results), &results);
+                report.add(summarize_homography(&matcher.name, &results), &results);
                 Ok(())
             })?;
         }
@@ -571,6 +576,9 @@ fn evaluate(
         let p = &args.pipeline;
         let matcher = PairMatcher::new(kind, source, p.runtime, p.threads, p.detector(), p.resize, p.match_threshold)?;
         run(&mut report, &matcher)?;
+    }
+    for dir in &args.matches {
+        run(&mut report, &PairMatcher::from_files(dir)?)?;
     }
     print!("{}", table(&report.summaries, homography));
     if let Some(path) = &args.out {

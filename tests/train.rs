@@ -26,6 +26,7 @@ fn config(checkpoint_every: usize) -> TrainConfig {
         textures: None,
         procedural_textures: 6,
         descriptor_loss: 1.0,
+        frozen: None,
     }
 }
 
@@ -38,7 +39,7 @@ fn scratch(name: &str) -> PathBuf {
 #[test]
 fn twenty_steps_lower_the_validation_loss() {
     let out = scratch("smoke");
-    let mut trainer = Trainer::new(config(1000)).unwrap();
+    let mut trainer = Trainer::new(config(1000), &out).unwrap();
     let before = trainer.validate().unwrap();
     let mut losses = Vec::new();
     trainer
@@ -62,10 +63,10 @@ fn twenty_steps_lower_the_validation_loss() {
 #[test]
 fn a_resumed_run_continues_exactly() {
     let (straight, split) = (scratch("straight"), scratch("split"));
-    let mut a = Trainer::new(config(4)).unwrap();
+    let mut a = Trainer::new(config(4), &straight).unwrap();
     a.run(6, &straight, |_| ControlFlow::Continue(())).unwrap();
     // The same run, interrupted after step 2 (between checkpoints), then resumed.
-    let mut b = Trainer::new(config(4)).unwrap();
+    let mut b = Trainer::new(config(4), &split).unwrap();
     let interrupt = |event: Event| match event {
         Event::Step(r) if r.step == 2 => ControlFlow::Break(()),
         _ => ControlFlow::Continue(()),
@@ -88,4 +89,58 @@ fn a_resumed_run_continues_exactly() {
     assert!(Trainer::resume(config(4), &split.join(CHECKPOINT_FILE)).is_err());
     std::fs::remove_dir_all(straight).unwrap();
     std::fs::remove_dir_all(split).unwrap();
+}
+
+/// With a frozen γ the matcher trains on cached descriptors of homographic photo pairs: γ's
+/// weights come out unchanged, the matcher's change, and the pool is cached for a resume.
+#[test]
+fn a_frozen_gamma_trains_the_matcher_only() {
+    let dir = scratch("frozen");
+    // A random-init ALIKE-t as γ, and two textured RGB "photographs".
+    let variant = man::import::alike::Variant::by_name("t").unwrap();
+    let mut model = config(4).model;
+    (model.backbone, model.descriptor_dim) = (variant.backbone(), variant.dim);
+    model.kenc_widths = vec![32];
+    model.arm_widths = vec![64];
+    let gamma = man::Weights::init(&model, 9).unwrap();
+    man::weights::save_model_dir(&dir.join("gamma"), &gamma, "test γ").unwrap();
+    std::fs::create_dir_all(dir.join("photos")).unwrap();
+    for (i, name) in ["a.png", "b.png"].iter().enumerate() {
+        let gray = man::vision::synthetic::texture(200, 150, i as u64);
+        let rgb: Vec<u8> =
+            gray.data.iter().flat_map(|v| [(v * 255.0) as u8, (v * 200.0) as u8, (v * 90.0) as u8]).collect();
+        image::RgbImage::from_raw(200, 150, rgb).unwrap().save(dir.join("photos").join(name)).unwrap();
+    }
+    let mut c = config(5);
+    c.model = model;
+    (c.image_width, c.image_height, c.keypoints, c.validation_pairs) = (96, 64, 24, 1);
+    (c.textures, c.procedural_textures, c.descriptor_loss) = (None, 0, 0.0);
+    c.frozen = Some(man::train::frozen::FrozenGamma {
+        backbone_from: dir.join("gamma"),
+        photos: dir.join("photos"),
+        validation_photos: vec!["b.png".into()],
+        pool_pairs: 3,
+        candidates: 48,
+    });
+    let out = dir.join("run");
+    let mut trainer = Trainer::new(c.clone(), &out).unwrap();
+    let initial = trainer.weights().unwrap();
+    trainer.run(5, &out, |_| ControlFlow::Continue(())).unwrap();
+    assert!(out.join(man::train::frozen::POOL_FILE).is_file());
+    let trained = trainer.weights().unwrap();
+    let (mut backbone, mut matcher) = (0, 0);
+    for (((name, a), (_, b)), (_, g)) in trained.params().zip(initial.params()).zip(gamma.params()) {
+        if name.starts_with("backbone.") {
+            assert!(a == b && a == g, "{name}: γ must stay frozen");
+            backbone += 1;
+        } else if a != b {
+            matcher += 1;
+        }
+    }
+    assert!(backbone > 20 && matcher > 20, "{backbone} γ tensors, {matcher} matcher tensors changed");
+    // A resume reads the cached pool and goes on from the checkpoint.
+    let mut resumed = Trainer::resume(c, &out.join(CHECKPOINT_FILE)).unwrap();
+    resumed.run(6, &out, |_| ControlFlow::Continue(())).unwrap();
+    assert_eq!(resumed.history.step, 6);
+    std::fs::remove_dir_all(dir).unwrap();
 }

@@ -2,7 +2,6 @@
 
 use serde::Serialize;
 
-use super::MatcherKind;
 use crate::geometry::metrics::{accuracy_at, homography_auc, matching_score, pose_auc, POSE_AUC_THRESHOLDS};
 
 #[derive(Clone, Debug, Serialize)]
@@ -42,7 +41,7 @@ fn finite_or_null<S: serde::Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error
 /// One row of a table: a matcher's scores over all pairs, in percent where the paper uses them.
 #[derive(Clone, Debug, Serialize)]
 pub struct Summary {
-    pub matcher: MatcherKind,
+    pub matcher: String,
     pub pairs: usize,
     /// Pose: AUC@5/10/20°. Homography: AUC@1/3/5 px.
     pub auc: Vec<f64>,
@@ -67,10 +66,10 @@ fn mean(values: impl Iterator<Item = f64>) -> f64 {
 }
 
 /// Per-pair figures shared by both protocols: (matches, correct, keypoints of A, ms).
-fn common(matcher: MatcherKind, rows: &[(usize, usize, usize, f64)], auc: Vec<f64>, accuracy: Vec<f64>) -> Summary {
+fn common(matcher: &str, rows: &[(usize, usize, usize, f64)], auc: Vec<f64>, accuracy: Vec<f64>) -> Summary {
     let share = |c: usize, n: usize| if n == 0 { 0.0 } else { c as f64 / n as f64 };
     Summary {
-        matcher,
+        matcher: matcher.to_string(),
         pairs: rows.len(),
         auc: auc.into_iter().map(|a| 100.0 * a).collect(),
         accuracy: accuracy.into_iter().map(|a| 100.0 * a).collect(),
@@ -81,13 +80,13 @@ fn common(matcher: MatcherKind, rows: &[(usize, usize, usize, f64)], auc: Vec<f6
     }
 }
 
-pub fn summarize_pose(matcher: MatcherKind, results: &[PoseResult]) -> Summary {
+pub fn summarize_pose(matcher: &str, results: &[PoseResult]) -> Summary {
     let errors: Vec<f64> = results.iter().map(|r| r.pose_error_deg).collect();
     let rows: Vec<_> = results.iter().map(|r| (r.matches, r.correct, r.keypoints[0], r.ms)).collect();
     common(matcher, &rows, pose_auc(&errors, &POSE_AUC_THRESHOLDS), Vec::new())
 }
 
-pub fn summarize_homography(matcher: MatcherKind, results: &[HomographyResult]) -> Summary {
+pub fn summarize_homography(matcher: &str, results: &[HomographyResult]) -> Summary {
     let errors: Vec<f64> = results.iter().map(|r| r.corner_error_px).collect();
     let rows: Vec<_> = results.iter().map(|r| (r.matches, r.correct, r.keypoints[0], r.ms)).collect();
     let accuracy = [1.0, 3.0, 5.0].iter().map(|&t| accuracy_at(&errors, t)).collect();
@@ -103,8 +102,8 @@ pub struct Report {
 }
 
 impl Report {
-    pub fn add(&mut self, kind: MatcherKind, summary: Summary, results: &impl Serialize) {
-        self.pairs.insert(kind.to_string(), serde_json::to_value(results).expect("results serialise"));
+    pub fn add(&mut self, summary: Summary, results: &impl Serialize) {
+        self.pairs.insert(summary.matcher.clone(), serde_json::to_value(results).expect("results serialise"));
         self.summaries.push(summary);
     }
 
@@ -125,8 +124,7 @@ pub fn table(summaries: &[Summary], homography: bool) -> String {
     out.push_str(head);
     out.push('\n');
     for s in summaries {
-        let name = serde_json::to_value(s.matcher).expect("serialisable");
-        let mut row = format!("{:<12} {:>5}", name.as_str().unwrap_or("?"), s.pairs);
+        let mut row = format!("{:<12} {:>5}", s.matcher, s.pairs);
         for v in s.accuracy.iter().chain(&s.auc) {
             row.push_str(&format!(" {v:>6.2}"));
         }

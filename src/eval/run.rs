@@ -27,17 +27,32 @@ const RANSAC_CONFIDENCE: f64 = 0.99999;
 const RANSAC_ITERATIONS: usize = 10_000;
 const RANSAC_SEED: u64 = 0;
 
-/// One matcher, ready to run on pairs of image files.
+/// One matcher, ready to run on pairs of image files: a model's (MAN, or nearest neighbours
+/// on its descriptors), or another matcher's results read from files.
 pub struct PairMatcher {
-    pub kind: MatcherKind,
-    model: Model,
-    keypoints: KeypointSource<'static>,
-    resize: Option<usize>,
+    /// The matcher's row name in tables and reports.
+    pub name: String,
+    matching: Matching,
+}
+
+enum Matching {
+    Model {
+        kind: MatcherKind,
+        model: Model,
+        keypoints: KeypointSource<'static>,
+        resize: Option<usize>,
+    },
+    /// Per-pair `.npz` files in SuperGlue's format (keypoints0, keypoints1, matches,
+    /// match_confidence) in this folder: `{stem0}_{stem1}_matches.npz`, in a subfolder named
+    /// after the sequence for homography sequences.
+    Files(PathBuf),
 }
 
 /// Matches of one pair in original pixels, and the time the matcher took.
 pub struct PairMatches {
-    pub prepared: PreparedPair,
+    pub keypoints: [Vec<[f32; 2]>; 2],
+    /// (W, H) of image 0.
+    pub size0: (usize, usize),
     pub matches: Vec<(usize, usize)>,
     pub ms: f64,
 }
@@ -54,28 +69,99 @@ impl PairMatcher {
     ) -> Result<Self> {
         let graph = if kind == MatcherKind::Man { GraphKind::Full } else { GraphKind::Backbone };
         let keypoints = keypoints.resolve(&source, runtime, threads)?;
-        Ok(Self { kind, model: load_model(source, graph, runtime, threads, threshold)?, keypoints, resize })
+        let model = load_model(source, graph, runtime, threads, threshold)?;
+        Ok(Self { name: kind.to_string(), matching: Matching::Model { kind, model, keypoints, resize } })
     }
 
-    pub fn match_pair(&self, images: [&Path; 2]) -> Result<PairMatches> {
-        let prepared = prepare_pair(images, self.model.layout.backbone.input_channels(), &self.keypoints, self.resize)?;
+    /// Another matcher's results, read from the `.npz` files in `dir`.
+    pub fn from_files(dir: &Path) -> Result<Self> {
+        if !dir.is_dir() {
+            return Err(Error::data(dir.display(), "not a folder of per-pair .npz match files"));
+        }
+        let name = dir.file_name().map_or_else(|| dir.display().to_string(), |n| n.to_string_lossy().into_owned());
+        Ok(Self { name, matching: Matching::Files(dir.to_path_buf()) })
+    }
+
+    /// Matches one pair; `key` names its match file (`{stem0}_{stem1}`, with the sequence's
+    /// folder in front for sequences).
+    pub fn match_pair(&self, images: [&Path; 2], key: &str) -> Result<PairMatches> {
+        let (model, kind, keypoints, resize) = match &self.matching {
+            Matching::Files(dir) => return read_matches(&dir.join(format!("{key}_matches.npz")), images[0]),
+            Matching::Model { kind, model, keypoints, resize } => (model, *kind, keypoints, *resize),
+        };
+        let prepared = prepare_pair(images, model.layout.backbone.input_channels(), keypoints, resize)?;
         let start = Instant::now();
         let [i0, i1] = [&prepared.resized[0].image, &prepared.resized[1].image];
         let kp = &prepared.model_keypoints;
-        let matches = match self.kind {
-            MatcherKind::Man => self.model.match_images([i0, i1], [&kp[0], &kp[1]])?.matches.pairs(),
+        let matches = match kind {
+            MatcherKind::Man => model.match_images([i0, i1], [&kp[0], &kp[1]])?.matches.pairs(),
             MatcherKind::NnMutual | MatcherKind::NnRatio => {
-                let d = self.model.config.descriptor_dim;
-                let (d0, d1) = (self.model.describe(i0, &kp[0])?, self.model.describe(i1, &kp[1])?);
+                let d = model.config.descriptor_dim;
+                let (d0, d1) = (model.describe(i0, &kp[0])?, model.describe(i1, &kp[1])?);
                 let (a, b) = (Descriptors { values: &d0, dim: d }, Descriptors { values: &d1, dim: d });
-                let pairs =
-                    if self.kind == MatcherKind::NnMutual { nn_mutual(&a, &b) } else { nn_ratio(&a, &b, NN_RATIO) };
+                let pairs = if kind == MatcherKind::NnMutual { nn_mutual(&a, &b) } else { nn_ratio(&a, &b, NN_RATIO) };
                 pairs.into_iter().map(|(i, j)| (i, j, 1.0)).collect()
             }
         };
         let ms = start.elapsed().as_secs_f64() * 1e3;
-        Ok(PairMatches { prepared, matches: matches.into_iter().map(|(i, j, _)| (i, j)).collect(), ms })
+        let PreparedPair { originals, keypoints, .. } = prepared;
+        Ok(PairMatches {
+            keypoints,
+            size0: (originals[0].width, originals[0].height),
+            matches: matches.into_iter().map(|(i, j, _)| (i, j)).collect(),
+            ms,
+        })
     }
+}
+
+/// A match file in SuperGlue's format: keypoints0 [M, 2], keypoints1 [N, 2] (f32 or f64, in
+/// original pixels), matches [M] (index into keypoints1 or −1, any integer type).
+fn read_matches(path: &Path, image0: &Path) -> Result<PairMatches> {
+    use ndarray_npy::NpzReader;
+    let bad = |message: String| Error::data(path.display(), message);
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut npz = NpzReader::new(file).map_err(|e| bad("not an npz file".into()).caused_by(e))?;
+    let mut points = |name: &str| -> Result<Vec<[f32; 2]>> {
+        let array: ndarray::Array2<f64> = match npz.by_name::<ndarray::OwnedRepr<f32>, ndarray::Ix2>(name) {
+            Ok(a) => a.mapv(f64::from),
+            Err(_) => npz.by_name(name).map_err(|e| bad(format!("no float [K, 2] `{name}`")).caused_by(e))?,
+        };
+        if array.ncols() != 2 {
+            return Err(bad(format!("`{name}` is {:?}, not [K, 2]", array.shape())));
+        }
+        Ok(array.rows().into_iter().map(|r| [r[0] as f32, r[1] as f32]).collect())
+    };
+    let keypoints = [points("keypoints0")?, points("keypoints1")?];
+    let matches: Vec<i64> = match npz.by_name::<ndarray::OwnedRepr<i64>, ndarray::Ix1>("matches") {
+        Ok(a) => a.to_vec(),
+        Err(_) => npz
+            .by_name::<ndarray::OwnedRepr<i32>, ndarray::Ix1>("matches")
+            .map_err(|e| bad("no integer [M] `matches`".into()).caused_by(e))?
+            .iter()
+            .map(|&v| v as i64)
+            .collect(),
+    };
+    if matches.len() != keypoints[0].len() {
+        return Err(bad(format!("{} matches for {} keypoints0", matches.len(), keypoints[0].len())));
+    }
+    let n = keypoints[1].len() as i64;
+    if let Some(bad_index) = matches.iter().find(|&&j| j < -1 || j >= n) {
+        return Err(bad(format!("match index {bad_index} outside the {n} keypoints1")));
+    }
+    let pairs = matches.iter().enumerate().filter(|(_, &j)| j >= 0).map(|(i, &j)| (i, j as usize)).collect();
+    let reader = image::ImageReader::open(image0).map_err(|e| Error::io(image0, e))?;
+    let (w, h) = reader
+        .with_guessed_format()
+        .map_err(|e| Error::io(image0, e))?
+        .into_dimensions()
+        .map_err(|e| Error::image(image0.display(), "cannot read its size").caused_by(e))?;
+    Ok(PairMatches { keypoints, size0: (w as usize, h as usize), matches: pairs, ms: 0.0 })
+}
+
+/// `{stem0}_{stem1}`, SuperGlue's name for a pair's match file.
+fn pair_key(image0: &Path, image1: &Path) -> String {
+    let stem = |p: &Path| p.file_stem().map_or_else(String::new, |s| s.to_string_lossy().into_owned());
+    format!("{}_{}", stem(image0), stem(image1))
 }
 
 fn progress(len: usize, what: &str) -> ProgressBar {
@@ -110,8 +196,8 @@ pub fn evaluate_pose(matcher: &PairMatcher, pairs: &[PosePair], images: &Path) -
     let mut results = Vec::new();
     for pair in pairs {
         let paths = [images.join(&pair.name0), images.join(&pair.name1)];
-        let found = matcher.match_pair([&paths[0], &paths[1]])?;
-        let kp = &found.prepared.keypoints;
+        let found = matcher.match_pair([&paths[0], &paths[1]], &pair_key(&paths[0], &paths[1]))?;
+        let kp = &found.keypoints;
         let p0: Vec<[f64; 2]> = found.matches.iter().map(|&(i, _)| normalise(&pair.k0, kp[0][i])).collect();
         let p1: Vec<[f64; 2]> = found.matches.iter().map(|&(_, j)| normalise(&pair.k1, kp[1][j])).collect();
         let e_gt = essential_from_pose(&pair.r, &pair.t);
@@ -161,20 +247,21 @@ pub fn sequence_pairs(dir: &Path) -> Result<Vec<(PathBuf, PathBuf, PathBuf)>> {
 pub fn evaluate_homography(matcher: &PairMatcher, dirs: &[PathBuf]) -> Result<Vec<HomographyResult>> {
     let mut pairs = Vec::new();
     for dir in dirs {
-        pairs.extend(sequence_pairs(dir)?);
+        let sequence = dir.file_name().map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+        pairs.extend(sequence_pairs(dir)?.into_iter().map(|p| (sequence.clone(), p)));
     }
     let bar = progress(pairs.len(), "homography");
     let mut results = Vec::new();
-    for (image0, image1, h_path) in &pairs {
+    for (sequence, (image0, image1, h_path)) in &pairs {
         let h_gt = Homography::read(h_path)?;
-        let found = matcher.match_pair([image0, image1])?;
-        let kp = &found.prepared.keypoints;
+        let found = matcher.match_pair([image0, image1], &format!("{sequence}/{}", pair_key(image0, image1)))?;
+        let kp = &found.keypoints;
         let to_f64 = |p: [f32; 2]| [p[0] as f64, p[1] as f64];
         let p0: Vec<[f64; 2]> = found.matches.iter().map(|&(i, _)| to_f64(kp[0][i])).collect();
         let p1: Vec<[f64; 2]> = found.matches.iter().map(|&(_, j)| to_f64(kp[1][j])).collect();
         let correct =
             p0.iter().zip(&p1).filter(|(a, b)| transfer_error(&h_gt.0, a, b) < HOMOGRAPHY_THRESHOLD_PX).count();
-        let (w, h) = (found.prepared.originals[0].width as f64, found.prepared.originals[0].height as f64);
+        let (w, h) = (found.size0.0 as f64, found.size0.1 as f64);
         let error =
             ransac_homography(&p0, &p1, HOMOGRAPHY_THRESHOLD_PX, RANSAC_CONFIDENCE, RANSAC_ITERATIONS, RANSAC_SEED)
                 .map(|est| mean_corner_error(&est.h, &h_gt.0, w, h))
@@ -191,4 +278,37 @@ pub fn evaluate_homography(matcher: &PairMatcher, dirs: &[PathBuf]) -> Result<Ve
     }
     bar.finish_and_clear();
     Ok(results)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write_npz(path: &Path, matches: &[i64]) {
+        let mut npz = ndarray_npy::NpzWriter::new(std::fs::File::create(path).unwrap());
+        let k0 = ndarray::arr2(&[[1.0f32, 2.0], [3.0, 4.0], [5.0, 6.0]]);
+        let k1 = ndarray::arr2(&[[7.0f64, 8.0], [9.0, 10.0]]);
+        npz.add_array("keypoints0", &k0).unwrap();
+        npz.add_array("keypoints1", &k1).unwrap();
+        npz.add_array("matches", &ndarray::arr1(matches)).unwrap();
+        npz.finish().unwrap();
+    }
+
+    #[test]
+    fn match_files_in_superglue_format_are_read_and_checked() {
+        let dir = tempfile::tempdir().unwrap();
+        let image = dir.path().join("a.png");
+        image::GrayImage::new(12, 9).save(&image).unwrap();
+        let file = dir.path().join("a_b_matches.npz");
+        write_npz(&file, &[1, -1, 0]);
+        let found = read_matches(&file, &image).unwrap();
+        assert_eq!(found.matches, vec![(0, 1), (2, 0)]);
+        assert_eq!((found.keypoints[1][1], found.size0), ([9.0, 10.0], (12, 9)));
+        write_npz(&file, &[2, -1, 0]);
+        let e = crate::error::report(&read_matches(&file, &image).err().unwrap());
+        assert!(e.contains("a_b_matches.npz") && e.contains("match index 2 outside the 2 keypoints1"), "{e}");
+        write_npz(&file, &[0, 1]);
+        let e = crate::error::report(&read_matches(&file, &image).err().unwrap());
+        assert!(e.contains("2 matches for 3 keypoints0"), "{e}");
+    }
 }

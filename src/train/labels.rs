@@ -33,8 +33,9 @@ impl KeypointTruth {
 #[derive(Clone, Debug)]
 pub struct PairTruth {
     pub keypoints: [Vec<KeypointTruth>; 2],
-    /// Otsu depth thresholds ε of view 0 and view 1.
-    pub thresholds: [f64; 2],
+    /// Otsu depth thresholds ε of view 0 and view 1; `None` for a planar pair, which has no
+    /// depth regions (L_dee is skipped on it).
+    pub thresholds: Option<[f64; 2]>,
     pub targets: MatchTargets,
 }
 
@@ -55,18 +56,23 @@ impl PairTruth {
         let targets = match_targets(keypoints, [&truth0, &truth1]);
         Self {
             keypoints: [truth0, truth1],
-            thresholds: [otsu_threshold(&v0.depth), otsu_threshold(&v1.depth)],
+            thresholds: Some([otsu_threshold(&v0.depth), otsu_threshold(&v1.depth)]),
             targets,
         }
+    }
+
+    /// The truth of a planar pair (a homography): correspondences and visibility, no depth.
+    pub fn planar(keypoints: [Vec<KeypointTruth>; 2], targets: MatchTargets) -> Self {
+        Self { keypoints, thresholds: None, targets }
     }
 
     /// ψ targets of SPEC §6 for the keypoints of `image` (0 or 1): the region in the
     /// keypoint's own view (`own`) and the region of its correspondence in the other view
     /// (`cross`), with the keypoint indices they apply to (in the overlap, valid depth in both).
     pub fn depth_targets(&self, image: usize) -> DepthTargets {
-        let own_threshold = self.thresholds[image];
-        let other_threshold = self.thresholds[1 - image];
         let mut out = DepthTargets::default();
+        let Some(thresholds) = self.thresholds else { return out };
+        let (own_threshold, other_threshold) = (thresholds[image], thresholds[1 - image]);
         for (i, truth) in self.keypoints[image].iter().enumerate() {
             if let (Some(depth), Some((_, other_depth))) = (truth.depth, truth.seen_at) {
                 out.indices.push(i as u32);
@@ -114,7 +120,7 @@ fn truths(world: &World, own: &Camera, other: &Camera, keypoints: &[[f32; 2]]) -
 /// is the other's nearest within 3 px, where the distance of i and j is the larger of
 /// |proj(i) − j| (in view 1) and |i − proj(j)| (in view 0). A keypoint with no reprojection
 /// (unseen or on the sky) only counts as dustbin when it has depth: a sky point could match.
-fn match_targets(keypoints: [&[[f32; 2]]; 2], truth: [&[KeypointTruth]; 2]) -> MatchTargets {
+pub fn match_targets(keypoints: [&[[f32; 2]]; 2], truth: [&[KeypointTruth]; 2]) -> MatchTargets {
     let (m, n) = (keypoints[0].len(), keypoints[1].len());
     let distance = |i: usize, j: usize| -> f64 {
         let one_way = |from: usize, a: usize, b: usize| {

@@ -3,7 +3,9 @@
 //! training loop, in the order data flows through them.
 
 pub mod data;
+pub mod frozen;
 pub mod holdout;
+pub mod homographic;
 pub mod labels;
 pub mod loss;
 pub mod optim;

@@ -9,7 +9,13 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
 use super::data::{load_photos, Sample, SampleParams};
+use super::frozen::{backbone_params, DescriptorPool, FrozenGamma, PairInput, POOL_FILE};
+use super::labels::PairTruth;
 use super::loss::{aux_losses, descriptor_loss, match_loss, Losses};
 use super::optim::{learning_rate, to_param, AdamW, AdamWConfig, VarParams};
 use super::scene::{SceneParams, TexturePool};
@@ -56,6 +62,10 @@ pub struct TrainConfig {
     /// Weight of the descriptor loss on γ (0: the paper's objective only).
     #[serde(default)]
     pub descriptor_loss: f64,
+    /// Train the matcher only, on a frozen pretrained γ, with homographic photo pairs
+    /// (instead of generated scenes).
+    #[serde(default)]
+    pub frozen: Option<FrozenGamma>,
 }
 
 impl TrainConfig {
@@ -88,6 +98,11 @@ impl TrainConfig {
             detector: self.detector()?,
             augment,
         })
+    }
+
+    /// The pairs' own image size (frozen γ) or the generator's.
+    fn size(&self) -> (usize, usize) {
+        (self.image_width, self.image_height)
     }
 
     pub fn texture_pool(&self) -> Result<TexturePool> {
@@ -149,8 +164,31 @@ pub struct Trainer {
     params: VarParams,
     man: Man,
     optimizer: AdamW,
-    textures: TexturePool,
+    data: Data,
     pub history: History,
+}
+
+/// Where the pairs come from.
+enum Data {
+    /// Generated scenes, through the trained γ.
+    Scenes(TexturePool),
+    /// Homographic photo pairs with the frozen γ's descriptors cached.
+    Photos(DescriptorPool),
+}
+
+/// One pair as the loss sees it.
+enum Pair {
+    Scene(Sample),
+    Photo(PairInput),
+}
+
+impl Pair {
+    fn truth(&self) -> &PairTruth {
+        match self {
+            Pair::Scene(s) => &s.truth,
+            Pair::Photo(p) => &p.truth,
+        }
+    }
 }
 
 impl Trainer {
@@ -164,13 +202,19 @@ impl Trainer {
                 checkpoint.display(),
                 "exists: resume to continue that run, or write the run elsewhere",
             )),
-            (false, false) => Self::new(config),
+            (false, false) => Self::new(config, out),
         }
     }
 
-    /// A fresh run from the config's seed.
-    pub fn new(config: TrainConfig) -> Result<Self> {
-        let weights = Weights::init(&config.model, config.seed)?;
+    /// A fresh run from the config's seed, writing into `out`.
+    pub fn new(config: TrainConfig, out: &Path) -> Result<Self> {
+        let mut weights = Weights::init(&config.model, config.seed)?;
+        if let Some(frozen) = &config.frozen {
+            let mut params: BTreeMap<String, Param> =
+                weights.params().map(|(n, p)| (n.to_string(), p.clone())).collect();
+            params.extend(backbone_params(frozen, &config.model)?);
+            weights = Weights::from_params(config.model.clone(), params)?;
+        }
         let params = VarParams::from_weights(&weights, &Device::Cpu)?;
         let optimizer = AdamW::new(adamw_config(&config), &params)?;
         let history = History {
@@ -180,13 +224,34 @@ impl Trainer {
             validations: Vec::new(),
             train_loss: Vec::new(),
         };
-        Self::assemble(config, params, optimizer, history)
+        Self::assemble(config, params, optimizer, history, out)
     }
 
-    fn assemble(config: TrainConfig, params: VarParams, optimizer: AdamW, history: History) -> Result<Self> {
+    fn assemble(
+        config: TrainConfig,
+        params: VarParams,
+        optimizer: AdamW,
+        history: History,
+        out: &Path,
+    ) -> Result<Self> {
         let man = Man::load(&params, &config.model)?;
-        let textures = config.texture_pool()?;
-        Ok(Self { config, params, man, optimizer, textures, history })
+        let data = match &config.frozen {
+            None => Data::Scenes(config.texture_pool()?),
+            Some(frozen) => {
+                let weights = Weights::from_params(config.model.clone(), params.to_params()?)?;
+                std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+                let cache = out.join(POOL_FILE);
+                Data::Photos(DescriptorPool::open(
+                    frozen,
+                    &weights,
+                    config.size(),
+                    config.validation_pairs,
+                    config.seed,
+                    &cache,
+                )?)
+            }
+        };
+        Ok(Self { config, params, man, optimizer, data, history })
     }
 
     /// Continues the run saved in `path`; its config must equal `config`.
@@ -228,26 +293,63 @@ impl Trainer {
             let tensor = |p: &Param| Tensor::from_slice(&p.data, p.shape.as_slice(), &Device::Cpu);
             optimizer.moments.insert(name.clone(), (tensor(&first[name])?, tensor(&second[name])?));
         }
-        Self::assemble(config, params, optimizer, history)
+        let dir = path.parent().unwrap_or(Path::new("."));
+        Self::assemble(config, params, optimizer, history, dir)
     }
 
     pub fn weights(&self) -> Result<Weights> {
         Weights::from_params(self.config.model.clone(), self.params.to_params()?)
     }
 
-    /// Forward and losses of one sample.
-    fn losses(&self, sample: &Sample) -> Result<(Losses, Tensor)> {
+    /// Pair `index` of the training stream (a pool pair and a fresh keypoint draw when γ is
+    /// frozen) or of the validation stream.
+    fn pair(&self, validation: bool, index: u64) -> Result<Pair> {
+        match &self.data {
+            Data::Scenes(textures) => {
+                let params = self.config.sample_params(true)?;
+                let seed = if validation { self.config.seed ^ VALIDATION_STREAM } else { self.config.seed };
+                Ok(Pair::Scene(Sample::generate(&params, textures, seed, index)?))
+            }
+            Data::Photos(pool) => {
+                let count = if validation { pool.validation.len() } else { pool.train.len() };
+                // Epoch by epoch, the pool in a fresh order.
+                let epoch = index / count as u64;
+                let mut order: Vec<usize> = (0..count).collect();
+                order.shuffle(&mut ChaCha8Rng::seed_from_u64(self.config.seed ^ epoch));
+                let at = if validation { index as usize % count } else { order[index as usize % count] };
+                let draw = self.config.seed.wrapping_mul(0x2545_F491_4F6C_DD1D)
+                    ^ index
+                    ^ if validation { VALIDATION_STREAM } else { 0 };
+                Ok(Pair::Photo(pool.input(validation, at, self.config.keypoints, draw)))
+            }
+        }
+    }
+
+    /// Forward and losses of one pair.
+    fn losses(&self, pair: &Pair) -> Result<(Losses, Tensor)> {
         let iterations = self.config.model.sinkhorn_iterations;
-        let channels = self.man.layout.backbone.input_channels();
-        let describe = |i: usize| self.man.describe(&image_tensor(&sample.images[i], channels)?, &sample.keypoints[i]);
-        let descriptors = [describe(0)?, describe(1)?];
-        let sides = [0, 1].map(|i| Side { keypoints: &sample.keypoints[i], image_size: sample.images[i].size() });
+        let d = self.config.model.descriptor_dim;
+        let (descriptors, keypoints, sizes) = match pair {
+            Pair::Scene(sample) => {
+                let channels = self.man.layout.backbone.input_channels();
+                let describe =
+                    |i: usize| self.man.describe(&image_tensor(&sample.images[i], channels)?, &sample.keypoints[i]);
+                ([describe(0)?, describe(1)?], &sample.keypoints, [sample.images[0].size(), sample.images[1].size()])
+            }
+            Pair::Photo(input) => {
+                let tensor =
+                    |i: usize| Tensor::from_slice(&input.descriptors[i], (input.keypoints[i].len(), d), &Device::Cpu);
+                ([tensor(0)?, tensor(1)?], &input.keypoints, [input.image_size; 2])
+            }
+        };
+        let truth = pair.truth();
+        let sides = [0, 1].map(|i| Side { keypoints: &keypoints[i], image_size: sizes[i] });
         let forward = self.man.forward_matcher(sides, [&descriptors[0], &descriptors[1]], iterations)?;
-        let matching = match_loss(&forward.log_assignment, &sample.truth.targets)?;
-        let (overlap, depth) = aux_losses(&forward.aux, &sample.truth, &Device::Cpu)?;
+        let matching = match_loss(&forward.log_assignment, &truth.targets)?;
+        let (overlap, depth) = aux_losses(&forward.aux, truth, &Device::Cpu)?;
         let descriptor = match self.config.descriptor_loss {
-            w if w > 0.0 => {
-                let positives = &sample.truth.targets.positives;
+            w if w > 0.0 && matches!(pair, Pair::Scene(_)) => {
+                let positives = &truth.targets.positives;
                 descriptor_loss(&descriptors[0], &descriptors[1], positives, DESCRIPTOR_TEMPERATURE)?
                     .map(|l| l * w)
                     .transpose()?
@@ -267,7 +369,6 @@ impl Trainer {
         mut report: impl FnMut(Event) -> ControlFlow<()>,
     ) -> Result<()> {
         std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
-        let params = self.config.sample_params(true)?;
         let c = &self.config;
         let (peak, warmup, floor) = (c.learning_rate, c.warmup_steps, c.final_lr_fraction);
         let (validation_every, checkpoint_every) = (c.validation_every.max(1), c.checkpoint_every.max(1));
@@ -277,8 +378,8 @@ impl Trainer {
         let mut block = Vec::new();
         while self.history.step < total_steps {
             let step = self.history.step;
-            let sample = Sample::generate(&params, &self.textures, self.config.seed, step as u64)?;
-            let (losses, _) = self.losses(&sample)?;
+            let pair = self.pair(false, step as u64)?;
+            let (losses, _) = self.losses(&pair)?;
             let total = losses.total()?;
             let lr = learning_rate(step, total_steps, peak, warmup, floor);
             self.optimizer.step(&self.params, &total.backward()?, lr)?;
@@ -321,16 +422,15 @@ impl Trainer {
 
     /// Mean loss, precision and recall of the intersected matches on held-out pairs.
     pub fn validate(&self) -> Result<Validation> {
-        let params = self.config.sample_params(true)?;
         let count = self.config.validation_pairs.max(1);
         let mut v = Validation { step: self.history.step, ..Default::default() };
         let (mut correct, mut predicted, mut positives) = (0usize, 0usize, 0usize);
         for index in 0..count {
-            let sample = Sample::generate(&params, &self.textures, self.config.seed ^ VALIDATION_STREAM, index as u64)?;
-            let (losses, log_assignment) = self.losses(&sample)?;
+            let pair = self.pair(true, index as u64)?;
+            let (losses, log_assignment) = self.losses(&pair)?;
             v.loss += losses.total()?.to_scalar::<f32>()? as f64 / count as f64;
             v.matching += losses.matching.to_scalar::<f32>()? as f64 / count as f64;
-            let truth: std::collections::HashSet<_> = sample.truth.targets.positives.iter().copied().collect();
+            let truth: std::collections::HashSet<_> = pair.truth().targets.positives.iter().copied().collect();
             let pairs = self.man.matches(&log_assignment)?.pairs();
             correct += pairs.iter().filter(|(i, j, _)| truth.contains(&(*i, *j))).count();
             predicted += pairs.len();
