@@ -199,8 +199,12 @@ impl ModelConfig {
         if (self.aux.overlap || self.aux.depth) && d < 4 {
             return fail(format!("auxiliary heads need descriptor_dim >= 4 (D/4 wide), got {d}"));
         }
-        if self.sinkhorn_iterations == 0 {
-            return fail("sinkhorn_iterations must be at least 1".into());
+        if !(1..=crate::limits::MAX_SINKHORN_ITERATIONS).contains(&self.sinkhorn_iterations) {
+            return fail(format!(
+                "sinkhorn_iterations = {} must be in 1..={} (the graph unrolls every iteration)",
+                self.sinkhorn_iterations,
+                crate::limits::MAX_SINKHORN_ITERATIONS
+            ));
         }
         if !(self.match_threshold.is_finite() && (0.0..1.0).contains(&self.match_threshold)) {
             return fail(format!("match_threshold must be in [0, 1), got {}", self.match_threshold));

@@ -6,6 +6,7 @@ pub mod choice;
 pub mod config;
 pub mod error;
 pub mod layout;
+pub mod limits;
 pub mod weights;
 
 pub mod bench;

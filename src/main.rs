@@ -18,7 +18,8 @@ use man::graph::builder::DEFAULT_OPSET;
 use man::graph::sinkhorn::SinkhornForm;
 use man::graph::{build_graph, encode, inspect, ExportOptions, GraphKind};
 use man::import::alike::{self, MatcherSource};
-use man::output::write_atomic;
+use man::limits::{Limits, MAX_THREADS};
+use man::output::{check_outputs, write_atomic};
 use man::pipeline::{load_model, match_files, KeypointSource, ModelSource};
 use man::runtime::RuntimeKind;
 use man::train::holdout::write_holdout;
@@ -76,8 +77,8 @@ enum Command {
         /// Sinkhorn as written in the spec (log) or in the stabilised scaling form (faster).
         #[arg(long, value_enum, default_value_t = FormArg::Scaling)]
         sinkhorn_form: FormArg,
-        /// Iterations per exp in the scaling form.
-        #[arg(long, default_value_t = SinkhornForm::DEFAULT_BLOCK)]
+        /// Iterations per exp in the scaling form (at least 1).
+        #[arg(long, default_value_t = SinkhornForm::DEFAULT_BLOCK, value_parser = clap::value_parser!(u64).range(1..).map(|v| v as usize))]
         sinkhorn_block: usize,
         /// Match threshold built into the graph (default: the model's).
         #[arg(long)]
@@ -116,7 +117,7 @@ enum Command {
         sinkhorn_iters: usize,
         #[arg(long, default_value_t = 3)]
         repeats: usize,
-        #[arg(long, default_value_t = 2)]
+        #[arg(long, default_value_t = 2, value_parser = threads)]
         threads: usize,
         #[arg(long, value_parser = choice::<RuntimeKind>(), value_delimiter = ',', default_value = "tract,ort")]
         runtimes: Vec<RuntimeKind>,
@@ -149,7 +150,7 @@ enum Command {
         resume: bool,
         /// Stop after this many minutes of wall time (with a checkpoint and the model written),
         /// even before --steps; resume later to go on.
-        #[arg(long)]
+        #[arg(long, value_parser = minutes)]
         minutes: Option<f64>,
     },
     /// Write held-out generated pairs (images + SuperGlue pairs file) for `man eval`.
@@ -240,12 +241,23 @@ struct PipelineArgs {
     /// model's `match_threshold`).
     #[arg(long)]
     match_threshold: Option<f32>,
-    /// Threads of the graph runtime.
-    #[arg(long, default_value_t = 2)]
+    /// Threads of the graph runtime (1 to 256).
+    #[arg(long, default_value_t = 2, value_parser = threads)]
     threads: usize,
+    /// Refuse images larger than this after --resize, in megapixels.
+    #[arg(long, default_value_t = Limits::default().max_megapixels)]
+    max_megapixels: f64,
+    /// Refuse runs whose estimated memory exceeds this, in GiB (keypoints and image sizes
+    /// decide it).
+    #[arg(long, default_value_t = Limits::default().max_memory_gb)]
+    max_memory_gb: f64,
 }
 
 impl PipelineArgs {
+    fn limits(&self) -> Limits {
+        Limits { max_megapixels: self.max_megapixels, max_memory_gb: self.max_memory_gb }
+    }
+
     fn detector(&self) -> KeypointSource<'static> {
         KeypointSource::Detector { detector: self.detector, max_keypoints: self.max_keypoints }
     }
@@ -285,6 +297,22 @@ struct MatchArgs {
     /// correctness (3 px) and reports the share of correct matches.
     #[arg(long)]
     homography: Option<PathBuf>,
+}
+
+/// A thread count, 1 to `MAX_THREADS`.
+fn threads(text: &str) -> Result<usize, String> {
+    match text.parse::<usize>() {
+        Ok(n) if (1..=MAX_THREADS).contains(&n) => Ok(n),
+        _ => Err(format!("`{text}` is not a thread count from 1 to {MAX_THREADS}")),
+    }
+}
+
+/// A positive, finite number of minutes.
+fn minutes(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(m) if m.is_finite() && m > 0.0 => Ok(m),
+        _ => Err(format!("`{text}` is not a positive number of minutes")),
+    }
 }
 
 /// A parser for a library enum: its names are the possible values `--help` lists.
@@ -354,6 +382,8 @@ fn run(cli: Cli) -> man::Result<()> {
             match_threshold,
             out,
         } => {
+            let model_files = [model.join(man::weights::WEIGHTS_FILE), model.join(man::weights::CONFIG_FILE)];
+            check_outputs(&[&model_files[0], &model_files[1]], &[("-o", &out)])?;
             let mut weights = load_model_dir(&model)?;
             if let Some(threshold) = match_threshold {
                 weights.set_match_threshold(threshold)?;
@@ -456,8 +486,31 @@ fn match_images(args: MatchArgs) -> man::Result<()> {
         (None, Some(file)) => ModelSource::Onnx(file),
         (None, None) => ModelSource::Default,
     };
+    // Every output is checked before the work: none may destroy an input or another output.
+    let model_files: Vec<PathBuf> = match (&args.model, &args.onnx) {
+        (Some(dir), _) => vec![dir.join(man::weights::WEIGHTS_FILE), dir.join(man::weights::CONFIG_FILE)],
+        (None, Some(file)) => vec![file.clone()],
+        (None, None) => Vec::new(),
+    };
+    let inputs: Vec<&std::path::Path> = [Some(&args.image0), Some(&args.image1)]
+        .into_iter()
+        .chain([&args.keypoints0, &args.keypoints1, &args.homography].map(Option::as_ref))
+        .flatten()
+        .chain(&model_files)
+        .map(PathBuf::as_path)
+        .collect();
+    let outputs: Vec<(&str, &std::path::Path)> =
+        [("-o", &args.out), ("--viz", &args.viz)].into_iter().filter_map(|(w, p)| Some((w, p.as_deref()?))).collect();
+    check_outputs(&inputs, &outputs)?;
+    if let Some(out) = &args.out {
+        man::pipeline::MatchReport::is_npz(out)?;
+    }
+    if let Some(viz) = &args.viz {
+        man::vision::viz::check_png_path(viz)?;
+    }
     let p = &args.pipeline;
-    let model = load_model(source, GraphKind::Full, p.runtime, p.threads, p.match_threshold)?;
+    let mut model = load_model(source, GraphKind::Full, p.runtime, p.threads, p.match_threshold)?;
+    model.limits = p.limits();
     let keypoints = match (&args.keypoints0, &args.keypoints1) {
         (Some(k0), Some(k1)) => KeypointSource::Files([k0, k1]),
         _ => args.pipeline.detector().resolve(&source, p.runtime, p.threads)?,
@@ -574,7 +627,8 @@ fn evaluate(
             None => ModelSource::Default,
         };
         let p = &args.pipeline;
-        let matcher = PairMatcher::new(kind, source, p.runtime, p.threads, p.detector(), p.resize, p.match_threshold)?;
+        let matcher = PairMatcher::new(kind, source, p.runtime, p.threads, p.detector(), p.resize, p.match_threshold)?
+            .with_limits(p.limits());
         run(&mut report, &matcher)?;
     }
     for dir in &args.matches {

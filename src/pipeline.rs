@@ -10,11 +10,12 @@ use crate::choice::Choice;
 use crate::error::{Error, Result};
 use crate::graph::{build_graph, encode, ExportOptions, GraphKind};
 use crate::image::Image;
+use crate::limits::Limits;
 use crate::output::write_atomic;
 use crate::runtime::{Model, RuntimeKind};
 use crate::vision::detect::{detect, score_map_keypoints, Detector};
 use crate::vision::keypoints::read_keypoints;
-use crate::vision::load::{load_image, resize_longest, Resized};
+use crate::vision::load::{load_image, resize_longest, resized_size, Resized};
 use crate::weights::{load_model_dir, Weights};
 
 /// The model shipped in the binary: `model/man-default/`.
@@ -154,11 +155,15 @@ pub fn prepare_pair(
     channels: usize,
     keypoints: &KeypointSource,
     resize: Option<usize>,
+    limits: &Limits,
 ) -> Result<PreparedPair> {
     let start = Instant::now();
     let originals = [load_image(images[0], channels)?, load_image(images[1], channels)?];
     for (image, path) in originals.iter().zip(images) {
-        image.validate(&path.display().to_string())?;
+        let name = path.display().to_string();
+        image.validate(&name)?;
+        let (w, h) = resized_size(image.width, image.height, resize)?;
+        limits.check_image(&name, w, h)?;
     }
     let resized = [resize_longest(&originals[0], resize)?, resize_longest(&originals[1], resize)?];
     let load_ms = ms(start);
@@ -200,7 +205,7 @@ pub fn match_files(
     keypoints: &KeypointSource,
     resize: Option<usize>,
 ) -> Result<(MatchReport, [Image; 2])> {
-    let pair = prepare_pair(images, model.layout.backbone.input_channels(), keypoints, resize)?;
+    let pair = prepare_pair(images, model.layout.backbone.input_channels(), keypoints, resize, &model.limits)?;
     let start = Instant::now();
     let model_kp = &pair.model_keypoints;
     let out = model.match_images([&pair.resized[0].image, &pair.resized[1].image], [&model_kp[0], &model_kp[1]])?;
@@ -228,9 +233,18 @@ impl MatchReport {
     /// Writes JSON, or SuperGlue's `.npz` (keypoints0, keypoints1, matches, match_confidence)
     /// when the path ends in `.npz`. Atomic either way.
     pub fn write(&self, path: &Path) -> Result<()> {
-        let is_npz = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("npz"));
-        let bytes = if is_npz { self.to_npz()? } else { self.to_json().into_bytes() };
+        let bytes = if Self::is_npz(path)? { self.to_npz()? } else { self.to_json().into_bytes() };
         write_atomic(path, &bytes)
+    }
+
+    /// Whether a report path asks for `.npz` (else `.json`); any other extension is refused,
+    /// so that a typo never writes JSON under a misleading name.
+    pub fn is_npz(path: &Path) -> Result<bool> {
+        match crate::output::extension(path).as_deref() {
+            Some("npz") => Ok(true),
+            Some("json") => Ok(false),
+            _ => Err(Error::output(path.display(), "a match report is written as .json or .npz: name it so")),
+        }
     }
 
     pub fn to_json(&self) -> String {

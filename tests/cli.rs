@@ -318,3 +318,53 @@ fn train_generate_and_eval_from_the_command_line() {
     assert!(err.contains("no-such-folder") && err.contains("fetch-textures.sh"), "{err}");
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+/// The hostile and careless inputs of the reliability issue, as a table: each gets a clear
+/// error naming the culprit (and the flag that changes it), no panic, and no file is lost.
+#[test]
+fn hostile_and_careless_inputs_fail_clearly_and_lose_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, _) = pair(dir.path());
+    let before = std::fs::read(&a).unwrap();
+    let kp = dir.path().join("kp.json");
+    std::fs::write(&kp, "[[10, 10], [20, 30]]").unwrap();
+    let kp_text = std::fs::read(&kp).unwrap();
+    let many = dir.path().join("many.json");
+    let points: Vec<String> = (0..100_000).map(|i| format!("[{}, {}]", i % 150, (i / 150) % 110)).collect();
+    std::fs::write(&many, format!("[{}]", points.join(","))).unwrap();
+    let model = dir.path().join("model");
+    ok(&["init", "--preset", "tiny", "-o", s(&model)]);
+    let weights = std::fs::read(model.join("weights.safetensors")).unwrap();
+    let out = dir.path().join("keep.json");
+    std::fs::write(&out, "keep").unwrap();
+    let (txt, jpg, model_weights) =
+        (dir.path().join("o.txt"), dir.path().join("v.jpg"), model.join("weights.safetensors"));
+    let (a, b) = (s(&a), s(&b));
+    let rows: Vec<(Vec<&str>, &str)> = vec![
+        (vec!["match", a, b, "--keypoints0", s(&many), "--keypoints1", s(&many)], "--max-memory-gb"),
+        (vec!["match", a, b, "--detector", "grid", "--max-keypoints", "100000"], "--max-memory-gb"),
+        (vec!["match", a, b, "--resize", "100000"], "--max-megapixels"),
+        (vec!["match", a, b, "--threads", "0"], "thread count"),
+        (vec!["match", a, b, "--threads", "99999999"], "thread count"),
+        (vec!["match", a, b, "-o", a], "is also an input"),
+        (vec!["match", a, b, "--viz", a], "is also an input"),
+        (vec!["match", a, b, "--keypoints0", s(&kp), "--keypoints1", s(&kp), "-o", s(&kp)], "is also an input"),
+        (vec!["match", a, b, "-o", "same.png", "--viz", "same.png"], "same file"),
+        (vec!["match", a, b, "-o", s(&out), "--viz", s(dir.path())], "is a folder"),
+        (vec!["match", a, b, "-o", "no/such/dir/out.json"], "does not exist"),
+        (vec!["match", a, b, "-o", s(&txt)], ".json or .npz"),
+        (vec!["match", a, b, "--viz", s(&jpg)], ".png"),
+        (vec!["export", s(&model), "-o", s(&model_weights)], "is also an input"),
+        (vec!["export", s(&model), "--sinkhorn-iters", "1000000000", "-o", "x.onnx"], "sinkhorn iterations"),
+        (vec!["export", s(&model), "--sinkhorn-block", "0", "-o", "x.onnx"], "sinkhorn-block"),
+        (vec!["init", "--preset", "tiny", "-o", s(&model)], "already holds a model"),
+    ];
+    for (args, expected) in rows {
+        let err = fails(&args);
+        assert!(err.contains(expected), "man {args:?}: expected `{expected}` in:\n{err}");
+    }
+    assert_eq!(std::fs::read(dir.path().join("a.png")).unwrap(), before, "an input image was overwritten");
+    assert_eq!(std::fs::read(&kp).unwrap(), kp_text, "a keypoint file was overwritten");
+    assert_eq!(std::fs::read(&out).unwrap(), b"keep", "an output was written before all could be");
+    assert_eq!(std::fs::read(model.join("weights.safetensors")).unwrap(), weights, "a model was replaced");
+}

@@ -15,6 +15,7 @@ use crate::geometry::homography::{mean_corner_error, ransac_homography, transfer
 use crate::geometry::metrics::EPIPOLAR_THRESHOLD;
 use crate::geometry::Mat3;
 use crate::graph::GraphKind;
+use crate::limits::Limits;
 use crate::pipeline::{load_model, prepare_pair, KeypointSource, ModelSource, PreparedPair};
 use crate::runtime::{Model, RuntimeKind};
 
@@ -38,7 +39,7 @@ pub struct PairMatcher {
 enum Matching {
     Model {
         kind: MatcherKind,
-        model: Model,
+        model: Box<Model>,
         keypoints: KeypointSource<'static>,
         resize: Option<usize>,
     },
@@ -70,7 +71,16 @@ impl PairMatcher {
         let graph = if kind == MatcherKind::Man { GraphKind::Full } else { GraphKind::Backbone };
         let keypoints = keypoints.resolve(&source, runtime, threads)?;
         let model = load_model(source, graph, runtime, threads, threshold)?;
+        let model = Box::new(model);
         Ok(Self { name: kind.to_string(), matching: Matching::Model { kind, model, keypoints, resize } })
+    }
+
+    /// The same matcher under other resource limits.
+    pub fn with_limits(mut self, limits: Limits) -> Self {
+        if let Matching::Model { model, .. } = &mut self.matching {
+            model.limits = limits;
+        }
+        self
     }
 
     /// Another matcher's results, read from the `.npz` files in `dir`.
@@ -89,7 +99,7 @@ impl PairMatcher {
             Matching::Files(dir) => return read_matches(&dir.join(format!("{key}_matches.npz")), images[0]),
             Matching::Model { kind, model, keypoints, resize } => (model, *kind, keypoints, *resize),
         };
-        let prepared = prepare_pair(images, model.layout.backbone.input_channels(), keypoints, resize)?;
+        let prepared = prepare_pair(images, model.layout.backbone.input_channels(), keypoints, resize, &model.limits)?;
         let start = Instant::now();
         let [i0, i1] = [&prepared.resized[0].image, &prepared.resized[1].image];
         let kp = &prepared.model_keypoints;

@@ -58,8 +58,11 @@ pub const FORM_KEY: &str = "man.sinkhorn_form";
 pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::ModelProto> {
     let config = &weights.config;
     let iterations = options.sinkhorn_iterations.unwrap_or(config.sinkhorn_iterations);
-    if iterations == 0 {
-        return Err(Error::graph("", "--sinkhorn-iters must be at least 1"));
+    if !(1..=crate::limits::MAX_SINKHORN_ITERATIONS).contains(&iterations) {
+        return Err(Error::Argument(format!(
+            "sinkhorn iterations = {iterations} must be in 1..={} (the graph unrolls every iteration)",
+            crate::limits::MAX_SINKHORN_ITERATIONS
+        )));
     }
     if options.graph == GraphKind::Backbone && (options.with_aux || options.with_log_assignment) {
         return Err(Error::graph("", "the backbone graph has no log_assignment or auxiliary outputs"));

@@ -20,6 +20,7 @@ use crate::graph::man::GRAPH_KEY;
 use crate::graph::GraphKind;
 use crate::image::{validate_keypoints, Image};
 use crate::layout::{io, Layout};
+use crate::limits::Limits;
 use crate::matches::Matches;
 use crate::weights::CONFIG_KEY;
 
@@ -48,7 +49,7 @@ pub struct NodeTime {
 
 /// Runs one loaded ONNX graph.
 pub trait Engine: Send + Sync {
-    /// Runs the graph on inputs in graph order; returns outputs by name.
+    /// Runs the graph on named inputs (any order); returns outputs by name.
     fn run(&self, inputs: Vec<Input>) -> Result<BTreeMap<String, Output>>;
 
     /// Runs the graph once, timing every node.
@@ -92,6 +93,8 @@ pub struct Model {
     pub kind: GraphKind,
     pub config: ModelConfig,
     pub layout: Layout,
+    /// What one run may take; checked before every run.
+    pub limits: Limits,
     output_names: Vec<String>,
     engine: Box<dyn Engine>,
 }
@@ -125,7 +128,7 @@ impl Model {
             RuntimeKind::Ort => ort_engine(bytes, origin, threads)?,
         };
         let layout = Layout::new(&config);
-        Ok(Self { kind, config, layout, output_names, engine })
+        Ok(Self { kind, config, layout, limits: Limits::default(), output_names, engine })
     }
 
     pub fn load(path: &std::path::Path, runtime: RuntimeKind, threads: usize) -> Result<Self> {
@@ -148,8 +151,11 @@ impl Model {
         self.expect_kind(GraphKind::Full)?;
         for i in 0..2 {
             images[i].validate(io::IMAGES[i])?;
+            self.limits.check_image(io::IMAGES[i], images[i].width, images[i].height)?;
             validate_keypoints(keypoints[i], io::KEYPOINTS[i])?;
         }
+        let sizes = images.map(|im| (im.width, im.height));
+        self.check_run(&sizes, keypoints[0].len(), keypoints[1].len())?;
         if let Some(empty) = self.empty_result(keypoints) {
             return Ok(empty);
         }
@@ -209,6 +215,7 @@ impl Model {
         if keypoints[0].is_empty() || keypoints[1].is_empty() {
             return Ok(None);
         }
+        self.check_run(&[], keypoints[0].len(), keypoints[1].len())?;
         let desc =
             |name, i: usize| Input { name, shape: vec![1, keypoints[i].len(), d], data: descriptors[i].to_vec() };
         let size = |name, (w, h): (f32, f32)| Input { name, shape: vec![1, 2], data: vec![w, h] };
@@ -227,6 +234,8 @@ impl Model {
     pub fn dense(&self, image: &Image) -> Result<DenseMaps> {
         self.expect_kind(GraphKind::Backbone)?;
         image.validate(io::IMAGE)?;
+        self.limits.check_image(io::IMAGE, image.width, image.height)?;
+        self.check_run(&[(image.width, image.height)], 0, 0)?;
         let mut outputs = self.engine.run(vec![self.image_input(io::IMAGE, image)])?;
         let score = match outputs.remove(io::SCORE) {
             Some(Output::F32(_, values)) => Some(values),
@@ -258,6 +267,10 @@ impl Model {
         let channels = self.layout.backbone.input_channels();
         let data = image.planes(channels).into_owned();
         Input { name, shape: vec![1, channels, image.height, image.width], data }
+    }
+
+    fn check_run(&self, images: &[(usize, usize)], m: usize, n: usize) -> Result<()> {
+        self.limits.check_run(&self.layout, self.config.descriptor_dim, self.config.heads, images, m, n)
     }
 
     /// M = 0 or N = 0: nothing can match, and ArgMax over an empty axis would fail.

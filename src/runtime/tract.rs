@@ -26,6 +26,8 @@ enum Loaded {
 
 pub struct TractEngine {
     loaded: Loaded,
+    /// The graph's input names in its order: inputs are bound by name, like onnxruntime does.
+    input_names: Vec<String>,
     /// Output names, and whether each is declared i64 (tract may hand back another integer
     /// type, e.g. TDim, for values it derived from shapes).
     outputs: Vec<(String, bool)>,
@@ -44,6 +46,7 @@ impl TractEngine {
             Ok(typed) => Loaded::Typed(typed),
             Err(_) => Loaded::PerShape(inference),
         };
+        let input_names = proto.graph.iter().flat_map(|g| &g.input).map(|i| i.name.clone()).collect();
         let outputs = proto
             .graph
             .iter()
@@ -56,7 +59,7 @@ impl TractEngine {
                 (o.name.clone(), is_i64)
             })
             .collect();
-        Ok(Self { loaded, outputs, threads: threads.max(1), plans: Mutex::new(HashMap::new()) })
+        Ok(Self { loaded, input_names, outputs, threads: threads.max(1), plans: Mutex::new(HashMap::new()) })
     }
 
     /// The plan for the shapes of these inputs, optimised once per shape: every symbolic dim
@@ -108,8 +111,28 @@ impl TractEngine {
     }
 }
 
+impl TractEngine {
+    /// The inputs in the graph's order, each found by its name.
+    fn bind(&self, mut inputs: Vec<Input>) -> Result<Vec<Input>> {
+        let bound = self
+            .input_names
+            .iter()
+            .map(|name| {
+                let at = inputs.iter().position(|i| i.name == name);
+                at.map(|at| inputs.swap_remove(at))
+                    .ok_or_else(|| Error::runtime("tract", format!("no value for the graph input `{name}`")))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        match inputs.first() {
+            Some(extra) => Err(Error::runtime("tract", format!("the graph has no input `{}`", extra.name))),
+            None => Ok(bound),
+        }
+    }
+}
+
 impl Engine for TractEngine {
     fn run(&self, inputs: Vec<Input>) -> Result<BTreeMap<String, Output>> {
+        let inputs = self.bind(inputs)?;
         let plan = self.plan(&inputs)?;
         let values = input_values(inputs)?;
         let outputs = plan.run(values).map_err(tract_err("running the graph"))?;
@@ -117,6 +140,7 @@ impl Engine for TractEngine {
     }
 
     fn profile(&self, inputs: Vec<Input>) -> Result<Vec<NodeTime>> {
+        let inputs = self.bind(inputs)?;
         let plan = self.plan(&inputs)?;
         let values = input_values(inputs)?;
         let mut state = plan.spawn().map_err(tract_err("starting a run"))?;

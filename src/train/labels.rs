@@ -229,7 +229,7 @@ mod tests {
         let t1 = &truth.keypoints[1];
         assert_eq!((t1[2].depth, t1[2].seen_at), (Some(10.0), None), "occluded by the near square in view 0");
         // Otsu separates the near square from the wall in both views.
-        assert!(truth.thresholds.iter().all(|&e| e > 2.0 && e < 10.0), "{:?}", truth.thresholds);
+        assert!(truth.thresholds.unwrap().iter().all(|&e| e > 2.0 && e < 10.0), "{:?}", truth.thresholds);
         assert_eq!(truth.targets.positives, vec![(0, 0), (1, 1)]);
         assert_eq!(truth.targets.unmatched0, vec![2, 3]);
         assert_eq!(truth.targets.unmatched1, vec![2]);

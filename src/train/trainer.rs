@@ -22,6 +22,7 @@ use super::scene::{SceneParams, TexturePool};
 use crate::config::ModelConfig;
 use crate::eager::man::{image_tensor, Man, Side};
 use crate::error::{Error, Result};
+use crate::limits::Limits;
 use crate::output::write_atomic;
 use crate::vision::detect::Detector;
 use crate::weights::{read_f32_tensors, write_f32_tensors, Param, Weights};
@@ -75,6 +76,18 @@ impl TrainConfig {
             serde_json::from_str(&text).map_err(|e| Error::config("", format!("{}: {e}", path.display())))?;
         config.model.validate().map_err(|e| Error::config("", format!("{}: model: {e}", path.display())))?;
         config.detector()?;
+        let pixels = config.image_width as f64 * config.image_height as f64;
+        if pixels > Limits::default().max_megapixels * 1e6 {
+            return Err(Error::config(
+                path.display(),
+                format!(
+                    "image_width × image_height = {}x{} is more than {} megapixels",
+                    config.image_width,
+                    config.image_height,
+                    Limits::default().max_megapixels
+                ),
+            ));
+        }
         let positive =
             [("image_width", config.image_width.min(config.image_height) >= 32), ("keypoints", config.keypoints >= 2)];
         if let Some((field, _)) = positive.iter().find(|(_, ok)| !ok) {
@@ -178,8 +191,8 @@ enum Data {
 
 /// One pair as the loss sees it.
 enum Pair {
-    Scene(Sample),
-    Photo(PairInput),
+    Scene(Box<Sample>),
+    Photo(Box<PairInput>),
 }
 
 impl Pair {
@@ -308,7 +321,7 @@ impl Trainer {
             Data::Scenes(textures) => {
                 let params = self.config.sample_params(true)?;
                 let seed = if validation { self.config.seed ^ VALIDATION_STREAM } else { self.config.seed };
-                Ok(Pair::Scene(Sample::generate(&params, textures, seed, index)?))
+                Ok(Pair::Scene(Box::new(Sample::generate(&params, textures, seed, index)?)))
             }
             Data::Photos(pool) => {
                 let count = if validation { pool.validation.len() } else { pool.train.len() };
@@ -320,7 +333,7 @@ impl Trainer {
                 let draw = self.config.seed.wrapping_mul(0x2545_F491_4F6C_DD1D)
                     ^ index
                     ^ if validation { VALIDATION_STREAM } else { 0 };
-                Ok(Pair::Photo(pool.input(validation, at, self.config.keypoints, draw)))
+                Ok(Pair::Photo(Box::new(pool.input(validation, at, self.config.keypoints, draw))))
             }
         }
     }

@@ -36,17 +36,22 @@ pub struct Resized {
     pub scale: (f32, f32),
 }
 
+/// The size `resize_longest` gives a width×height image.
+pub fn resized_size(width: usize, height: usize, long_side: Option<usize>) -> Result<(usize, usize)> {
+    let Some(long_side) = long_side else { return Ok((width, height)) };
+    if long_side == 0 {
+        return Err(Error::Argument("resize: the longest side must be positive".into()));
+    }
+    let factor = long_side as f64 / width.max(height) as f64;
+    Ok((((width as f64 * factor).round() as usize).max(1), ((height as f64 * factor).round() as usize).max(1)))
+}
+
 /// Resizes to a longest side (bilinear, as the paper's evaluation); `None` keeps the size.
 pub fn resize_longest(image: &Image, long_side: Option<usize>) -> Result<Resized> {
     let Some(long_side) = long_side.filter(|&l| l != image.width.max(image.height)) else {
         return Ok(Resized { image: image.clone(), scale: (1.0, 1.0) });
     };
-    if long_side == 0 {
-        return Err(Error::Argument("resize: the longest side must be positive".into()));
-    }
-    let factor = long_side as f64 / image.width.max(image.height) as f64;
-    let w = ((image.width as f64 * factor).round() as usize).max(1);
-    let h = ((image.height as f64 * factor).round() as usize).max(1);
+    let (w, h) = resized_size(image.width, image.height, Some(long_side))?;
     let plane = image.width * image.height;
     let mut data = Vec::with_capacity(w * h * image.channels);
     for channel in image.data.chunks_exact(plane) {

@@ -63,9 +63,18 @@ fn confidence_colour(score: f32) -> Rgb<u8> {
 
 /// Writes a PNG atomically.
 pub fn save_png(image: &RgbImage, path: &Path) -> Result<()> {
+    check_png_path(path)?;
     let mut bytes = Cursor::new(Vec::new());
     image
         .write_to(&mut bytes, image::ImageFormat::Png)
-        .map_err(|e| Error::output("", format!("{}: cannot encode PNG ({e})", path.display())))?;
+        .map_err(|e| Error::output(path.display(), "cannot encode PNG").caused_by(e))?;
     write_atomic(path, bytes.get_ref())
+}
+
+/// Drawings are PNG: a path with another extension is refused rather than given PNG bytes.
+pub fn check_png_path(path: &Path) -> Result<()> {
+    match crate::output::extension(path).as_deref() {
+        Some("png") => Ok(()),
+        _ => Err(Error::output(path.display(), "the drawing is a PNG: name it .png")),
+    }
 }
