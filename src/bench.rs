@@ -28,6 +28,8 @@ pub struct BenchOptions {
     pub runtimes: Vec<RuntimeKind>,
     /// ALIKE variants (t, s, n, l) whose backbones are timed beside the presets' VGG ones.
     pub alike: Vec<String>,
+    /// Time only the backbone graphs (no matcher or full graphs).
+    pub backbones_only: bool,
 }
 
 #[derive(Clone, Copy, Debug, Serialize)]
@@ -39,14 +41,22 @@ pub struct Timing {
     pub max_ms: f64,
 }
 
+/// Serialises a value by its `Display` (the typed keys below print as their names).
+fn by_name<T: std::fmt::Display, S: serde::Serializer>(value: &T, s: S) -> std::result::Result<S::Ok, S::Error> {
+    s.collect_str(value)
+}
+
 #[derive(Clone, Debug, Serialize)]
 pub struct Row {
-    pub graph: &'static str,
+    #[serde(serialize_with = "by_name")]
+    pub graph: GraphKind,
     pub preset: String,
     pub arms: &'static str,
-    pub sinkhorn: String,
+    #[serde(serialize_with = "by_name")]
+    pub sinkhorn: SinkhornForm,
     pub iterations: usize,
-    pub runtime: &'static str,
+    #[serde(serialize_with = "by_name")]
+    pub runtime: RuntimeKind,
     pub keypoints: usize,
     pub image: Option<[usize; 2]>,
     pub time: Timing,
@@ -105,20 +115,6 @@ pub fn sgemm_rate(threads: usize, repeats: usize) -> Result<f64> {
     Ok(2.0 * (n * n * n) as f64 / (t.median_ms * 1e-3) / 1e9)
 }
 
-fn form_name(form: SinkhornForm) -> String {
-    match form {
-        SinkhornForm::Log => "log".into(),
-        SinkhornForm::Scaling { block } => format!("scaling/{block}"),
-    }
-}
-
-fn runtime_name(r: RuntimeKind) -> &'static str {
-    match r {
-        RuntimeKind::Tract => "tract",
-        RuntimeKind::Ort => "ort",
-    }
-}
-
 fn keypoints(count: usize, (w, h): (usize, usize), rng: &mut ChaCha8Rng) -> Vec<[f32; 2]> {
     (0..count).map(|_| [rng.random_range(0.0..w as f32 - 1.0), rng.random_range(0.0..h as f32 - 1.0)]).collect()
 }
@@ -140,7 +136,7 @@ impl Case<'_> {
         Model::from_bytes(&bytes, "bench graph", self.runtime, threads)
     }
 
-    fn row(&self, graph: &'static str, keypoints: usize, image: Option<[usize; 2]>, time: Timing, flop: u64) -> Row {
+    fn row(&self, graph: GraphKind, keypoints: usize, image: Option<[usize; 2]>, time: Timing, flop: u64) -> Row {
         let arms = match self.weights.config.arms {
             ArmMode::Single => "single",
             ArmMode::Multi => "multi",
@@ -149,9 +145,9 @@ impl Case<'_> {
             graph,
             preset: self.preset.to_string(),
             arms,
-            sinkhorn: form_name(self.form),
+            sinkhorn: self.form,
             iterations: self.iterations,
-            runtime: runtime_name(self.runtime),
+            runtime: self.runtime,
             keypoints,
             image,
             time,
@@ -172,7 +168,7 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
     let mut rows = Vec::new();
     let scaling = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };
     let sgemm = sgemm_rate(options.threads, options.repeats)?;
-    for preset in &options.presets {
+    for preset in options.presets.iter().filter(|_| !options.backbones_only) {
         for arms_preset in [preset.clone(), format!("{preset}-single")] {
             let weights = Weights::init(&ModelConfig::preset(&arms_preset)?, 0)?;
             let d = weights.config.descriptor_dim;
@@ -186,11 +182,7 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                         let case = Case { weights: &weights, preset: &arms_preset, form, iterations, runtime };
                         let model = case.model(GraphKind::Matcher, options.threads)?;
                         for &k in &options.keypoints {
-                            progress(&format!(
-                                "matcher {arms_preset} {} {} {k}",
-                                form_name(form),
-                                runtime_name(runtime)
-                            ));
+                            progress(&format!("matcher {arms_preset} {} {} {k}", form, runtime));
                             let kp = [keypoints(k, (640, 480), &mut rng), keypoints(k, (640, 480), &mut rng)];
                             let desc: Vec<f32> = (0..k * d).map(|_| rng.random_range(-1.0..1.0)).collect();
                             let t = time(options.repeats, || {
@@ -199,7 +191,7 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                                     .map(|_| ())
                             })?;
                             let flop = matcher_flops(&weights, k, iterations, form);
-                            rows.push(case.row("matcher", k, None, t, flop));
+                            rows.push(case.row(GraphKind::Matcher, k, None, t, flop));
                         }
                     }
                 }
@@ -213,14 +205,14 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                 let model = case.model(GraphKind::Full, options.threads)?;
                 let k = 1024;
                 for &(w, h) in &options.images {
-                    progress(&format!("full {arms_preset} {} {w}x{h}", runtime_name(runtime)));
+                    progress(&format!("full {arms_preset} {} {w}x{h}", runtime));
                     let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
                     let kp = [keypoints(k, (w, h), &mut rng), keypoints(k, (w, h), &mut rng)];
                     let t =
                         time(options.repeats, || model.match_images([&image, &image], [&kp[0], &kp[1]]).map(|_| ()))?;
                     let flop = 2 * flops::backbone(&weights.layout, h, w)
                         + matcher_flops(&weights, k, options.iterations, scaling);
-                    rows.push(case.row("full", k, Some([w, h]), t, flop));
+                    rows.push(case.row(GraphKind::Full, k, Some([w, h]), t, flop));
                 }
             }
         }
@@ -250,10 +242,10 @@ fn backbones(options: &BenchOptions, rng: &mut ChaCha8Rng, progress: &dyn Fn(&st
             let case = Case { weights, preset: name, form: scaling, iterations: 1, runtime };
             let model = case.model(GraphKind::Backbone, options.threads)?;
             for &(w, h) in &options.images {
-                progress(&format!("backbone {name} {} {w}x{h}", runtime_name(runtime)));
+                progress(&format!("backbone {name} {} {w}x{h}", runtime));
                 let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
                 let t = time(options.repeats, || model.dense(&image).map(|_| ()))?;
-                rows.push(case.row("backbone", 0, Some([w, h]), t, flops::backbone(&weights.layout, h, w)));
+                rows.push(case.row(GraphKind::Backbone, 0, Some([w, h]), t, flops::backbone(&weights.layout, h, w)));
             }
         }
     }
@@ -261,10 +253,10 @@ fn backbones(options: &BenchOptions, rng: &mut ChaCha8Rng, progress: &dyn Fn(&st
 }
 
 fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
-    let find = |preset: &str, form: &str, runtime: &str, iterations: usize, k: usize| {
+    let find = |preset: &str, form: SinkhornForm, runtime: RuntimeKind, iterations: usize, k: usize| {
         rows.iter()
             .find(|r| {
-                r.graph == "matcher"
+                r.graph == GraphKind::Matcher
                     && r.preset == preset
                     && r.sinkhorn == form
                     && r.runtime == runtime
@@ -273,7 +265,8 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
             })
             .map(|r| r.time.median_ms)
     };
-    let scaling = form_name(SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK });
+    let scaling = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };
+    let (tract, ort) = (RuntimeKind::Tract, RuntimeKind::Ort);
     let t = options.iterations;
     let mut out = Vec::new();
     let mut push = |name: String, value: Option<f64>| {
@@ -281,15 +274,17 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
             out.push(Ratio { name, value });
         }
     };
-    let backbone = |preset: &str, runtime: &str, image: [usize; 2]| {
+    let backbone = |preset: &str, runtime: RuntimeKind, image: [usize; 2]| {
         rows.iter()
-            .find(|r| r.graph == "backbone" && r.preset == preset && r.runtime == runtime && r.image == Some(image))
+            .find(|r| {
+                r.graph == GraphKind::Backbone && r.preset == preset && r.runtime == runtime && r.image == Some(image)
+            })
             .map(|r| r.time.median_ms)
     };
     for (w, h) in &options.images {
         for variant in &options.alike {
             for preset in &options.presets {
-                for runtime in ["tract", "ort"] {
+                for runtime in [tract, ort] {
                     let alike = format!("alike-{variant}");
                     push(
                         format!("{alike} / {preset} (vgg) backbone, {runtime}, {w}x{h}"),
@@ -302,34 +297,34 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
             let alike = format!("alike-{variant}");
             push(
                 format!("{alike} backbone tract/ort, {w}x{h}"),
-                backbone(&alike, "tract", [*w, *h]).zip(backbone(&alike, "ort", [*w, *h])).map(|(a, b)| a / b),
+                backbone(&alike, tract, [*w, *h]).zip(backbone(&alike, ort, [*w, *h])).map(|(a, b)| a / b),
             );
         }
     }
     for preset in &options.presets {
         let single = format!("{preset}-single");
         for &k in &options.keypoints {
-            let multi_s = find(preset, &scaling, "tract", t, k);
+            let multi_s = find(preset, scaling, tract, t, k);
             push(
                 format!("{preset} multi/single arm, tract, scaling, {k} kp"),
-                multi_s.zip(find(&single, &scaling, "tract", t, k)).map(|(a, b)| a / b),
+                multi_s.zip(find(&single, scaling, tract, t, k)).map(|(a, b)| a / b),
             );
             push(
                 format!("{preset} tract/ort, multi, scaling, {k} kp"),
-                multi_s.zip(find(preset, &scaling, "ort", t, k)).map(|(a, b)| a / b),
+                multi_s.zip(find(preset, scaling, ort, t, k)).map(|(a, b)| a / b),
             );
             push(
                 format!("{preset} log/scaling Sinkhorn, tract, multi, {k} kp"),
-                find(preset, "log", "tract", t, k).zip(multi_s).map(|(a, b)| a / b),
+                find(preset, SinkhornForm::Log, tract, t, k).zip(multi_s).map(|(a, b)| a / b),
             );
             push(
                 format!("{preset} Sinkhorn share of matcher time, tract, scaling, {k} kp"),
-                multi_s.zip(find(preset, &scaling, "tract", 1, k)).map(|(full, one)| (full - one) / full),
+                multi_s.zip(find(preset, scaling, tract, 1, k)).map(|(full, one)| (full - one) / full),
             );
             let config = ModelConfig::preset(preset).ok();
             push(
                 format!("{preset} matcher without Sinkhorn GFLOP/s / sgemm GFLOP/s, tract, {k} kp"),
-                config.zip(find(preset, &scaling, "tract", 1, k)).map(|(c, ms)| {
+                config.zip(find(preset, scaling, tract, 1, k)).map(|(c, ms)| {
                     let flop = flops::matcher_without_sinkhorn(&Layout::new(&c), c.descriptor_dim, k, k);
                     flop as f64 / (ms * 1e-3) / 1e9 / sgemm
                 }),

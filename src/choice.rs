@@ -23,7 +23,7 @@ macro_rules! named_choices {
 
         impl std::fmt::Display for $ty {
             fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-                f.write_str(crate::choice::Choice::name(*self))
+                f.pad(crate::choice::Choice::name(*self))
             }
         }
 

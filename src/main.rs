@@ -125,6 +125,9 @@ enum Command {
         /// for none).
         #[arg(long, value_delimiter = ',', default_value = "t,n")]
         alike: Vec<String>,
+        /// Time only the backbone graphs (VGG of each preset, ALIKE variants).
+        #[arg(long)]
+        backbones_only: bool,
         /// Print JSON instead of the table.
         #[arg(long)]
         json: bool,
@@ -414,6 +417,7 @@ fn run(cli: Cli) -> man::Result<()> {
             threads,
             runtimes,
             alike,
+            backbones_only,
             json,
             profile,
         } => {
@@ -426,6 +430,7 @@ fn run(cli: Cli) -> man::Result<()> {
                 threads,
                 runtimes,
                 alike: alike.into_iter().filter(|v| v != "none").collect(),
+                backbones_only,
             };
             let progress = |case: &str| eprintln!("bench: {case}");
             if profile {

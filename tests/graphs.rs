@@ -263,6 +263,7 @@ fn tract_profiles_account_for_every_component() {
         threads: 2,
         runtimes: vec![RuntimeKind::Tract],
         alike: vec![],
+        backbones_only: false,
     };
     let profiles = man::bench::profile(&options, &|_| {}).unwrap();
     assert_eq!(profiles.len(), 2, "one matcher and one backbone profile");

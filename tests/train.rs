@@ -27,6 +27,7 @@ fn config(checkpoint_every: usize) -> TrainConfig {
         procedural_textures: 6,
         descriptor_loss: 1.0,
         frozen: None,
+        balanced_match_loss: false,
     }
 }
 

@@ -84,6 +84,15 @@ pub enum SinkhornForm {
     Scaling { block: usize },
 }
 
+impl std::fmt::Display for SinkhornForm {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SinkhornForm::Log => f.pad("log"),
+            SinkhornForm::Scaling { block } => f.pad(&format!("scaling/{block}")),
+        }
+    }
+}
+
 impl SinkhornForm {
     /// In the eager-parity cases of tests/graphs.rs (logits up to 120, 100 iterations) blocks
     /// of 10 to 100 all stayed within 6e-5 of eager; 25 keeps three absorptions per 100

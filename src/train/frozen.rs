@@ -177,8 +177,17 @@ impl DescriptorPool {
         let mut rng = ChaCha8Rng::seed_from_u64(draw);
         let d = self.descriptor_dim;
         let pick = |view: usize, rng: &mut ChaCha8Rng| {
-            let mut order: Vec<usize> = (0..entry.candidates[view].len()).collect();
+            // Most of the draw from the strongest candidates (the detector's first ones, which
+            // a detector run with K points would give, so both views share many), the rest
+            // from all: fresh subsets that still hold the pair's correspondences.
+            let count = entry.candidates[view].len();
+            let strong = (keypoints * 9 / 8).min(count);
+            let mut order: Vec<usize> = (0..strong).collect();
             order.shuffle(rng);
+            order.truncate(keypoints * 7 / 8);
+            let mut rest: Vec<usize> = (0..count).filter(|i| !order.contains(i)).collect();
+            rest.shuffle(rng);
+            order.extend(rest.into_iter().take(keypoints - order.len().min(keypoints)));
             order.truncate(keypoints);
             let kp: Vec<[f32; 2]> = order.iter().map(|&i| entry.candidates[view][i]).collect();
             let desc: Vec<f32> =

@@ -29,16 +29,43 @@ impl Losses {
 /// the positives and the dustbin assignments, the mean over those terms, summed over arms.
 /// Zero when the pair has no targets at all.
 pub fn match_loss(log_assignment: &Tensor, targets: &MatchTargets) -> Result<Tensor> {
-    let (arms, m1, n1) = log_assignment.dims3()?;
+    let (_, m1, n1) = log_assignment.dims3()?;
     let (m, n) = (m1 - 1, n1 - 1);
-    let flat: Vec<u32> = targets
-        .positives
+    let flat: Vec<u32> = positive_indices(targets, n1).into_iter().chain(dustbin_indices(targets, m, n)).collect();
+    mean_nll(log_assignment, flat)
+}
+
+/// L_match with positives and dustbins weighted half and half (each the mean over its own
+/// terms), as SuperGlue trainers do: with many unseen keypoints the pooled mean is mostly
+/// dustbin terms, which a model can satisfy by matching nothing.
+pub fn balanced_match_loss(log_assignment: &Tensor, targets: &MatchTargets) -> Result<Tensor> {
+    let (_, m1, n1) = log_assignment.dims3()?;
+    let (m, n) = (m1 - 1, n1 - 1);
+    let (positives, dustbins) = (positive_indices(targets, n1), dustbin_indices(targets, m, n));
+    if positives.is_empty() || dustbins.is_empty() {
+        return mean_nll(log_assignment, positives.into_iter().chain(dustbins).collect());
+    }
+    Ok(((mean_nll(log_assignment, positives)? + mean_nll(log_assignment, dustbins)?)? * 0.5)?)
+}
+
+fn positive_indices(targets: &MatchTargets, n1: usize) -> Vec<u32> {
+    targets.positives.iter().map(|&(i, j)| (i * n1 + j) as u32).collect()
+}
+
+fn dustbin_indices(targets: &MatchTargets, m: usize, n: usize) -> Vec<u32> {
+    let n1 = n + 1;
+    targets
+        .unmatched0
         .iter()
-        .map(|&(i, j)| i * n1 + j)
-        .chain(targets.unmatched0.iter().map(|&i| i * n1 + n))
+        .map(|&i| i * n1 + n)
         .chain(targets.unmatched1.iter().map(|&j| m * n1 + j))
         .map(|k| k as u32)
-        .collect();
+        .collect()
+}
+
+/// −mean of the log assignment at these flat indices, summed over arms; 0 without any.
+fn mean_nll(log_assignment: &Tensor, flat: Vec<u32>) -> Result<Tensor> {
+    let (arms, m1, n1) = log_assignment.dims3()?;
     if flat.is_empty() {
         return Ok(Tensor::zeros((), log_assignment.dtype(), log_assignment.device())?);
     }
@@ -181,6 +208,10 @@ mod tests {
         let targets = MatchTargets { positives: vec![(0, 0)], unmatched0: vec![1], unmatched1: vec![1] };
         let loss = match_loss(&p_tensor, &targets).unwrap().to_scalar::<f32>().unwrap() as f64;
         assert!((loss - expected).abs() < 1e-5, "{loss} vs {expected}");
+        // Balanced: half the positive's NLL, half the mean of the two dustbin terms.
+        let balanced = balanced_match_loss(&p_tensor, &targets).unwrap().to_scalar::<f32>().unwrap() as f64;
+        let expected_balanced = -0.5 * p(0, 0) - 0.25 * (p(1, 2) + p(2, 1));
+        assert!((balanced - expected_balanced).abs() < 1e-5, "{balanced} vs {expected_balanced}");
         // Two identical arms sum.
         let two = Tensor::cat(&[&p_tensor, &p_tensor], 0).unwrap();
         let loss2 = match_loss(&two, &targets).unwrap().to_scalar::<f32>().unwrap() as f64;

@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 use super::data::{load_photos, Sample, SampleParams};
 use super::frozen::{backbone_params, DescriptorPool, FrozenGamma, PairInput, POOL_FILE};
 use super::labels::PairTruth;
-use super::loss::{aux_losses, descriptor_loss, match_loss, Losses};
+use super::loss::{aux_losses, balanced_match_loss, descriptor_loss, match_loss, Losses};
 use super::optim::{learning_rate, to_param, AdamW, AdamWConfig, VarParams};
 use super::scene::{SceneParams, TexturePool};
 use crate::config::ModelConfig;
@@ -67,6 +67,10 @@ pub struct TrainConfig {
     /// (instead of generated scenes).
     #[serde(default)]
     pub frozen: Option<FrozenGamma>,
+    /// Weigh L_match's positives and dustbins half and half (`balanced_match_loss`) instead
+    /// of one mean over all terms.
+    #[serde(default)]
+    pub balanced_match_loss: bool,
 }
 
 impl TrainConfig {
@@ -358,7 +362,11 @@ impl Trainer {
         let truth = pair.truth();
         let sides = [0, 1].map(|i| Side { keypoints: &keypoints[i], image_size: sizes[i] });
         let forward = self.man.forward_matcher(sides, [&descriptors[0], &descriptors[1]], iterations)?;
-        let matching = match_loss(&forward.log_assignment, &truth.targets)?;
+        let matching = if self.config.balanced_match_loss {
+            balanced_match_loss(&forward.log_assignment, &truth.targets)?
+        } else {
+            match_loss(&forward.log_assignment, &truth.targets)?
+        };
         let (overlap, depth) = aux_losses(&forward.aux, truth, &Device::Cpu)?;
         let descriptor = match self.config.descriptor_loss {
             w if w > 0.0 && matches!(pair, Pair::Scene(_)) => {
