@@ -180,7 +180,7 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                             continue;
                         }
                         let case = Case { weights: &weights, preset: &arms_preset, form, iterations, runtime };
-                        let model = case.model(GraphKind::Matcher, options.threads)?;
+                        let model = case.model(GraphKind::Matcher, options.threads)?.into_matcher()?;
                         for &k in &options.keypoints {
                             progress(&format!("matcher {arms_preset} {} {} {k}", form, runtime));
                             let kp = [keypoints(k, (640, 480), &mut rng), keypoints(k, (640, 480), &mut rng)];
@@ -202,7 +202,7 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                     iterations: options.iterations,
                     runtime,
                 };
-                let model = case.model(GraphKind::Full, options.threads)?;
+                let model = case.model(GraphKind::Full, options.threads)?.into_full()?;
                 let k = 1024;
                 for &(w, h) in &options.images {
                     progress(&format!("full {arms_preset} {} {w}x{h}", runtime));
@@ -240,7 +240,7 @@ fn backbones(options: &BenchOptions, rng: &mut ChaCha8Rng, progress: &dyn Fn(&st
         for &runtime in &options.runtimes {
             let scaling = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };
             let case = Case { weights, preset: name, form: scaling, iterations: 1, runtime };
-            let model = case.model(GraphKind::Backbone, options.threads)?;
+            let model = case.model(GraphKind::Backbone, options.threads)?.into_backbone()?;
             for &(w, h) in &options.images {
                 progress(&format!("backbone {name} {} {w}x{h}", runtime));
                 let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
@@ -362,7 +362,7 @@ pub fn profile(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<Vec<Pr
             iterations: options.iterations,
             runtime: RuntimeKind::Tract,
         };
-        let model = case.model(GraphKind::Matcher, options.threads)?;
+        let model = case.model(GraphKind::Matcher, options.threads)?.into_matcher()?;
         for &k in &options.keypoints {
             progress(&format!("profile {preset} {k}"));
             let kp = [keypoints(k, (640, 480), &mut rng), keypoints(k, (640, 480), &mut rng)];
@@ -371,7 +371,7 @@ pub fn profile(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<Vec<Pr
             run()?; // warm-up: the plan for this shape
             profiles.push(Profile::new(format!("matcher, {k} kp"), preset, &run()?));
         }
-        let backbone = case.model(GraphKind::Backbone, options.threads)?;
+        let backbone = case.model(GraphKind::Backbone, options.threads)?.into_backbone()?;
         for &(w, h) in &options.images {
             progress(&format!("profile {preset} backbone {w}x{h}"));
             let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;

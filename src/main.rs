@@ -514,7 +514,7 @@ fn match_images(args: MatchArgs) -> man::Result<()> {
         man::vision::viz::check_png_path(viz)?;
     }
     let p = &args.pipeline;
-    let mut model = load_model(source, GraphKind::Full, p.runtime, p.threads, p.match_threshold)?;
+    let mut model = load_model(source, GraphKind::Full, p.runtime, p.threads, p.match_threshold)?.into_full()?;
     model.limits = p.limits();
     let keypoints = match (&args.keypoints0, &args.keypoints1) {
         (Some(k0), Some(k1)) => KeypointSource::Files([k0, k1]),

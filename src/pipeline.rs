@@ -12,7 +12,7 @@ use crate::graph::{build_graph, encode, ExportOptions, GraphKind};
 use crate::image::Image;
 use crate::limits::Limits;
 use crate::output::write_atomic;
-use crate::runtime::{Model, RuntimeKind};
+use crate::runtime::{BackboneGraph, FullGraph, Model, RuntimeKind};
 use crate::vision::detect::{detect, score_map_keypoints, Detector};
 use crate::vision::keypoints::read_keypoints;
 use crate::vision::load::{load_image, resize_longest, resized_size, Resized};
@@ -84,7 +84,7 @@ pub enum KeypointSource<'a> {
     /// The score map of the model's own backbone (`alike`), from its backbone graph: what
     /// `Detector::Alike` becomes once `resolve`d.
     ScoreMap {
-        backbone: std::sync::Arc<Model>,
+        backbone: std::sync::Arc<BackboneGraph>,
         max_keypoints: usize,
     },
 }
@@ -94,7 +94,7 @@ impl KeypointSource<'_> {
     /// source stays as it is.
     pub fn resolve(self, source: &ModelSource, runtime: RuntimeKind, threads: usize) -> Result<Self> {
         let KeypointSource::Detector { detector: Detector::Alike, max_keypoints } = self else { return Ok(self) };
-        let backbone = load_model(*source, GraphKind::Backbone, runtime, threads, None)?;
+        let backbone = load_model(*source, GraphKind::Backbone, runtime, threads, None)?.into_backbone()?;
         if !backbone.layout.backbone.has_score() {
             return Err(Error::Argument(format!(
                 "the alike detector reads the backbone's score map, and this model's backbone ({}) has none",
@@ -200,7 +200,7 @@ pub fn prepare_pair(
 
 /// Matches two image files. Returns the report and the original images (for drawing).
 pub fn match_files(
-    model: &Model,
+    model: &FullGraph,
     images: [&Path; 2],
     keypoints: &KeypointSource,
     resize: Option<usize>,

@@ -12,7 +12,7 @@ use man::graph::{build_graph, encode, ExportOptions, GraphKind};
 use man::image::Image;
 use man::import::alike::{self, MatcherSource, BN_EPS};
 use man::import::pth::{read_pth, Values};
-use man::runtime::{Model, RuntimeKind};
+use man::runtime::{BackboneGraph, Model, RuntimeKind};
 use man::{ModelConfig, Weights};
 
 fn import(variant: &str) -> Option<Weights> {
@@ -58,8 +58,10 @@ fn alike_backbone_matches_an_independent_numpy_implementation() {
         if cfg!(feature = "ort") {
             runtimes.push(RuntimeKind::Ort);
         }
-        let runtimes: Vec<(RuntimeKind, Model)> =
-            runtimes.into_iter().map(|r| (r, Model::from_bytes(&bytes, "alike backbone", r, 2).unwrap())).collect();
+        let runtimes: Vec<(RuntimeKind, BackboneGraph)> = runtimes
+            .into_iter()
+            .map(|r| (r, Model::from_bytes(&bytes, "alike backbone", r, 2).unwrap().into_backbone().unwrap()))
+            .collect();
         // A multiple of 32, one that is not, and one smaller than 32.
         for (case, (w, h)) in [(96, 64), (70, 50), (24, 20)].into_iter().enumerate() {
             let image = rgb(w, h, 10 * case as u64);

@@ -80,6 +80,7 @@ fn every_graph_passes_the_onnx_checker_and_runs_in_tract() {
                     let model = tract(&bytes);
                     match graph {
                         GraphKind::Full => {
+                            let model = model.into_full().unwrap();
                             let out = model.match_images([&images[0], &images[1]], [&kp0, &kp1]).unwrap();
                             check_matches_in_range(&out, 20, 30);
                             let arms = weights.layout.arms.len();
@@ -97,11 +98,15 @@ fn every_graph_passes_the_onnx_checker_and_runs_in_tract() {
                         GraphKind::Matcher => {
                             let (d0, d1) = (vec![0.1; 20 * d], vec![0.2; 30 * d]);
                             let sizes = [images[0].size(), images[1].size()];
-                            let out = model.match_descriptors([&kp0, &kp1], [&d0, &d1], sizes).unwrap();
+                            let out = model
+                                .into_matcher()
+                                .unwrap()
+                                .match_descriptors([&kp0, &kp1], [&d0, &d1], sizes)
+                                .unwrap();
                             check_matches_in_range(&out, 20, 30);
                         }
                         GraphKind::Backbone => {
-                            let maps = model.dense(&images[0]).unwrap();
+                            let maps = model.into_backbone().unwrap().dense(&images[0]).unwrap();
                             assert!(maps.score.is_none(), "a vgg backbone has no score map");
                             let shape = maps.shape;
                             assert_eq!(shape, vec![1, d, h0 / 8, w0 / 8]);
@@ -125,7 +130,7 @@ fn assert_parity(weights: &Weights, images: [&Image; 2], kp: [&[[f32; 2]]; 2], i
     let eager = Man::from_weights(weights).unwrap();
     let (matches, forward, aux) = eager.match_images(images, kp, iterations).unwrap();
     for form in [SinkhornForm::Log, SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK }] {
-        let graph = tract(&export_form(weights, GraphKind::Full, 17, true, iterations, form));
+        let graph = tract(&export_form(weights, GraphKind::Full, 17, true, iterations, form)).into_full().unwrap();
         let out = graph.match_images(images, kp).unwrap();
         assert_same_as_eager(&out, &matches, &forward, &aux, form);
     }
@@ -239,7 +244,7 @@ fn one_tract_model_serves_many_shapes_in_any_order() {
     let weights = common::weights("tiny", 21);
     let eager = Man::from_weights(&weights).unwrap();
     let form = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };
-    let graph = tract(&export_form(&weights, GraphKind::Full, 17, true, 20, form));
+    let graph = tract(&export_form(&weights, GraphKind::Full, 17, true, 20, form)).into_full().unwrap();
     let small = [common::image(96, 64, 1), common::image(72, 120, 2)];
     let large = [common::image(128, 96, 3), common::image(96, 128, 4)];
     let cases = [(&small, 5, 9), (&small, 9, 5), (&large, 30, 30), (&small, 1, 40), (&large, 40, 1), (&small, 5, 9)];
@@ -287,7 +292,8 @@ fn matcher_and_backbone_graphs_agree_with_eager() {
     let eager = Man::from_weights(&weights).unwrap();
     let expected: Vec<f32> =
         eager.backbone(&image_tensor(&image, 1).unwrap()).unwrap().dense.flatten_all().unwrap().to_vec1().unwrap();
-    let dense = tract(&export(&weights, GraphKind::Backbone, 17, false, 1)).dense(&image).unwrap().dense;
+    let backbone = tract(&export(&weights, GraphKind::Backbone, 17, false, 1)).into_backbone().unwrap();
+    let dense = backbone.dense(&image).unwrap().dense;
     let worst = expected.iter().zip(&dense).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
     assert!(worst <= 1e-5, "dense map differs by {worst}");
 
@@ -300,7 +306,7 @@ fn matcher_and_backbone_graphs_agree_with_eager() {
             d.flatten_all().unwrap().to_vec1().unwrap()
         })
         .collect();
-    let matcher = tract(&export(&weights, GraphKind::Matcher, 20, false, 100));
+    let matcher = tract(&export(&weights, GraphKind::Matcher, 20, false, 100)).into_matcher().unwrap();
     let out = matcher
         .match_descriptors([&kp[0], &kp[1]], [&desc[0], &desc[1]], [images[0].size(), images[1].size()])
         .unwrap();
@@ -311,7 +317,7 @@ fn matcher_and_backbone_graphs_agree_with_eager() {
 #[test]
 fn zero_keypoints_give_empty_results() {
     let weights = common::weights("tiny", 1);
-    let model = tract(&export(&weights, GraphKind::Full, 17, true, 3));
+    let model = tract(&export(&weights, GraphKind::Full, 17, true, 3)).into_full().unwrap();
     let (im0, im1) = (common::image(32, 32, 1), common::image(32, 32, 2));
     let some = common::keypoints(5, 32, 32, 3);
     for (kp0, kp1) in [(&[][..], &some[..]), (&some[..], &[][..]), (&[][..], &[][..])] {
@@ -330,12 +336,12 @@ fn bad_graph_requests_and_inputs_are_named() {
     assert!(err(options.clone()).contains("opset 16"));
     options.opset = 17;
     options.sinkhorn_iterations = Some(0);
-    assert!(err(options).contains("--sinkhorn-iters"));
+    assert!(err(options).contains("sinkhorn iterations = 0"));
     let mut options = ExportOptions::new(GraphKind::Backbone);
     options.with_log_assignment = true;
     assert!(err(options).contains("backbone graph"));
 
-    let model = tract(&export(&weights, GraphKind::Full, 17, false, 3));
+    let model = tract(&export(&weights, GraphKind::Full, 17, false, 3)).into_full().unwrap();
     let (im, small) = (common::image(32, 32, 1), common::image(7, 32, 1));
     let kp = common::keypoints(4, 32, 32, 2);
     let nan = vec![[1.0, f32::NAN]];
@@ -343,8 +349,8 @@ fn bad_graph_requests_and_inputs_are_named() {
     assert!(e.contains("keypoints1") && e.contains("keypoint 0"), "{e}");
     let e = model.match_images([&small, &im], [&kp, &kp]).unwrap_err().to_string();
     assert!(e.contains("image0") && e.contains("7x32"), "{e}");
-    let e = model.dense(&im).unwrap_err().to_string();
-    assert!(e.contains("full graph"), "{e}");
+    let e = tract(&export(&weights, GraphKind::Full, 17, false, 3)).into_backbone().err().unwrap().to_string();
+    assert!(e.contains("this is a full graph") && e.contains("needs a backbone graph"), "{e}");
     let e = Model::from_bytes(b"not onnx at all", "junk.onnx", RuntimeKind::Tract, 1).err().unwrap().to_string();
     assert!(e.contains("junk.onnx"), "{e}");
 }

@@ -6,7 +6,7 @@ mod common;
 
 use man::graph::sinkhorn::SinkhornForm;
 use man::graph::{build_graph, encode, ExportOptions, GraphKind};
-use man::runtime::{GraphOutputs, Model, RuntimeKind};
+use man::runtime::{FullGraph, GraphOutputs, MatcherGraph, Model, RuntimeKind};
 use man::Weights;
 
 fn both(weights: &Weights, graph: GraphKind, iterations: usize) -> [Model; 2] {
@@ -44,7 +44,7 @@ fn full_graph_agrees_across_runtimes() {
     let forms = [SinkhornForm::Log, SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK }];
     for (preset, form) in ["tiny", "tiny-single"].into_iter().flat_map(|p| forms.map(|f| (p, f))) {
         let weights = common::weights(preset, 4);
-        let [tract, ort] = both_form(&weights, GraphKind::Full, 20, form);
+        let [tract, ort] = both_form(&weights, GraphKind::Full, 20, form).map(|m| m.into_full().unwrap());
         for (case, (m, n, w0, h0, w1, h1)) in
             [(1, 1, 32, 32, 32, 32), (7, 300, 96, 64, 72, 120), (300, 7, 64, 96, 120, 72), (400, 350, 128, 96, 96, 128)]
                 .into_iter()
@@ -53,7 +53,7 @@ fn full_graph_agrees_across_runtimes() {
             let seed = 10 * case as u64;
             let images = [common::image(w0, h0, seed), common::image(w1, h1, seed + 1)];
             let kp = [common::keypoints(m, w0, h0, seed + 2), common::keypoints(n, w1, h1, seed + 3)];
-            let run = |model: &Model| model.match_images([&images[0], &images[1]], [&kp[0], &kp[1]]).unwrap();
+            let run = |model: &FullGraph| model.match_images([&images[0], &images[1]], [&kp[0], &kp[1]]).unwrap();
             assert_same(&run(&tract), &run(&ort), &format!("{preset} {form:?} full ({m}, {n})"));
         }
     }
@@ -64,7 +64,7 @@ fn matcher_and_backbone_graphs_agree_across_runtimes() {
     for preset in ["tiny", "tiny-single"] {
         let weights = common::weights(preset, 5);
         let d = weights.config.descriptor_dim;
-        let [tract, ort] = both(&weights, GraphKind::Matcher, 50);
+        let [tract, ort] = both(&weights, GraphKind::Matcher, 50).map(|m| m.into_matcher().unwrap());
         for (m, n) in [(1, 5), (128, 200), (512, 512)] {
             let kp = [common::keypoints(m, 100, 80, 1), common::keypoints(n, 80, 100, 2)];
             let desc: Vec<Vec<f32>> = (0..2)
@@ -74,10 +74,11 @@ fn matcher_and_backbone_graphs_agree_across_runtimes() {
                 })
                 .collect();
             let sizes = [(100.0, 80.0), (80.0, 100.0)];
-            let run = |model: &Model| model.match_descriptors([&kp[0], &kp[1]], [&desc[0], &desc[1]], sizes).unwrap();
+            let run =
+                |model: &MatcherGraph| model.match_descriptors([&kp[0], &kp[1]], [&desc[0], &desc[1]], sizes).unwrap();
             assert_same(&run(&tract), &run(&ort), &format!("{preset} matcher ({m}, {n})"));
         }
-        let [tract, ort] = both(&weights, GraphKind::Backbone, 1);
+        let [tract, ort] = both(&weights, GraphKind::Backbone, 1).map(|m| m.into_backbone().unwrap());
         for (w, h) in [(8, 8), (123, 77), (320, 240)] {
             let image = common::image(w, h, 9);
             let (shape_t, dense_t) = tract.dense(&image).map(|m| (m.shape, m.dense)).unwrap();

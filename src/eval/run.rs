@@ -17,7 +17,7 @@ use crate::geometry::Mat3;
 use crate::graph::GraphKind;
 use crate::limits::Limits;
 use crate::pipeline::{load_model, prepare_pair, KeypointSource, ModelSource, PreparedPair};
-use crate::runtime::{Model, RuntimeKind};
+use crate::runtime::{BackboneGraph, FullGraph, Model, RuntimeKind};
 
 /// Lowe's ratio for `nn-ratio`.
 pub const NN_RATIO: f32 = 0.8;
@@ -38,8 +38,7 @@ pub struct PairMatcher {
 
 enum Matching {
     Model {
-        kind: MatcherKind,
-        model: Box<Model>,
+        model: Box<ModelMatcher>,
         keypoints: KeypointSource<'static>,
         resize: Option<usize>,
     },
@@ -47,6 +46,12 @@ enum Matching {
     /// match_confidence) in this folder: `{stem0}_{stem1}_matches.npz`, in a subfolder named
     /// after the sequence for homography sequences.
     Files(PathBuf),
+}
+
+/// MAN's full graph, or nearest neighbours on the descriptors of the model's backbone.
+enum ModelMatcher {
+    Man(FullGraph),
+    Nn(MatcherKind, BackboneGraph),
 }
 
 /// Matches of one pair in original pixels, and the time the matcher took.
@@ -68,17 +73,22 @@ impl PairMatcher {
         resize: Option<usize>,
         threshold: Option<f32>,
     ) -> Result<Self> {
-        let graph = if kind == MatcherKind::Man { GraphKind::Full } else { GraphKind::Backbone };
         let keypoints = keypoints.resolve(&source, runtime, threads)?;
-        let model = load_model(source, graph, runtime, threads, threshold)?;
-        let model = Box::new(model);
-        Ok(Self { name: kind.to_string(), matching: Matching::Model { kind, model, keypoints, resize } })
+        let load = |graph| load_model(source, graph, runtime, threads, threshold);
+        let model = match kind {
+            MatcherKind::Man => ModelMatcher::Man(load(GraphKind::Full)?.into_full()?),
+            nn => ModelMatcher::Nn(nn, load(GraphKind::Backbone)?.into_backbone()?),
+        };
+        Ok(Self { name: kind.to_string(), matching: Matching::Model { model: Box::new(model), keypoints, resize } })
     }
 
     /// The same matcher under other resource limits.
     pub fn with_limits(mut self, limits: Limits) -> Self {
         if let Matching::Model { model, .. } = &mut self.matching {
-            model.limits = limits;
+            match model.as_mut() {
+                ModelMatcher::Man(graph) => graph.limits = limits,
+                ModelMatcher::Nn(_, graph) => graph.limits = limits,
+            }
         }
         self
     }
@@ -95,21 +105,25 @@ impl PairMatcher {
     /// Matches one pair; `key` names its match file (`{stem0}_{stem1}`, with the sequence's
     /// folder in front for sequences).
     pub fn match_pair(&self, images: [&Path; 2], key: &str) -> Result<PairMatches> {
-        let (model, kind, keypoints, resize) = match &self.matching {
+        let (model, keypoints, resize) = match &self.matching {
             Matching::Files(dir) => return read_matches(&dir.join(format!("{key}_matches.npz")), images[0]),
-            Matching::Model { kind, model, keypoints, resize } => (model, *kind, keypoints, *resize),
+            Matching::Model { model, keypoints, resize } => (model.as_ref(), keypoints, *resize),
         };
-        let prepared = prepare_pair(images, model.layout.backbone.input_channels(), keypoints, resize, &model.limits)?;
+        let graph: &Model = match model {
+            ModelMatcher::Man(full) => full,
+            ModelMatcher::Nn(_, backbone) => backbone,
+        };
+        let prepared = prepare_pair(images, graph.layout.backbone.input_channels(), keypoints, resize, &graph.limits)?;
         let start = Instant::now();
         let [i0, i1] = [&prepared.resized[0].image, &prepared.resized[1].image];
         let kp = &prepared.model_keypoints;
-        let matches = match kind {
-            MatcherKind::Man => model.match_images([i0, i1], [&kp[0], &kp[1]])?.matches.pairs(),
-            MatcherKind::NnMutual | MatcherKind::NnRatio => {
-                let d = model.config.descriptor_dim;
-                let (d0, d1) = (model.describe(i0, &kp[0])?, model.describe(i1, &kp[1])?);
+        let matches = match model {
+            ModelMatcher::Man(full) => full.match_images([i0, i1], [&kp[0], &kp[1]])?.matches.pairs(),
+            ModelMatcher::Nn(kind, backbone) => {
+                let d = backbone.config.descriptor_dim;
+                let (d0, d1) = (backbone.describe(i0, &kp[0])?, backbone.describe(i1, &kp[1])?);
                 let (a, b) = (Descriptors { values: &d0, dim: d }, Descriptors { values: &d1, dim: d });
-                let pairs = if kind == MatcherKind::NnMutual { nn_mutual(&a, &b) } else { nn_ratio(&a, &b, NN_RATIO) };
+                let pairs = if *kind == MatcherKind::NnMutual { nn_mutual(&a, &b) } else { nn_ratio(&a, &b, NN_RATIO) };
                 pairs.into_iter().map(|(i, j)| (i, j, 1.0)).collect()
             }
         };

@@ -47,14 +47,29 @@ pub struct NodeTime {
     pub ms: f64,
 }
 
-/// Runs one loaded ONNX graph.
-pub trait Engine: Send + Sync {
-    /// Runs the graph on named inputs (any order); returns outputs by name.
-    fn run(&self, inputs: Vec<Input>) -> Result<BTreeMap<String, Output>>;
+/// The engine a graph is loaded into. Both run graphs on named inputs; per-node profiles
+/// are a tract extension.
+enum Backend {
+    Tract(Box<tract::TractEngine>),
+    #[cfg(feature = "ort")]
+    Ort(ort::OrtEngine),
+}
 
-    /// Runs the graph once, timing every node.
-    fn profile(&self, _inputs: Vec<Input>) -> Result<Vec<NodeTime>> {
-        Err(Error::runtime("", "per-node profiles are only available with tract"))
+impl Backend {
+    fn run(&self, inputs: Vec<Input>) -> Result<BTreeMap<String, Output>> {
+        match self {
+            Backend::Tract(engine) => engine.run(inputs),
+            #[cfg(feature = "ort")]
+            Backend::Ort(engine) => engine.run(inputs),
+        }
+    }
+
+    fn profile(&self, inputs: Vec<Input>) -> Result<Vec<NodeTime>> {
+        match self {
+            Backend::Tract(engine) => engine.profile(inputs),
+            #[cfg(feature = "ort")]
+            Backend::Ort(_) => Err(Error::runtime("onnxruntime", "per-node profiles are a tract feature")),
+        }
     }
 }
 
@@ -88,7 +103,8 @@ pub struct DenseMaps {
     pub score: Option<Vec<f32>>,
 }
 
-/// An exported MAN graph, loaded into a runtime.
+/// An exported MAN graph of any kind, loaded into a runtime; `into_full`, `into_matcher`
+/// and `into_backbone` check its kind once and give the typed handle that runs it.
 pub struct Model {
     pub kind: GraphKind,
     pub config: ModelConfig,
@@ -96,8 +112,43 @@ pub struct Model {
     /// What one run may take; checked before every run.
     pub limits: Limits,
     output_names: Vec<String>,
-    engine: Box<dyn Engine>,
+    engine: Backend,
 }
+
+/// The full graph: images and keypoints in, matches out.
+pub struct FullGraph(Model);
+/// The matcher graph: keypoints and descriptors in, matches out.
+pub struct MatcherGraph(Model);
+/// The backbone graph: an image in, the dense map (and score map) out.
+pub struct BackboneGraph(Model);
+
+macro_rules! typed_graph {
+    ($handle:ident, $kind:expr, $into:ident) => {
+        impl std::ops::Deref for $handle {
+            type Target = Model;
+            fn deref(&self) -> &Model {
+                &self.0
+            }
+        }
+
+        impl std::ops::DerefMut for $handle {
+            fn deref_mut(&mut self) -> &mut Model {
+                &mut self.0
+            }
+        }
+
+        impl Model {
+            pub fn $into(self) -> Result<$handle> {
+                self.expect_kind($kind)?;
+                Ok($handle(self))
+            }
+        }
+    };
+}
+
+typed_graph!(FullGraph, GraphKind::Full, into_full);
+typed_graph!(MatcherGraph, GraphKind::Matcher, into_matcher);
+typed_graph!(BackboneGraph, GraphKind::Backbone, into_backbone);
 
 /// Reads the self-description of a MAN graph: its kind, config and output names.
 fn describe(proto: &pb::ModelProto, origin: &str) -> Result<(GraphKind, ModelConfig, Vec<String>)> {
@@ -123,8 +174,8 @@ impl Model {
         let proto =
             pb::ModelProto::decode(bytes).map_err(|e| Error::graph("", format!("{origin}: not an ONNX file ({e})")))?;
         let (kind, config, output_names) = describe(&proto, origin)?;
-        let engine: Box<dyn Engine> = match runtime {
-            RuntimeKind::Tract => Box::new(tract::TractEngine::new(&proto, origin, threads)?),
+        let engine = match runtime {
+            RuntimeKind::Tract => Backend::Tract(Box::new(tract::TractEngine::new(&proto, origin, threads)?)),
             RuntimeKind::Ort => ort_engine(bytes, origin, threads)?,
         };
         let layout = Layout::new(&config);
@@ -146,9 +197,14 @@ impl Model {
         Ok(())
     }
 
-    /// Full graph: images and keypoints → matches.
+    fn check_run(&self, images: &[(usize, usize)], m: usize, n: usize) -> Result<()> {
+        self.limits.check_run(&self.layout, self.config.descriptor_dim, self.config.heads, images, m, n)
+    }
+}
+
+impl FullGraph {
+    /// Images and keypoints → matches.
     pub fn match_images(&self, images: [&Image; 2], keypoints: [&[[f32; 2]]; 2]) -> Result<GraphOutputs> {
-        self.expect_kind(GraphKind::Full)?;
         for i in 0..2 {
             images[i].validate(io::IMAGES[i])?;
             self.limits.check_image(io::IMAGES[i], images[i].width, images[i].height)?;
@@ -167,8 +223,10 @@ impl Model {
         ];
         self.collect(self.engine.run(inputs)?)
     }
+}
 
-    /// Matcher graph: keypoints, descriptors [K·D] row-major and image sizes (W, H) → matches.
+impl MatcherGraph {
+    /// Keypoints, descriptors [K·D] row-major and image sizes (W, H) → matches.
     pub fn match_descriptors(
         &self,
         keypoints: [&[[f32; 2]]; 2],
@@ -181,7 +239,7 @@ impl Model {
         }
     }
 
-    /// Matcher graph, as `match_descriptors`, timing every node (tract only).
+    /// As `match_descriptors`, timing every node (tract only).
     pub fn profile_descriptors(
         &self,
         keypoints: [&[[f32; 2]]; 2],
@@ -201,7 +259,6 @@ impl Model {
         descriptors: [&[f32]; 2],
         image_sizes: [(f32, f32); 2],
     ) -> Result<Option<Vec<Input>>> {
-        self.expect_kind(GraphKind::Matcher)?;
         let d = self.config.descriptor_dim;
         for (i, (kp, desc)) in keypoints.iter().zip(descriptors).enumerate() {
             validate_keypoints(kp, io::KEYPOINTS[i])?;
@@ -229,10 +286,11 @@ impl Model {
         ];
         Ok(Some(inputs))
     }
+}
 
-    /// Backbone graph: image → dense map and, for backbones that have one, the score map.
+impl BackboneGraph {
+    /// Image → dense map and, for backbones that have one, the score map.
     pub fn dense(&self, image: &Image) -> Result<DenseMaps> {
-        self.expect_kind(GraphKind::Backbone)?;
         image.validate(io::IMAGE)?;
         self.limits.check_image(io::IMAGE, image.width, image.height)?;
         self.check_run(&[(image.width, image.height)], 0, 0)?;
@@ -247,7 +305,7 @@ impl Model {
         }
     }
 
-    /// Backbone graph: descriptors [K·D] row-major sampled at the keypoints (SPEC §2).
+    /// Descriptors [K·D] row-major sampled at the keypoints (SPEC §2).
     pub fn describe(&self, image: &Image, keypoints: &[[f32; 2]]) -> Result<Vec<f32>> {
         validate_keypoints(keypoints, io::KEYPOINTS[0])?;
         let maps = self.dense(image)?;
@@ -255,22 +313,19 @@ impl Model {
         Ok(sample_host(&maps.dense, d, (maps.shape[3], maps.shape[2]), keypoints, stride))
     }
 
-    /// Backbone graph, as `dense`, timing every node (tract only).
+    /// As `dense`, timing every node (tract only).
     pub fn profile_dense(&self, image: &Image) -> Result<Vec<NodeTime>> {
-        self.expect_kind(GraphKind::Backbone)?;
         image.validate(io::IMAGE)?;
         self.engine.profile(vec![self.image_input(io::IMAGE, image)])
     }
+}
 
+impl Model {
     /// An image input [1, C, H, W] in the backbone's channels.
     fn image_input(&self, name: &'static str, image: &Image) -> Input {
         let channels = self.layout.backbone.input_channels();
         let data = image.planes(channels).into_owned();
         Input { name, shape: vec![1, channels, image.height, image.width], data }
-    }
-
-    fn check_run(&self, images: &[(usize, usize)], m: usize, n: usize) -> Result<()> {
-        self.limits.check_run(&self.layout, self.config.descriptor_dim, self.config.heads, images, m, n)
     }
 
     /// M = 0 or N = 0: nothing can match, and ArgMax over an empty axis would fail.
@@ -315,12 +370,12 @@ impl Model {
 }
 
 #[cfg(feature = "ort")]
-fn ort_engine(bytes: &[u8], origin: &str, threads: usize) -> Result<Box<dyn Engine>> {
-    Ok(Box::new(ort::OrtEngine::new(bytes, origin, threads)?))
+fn ort_engine(bytes: &[u8], origin: &str, threads: usize) -> Result<Backend> {
+    Ok(Backend::Ort(ort::OrtEngine::new(bytes, origin, threads)?))
 }
 
 #[cfg(not(feature = "ort"))]
-fn ort_engine(_: &[u8], _: &str, _: usize) -> Result<Box<dyn Engine>> {
+fn ort_engine(_: &[u8], _: &str, _: usize) -> Result<Backend> {
     Err(Error::runtime("", "this man was built without onnxruntime: rebuild with `cargo build --features ort`"))
 }
 

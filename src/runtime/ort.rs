@@ -8,7 +8,7 @@ use ort::environment::Environment;
 use ort::session::Session;
 use ort::value::Tensor;
 
-use super::{Engine, Input, Output};
+use super::{Input, Output};
 use crate::error::{Error, Result};
 
 /// Where to point `ORT_DYLIB_PATH`, said in every "not found" error.
@@ -52,8 +52,8 @@ impl OrtEngine {
     }
 }
 
-impl Engine for OrtEngine {
-    fn run(&self, inputs: Vec<Input>) -> Result<BTreeMap<String, Output>> {
+impl OrtEngine {
+    pub fn run(&self, inputs: Vec<Input>) -> Result<BTreeMap<String, Output>> {
         let fail = |e: ort::Error| Error::runtime("", "onnxruntime").caused_by(e);
         let values = inputs
             .into_iter()

@@ -8,7 +8,7 @@ use std::time::Instant;
 use tract_onnx::pb;
 use tract_onnx::prelude::*;
 
-use super::{Engine, Input, NodeTime, Output};
+use super::{Input, NodeTime, Output};
 use crate::error::{Error, Result};
 
 type Plan = Arc<TypedRunnableModel>;
@@ -130,8 +130,8 @@ impl TractEngine {
     }
 }
 
-impl Engine for TractEngine {
-    fn run(&self, inputs: Vec<Input>) -> Result<BTreeMap<String, Output>> {
+impl TractEngine {
+    pub fn run(&self, inputs: Vec<Input>) -> Result<BTreeMap<String, Output>> {
         let inputs = self.bind(inputs)?;
         let plan = self.plan(&inputs)?;
         let values = input_values(inputs)?;
@@ -139,7 +139,8 @@ impl Engine for TractEngine {
         self.outputs.iter().zip(outputs).map(|((name, is_i64), t)| Ok((name.clone(), output(&t, *is_i64)?))).collect()
     }
 
-    fn profile(&self, inputs: Vec<Input>) -> Result<Vec<NodeTime>> {
+    /// Runs the graph once, timing every node.
+    pub fn profile(&self, inputs: Vec<Input>) -> Result<Vec<NodeTime>> {
         let inputs = self.bind(inputs)?;
         let plan = self.plan(&inputs)?;
         let values = input_values(inputs)?;

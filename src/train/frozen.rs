@@ -130,7 +130,7 @@ impl DescriptorPool {
             return Ok(pool);
         }
         let bytes = encode(&build_graph(weights, &ExportOptions::new(GraphKind::Backbone))?);
-        let gamma = Model::from_bytes(&bytes, "the frozen γ", RuntimeKind::Tract, 2)?;
+        let gamma = Model::from_bytes(&bytes, "the frozen γ", RuntimeKind::Tract, 2)?.into_backbone()?;
         let bar = indicatif::ProgressBar::new((frozen.pool_pairs + validation_pairs) as u64);
         bar.set_style(
             indicatif::ProgressStyle::with_template("caching γ's descriptors {bar:30} {pos}/{len} pairs, eta {eta}")
