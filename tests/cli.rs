@@ -184,7 +184,7 @@ fn bad_input_gets_a_clear_error_or_an_empty_result() {
         ("nan.csv", b"10,10\nnan,3\n", "non-finite"),
         ("negative.csv", b"-3,10\n", "outside the 160x120 image"),
         ("outside.json", b"[[10, 10], [160, 5]]", "keypoint 1 at (160, 5) is outside"),
-        ("columns.csv", b"1,2,3\n", "3 columns"),
+        ("columns.csv", b"1,2,3\n", "3 values"),
         ("empty.csv", b"", "empty keypoint file"),
         ("text.json", b"{\"points\": []}", "`keypoints` field"),
     ];
@@ -339,8 +339,16 @@ fn hostile_and_careless_inputs_fail_clearly_and_lose_nothing() {
     std::fs::write(&out, "keep").unwrap();
     let (txt, jpg, model_weights) =
         (dir.path().join("o.txt"), dir.path().join("v.jpg"), model.join("weights.safetensors"));
+    let jpeg = dir.path().join("cut.jpg");
+    image::GrayImage::from_fn(64, 48, |x, y| image::Luma([(x * 3 + y * 5) as u8])).save(&jpeg).unwrap();
+    let bytes = std::fs::read(&jpeg).unwrap();
+    std::fs::write(&jpeg, &bytes[..bytes.len() / 2]).unwrap();
+    let typo = dir.path().join("typo.csv");
+    std::fs::write(&typo, "1O,10\n").unwrap();
     let (a, b) = (s(&a), s(&b));
     let rows: Vec<(Vec<&str>, &str)> = vec![
+        (vec!["match", s(&jpeg), b], "truncated JPEG"),
+        (vec!["match", a, b, "--keypoints0", s(&typo), "--keypoints1", s(&kp)], "line 1"),
         (vec!["match", a, b, "--keypoints0", s(&many), "--keypoints1", s(&many)], "--max-memory-gb"),
         (vec!["match", a, b, "--detector", "grid", "--max-keypoints", "100000"], "--max-memory-gb"),
         (vec!["match", a, b, "--resize", "100000"], "--max-megapixels"),

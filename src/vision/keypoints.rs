@@ -17,11 +17,20 @@ pub fn read_keypoints(path: &Path, image_size: (usize, usize)) -> Result<Vec<[f3
         return Err(Error::keypoints("", format!("{name}: empty keypoint file")));
     }
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
-    let points = match ext.as_str() {
-        "json" => parse_json(&bytes),
-        "csv" | "txt" => parse_csv(&bytes),
-        "npy" => parse_npy(&bytes),
-        _ => Err(format!("unknown keypoint format `.{ext}` (use .json, .csv or .npy)")),
+    // The content decides (a JSON file named .txt is still JSON); the extension only has to
+    // be one of ours.
+    if !matches!(ext.as_str(), "json" | "csv" | "txt" | "npy") {
+        return Err(Error::keypoints(name, format!("unknown keypoint format `.{ext}` (use .json, .csv or .npy)")));
+    }
+    let first = bytes.iter().find(|b| !b.is_ascii_whitespace()).copied();
+    let points = if bytes.starts_with(b"\x93NUMPY") {
+        parse_npy(&bytes)
+    } else if matches!(first, Some(b'[' | b'{')) {
+        parse_json(&bytes)
+    } else if ext == "npy" {
+        Err("not an .npy file (no \\x93NUMPY magic)".to_string())
+    } else {
+        parse_csv(&bytes)
     }
     .map_err(|e| Error::keypoints("", format!("{name}: {e}")))?;
     check_inside(&points, image_size).map_err(|e| Error::keypoints("", format!("{name}: {e}")))?;
@@ -46,7 +55,7 @@ fn rows_to_points(rows: Vec<Vec<f64>>) -> Result<Vec<[f32; 2]>, String> {
         .enumerate()
         .map(|(i, row)| match row.as_slice() {
             [x, y] => Ok([*x as f32, *y as f32]),
-            _ => Err(format!("row {i} has {} columns, expected 2 (x, y)", row.len())),
+            _ => Err(format!("row {} has {} values, expected 2 (x, y)", i + 1, row.len())),
         })
         .collect()
 }
@@ -64,7 +73,7 @@ fn parse_json(bytes: &[u8]) -> Result<Vec<[f32; 2]>, String> {
         .enumerate()
         .map(|(i, row)| {
             row.iter()
-                .map(|v| v.as_f64().ok_or_else(|| format!("row {i}: `{v}` is not a number")))
+                .map(|v| v.as_f64().ok_or_else(|| format!("row {}: `{v}` is not a number", i + 1)))
                 .collect::<Result<Vec<f64>, String>>()
         })
         .collect::<Result<_, _>>()?;
@@ -81,10 +90,12 @@ fn parse_csv(bytes: &[u8]) -> Result<Vec<[f32; 2]>, String> {
         }
         let fields: Vec<&str> = line.split([',', ';', ' ', '\t']).filter(|f| !f.is_empty()).collect();
         let parsed: Result<Vec<f64>, _> = fields.iter().map(|f| f.parse::<f64>()).collect();
+        // A header is a first line with no number in it (`x,y`); a line with a typo in a
+        // number (`1O,10`) is an error, never a header.
+        let is_header = rows.is_empty() && line_no == 0 && fields.iter().all(|f| f.parse::<f64>().is_err());
         match parsed {
             Ok(values) => rows.push(values),
-            // A header is allowed on the first line only.
-            Err(_) if line_no == 0 && rows.is_empty() => continue,
+            Err(_) if is_header => continue,
             Err(_) => return Err(format!("line {}: `{line}` is not numbers", line_no + 1)),
         }
     }
@@ -128,7 +139,12 @@ mod tests {
     fn bad_files_are_named() {
         let err = |name, content: &[u8]| read(name, content).unwrap_err().to_string();
         assert!(err("k.json", b"").contains("empty keypoint file"));
-        assert!(err("k.csv", b"1,2,3\n").contains("row 0 has 3 columns"));
+        assert!(err("k.csv", b"1,2,3\n").contains("row 1 has 3 values"));
+        // A typo in the first row is an error, not a header, and JSON is JSON by content.
+        assert!(err("k.csv", b"1O,10\n5,5\n").contains("line 1"));
+        assert!(err("k.csv", b"1O,10\n").contains("line 1"));
+        assert_eq!(read("k.txt", b" [[1, 2]]").unwrap(), vec![[1.0, 2.0]]);
+        assert!(err("k.npy", b"1,2").contains("not an .npy file"));
         assert!(err("k.csv", b"1,2\nfoo,bar\n").contains("line 2"));
         assert!(err("k.json", b"[[1, NaN]]").contains("invalid JSON"));
         assert!(err("k.csv", b"1,nan\n").contains("non-finite"));

@@ -12,6 +12,7 @@ use crate::image::Image;
 /// Loads an image file as f32 in [0, 1]: gray for `channels` = 1; for 3, RGB as stored (a
 /// grayscale file is replicated, as an RGB backbone wants).
 pub fn load_image(path: &Path, channels: usize) -> Result<Image> {
+    refuse_truncated_jpeg(path)?;
     let reader = image::ImageReader::open(path).map_err(|e| Error::io(path, e))?;
     let reader = reader.with_guessed_format().map_err(|e| Error::io(path, e))?;
     let decoded = reader.decode().map_err(|e| Error::image(path.display(), "cannot decode image").caused_by(e))?;
@@ -22,6 +23,27 @@ pub fn load_image(path: &Path, channels: usize) -> Result<Image> {
     let rgb = decoded.to_rgb32f().into_raw();
     let planes = (0..3).flat_map(|c| rgb.iter().skip(c).step_by(3).copied()).collect();
     Image::with_channels(w, h, 3, planes)
+}
+
+/// A JPEG cut short still decodes (to a partly grey image) in the `image` crate: refuse one
+/// whose end-of-image marker is missing from its last bytes.
+fn refuse_truncated_jpeg(path: &Path) -> Result<()> {
+    use std::io::{Read, Seek, SeekFrom};
+    let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut head = [0u8; 2];
+    if file.read_exact(&mut head).is_err() || head != [0xFF, 0xD8] {
+        return Ok(()); // not a JPEG: its decoder judges it
+    }
+    let len = file.seek(SeekFrom::End(0)).map_err(|e| Error::io(path, e))?;
+    let tail_len = len.min(256);
+    let mut tail = vec![0u8; tail_len as usize];
+    file.seek(SeekFrom::Start(len - tail_len))
+        .and_then(|_| file.read_exact(&mut tail))
+        .map_err(|e| Error::io(path, e))?;
+    if !tail.windows(2).any(|w| w == [0xFF, 0xD9]) {
+        return Err(Error::image(path.display(), "a truncated JPEG (no end-of-image marker): the file is cut short"));
+    }
+    Ok(())
 }
 
 /// Loads an image file as grayscale f32 in [0, 1].
