@@ -450,8 +450,12 @@ fn run(cli: Cli) -> man::Result<()> {
             }
         }
         Command::Eval { pairs, images, max_pairs, common } => {
-            let mut pairs = read_pairs(&pairs)?;
+            let file = pairs;
+            let mut pairs = read_pairs(&file)?;
             pairs.truncate(max_pairs.unwrap_or(usize::MAX));
+            if pairs.is_empty() {
+                return Err(man::Error::data(file.display(), "no pairs to evaluate (an empty file, or --max-pairs 0)"));
+            }
             evaluate(&common, false, |report, matcher| {
                 let results = evaluate_pose(matcher, &pairs, &images)?;
                 report.add(summarize_pose(&matcher.name, &results), &results);

@@ -343,11 +343,19 @@ fn hostile_and_careless_inputs_fail_clearly_and_lose_nothing() {
     image::GrayImage::from_fn(64, 48, |x, y| image::Luma([(x * 3 + y * 5) as u8])).save(&jpeg).unwrap();
     let bytes = std::fs::read(&jpeg).unwrap();
     std::fs::write(&jpeg, &bytes[..bytes.len() / 2]).unwrap();
+    let (empty_onnx, nan_h, no_pairs) =
+        (dir.path().join("empty.onnx"), dir.path().join("nan.txt"), dir.path().join("pairs.txt"));
+    std::fs::write(&empty_onnx, b"").unwrap();
+    std::fs::write(&nan_h, "nan 0 0 0 1 0 0 0 1").unwrap();
+    std::fs::write(&no_pairs, "").unwrap();
     let typo = dir.path().join("typo.csv");
     std::fs::write(&typo, "1O,10\n").unwrap();
     let (a, b) = (s(&a), s(&b));
     let rows: Vec<(Vec<&str>, &str)> = vec![
         (vec!["match", s(&jpeg), b], "truncated JPEG"),
+        (vec!["inspect", s(&empty_onnx)], "not an ONNX model"),
+        (vec!["match", a, b, "--homography", s(&nan_h)], "not finite"),
+        (vec!["eval", "--pairs", s(&no_pairs), "--images", s(dir.path())], "no pairs to evaluate"),
         (vec!["match", a, b, "--keypoints0", s(&typo), "--keypoints1", s(&kp)], "line 1"),
         (vec!["match", a, b, "--keypoints0", s(&many), "--keypoints1", s(&many)], "--max-memory-gb"),
         (vec!["match", a, b, "--detector", "grid", "--max-keypoints", "100000"], "--max-memory-gb"),

@@ -136,11 +136,20 @@ impl Homography {
             .map(|t| t.parse::<f64>())
             .collect::<std::result::Result<_, _>>()
             .map_err(|e| crate::Error::data("", format!("{}: not a 3x3 homography ({e})", path.display())))?;
-        if values.len() != 9 || values.iter().any(|v| !v.is_finite()) {
+        if values.len() != 9 {
             return Err(crate::Error::data(
-                "",
-                format!("{}: a homography needs 9 finite numbers, found {}", path.display(), values.len()),
+                path.display(),
+                format!("a homography needs 9 numbers, found {}", values.len()),
             ));
+        }
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            return Err(crate::Error::data(
+                path.display(),
+                format!("number {} of the homography is not finite", i + 1),
+            ));
+        }
+        if values.iter().all(|&v| v == 0.0) {
+            return Err(crate::Error::data(path.display(), "an all-zero matrix is not a homography"));
         }
         let mut h = [[0.0; 3]; 3];
         for (i, v) in values.into_iter().enumerate() {

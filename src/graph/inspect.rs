@@ -44,7 +44,8 @@ fn type_string(info: &pb::ValueInfoProto) -> String {
 pub fn summarize(bytes: &[u8], origin: &str) -> Result<Summary> {
     let model =
         pb::ModelProto::decode(bytes).map_err(|e| Error::graph("", format!("{origin}: not an ONNX file ({e})")))?;
-    let graph = model.graph.unwrap_or_default();
+    // An empty file decodes as an empty message: it is no model.
+    let graph = model.graph.ok_or_else(|| Error::graph(origin, "not an ONNX model (no graph in it)"))?;
     let mut op_counts = BTreeMap::new();
     for node in &graph.node {
         *op_counts.entry(node.op_type.clone()).or_insert(0) += 1;
