@@ -389,3 +389,31 @@ fn shipped_model_exports_matches_eager_and_matches_correctly() {
     assert!(total >= 6, "the shipped model found only {total} matches in 6 generated pairs");
     assert!(correct * 2 >= total, "only {correct} of {total} matches are ground-truth positives");
 }
+
+/// One loaded model serves several threads at once, each getting what it gets alone.
+#[test]
+fn one_model_matches_from_several_threads_at_once() {
+    fn assert_send_sync<T: Send + Sync>(_: &T) {}
+    let image = common::image(96, 64, 31);
+    let cases: Vec<(Vec<[f32; 2]>, Vec<[f32; 2]>)> = (0..4)
+        .map(|i| {
+            let kp = common::keypoints(40 + 10 * i, 96, 64, 40 + i as u64);
+            let twin = jittered(&kp);
+            (kp, twin)
+        })
+        .collect();
+    let weights = matching_weights("tiny", 5, [&image, &image], [&cases[0].0, &cases[0].1], 120.0);
+    let graph = tract(&export(&weights, GraphKind::Full, 17, false, 50)).into_full().unwrap();
+    assert_send_sync(&graph);
+    let alone: Vec<_> =
+        cases.iter().map(|(a, b)| graph.match_images([&image, &image], [a, b]).unwrap().matches).collect();
+    assert!(alone.iter().any(|m| !m.pairs().is_empty()), "the cases must have matches to compare");
+    let together: Vec<_> = std::thread::scope(|scope| {
+        let handles: Vec<_> = cases
+            .iter()
+            .map(|(a, b)| scope.spawn(|| graph.match_images([&image, &image], [a, b]).unwrap().matches))
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert_eq!(together, alone);
+}
