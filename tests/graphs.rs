@@ -395,7 +395,8 @@ fn shipped_model_exports_matches_eager_and_matches_correctly() {
 fn one_model_matches_from_several_threads_at_once() {
     fn assert_send_sync<T: Send + Sync>(_: &T) {}
     let image = common::image(96, 64, 31);
-    let cases: Vec<(Vec<[f32; 2]>, Vec<[f32; 2]>)> = (0..4)
+    type Keypoints = Vec<[f32; 2]>;
+    let cases: Vec<(Keypoints, Keypoints)> = (0..4)
         .map(|i| {
             let kp = common::keypoints(40 + 10 * i, 96, 64, 40 + i as u64);
             let twin = jittered(&kp);
