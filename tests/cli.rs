@@ -348,12 +348,22 @@ fn hostile_and_careless_inputs_fail_clearly_and_lose_nothing() {
     std::fs::write(&empty_onnx, b"").unwrap();
     std::fs::write(&nan_h, "nan 0 0 0 1 0 0 0 1").unwrap();
     std::fs::write(&no_pairs, "").unwrap();
+    let (huge, huge_model) = (dir.path().join("huge.json"), dir.path().join("huge-model"));
+    let mut config: serde_json::Value =
+        serde_json::from_str(&man::ModelConfig::preset("tiny").unwrap().to_json()).unwrap();
+    config["sinkhorn_iterations"] = serde_json::json!(1_000_000_000u64);
+    std::fs::write(&huge, config.to_string()).unwrap();
     let typo = dir.path().join("typo.csv");
     std::fs::write(&typo, "1O,10\n").unwrap();
     let (a, b) = (s(&a), s(&b));
     let rows: Vec<(Vec<&str>, &str)> = vec![
         (vec!["match", s(&jpeg), b], "truncated JPEG"),
         (vec!["inspect", s(&empty_onnx)], "not an ONNX model"),
+        (vec!["init", "--config", s(&huge), "-o", s(&huge_model)], "sinkhorn_iterations = 1000000000"),
+        (
+            vec!["train", "--config", s(&huge), "--steps", "1", "--minutes=-1", "--out", "x"],
+            "positive number of minutes",
+        ),
         (vec!["match", a, b, "--homography", s(&nan_h)], "not finite"),
         (vec!["eval", "--pairs", s(&no_pairs), "--images", s(dir.path())], "no pairs to evaluate"),
         (vec!["match", a, b, "--keypoints0", s(&typo), "--keypoints1", s(&kp)], "line 1"),
