@@ -21,6 +21,7 @@ pub mod import;
 pub mod matches;
 pub mod output;
 pub mod pipeline;
+pub mod sfm;
 pub mod train;
 pub mod vision;
 

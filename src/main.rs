@@ -55,6 +55,9 @@ enum Command {
         #[arg(short, long)]
         out: PathBuf,
     },
+    /// Pair lists for image collections, in hloc's `name0 name1` format.
+    #[command(subcommand)]
+    Pairs(PairsCommand),
     /// Import a pretrained network as a model's backbone γ.
     #[command(subcommand)]
     Import(ImportCommand),
@@ -176,6 +179,52 @@ enum Command {
         #[command(flatten)]
         common: EvalArgs,
     },
+}
+
+#[derive(Subcommand)]
+enum PairsCommand {
+    /// Every pair of images once.
+    Exhaustive {
+        #[command(flatten)]
+        images: ImageList,
+        #[arg(short, long)]
+        out: PathBuf,
+    },
+    /// Each image with the next K, plus every N-th image after them (loop closure).
+    Sequential {
+        #[command(flatten)]
+        images: ImageList,
+        /// Neighbours after each image.
+        #[arg(long)]
+        window: usize,
+        /// Also pair each image with every N-th image beyond its window (0: none).
+        #[arg(long, default_value_t = 0)]
+        loop_closure: usize,
+        #[arg(short, long)]
+        out: PathBuf,
+    },
+}
+
+/// The images of a collection: a list file, or a folder listed recursively.
+#[derive(clap::Args)]
+#[group(required = true, multiple = false)]
+struct ImageList {
+    /// One image name per line, relative to the images folder.
+    #[arg(long)]
+    image_list: Option<PathBuf>,
+    /// List this folder recursively instead (names relative to it).
+    #[arg(long)]
+    images: Option<PathBuf>,
+}
+
+impl ImageList {
+    fn names(&self) -> man::Result<Vec<String>> {
+        match (&self.image_list, &self.images) {
+            (Some(list), _) => man::sfm::pairs::read_image_list(list),
+            (None, Some(dir)) => man::sfm::pairs::list_images(dir),
+            (None, None) => Err(man::Error::Argument("give --image-list FILE or --images DIR".into())),
+        }
+    }
 }
 
 #[derive(Subcommand)]
@@ -336,6 +385,24 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> man::Result<()> {
     match cli.command {
+        Command::Pairs(command) => {
+            let (images, out) = match &command {
+                PairsCommand::Exhaustive { images, out } | PairsCommand::Sequential { images, out, .. } => {
+                    (images, out)
+                }
+            };
+            let list: Vec<&std::path::Path> = images.image_list.iter().map(PathBuf::as_path).collect();
+            check_outputs(&list, &[("-o", out)])?;
+            let names = images.names()?;
+            let pairs = match &command {
+                PairsCommand::Exhaustive { .. } => man::sfm::pairs::exhaustive(&names),
+                PairsCommand::Sequential { window, loop_closure, .. } => {
+                    man::sfm::pairs::sequential(&names, *window, *loop_closure)?
+                }
+            };
+            man::sfm::pairs::write_pairs(out, &pairs)?;
+            println!("wrote {} pairs to {}", pairs.len(), out.display());
+        }
         Command::Import(ImportCommand::Alike { pth, variant, preset, seed, matcher_from, license, force, out }) => {
             check_new_model_dir(&out, force)?;
             let preset_config = ModelConfig::preset(&preset)?;

@@ -1,0 +1,136 @@
+//! Pair lists in hloc's format (`name0 name1` per line) from an image list: every pair, or
+//! the neighbours of each image in a sequence plus sparse loop-closure candidates.
+
+use std::path::{Path, PathBuf};
+
+use crate::error::{Error, Result};
+
+/// Image names, one per line (blank lines and `#` comments skipped), as in hloc's lists.
+pub fn read_image_list(path: &Path) -> Result<Vec<String>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let names: Vec<String> =
+        text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('#')).map(String::from).collect();
+    check_names(names, path)
+}
+
+/// Every image file below `dir`, by its path relative to `dir` with `/` separators, sorted.
+pub fn list_images(dir: &Path) -> Result<Vec<String>> {
+    let mut names = Vec::new();
+    let mut folders = vec![PathBuf::new()];
+    while let Some(relative) = folders.pop() {
+        let entries = std::fs::read_dir(dir.join(&relative)).map_err(|e| Error::io(dir.join(&relative), e))?;
+        for entry in entries {
+            let entry = entry.map_err(|e| Error::io(dir.join(&relative), e))?;
+            let name = relative.join(entry.file_name());
+            if entry.path().is_dir() {
+                folders.push(name);
+            } else if is_image(&name) {
+                names.push(name.to_string_lossy().replace('\\', "/"));
+            }
+        }
+    }
+    names.sort();
+    check_names(names, dir)
+}
+
+fn is_image(path: &Path) -> bool {
+    let ext = crate::output::extension(path).unwrap_or_default();
+    matches!(ext.as_str(), "png" | "jpg" | "jpeg" | "ppm" | "pgm" | "bmp" | "tif" | "tiff" | "webp")
+}
+
+fn check_names(names: Vec<String>, origin: &Path) -> Result<Vec<String>> {
+    if names.is_empty() {
+        return Err(Error::data(origin.display(), "no images in the list"));
+    }
+    if let Some(bad) = names.iter().find(|n| n.contains(char::is_whitespace)) {
+        return Err(Error::data(
+            origin.display(),
+            format!("`{bad}`: hloc's pairs format has no room for spaces in names"),
+        ));
+    }
+    let mut sorted = names.clone();
+    sorted.sort();
+    if let Some(w) = sorted.windows(2).find(|w| w[0] == w[1]) {
+        return Err(Error::data(origin.display(), format!("`{}` is listed twice", w[0])));
+    }
+    Ok(names)
+}
+
+/// Every unordered pair once, (i, j) with i < j in list order.
+pub fn exhaustive(names: &[String]) -> Vec<(String, String)> {
+    let mut pairs = Vec::new();
+    for (i, a) in names.iter().enumerate() {
+        for b in &names[i + 1..] {
+            pairs.push((a.clone(), b.clone()));
+        }
+    }
+    pairs
+}
+
+/// Each image with the next `window` images, and, with `loop_closure` = N > 0, with every
+/// N-th image after the window too (i + window + N, i + window + 2N, …): sparse candidates
+/// for closing loops, without the quadratic cost of all pairs.
+pub fn sequential(names: &[String], window: usize, loop_closure: usize) -> Result<Vec<(String, String)>> {
+    if window == 0 {
+        return Err(Error::Argument("window: each image needs at least one neighbour (1 or more)".into()));
+    }
+    let mut pairs = Vec::new();
+    for i in 0..names.len() {
+        let mut partners: Vec<usize> = (i + 1..names.len().min(i + window + 1)).collect();
+        if loop_closure > 0 {
+            partners.extend((i + window + loop_closure..names.len()).step_by(loop_closure));
+        }
+        pairs.extend(partners.into_iter().map(|j| (names[i].clone(), names[j].clone())));
+    }
+    Ok(pairs)
+}
+
+/// Writes pairs as `name0 name1` lines, atomically.
+pub fn write_pairs(path: &Path, pairs: &[(String, String)]) -> Result<()> {
+    let text: String = pairs.iter().map(|(a, b)| format!("{a} {b}\n")).collect();
+    crate::output::write_atomic(path, text.as_bytes())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn names(n: usize) -> Vec<String> {
+        (0..n).map(|i| format!("seq/{i:03}.jpg")).collect()
+    }
+
+    #[test]
+    fn exhaustive_pairs_are_all_unordered_pairs_once() {
+        let pairs = exhaustive(&names(5));
+        assert_eq!(pairs.len(), 10);
+        assert_eq!(pairs[0], ("seq/000.jpg".into(), "seq/001.jpg".into()));
+        assert!(pairs.iter().all(|(a, b)| a < b));
+    }
+
+    #[test]
+    fn sequential_pairs_are_the_window_and_the_loop_candidates() {
+        let n = names(10);
+        let pairs = sequential(&n, 2, 0).unwrap();
+        assert_eq!(pairs.len(), 9 + 8);
+        let with_loops = sequential(&n, 2, 3).unwrap();
+        // Image 0: 1, 2 (window), then 5, 8 (2 + 3, 2 + 6).
+        let of0: Vec<&str> = with_loops.iter().filter(|(a, _)| a == "seq/000.jpg").map(|(_, b)| b.as_str()).collect();
+        assert_eq!(of0, ["seq/001.jpg", "seq/002.jpg", "seq/005.jpg", "seq/008.jpg"]);
+        assert!(sequential(&n, 0, 0).is_err());
+    }
+
+    #[test]
+    fn lists_are_checked_and_folders_listed_recursively() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(dir.path().join("a/b")).unwrap();
+        for name in ["x.png", "a/y.jpg", "a/b/z.JPG", "notes.txt"] {
+            std::fs::write(dir.path().join(name), b"").unwrap();
+        }
+        assert_eq!(list_images(dir.path()).unwrap(), ["a/b/z.JPG", "a/y.jpg", "x.png"]);
+        let list = dir.path().join("list.txt");
+        std::fs::write(&list, "# images\nx.png\n\na/y.jpg\nx.png\n").unwrap();
+        assert!(read_image_list(&list).unwrap_err().to_string().contains("`x.png` is listed twice"));
+        std::fs::write(&list, "my photo.png\n").unwrap();
+        assert!(read_image_list(&list).unwrap_err().to_string().contains("spaces"));
+    }
+}
