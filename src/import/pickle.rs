@@ -388,3 +388,31 @@ pub fn state_dict(value: &Value) -> Result<Vec<(String, Rc<TensorRef>)>, PickleE
         })
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// 40 rounds of "a tuple of the last value twice": 2⁴⁰ leaves if memo entries were
+    /// copied, a few hundred bytes here because they are shared.
+    #[test]
+    fn memo_sharing_defuses_a_doubling_pickle() {
+        let mut bytes = vec![0x80, 2, b')', b'q', 0];
+        for k in 0..40u8 {
+            bytes.extend([b'h', k, b'h', k, 0x86, b'q', k + 1]);
+        }
+        bytes.push(b'.');
+        let value = unpickle(&bytes).unwrap();
+        assert!(matches!(value, Value::Tuple(_)));
+        assert!(state_dict(&value).unwrap_err().contains("not hold a dict"));
+    }
+
+    #[test]
+    fn globals_outside_the_allow_list_are_refused_by_name() {
+        let e = unpickle(b"\x80\x02cposix\nsystem\n.").unwrap_err();
+        assert!(e.contains("refused global `posix.system`"), "{e}");
+        let e = unpickle(b"\x80\x02}.").map(|v| state_dict(&v).map(|d| d.len()));
+        assert_eq!(e.unwrap().unwrap(), 0, "an empty dict is an empty state dict");
+        assert!(unpickle(b"\x80\x02(").unwrap_err().contains("truncated"));
+    }
+}
