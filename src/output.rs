@@ -22,6 +22,12 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 /// file, and each output's folder exists. `what` names each output (e.g. `-o`, `--viz`).
 pub fn check_outputs(inputs: &[&Path], outputs: &[(&str, &Path)]) -> Result<()> {
     let identity = |p: &Path| std::fs::canonicalize(p).ok();
+    // An output that does not exist yet may still be an input by another name: compare the
+    // canonical folder and the file name.
+    let resolved = |p: &Path| {
+        let dir = p.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        identity(p).or_else(|| Some(identity(dir)?.join(p.file_name()?)))
+    };
     for (k, &(what, out)) in outputs.iter().enumerate() {
         if out.is_dir() {
             return Err(Error::output(out.display(), format!("{what}: is a folder, not a file")));
@@ -30,9 +36,7 @@ pub fn check_outputs(inputs: &[&Path], outputs: &[(&str, &Path)]) -> Result<()> 
         if !dir.is_dir() {
             return Err(Error::output(out.display(), format!("{what}: its folder {} does not exist", dir.display())));
         }
-        // An output that does not exist yet may still be an input by another name: compare
-        // the canonical folder and the file name.
-        let target = identity(out).or_else(|| Some(identity(dir)?.join(out.file_name()?)));
+        let target = resolved(out);
         for input in inputs {
             if target.is_some() && identity(input) == target {
                 return Err(Error::output(
@@ -42,11 +46,7 @@ pub fn check_outputs(inputs: &[&Path], outputs: &[(&str, &Path)]) -> Result<()> 
             }
         }
         for &(other_what, other) in &outputs[..k] {
-            let other_target = identity(other).or_else(|| {
-                let dir = other.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-                Some(identity(dir)?.join(other.file_name()?))
-            });
-            if target.is_some() && target == other_target {
+            if target.is_some() && target == resolved(other) {
                 return Err(Error::output(out.display(), format!("{what} and {other_what} name the same file")));
             }
         }

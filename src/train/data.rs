@@ -80,21 +80,25 @@ fn augment(mut image: Image, rng: &mut ChaCha8Rng) -> Image {
 /// Every image file (png, jpg) directly in `dir`, grayscale, sorted by name; cut to at most
 /// 512×512 from the centre so one photo does not dominate memory.
 pub fn load_photos(dir: &Path) -> Result<Vec<Image>> {
+    let paths = photo_files(dir, "bash model/fetch-textures.sh")?;
+    if paths.is_empty() {
+        return Err(Error::data("", format!("texture folder {}: no png or jpg images in it", dir.display())));
+    }
+    paths.iter().map(|p| load_gray(p).map(|image| centre_crop(&image, 512))).collect()
+}
+
+/// The png and jpg files directly in `dir`, sorted by name; `fetch` is the script that fills
+/// the folder, named when it is missing.
+pub fn photo_files(dir: &Path, fetch: &str) -> Result<Vec<std::path::PathBuf>> {
     let entries = std::fs::read_dir(dir).map_err(|e| {
-        Error::data(
-            "",
-            format!("texture folder {}: {e} (run `bash model/fetch-textures.sh` to fetch the photos)", dir.display()),
-        )
+        Error::data("", format!("photo folder {}: {e} (run `{fetch}` to fetch the photos)", dir.display()))
     })?;
     let mut paths: Vec<_> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.extension().is_some_and(|x| matches!(x.to_str(), Some("png" | "jpg" | "jpeg"))))
         .collect();
     paths.sort();
-    if paths.is_empty() {
-        return Err(Error::data("", format!("texture folder {}: no png or jpg images in it", dir.display())));
-    }
-    paths.iter().map(|p| load_gray(p).map(|image| centre_crop(&image, 512))).collect()
+    Ok(paths)
 }
 
 fn centre_crop(image: &Image, side: usize) -> Image {

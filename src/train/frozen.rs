@@ -12,6 +12,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use super::data::photo_files;
 use super::homographic::{PhotoPair, PhotoPairParams};
 use super::labels::PairTruth;
 use crate::error::{Error, Result};
@@ -84,15 +85,10 @@ pub fn backbone_params(frozen: &FrozenGamma, model: &crate::config::ModelConfig)
     Ok(source.params().filter(|(n, _)| n.starts_with("backbone.")).map(|(n, p)| (n.to_string(), p.clone())).collect())
 }
 
+/// The photographs of `dir` named in `names` (`keep`) or all the others, as RGB.
 fn load_photos(dir: &Path, names: &[String], keep: bool) -> Result<Vec<Image>> {
-    let entries = std::fs::read_dir(dir)
-        .map_err(|e| Error::data(dir.display(), "no photo folder (run `bash model/fetch-photos.sh`)").caused_by(e))?;
-    let mut paths: Vec<PathBuf> = entries
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| matches!(x.to_str(), Some("png" | "jpg" | "jpeg"))))
-        .filter(|p| names.iter().any(|n| p.file_name().is_some_and(|f| f == n.as_str())) == keep)
-        .collect();
-    paths.sort();
+    let mut paths = photo_files(dir, "bash model/fetch-photos.sh")?;
+    paths.retain(|p| names.iter().any(|n| p.file_name().is_some_and(|f| f == n.as_str())) == keep);
     if paths.is_empty() {
         return Err(Error::data(dir.display(), "no photographs for this split"));
     }

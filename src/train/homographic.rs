@@ -11,6 +11,7 @@ use rand_distr::{Distribution, Normal};
 
 use super::labels::{match_targets, KeypointTruth, PairTruth};
 use crate::geometry::homography::{dlt, Homography};
+use crate::geometry::linalg::mul;
 use crate::image::Image;
 
 /// How views are drawn.
@@ -56,7 +57,7 @@ impl PhotoPair {
         let centre = [pw * rng.random_range(0.35..0.65), ph * rng.random_range(0.35..0.65)];
         let views = [(size0, 0.0), (size0 / scale, rotation)]
             .map(|(size, angle)| view_homography(centre, size, angle, params, &mut rng));
-        let h01 = compose(&views[1], &views[0].inverse().expect("a view homography is invertible"));
+        let h01 = Homography(mul(&views[1].0, &views[0].inverse().expect("a view homography is invertible").0));
         let images = views.map(|hk| augment(warp_rgb(photo, &hk, params.width, params.height), &mut rng));
         let mut occluded = [vec![false; params.width * params.height], vec![false; params.width * params.height]];
         let mut images = images;
@@ -124,16 +125,6 @@ fn view_homography(
     let view: Vec<[f64; 2]> =
         corners.iter().map(|[u, v]| [(u + 1.0) / 2.0 * w - 0.5, (v + 1.0) / 2.0 * h - 0.5]).collect();
     Homography(dlt(&photo, &view).expect("four corners in general position"))
-}
-
-fn compose(a: &Homography, b: &Homography) -> Homography {
-    let mut out = [[0.0; 3]; 3];
-    for (i, row) in out.iter_mut().enumerate() {
-        for (j, v) in row.iter_mut().enumerate() {
-            *v = (0..3).map(|k| a.0[i][k] * b.0[k][j]).sum();
-        }
-    }
-    Homography(out)
 }
 
 /// The photo seen through `h` (photo → view), bilinear per channel; black outside it.
