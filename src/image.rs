@@ -93,12 +93,13 @@ impl Image {
     }
 }
 
-/// Checks keypoints for non-finite coordinates; `name` names the set in the error.
+/// Checks keypoints for non-finite coordinates; `name` names the set in the error, and the
+/// keypoints are numbered from 1 there.
 pub fn validate_keypoints(keypoints: &[[f32; 2]], name: &str) -> Result<()> {
     match keypoints.iter().position(|p| !(p[0].is_finite() && p[1].is_finite())) {
         Some(i) => Err(Error::keypoints(
             name,
-            format!("keypoint {i} has a non-finite coordinate ({}, {})", keypoints[i][0], keypoints[i][1]),
+            format!("keypoint {} has a non-finite coordinate ({}, {})", i + 1, keypoints[i][0], keypoints[i][1]),
         )),
         None => Ok(()),
     }

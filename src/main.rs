@@ -46,6 +46,7 @@ enum Command {
         /// A model config JSON instead of a preset.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Seed of the random initialisation.
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Replace a model already in OUT (its checkpoint and card would no longer match).
@@ -63,9 +64,13 @@ enum Command {
     Import(ImportCommand),
     /// Export a graph of a model as ONNX.
     Export {
+        /// The model directory to export.
         model: PathBuf,
+        /// full: images and keypoints in, matches out; matcher: descriptors in (γ run
+        /// elsewhere); backbone: γ alone, the dense map (and score map) out.
         #[arg(long, value_parser = choice::<GraphKind>(), default_value_t = GraphKind::Full)]
         graph: GraphKind,
+        /// ONNX opset, 17 to 21.
         #[arg(long, default_value_t = DEFAULT_OPSET)]
         opset: i64,
         /// Sinkhorn iterations (default: the model config's).
@@ -86,15 +91,20 @@ enum Command {
         /// Match threshold built into the graph (default: the model's).
         #[arg(long)]
         match_threshold: Option<f32>,
+        /// The .onnx file to write.
         #[arg(short, long)]
         out: PathBuf,
     },
     /// Summarise an ONNX file: inputs, outputs, opset, nodes, parameters, embedded config.
-    Inspect { file: PathBuf },
+    Inspect {
+        /// An .onnx file (e.g. from `man export`).
+        file: PathBuf,
+    },
     /// Match two images: keypoints from a built-in detector or from files, then MAN.
     Match(MatchArgs),
     /// Relative-pose evaluation on a SuperGlue pairs file (AUC@5/10/20, P, M).
     Eval {
+        /// SuperGlue's pairs file: `name0 name1 rot0 rot1 K0 K1 T_0to1` per line.
         #[arg(long)]
         pairs: PathBuf,
         /// Folder the pairs file's image names are relative to.
@@ -109,19 +119,25 @@ enum Command {
     /// Inference speed side by side: matcher and full graphs, single vs multi arm, tract vs
     /// onnxruntime, log vs scaling Sinkhorn, against the machine's sgemm rate.
     Bench {
+        /// Model presets to time (comma-separated).
         #[arg(long, value_delimiter = ',', default_value = "superglue-size,tiny")]
         presets: Vec<String>,
+        /// Keypoints per image for the matcher graphs (comma-separated).
         #[arg(long, value_delimiter = ',', default_value = "512,1024,2048")]
         keypoints: Vec<usize>,
         /// Image sizes WxH for the full graph.
         #[arg(long, value_delimiter = ',', default_value = "640x480,1600x1200", value_parser = man::bench::parse_image_size)]
         images: Vec<(usize, usize)>,
+        /// Sinkhorn iterations of the timed graphs.
         #[arg(long, default_value_t = 100)]
         sinkhorn_iters: usize,
+        /// Timed runs per measurement (the median is reported).
         #[arg(long, default_value_t = 3)]
         repeats: usize,
+        /// Threads of the runtimes and of the sgemm reference (1 to 256).
         #[arg(long, default_value_t = 2, value_parser = threads)]
         threads: usize,
+        /// Runtimes to compare (comma-separated).
         #[arg(long, value_parser = choice::<RuntimeKind>(), value_delimiter = ',', default_value = "tract,ort")]
         runtimes: Vec<RuntimeKind>,
         /// ALIKE variants whose backbones are timed beside the presets' (t, s, n, l; `none`
@@ -164,16 +180,19 @@ enum Command {
         /// The training config whose image size and textures the pairs use.
         #[arg(long)]
         config: PathBuf,
+        /// Pairs to write.
         #[arg(long, default_value_t = 100)]
         pairs: usize,
         /// A stream seed; use one no training run uses.
         #[arg(long, default_value_t = 1_000_003)]
         seed: u64,
+        /// Folder to write: pairs.txt and images/.
         #[arg(short, long)]
         out: PathBuf,
     },
     /// Homography evaluation on Oxford/HPatches-style folders (img1..imgK, H1toKp).
     EvalHomography {
+        /// Sequence folders, each img1…imgK and H1to2p…H1toKp (Oxford, HPatches).
         #[arg(required = true)]
         dirs: Vec<PathBuf>,
         #[command(flatten)]
@@ -187,6 +206,7 @@ enum PairsCommand {
     Exhaustive {
         #[command(flatten)]
         images: ImageList,
+        /// The pairs file to write, one `name0 name1` per line.
         #[arg(short, long)]
         out: PathBuf,
     },
@@ -200,6 +220,7 @@ enum PairsCommand {
         /// Also pair each image with every N-th image beyond its window (0: none).
         #[arg(long, default_value_t = 0)]
         loop_closure: usize,
+        /// The pairs file to write, one `name0 name1` per line.
         #[arg(short, long)]
         out: PathBuf,
     },
@@ -241,6 +262,7 @@ enum ImportCommand {
         /// The matcher's structure, initialised as `man init` does.
         #[arg(long, default_value = "tiny", conflicts_with = "matcher_from")]
         preset: String,
+        /// Seed of the matcher's random initialisation.
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Copy the matcher from this model instead (same descriptor width).
@@ -252,6 +274,7 @@ enum ImportCommand {
         /// Replace a model already in OUT.
         #[arg(long)]
         force: bool,
+        /// Output model directory.
         #[arg(short, long)]
         out: PathBuf,
     },
@@ -280,13 +303,16 @@ struct EvalArgs {
 /// Detection, resizing and runtime, shared by `match` and the evaluations.
 #[derive(clap::Args)]
 struct PipelineArgs {
+    /// The built-in keypoint detector (ALIKE's score map needs a model with an ALIKE γ).
     #[arg(long, value_parser = choice::<Detector>(), default_value_t = Detector::Harris)]
     detector: Detector,
+    /// Keypoints per image from a built-in detector, its strongest (keypoint files are used whole).
     #[arg(long, default_value_t = 1024)]
     max_keypoints: usize,
     /// Resize so the longest side is this many pixels (the paper: 1600 outdoors, 640 indoors).
     #[arg(long)]
     resize: Option<usize>,
+    /// The ONNX runtime: tract (pure Rust) or ort (onnxruntime, in builds with `--features ort`).
     #[arg(long, value_parser = choice::<RuntimeKind>(), default_value_t = RuntimeKind::Tract)]
     runtime: RuntimeKind,
     /// Keep a match only where every arm's probability exceeds this, in [0, 1) (default: the
@@ -324,7 +350,9 @@ enum FormArg {
 
 #[derive(clap::Args)]
 struct MatchArgs {
+    /// The first image (PNG, JPEG, PGM/PPM, …).
     image0: PathBuf,
+    /// The second image.
     image1: PathBuf,
     /// Model directory (default: the model embedded in the binary).
     #[arg(long, conflicts_with = "onnx")]
@@ -335,6 +363,7 @@ struct MatchArgs {
     /// Keypoints of image0 (JSON, CSV or .npy; x, y in pixels per row).
     #[arg(long, requires = "keypoints1", conflicts_with = "detector")]
     keypoints0: Option<PathBuf>,
+    /// Keypoints of image1, in the same formats.
     #[arg(long, requires = "keypoints0")]
     keypoints1: Option<PathBuf>,
     #[command(flatten)]
@@ -715,4 +744,27 @@ fn evaluate(
         report.write(path)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    /// Every argument of every subcommand says what it is in `--help`.
+    #[test]
+    fn every_argument_has_help() {
+        fn undocumented(command: &clap::Command, path: &str, out: &mut Vec<String>) {
+            for arg in command.get_arguments() {
+                if arg.get_help().is_none() && !["help", "version"].contains(&arg.get_id().as_str()) {
+                    out.push(format!("{path} {}", arg.get_id()));
+                }
+            }
+            for sub in command.get_subcommands() {
+                undocumented(sub, &format!("{path} {}", sub.get_name()), out);
+            }
+        }
+        let mut missing = Vec::new();
+        undocumented(&super::Cli::command(), "man", &mut missing);
+        assert!(missing.is_empty(), "arguments without help: {missing:#?}");
+    }
 }

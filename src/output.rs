@@ -10,8 +10,9 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let name = path.file_name().ok_or_else(|| Error::output(path.display(), "not a file path"))?;
     let tmp = dir.join(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
-    std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| {
+    // On any failure (a full disk mid-write, a rename across devices) the half-written
+    // temporary goes, and the error names the output, not the temporary.
+    std::fs::write(&tmp, bytes).and_then(|()| std::fs::rename(&tmp, path)).map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
         Error::io(path, e)
     })
@@ -84,5 +85,19 @@ mod tests {
         assert!(check_outputs(&[&input], &[("-o", &dir.path().join("m.json")), ("--viz", &out)]).is_ok());
         // Nothing was written or removed.
         assert_eq!(std::fs::read(&input).unwrap(), b"image");
+    }
+
+    #[test]
+    fn a_failed_write_leaves_no_temporary_behind() {
+        let dir = tempfile::tempdir().unwrap();
+        // Renaming onto a folder that holds a file fails after the temporary was written.
+        let target = dir.path().join("taken");
+        std::fs::create_dir(&target).unwrap();
+        std::fs::write(target.join("inside"), b"x").unwrap();
+        let e = write_atomic(&target, b"new").unwrap_err().to_string();
+        assert!(e.contains("taken"), "{e}");
+        let left: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(left, vec![std::ffi::OsString::from("taken")]);
+        assert_eq!(std::fs::read(target.join("inside")).unwrap(), b"x");
     }
 }

@@ -183,7 +183,7 @@ fn bad_input_gets_a_clear_error_or_an_empty_result() {
     let cases: [(&str, &[u8], &str); 6] = [
         ("nan.csv", b"10,10\nnan,3\n", "non-finite"),
         ("negative.csv", b"-3,10\n", "outside the 160x120 image"),
-        ("outside.json", b"[[10, 10], [160, 5]]", "keypoint 1 at (160, 5) is outside"),
+        ("outside.json", b"[[10, 10], [160, 5]]", "keypoint 2 at (160, 5) is outside"),
         ("columns.csv", b"1,2,3\n", "3 values"),
         ("empty.csv", b"", "empty keypoint file"),
         ("text.json", b"{\"points\": []}", "`keypoints` field"),
@@ -355,6 +355,24 @@ fn hostile_and_careless_inputs_fail_clearly_and_lose_nothing() {
     std::fs::write(&huge, config.to_string()).unwrap();
     let typo = dir.path().join("typo.csv");
     std::fs::write(&typo, "1O,10\n").unwrap();
+    let mut huge_scene: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(repo("model/train/man-default.json")).unwrap()).unwrap();
+    huge_scene["image_width"] = serde_json::json!(100_000);
+    huge_scene["image_height"] = serde_json::json!(100_000);
+    let huge_scene_path = dir.path().join("huge-scene.json");
+    std::fs::write(&huge_scene_path, huge_scene.to_string()).unwrap();
+    let corpus = |path: &str| repo(&format!("tests/fuzz-corpus/{path}")).display().to_string();
+    let (huge_npy, nan_k) = (corpus("keypoints/huge-shape.npy"), corpus("pairs/nan-intrinsics.txt"));
+    let (zero_t, bent) = (corpus("pairs/zero-translation.txt"), corpus("pairs/non-rigid.txt"));
+    let (zero_h, garbage_onnx) = (corpus("homography/zero.txt"), corpus("onnx/garbage.onnx"));
+    let missing_img = dir.path().join("sequence");
+    std::fs::create_dir(&missing_img).unwrap();
+    for name in ["img1.png", "img2.png", "img4.png"] {
+        std::fs::copy(&a, missing_img.join(name)).unwrap();
+    }
+    for name in ["H1to2p", "H1to3p", "H1to4p"] {
+        std::fs::write(missing_img.join(name), "1 0 0 0 1 0 0 0 1").unwrap();
+    }
     let (a, b) = (s(&a), s(&b));
     let rows: Vec<(Vec<&str>, &str)> = vec![
         (vec!["match", s(&jpeg), b], "truncated JPEG"),
@@ -384,6 +402,16 @@ fn hostile_and_careless_inputs_fail_clearly_and_lose_nothing() {
         (vec!["export", s(&model), "--sinkhorn-iters", "1000000000", "-o", "x.onnx"], "sinkhorn iterations"),
         (vec!["export", s(&model), "--sinkhorn-block", "0", "-o", "x.onnx"], "sinkhorn-block"),
         (vec!["init", "--preset", "tiny", "-o", s(&model)], "already holds a model"),
+        (vec!["generate", "--config", s(&huge_scene_path), "-o", "x"], "megapixels"),
+        (vec!["match", a, b, "--keypoints0", &huge_npy, "--keypoints1", s(&kp)], "needs more data than the 17 bytes"),
+        (vec!["eval", "--pairs", &nan_k, "--images", s(dir.path())], "not a finite number"),
+        (vec!["eval", "--pairs", &zero_t, "--images", s(dir.path())], "no translation"),
+        (vec!["eval", "--pairs", &bent, "--images", s(dir.path())], "not a rigid motion"),
+        (vec!["eval", "--pairs", s(&no_pairs), "--images", s(dir.path()), "--max-pairs", "0"], "no pairs"),
+        (vec!["eval-homography", "no/such/folder"], "no such folder"),
+        (vec!["eval-homography", s(&missing_img)], "img3.* is missing"),
+        (vec!["match", a, b, "--homography", &zero_h], "homography"),
+        (vec!["inspect", &garbage_onnx], "not an ONNX"),
     ];
     for (args, expected) in rows {
         let err = fails(&args);

@@ -15,4 +15,7 @@ export MAN_PYTHON="$venv/bin/python"
 ORT_DYLIB_PATH="$("$MAN_PYTHON" -c 'import glob, os, onnxruntime; print(sorted(glob.glob(os.path.join(os.path.dirname(onnxruntime.__file__), "capi", "libonnxruntime.so*")))[-1])')"
 export ORT_DYLIB_PATH
 
+rm -f target/fuzz-report.txt
 cargo test --all-targets --features ort
+echo "fuzzing (tests/fuzz.rs):"
+cat target/fuzz-report.txt

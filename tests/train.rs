@@ -122,6 +122,7 @@ fn a_frozen_gamma_trains_the_matcher_only() {
         validation_photos: vec!["b.png".into()],
         pool_pairs: 3,
         candidates: 48,
+        nearest_neighbour_start: None,
     });
     let out = dir.join("run");
     let mut trainer = Trainer::new(c.clone(), &out).unwrap();

@@ -252,10 +252,21 @@ pub fn sequence_pairs(dir: &Path) -> Result<Vec<(PathBuf, PathBuf, PathBuf)>> {
     let find_image = |k: usize| -> Option<PathBuf> {
         ["png", "ppm", "jpg", "pgm"].iter().map(|ext| dir.join(format!("img{k}.{ext}"))).find(|p| p.exists())
     };
+    if !dir.is_dir() {
+        return Err(Error::data(dir.display(), "no such folder (a sequence is a folder of img1…imgK and H1toKp)"));
+    }
     let first = find_image(1).ok_or_else(|| Error::data("", format!("{}: no img1.* in the folder", dir.display())))?;
     let mut pairs = Vec::new();
     for k in 2.. {
-        let (Some(image), h) = (find_image(k), dir.join(format!("H1to{k}p"))) else { break };
+        let h = dir.join(format!("H1to{k}p"));
+        let Some(image) = find_image(k) else {
+            // The sequence ends at the first missing image; a homography or image beyond it
+            // means a file is missing, not that the sequence is over.
+            if h.exists() || find_image(k + 1).is_some() {
+                return Err(Error::data("", format!("{}: img{k}.* is missing", dir.display())));
+            }
+            break;
+        };
         if !h.exists() {
             return Err(Error::data("", format!("{}: img{k} has no H1to{k}p", dir.display())));
         }

@@ -18,6 +18,7 @@ use super::labels::PairTruth;
 use crate::error::{Error, Result};
 use crate::graph::{build_graph, encode, ExportOptions, GraphKind};
 use crate::image::Image;
+use crate::layout::Layout;
 use crate::output::write_atomic;
 use crate::runtime::{Model, RuntimeKind};
 use crate::vision::detect::{detect, Detector};
@@ -38,6 +39,91 @@ pub struct FrozenGamma {
     pub pool_pairs: usize,
     /// Candidate keypoints cached per view; each step draws `keypoints` of them.
     pub candidates: usize,
+    /// Start the matcher as mutual nearest neighbours on γ's descriptors instead of at random.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub nearest_neighbour_start: Option<NearestNeighbourStart>,
+}
+
+/// A matcher that starts where a frozen γ's descriptors already are: every residual branch
+/// (the keypoint encoder's and each GNN layer's last Linear) at zero, `final_proj` the
+/// identity and each arm MLP the identity through its ReLU (`[I; −I]` then `[I, −I]`, so its
+/// hidden width must be 2·D) scaled so that every score matrix is `score_scale` times the
+/// cosine of the two descriptors. Sinkhorn on that is a soft mutual nearest neighbour, so
+/// training starts from what nn-mutual already finds rather than from noise, which a 2-core
+/// budget of a few thousand steps cannot climb out of.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NearestNeighbourStart {
+    /// The score of two equal descriptors.
+    pub score_scale: f32,
+    /// The dustbin score of every arm.
+    pub bin_score: f32,
+}
+
+impl NearestNeighbourStart {
+    /// Sets the matcher parameters of `params` (γ's are left alone).
+    pub fn apply(&self, layout: &Layout, d: usize, params: &mut BTreeMap<String, Param>) -> Result<()> {
+        let mut set = |name: String, f: &dyn Fn(usize, usize) -> f32| {
+            let param = params.get_mut(&name).expect("the layout's parameter");
+            let cols = param.shape.get(1).copied().unwrap_or(1);
+            for (i, v) in param.data.iter_mut().enumerate() {
+                *v = f(i / cols, i % cols);
+            }
+        };
+        let zero = |_: usize, _: usize| 0.0;
+        let last = |mlp: &crate::layout::Mlp| mlp.layers().last().expect("an MLP has layers").0;
+        for mlp in std::iter::once(&layout.kenc).chain(layout.gnn.iter().map(|l| &l.mlp)) {
+            set(format!("{}.weight", last(mlp)), &zero);
+            set(format!("{}.bias", last(mlp)), &zero);
+        }
+        set(format!("{}.weight", layout.final_proj), &|r, c| if r == c { 1.0 } else { 0.0 });
+        set(format!("{}.bias", layout.final_proj), &zero);
+        // S = a·b / √D with a = g·x, b = g·y: g² / √D = score_scale for unit descriptors.
+        let gain = (self.score_scale * (d as f32).sqrt()).sqrt();
+        for (_, mlp) in &layout.arm_mlps {
+            if mlp.dims != [d, 2 * d, d] {
+                return Err(Error::config(
+                    "nearest_neighbour_start",
+                    format!(
+                        "needs arm MLPs of widths [{d}, {}, {d}] (arm_widths [{}]), not {:?}",
+                        2 * d,
+                        2 * d,
+                        mlp.dims
+                    ),
+                ));
+            }
+            let names: Vec<String> = mlp.layers().map(|(name, _, _)| name).collect();
+            set(format!("{}.weight", names[0]), &|r, c| {
+                if r % d == c {
+                    if r < d {
+                        1.0
+                    } else {
+                        -1.0
+                    }
+                } else {
+                    0.0
+                }
+            });
+            set(format!("{}.weight", names[1]), &|r, c| {
+                if c % d == r {
+                    if c < d {
+                        gain
+                    } else {
+                        -gain
+                    }
+                } else {
+                    0.0
+                }
+            });
+            for name in &names {
+                set(format!("{name}.bias"), &zero);
+            }
+        }
+        for arm in &layout.arms {
+            set(arm.bin_score(), &|_, _| self.bin_score);
+        }
+        Ok(())
+    }
 }
 
 /// Photographs are cut to this longest side on loading: larger ones add memory, not content
@@ -276,4 +362,56 @@ fn write_cache(path: &Path, key: &str, train: &[PoolPair], validation: &[PoolPai
         }
     }
     write_atomic(path, &write_f32_tensors(&tensors, POOL_KEY, key.to_string())?)
+}
+
+#[cfg(test)]
+mod tests {
+    use rand_distr::{Distribution, Normal};
+
+    use super::*;
+    use crate::config::ModelConfig;
+
+    /// The nearest-neighbour start matches what mutual nearest neighbours on the descriptors
+    /// match: image 1 holds image 0's descriptors shuffled and slightly perturbed, plus
+    /// descriptors of points image 0 does not have, which must stay unmatched.
+    #[test]
+    fn nearest_neighbour_start_matches_the_mutual_nearest_neighbours() {
+        let mut config = ModelConfig::preset("tiny").unwrap();
+        let d = config.descriptor_dim;
+        config.arm_widths = vec![2 * d];
+        let weights = Weights::init(&config, 1).unwrap();
+        let mut params: BTreeMap<String, Param> = weights.params().map(|(n, p)| (n.to_string(), p.clone())).collect();
+        let start = NearestNeighbourStart { score_scale: 30.0, bin_score: 15.0 };
+        start.apply(&weights.layout, d, &mut params).unwrap();
+        let weights = Weights::from_params(config.clone(), params).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let unit = |v: Vec<f32>| {
+            let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+            v.into_iter().map(|x| x / norm).collect::<Vec<f32>>()
+        };
+        let normal = Normal::new(0.0f32, 1.0).unwrap();
+        let (m, extra) = (12, 5);
+        let desc0: Vec<Vec<f32>> = (0..m).map(|_| unit((0..d).map(|_| normal.sample(&mut rng)).collect())).collect();
+        let mut order: Vec<usize> = (0..m).collect();
+        order.shuffle(&mut rng);
+        let mut desc1: Vec<Vec<f32>> = order
+            .iter()
+            .map(|&i| unit(desc0[i].iter().map(|x| x + 0.05 * normal.sample(&mut rng)).collect()))
+            .collect();
+        desc1.extend((0..extra).map(|_| unit((0..d).map(|_| normal.sample(&mut rng)).collect())));
+        let keypoints = |n: usize| (0..n).map(|i| [3.0 + i as f32, 5.0]).collect::<Vec<_>>();
+        let (kp0, kp1) = (keypoints(m), keypoints(m + extra));
+        let bytes = encode(&build_graph(&weights, &ExportOptions::new(GraphKind::Matcher)).unwrap());
+        let matcher = Model::from_bytes(&bytes, "test", RuntimeKind::Tract, 1).unwrap().into_matcher().unwrap();
+        let flat = |v: &[Vec<f32>]| v.concat();
+        let out = matcher.match_descriptors([&kp0, &kp1], [&flat(&desc0), &flat(&desc1)], [(64.0, 48.0); 2]).unwrap();
+        // Image-1 slot j holds image-0 descriptor order[j]: i ↔ the j with order[j] = i.
+        let expected: Vec<i64> = (0..m).map(|i| order.iter().position(|&o| o == i).unwrap() as i64).collect();
+        assert_eq!(out.matches.matches0, expected);
+        assert!(out.matches.matches1[m..].iter().all(|&j| j == -1), "{:?}", out.matches.matches1);
+        config.arm_widths = vec![d];
+        let narrow = Weights::init(&config, 1).unwrap();
+        let mut params: BTreeMap<String, Param> = narrow.params().map(|(n, p)| (n.to_string(), p.clone())).collect();
+        assert!(start.apply(&narrow.layout, d, &mut params).unwrap_err().to_string().contains("arm_widths"));
+    }
 }

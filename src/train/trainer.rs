@@ -230,6 +230,9 @@ impl Trainer {
             let mut params: BTreeMap<String, Param> =
                 weights.params().map(|(n, p)| (n.to_string(), p.clone())).collect();
             params.extend(backbone_params(frozen, &config.model)?);
+            if let Some(start) = &frozen.nearest_neighbour_start {
+                start.apply(&weights.layout, config.model.descriptor_dim, &mut params)?;
+            }
             weights = Weights::from_params(config.model.clone(), params)?;
         }
         let params = VarParams::from_weights(&weights, &Device::Cpu)?;

@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use ndarray::Array2;
-use ndarray_npy::ReadNpyExt;
+use ndarray_npy::{ReadNpyError, ReadNpyExt};
 
 use crate::error::{Error, Result};
 
@@ -37,9 +37,10 @@ pub fn read_keypoints(path: &Path, image_size: (usize, usize)) -> Result<Vec<[f3
     Ok(points)
 }
 
-/// Every keypoint must be finite and inside the image: 0 ≤ x < W, 0 ≤ y < H.
+/// Every keypoint must be finite and inside the image: 0 ≤ x < W, 0 ≤ y < H. Keypoints are
+/// numbered from 1, as the rows of the file that holds them.
 pub fn check_inside(points: &[[f32; 2]], (w, h): (usize, usize)) -> Result<(), String> {
-    for (i, &[x, y]) in points.iter().enumerate() {
+    for (i, &[x, y]) in (1..).zip(points) {
         if !(x.is_finite() && y.is_finite()) {
             return Err(format!("keypoint {i} has a non-finite coordinate ({x}, {y})"));
         }
@@ -55,6 +56,7 @@ fn rows_to_points(rows: Vec<Vec<f64>>) -> Result<Vec<[f32; 2]>, String> {
         .enumerate()
         .map(|(i, row)| match row.as_slice() {
             [x, y] => Ok([*x as f32, *y as f32]),
+            [_] => Err(format!("row {} has 1 value, expected 2 (x, y)", i + 1)),
             _ => Err(format!("row {} has {} values, expected 2 (x, y)", i + 1, row.len())),
         })
         .collect()
@@ -103,17 +105,64 @@ fn parse_csv(bytes: &[u8]) -> Result<Vec<[f32; 2]>, String> {
 }
 
 fn parse_npy(bytes: &[u8]) -> Result<Vec<[f32; 2]>, String> {
+    check_npy_size(bytes)?;
     let array = match Array2::<f32>::read_npy(bytes) {
-        Ok(a) => a,
-        Err(_) => Array2::<f64>::read_npy(bytes)
-            .map_err(|e| format!("not a 2-D float32/float64 .npy array ({e})"))?
-            .mapv(|v| v as f32),
-    };
+        Err(ReadNpyError::WrongDescriptor(_)) => Array2::<f64>::read_npy(bytes).map(|a| a.mapv(|v| v as f32)),
+        read => read,
+    }
+    .map_err(npy_problem)?;
     rows_to_points(array.outer_iter().map(|row| row.iter().map(|&v| v as f64).collect()).collect())
+}
+
+/// Refuses an `.npy` whose header's shape needs more data than the file holds. Written here
+/// because ndarray-npy allocates the header's shape before it reads the data, so a 145-byte
+/// file claiming (10¹², 2) would abort the process.
+fn check_npy_size(bytes: &[u8]) -> Result<(), String> {
+    let (length_bytes, start) = match bytes.get(6) {
+        Some(1) => (2, 10usize),
+        Some(2 | 3) => (4, 12),
+        _ => return Ok(()), // ndarray-npy names the bad version
+    };
+    let Some(length) = bytes.get(8..8 + length_bytes) else { return Ok(()) };
+    let length = length.iter().rev().fold(0usize, |acc, &b| acc << 8 | b as usize);
+    let Some(header) = bytes.get(start..start.saturating_add(length)).and_then(|h| std::str::from_utf8(h).ok()) else {
+        return Ok(());
+    };
+    let Some(shape) = header.split("'shape':").nth(1).and_then(|s| s.split(')').next()) else { return Ok(()) };
+    let elements = shape
+        .trim_start_matches([' ', '('])
+        .split(',')
+        .map(str::trim)
+        .filter(|d| !d.is_empty())
+        .try_fold(1u128, |acc, d| d.parse::<u128>().ok().and_then(|d| acc.checked_mul(d)));
+    let item = if header.contains("f8") { 8 } else { 4 };
+    let data = (bytes.len() - (start + length)) as u128;
+    match elements.and_then(|e| e.checked_mul(item)) {
+        Some(needed) if needed <= data => Ok(()),
+        _ => Err(format!(
+            "truncated: its header's shape ({}) needs more data than the {data} bytes it holds",
+            shape.trim_start_matches([' ', '('])
+        )),
+    }
+}
+
+/// What is wrong with an `.npy` file, in the terms of a keypoint array.
+fn npy_problem(error: ReadNpyError) -> String {
+    match error {
+        ReadNpyError::WrongNdim(_, 0) => "a scalar, not a [K, 2] array of keypoints".into(),
+        ReadNpyError::WrongNdim(_, ndim) => format!("a {ndim}-D array, not a 2-D [K, 2] array of keypoints"),
+        ReadNpyError::WrongDescriptor(descr) => format!("dtype {descr}: keypoints are float32 or float64"),
+        ReadNpyError::MissingData => "truncated: it holds less data than its header's shape needs".into(),
+        ReadNpyError::LengthOverflow => "its header's shape is impossibly large".into(),
+        ReadNpyError::ExtraBytes(n) => format!("{n} bytes after the array's data (a damaged file?)"),
+        other => format!("not a valid .npy file ({other})"),
+    }
 }
 
 #[cfg(test)]
 mod tests {
+    use ndarray_npy::WriteNpyExt;
+
     use super::*;
 
     fn read(name: &str, content: &[u8]) -> Result<Vec<[f32; 2]>> {
@@ -140,6 +189,7 @@ mod tests {
         let err = |name, content: &[u8]| read(name, content).unwrap_err().to_string();
         assert!(err("k.json", b"").contains("empty keypoint file"));
         assert!(err("k.csv", b"1,2,3\n").contains("row 1 has 3 values"));
+        assert!(err("k.csv", b"1,2\n7\n").contains("row 2 has 1 value,"));
         // A typo in the first row is an error, not a header, and JSON is JSON by content.
         assert!(err("k.csv", b"1O,10\n5,5\n").contains("line 1"));
         assert!(err("k.csv", b"1O,10\n").contains("line 1"));
@@ -149,8 +199,26 @@ mod tests {
         assert!(err("k.json", b"[[1, NaN]]").contains("invalid JSON"));
         assert!(err("k.csv", b"1,nan\n").contains("non-finite"));
         assert!(err("k.csv", b"-1,2\n").contains("outside the 100x50 image"));
-        assert!(err("k.csv", b"3,50\n").contains("keypoint 0 at (3, 50)"));
-        assert!(err("k.npy", b"\x93NUMPY garbage").contains("not a 2-D"));
+        assert!(err("k.csv", b"3,50\n").contains("keypoint 1 at (3, 50)"));
+        assert!(err("k.npy", b"\x93NUMPY garbage").contains("not a valid .npy file"));
+        let npy = |array: &dyn Fn(&mut Vec<u8>)| {
+            let mut bytes = Vec::new();
+            array(&mut bytes);
+            bytes
+        };
+        let good = npy(&|b| ndarray::arr2(&[[1f32, 2.0], [3.0, 4.0]]).write_npy(b).unwrap());
+        assert!(err("k.npy", &good[..good.len() - 3]).contains("truncated"));
+        assert!(err("k.npy", &[&good[..], &[0u8; 5]].concat()).contains("5 bytes after the array's data"));
+        assert!(err("k.npy", &npy(&|b| ndarray::arr1(&[1f32, 2.0]).write_npy(b).unwrap())).contains("a 1-D array"));
+        let cube = npy(&|b| ndarray::Array3::<f64>::zeros((2, 2, 2)).write_npy(b).unwrap());
+        assert!(err("k.npy", &cube).contains("a 3-D array"));
+        let scalar = npy(&|b| ndarray::arr0(1f32).write_npy(b).unwrap());
+        assert!(err("k.npy", &scalar).contains("a scalar"));
+        let ints = npy(&|b| ndarray::arr2(&[[1i32, 2]]).write_npy(b).unwrap());
+        assert!(err("k.npy", &ints).contains("float32 or float64"));
+        let huge =
+            std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fuzz-corpus/keypoints/huge-shape.npy")).unwrap();
+        assert!(err("k.npy", &huge).contains("shape (1000000000000, 2) needs more data than the 17 bytes"));
         assert!(err("k.xyz", b"1,2").contains("unknown keypoint format"));
     }
 }
