@@ -299,7 +299,7 @@ pub fn check_new_model_dir(dir: &Path, force: bool) -> Result<()> {
     if !force && weights.exists() {
         return Err(Error::output(
             dir.display(),
-            format!("already holds a model ({WEIGHTS_FILE}); choose another directory, or force to replace it"),
+            format!("already holds a model ({WEIGHTS_FILE}); choose another directory, or pass --force to replace it"),
         ));
     }
     Ok(())

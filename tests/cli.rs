@@ -365,6 +365,7 @@ fn hostile_and_careless_inputs_fail_clearly_and_lose_nothing() {
     let (huge_npy, nan_k) = (corpus("keypoints/huge-shape.npy"), corpus("pairs/nan-intrinsics.txt"));
     let (zero_t, bent) = (corpus("pairs/zero-translation.txt"), corpus("pairs/non-rigid.txt"));
     let (zero_h, garbage_onnx) = (corpus("homography/zero.txt"), corpus("onnx/garbage.onnx"));
+    let orphan_onnx = corpus("onnx/orphan-output.onnx");
     let missing_img = dir.path().join("sequence");
     std::fs::create_dir(&missing_img).unwrap();
     for name in ["img1.png", "img2.png", "img4.png"] {
@@ -412,6 +413,7 @@ fn hostile_and_careless_inputs_fail_clearly_and_lose_nothing() {
         (vec!["eval-homography", s(&missing_img)], "img3.* is missing"),
         (vec!["match", a, b, "--homography", &zero_h], "homography"),
         (vec!["inspect", &garbage_onnx], "not an ONNX"),
+        (vec!["match", a, b, "--onnx", &orphan_onnx], "graph output `no_such_value` is produced by no node"),
     ];
     for (args, expected) in rows {
         let err = fails(&args);

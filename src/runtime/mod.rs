@@ -164,6 +164,17 @@ fn describe(proto: &pb::ModelProto, origin: &str) -> Result<(GraphKind, ModelCon
     let config = ModelConfig::from_json(&meta(CONFIG_KEY)?)
         .map_err(|e| Error::graph("", format!("{origin}: embedded config: {e}")))?;
     let graph = proto.graph.as_ref().ok_or_else(|| Error::graph("", format!("{origin}: no graph")))?;
+    // Every graph output must be some value of the graph (tract panics on one that is not).
+    let values: std::collections::HashSet<&str> = graph
+        .node
+        .iter()
+        .flat_map(|n| n.output.iter().map(String::as_str))
+        .chain(graph.initializer.iter().map(|t| t.name.as_str()))
+        .chain(graph.input.iter().map(|i| i.name.as_str()))
+        .collect();
+    if let Some(orphan) = graph.output.iter().find(|o| !values.contains(o.name.as_str())) {
+        return Err(Error::graph(origin, format!("graph output `{}` is produced by no node", orphan.name)));
+    }
     let outputs = graph.output.iter().map(|o| o.name.clone()).collect();
     Ok((kind, config, outputs))
 }

@@ -41,11 +41,17 @@ fn tract_err(context: &str) -> impl Fn(TractError) -> Error + '_ {
 
 impl TractEngine {
     pub fn new(proto: &pb::ModelProto, origin: &str, threads: usize) -> Result<Self> {
-        let inference = tract_onnx::onnx().model_for_proto_model(proto).map_err(tract_err(origin))?;
-        let loaded = match inference.clone().into_typed().and_then(|m| m.into_decluttered()) {
-            Ok(typed) => Loaded::Typed(typed),
-            Err(_) => Loaded::PerShape(inference),
+        // A damaged file can still panic inside tract's loader (an upstream bug, not a
+        // property of the file): that becomes this file's error, not a crash.
+        let load = || -> Result<Loaded> {
+            let inference = tract_onnx::onnx().model_for_proto_model(proto).map_err(tract_err(origin))?;
+            Ok(match inference.clone().into_typed().and_then(|m| m.into_decluttered()) {
+                Ok(typed) => Loaded::Typed(typed),
+                Err(_) => Loaded::PerShape(inference),
+            })
         };
+        let loaded = std::panic::catch_unwind(std::panic::AssertUnwindSafe(load))
+            .map_err(|_| Error::graph(origin, "tract failed on this graph while loading it (a damaged file?)"))??;
         let input_names = proto.graph.iter().flat_map(|g| &g.input).map(|i| i.name.clone()).collect();
         let outputs = proto
             .graph
