@@ -22,7 +22,12 @@ use man::limits::{Limits, MAX_THREADS};
 use man::output::{check_outputs, write_atomic};
 use man::pipeline::{load_model, match_files, KeypointSource, ModelSource};
 use man::runtime::RuntimeKind;
-use man::train::holdout::write_holdout;
+use man::sfm::colmap::{write_database, CameraModel, DatabaseOptions};
+use man::sfm::features::{Extractor, KeypointFiles};
+use man::sfm::h5::H5File;
+use man::sfm::jobs::{self, RunOptions, RunSummary, Shard};
+use man::sfm::matching::{pair_key, FeatureMatcher};
+use man::train::holdout::{write_holdout, write_views};
 use man::train::scene::SceneParams;
 use man::train::trainer::{Event, TrainConfig, Trainer};
 use man::vision::detect::Detector;
@@ -94,6 +99,79 @@ enum Command {
         /// The .onnx file to write.
         #[arg(short, long)]
         out: PathBuf,
+    },
+    /// Keypoints and MAN's γ descriptors of every image of a collection, in hloc's features.h5
+    /// (resumable: images already in OUT are skipped).
+    Extract {
+        #[command(flatten)]
+        collection: Collection,
+        /// Per-image keypoint files instead of a detector: DIR/<image name>.{json,csv,npy}.
+        #[arg(long, conflicts_with = "detector")]
+        keypoints: Option<PathBuf>,
+        /// Every float dataset in float16, as hloc's `as_half`.
+        #[arg(long)]
+        half: bool,
+        #[command(flatten)]
+        run: RunArgs,
+        /// The features file to write (or to complete).
+        #[arg(short, long)]
+        out: PathBuf,
+    },
+    /// MAN on the stored features of every pair of a pairs file, in hloc's matches.h5
+    /// (resumable: pairs already in OUT are skipped).
+    MatchPairs {
+        /// hloc's pairs file: `name0 name1` per line.
+        #[arg(long)]
+        pairs: PathBuf,
+        /// Features from `man extract` (made by the same model).
+        #[arg(long, required_unless_present = "images")]
+        features: Option<PathBuf>,
+        /// Instead of --features: the images folder, features extracted on the way (not kept).
+        #[arg(long, conflicts_with = "features")]
+        images: Option<PathBuf>,
+        #[command(flatten)]
+        run: RunArgs,
+        /// The matches file to write (or to complete).
+        #[arg(short, long)]
+        out: PathBuf,
+    },
+    /// One features.h5 or matches.h5 from the outputs of several shards.
+    Merge {
+        /// The shard outputs.
+        #[arg(required = true)]
+        inputs: Vec<PathBuf>,
+        /// The merged file.
+        #[arg(short, long)]
+        out: PathBuf,
+    },
+    /// A COLMAP database from features, matches and pairs, optionally with verified two-view
+    /// geometries (what COLMAP's mapper reads).
+    Colmap {
+        /// The database to write (a new file).
+        #[arg(long)]
+        database: PathBuf,
+        /// Features from `man extract`.
+        #[arg(long)]
+        features: PathBuf,
+        /// Matches from `man match-pairs`.
+        #[arg(long)]
+        matches: PathBuf,
+        /// The pairs file the matches were made from.
+        #[arg(long)]
+        pairs: PathBuf,
+        /// COLMAP camera model of every camera.
+        #[arg(long, value_parser = choice::<CameraModel>(), default_value_t = CameraModel::SimpleRadial)]
+        camera_model: CameraModel,
+        /// The focal length prior: this times the longest image side (COLMAP's default).
+        #[arg(long, default_value_t = 1.2)]
+        focal_factor: f64,
+        /// One camera for all images (same camera, same size).
+        #[arg(long)]
+        single_camera: bool,
+        /// Verify every pair (essential matrix and homography RANSAC, 4 px) into
+        /// two_view_geometries.
+        #[arg(long)]
+        verify: bool,
     },
     /// Summarise an ONNX file: inputs, outputs, opset, nodes, parameters, embedded config.
     Inspect {
@@ -183,6 +261,10 @@ enum Command {
         /// Pairs to write.
         #[arg(long, default_value_t = 100)]
         pairs: usize,
+        /// Instead of pairs, this many views of one scene (images/ and cameras.json), for
+        /// structure-from-motion.
+        #[arg(long)]
+        views: Option<usize>,
         /// A stream seed; use one no training run uses.
         #[arg(long, default_value_t = 1_000_003)]
         seed: u64,
@@ -224,6 +306,53 @@ enum PairsCommand {
         #[arg(short, long)]
         out: PathBuf,
     },
+}
+
+/// An images folder, and optionally which of its images.
+#[derive(clap::Args)]
+struct Collection {
+    /// The images folder; image names are relative to it.
+    #[arg(long)]
+    images: PathBuf,
+    /// One image name per line (default: every image below --images).
+    #[arg(long)]
+    image_list: Option<PathBuf>,
+}
+
+impl Collection {
+    fn names(&self) -> man::Result<Vec<String>> {
+        match &self.image_list {
+            Some(list) => man::sfm::pairs::read_image_list(list),
+            None => man::sfm::pairs::list_images(&self.images),
+        }
+    }
+}
+
+/// The model and pipeline of a collection run, how it is spread, and how often it saves.
+#[derive(clap::Args)]
+struct RunArgs {
+    /// Model directory (default: the embedded model).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    #[command(flatten)]
+    pipeline: PipelineArgs,
+    /// Only this share of the list, K of N (1-based): run N such jobs, then `man merge`.
+    #[arg(long, default_value = "1/1")]
+    shard: Shard,
+    /// Save the output after this many new results (an interruption loses at most these).
+    #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(u64).range(1..).map(|v| v as usize))]
+    save_every: usize,
+}
+
+impl RunArgs {
+    fn source(&self) -> ModelSource<'_> {
+        self.model.as_deref().map_or(ModelSource::Default, ModelSource::Dir)
+    }
+
+    /// One item per thread, each on a single-threaded runtime.
+    fn options(&self) -> RunOptions {
+        RunOptions { jobs: self.pipeline.threads, save_every: self.save_every }
+    }
 }
 
 /// The images of a collection: a list file, or a folder listed recursively.
@@ -380,6 +509,11 @@ struct MatchArgs {
     homography: Option<PathBuf>,
 }
 
+fn report_run(summary: &RunSummary, what: &str, out: &std::path::Path) {
+    let rate = summary.seconds_per_item.map_or(String::new(), |s| format!(", {:.3} s per item", s));
+    println!("{} {what} done, {} skipped{rate}: {}", summary.done, summary.skipped, out.display());
+}
+
 /// A thread count, 1 to `MAX_THREADS`.
 fn threads(text: &str) -> Result<usize, String> {
     match text.parse::<usize>() {
@@ -431,6 +565,103 @@ fn run(cli: Cli) -> man::Result<()> {
             };
             man::sfm::pairs::write_pairs(out, &pairs)?;
             println!("wrote {} pairs to {}", pairs.len(), out.display());
+        }
+        Command::Extract { collection, keypoints, half, run, out } => {
+            let mut inputs: Vec<&std::path::Path> = collection.image_list.iter().map(PathBuf::as_path).collect();
+            inputs.extend(run.model.as_deref());
+            check_outputs(&inputs, &[("-o", &out)])?;
+            let names = run.shard.select(&collection.names()?);
+            let (source, pipeline) = (run.source(), &run.pipeline);
+            let backbone = load_model(source, GraphKind::Backbone, pipeline.runtime, 1, None)?.into_backbone()?;
+            let extractor = Extractor {
+                backbone: &backbone,
+                images: &collection.images,
+                keypoints: pipeline.detector().resolve(&source, pipeline.runtime, 1)?,
+                keypoint_files: keypoints.map(KeypointFiles),
+                resize: pipeline.resize,
+                limits: pipeline.limits(),
+                half,
+            };
+            let mut file = H5File::open(&out)?;
+            extractor.check_resumable(&file, &out)?;
+            let summary = jobs::run(
+                &names,
+                String::clone,
+                |n| extractor.extract(n),
+                &mut file,
+                Some(&out),
+                run.options(),
+                "images",
+            )?;
+            report_run(&summary, "images", &out);
+        }
+        Command::MatchPairs { pairs, features, images, run, out } => {
+            let mut inputs: Vec<&std::path::Path> = vec![&pairs];
+            inputs.extend(features.as_deref().into_iter().chain(run.model.as_deref()));
+            check_outputs(&inputs, &[("-o", &out)])?;
+            let list = run.shard.select(&man::sfm::pairs::read_pairs(&pairs)?);
+            let (source, pipeline) = (run.source(), &run.pipeline);
+            let matcher = load_model(source, GraphKind::Matcher, pipeline.runtime, 1, pipeline.match_threshold)?
+                .into_matcher()?;
+            let (stored, origin) = match (&features, &images) {
+                (Some(path), _) => (H5File::open(path)?, path.clone()),
+                (None, Some(dir)) => {
+                    let backbone =
+                        load_model(source, GraphKind::Backbone, pipeline.runtime, 1, None)?.into_backbone()?;
+                    let extractor = Extractor {
+                        backbone: &backbone,
+                        images: dir,
+                        keypoints: pipeline.detector().resolve(&source, pipeline.runtime, 1)?,
+                        keypoint_files: None,
+                        resize: pipeline.resize,
+                        limits: pipeline.limits(),
+                        half: false,
+                    };
+                    let mut names: Vec<String> = list.iter().flat_map(|(a, b)| [a.clone(), b.clone()]).collect();
+                    names.sort();
+                    names.dedup();
+                    let mut file = H5File::default();
+                    jobs::run(
+                        &names,
+                        String::clone,
+                        |n| extractor.extract(n),
+                        &mut file,
+                        None,
+                        run.options(),
+                        "images",
+                    )?;
+                    (file, dir.clone())
+                }
+                (None, None) => unreachable!("clap requires --features or --images"),
+            };
+            let pair_matcher = FeatureMatcher { matcher: &matcher, features: &stored, origin: &origin };
+            pair_matcher.check(&list)?;
+            let mut file = H5File::open(&out)?;
+            let key = |(a, b): &(String, String)| pair_key(a, b);
+            let work = |(a, b): &(String, String)| pair_matcher.match_pair(a, b);
+            let summary = jobs::run(&list, key, work, &mut file, Some(&out), run.options(), "pairs")?;
+            report_run(&summary, "pairs", &out);
+        }
+        Command::Merge { inputs, out } => {
+            let paths: Vec<&std::path::Path> = inputs.iter().map(PathBuf::as_path).collect();
+            check_outputs(&paths, &[("-o", &out)])?;
+            let merged = jobs::merge(&paths)?;
+            merged.save(&out)?;
+            println!("merged {} entries from {} files into {}", merged.entries.len(), paths.len(), out.display());
+        }
+        Command::Colmap { database, features, matches, pairs, camera_model, focal_factor, single_camera, verify } => {
+            check_outputs(&[&features, &matches, &pairs], &[("--database", &database)])?;
+            let list = man::sfm::pairs::read_pairs(&pairs)?;
+            let options = DatabaseOptions { camera_model, focal_factor, single_camera, verify };
+            let (f, m) = (H5File::open(&features)?, H5File::open(&matches)?);
+            let summary = write_database(&database, (&f, &features), (&m, &matches), &list, &options)?;
+            println!(
+                "wrote {}: {} images, {} matched pairs{}",
+                database.display(),
+                summary.images,
+                summary.pairs,
+                if verify { format!(", {} verified", summary.verified) } else { String::new() }
+            );
         }
         Command::Import(ImportCommand::Alike { pth, variant, preset, seed, matcher_from, license, force, out }) => {
             check_new_model_dir(&out, force)?;
@@ -568,11 +799,19 @@ fn run(cli: Cli) -> man::Result<()> {
         Command::Train { config, steps, out, resume, minutes } => {
             train(&config, steps as usize, &out, resume, minutes)?
         }
-        Command::Generate { config, pairs, seed, out } => {
+        Command::Generate { config, pairs, views, seed, out } => {
             let config = TrainConfig::load(&config)?;
             let params = SceneParams { width: config.image_width, height: config.image_height };
-            write_holdout(&out, &params, &config.texture_pool()?, seed, pairs)?;
-            println!("wrote {pairs} pairs to {} (pairs.txt, images/)", out.display());
+            match views {
+                Some(views) => {
+                    write_views(&out, &params, &config.texture_pool()?, seed, views)?;
+                    println!("wrote {views} views of one scene to {} (images/, cameras.json)", out.display());
+                }
+                None => {
+                    write_holdout(&out, &params, &config.texture_pool()?, seed, pairs)?;
+                    println!("wrote {pairs} pairs to {} (pairs.txt, images/)", out.display());
+                }
+            }
         }
         Command::Inspect { file } => {
             let bytes = std::fs::read(&file).map_err(|e| man::Error::io(&file, e))?;

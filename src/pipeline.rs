@@ -148,6 +148,73 @@ pub struct PreparedPair {
     pub timings: Timings,
 }
 
+/// One image made ready: as loaded, as resized, and its keypoints in both pixel grids.
+pub struct PreparedImage {
+    pub original: Image,
+    pub resized: Resized,
+    /// Keypoints in original pixels.
+    pub keypoints: Vec<[f32; 2]>,
+    /// The same keypoints in resized pixels.
+    pub model_keypoints: Vec<[f32; 2]>,
+    /// The score map's value at each keypoint where the source is one (ALIKE's).
+    pub scores: Option<Vec<f32>>,
+    /// Milliseconds to load, check and resize, and to get the keypoints.
+    pub load_ms: f64,
+    pub keypoints_ms: f64,
+}
+
+/// Loads (in `channels`: 1 gray, 3 RGB), checks and resizes an image; its keypoints come
+/// from `file` when given, from `keypoints` otherwise.
+pub fn prepare_image(
+    path: &Path,
+    file: Option<&Path>,
+    channels: usize,
+    keypoints: &KeypointSource,
+    resize: Option<usize>,
+    limits: &Limits,
+) -> Result<PreparedImage> {
+    let start = Instant::now();
+    let original = load_image(path, channels)?;
+    let name = path.display().to_string();
+    original.validate(&name)?;
+    let (w, h) = resized_size(original.width, original.height, resize)?;
+    limits.check_image(&name, w, h)?;
+    let resized = resize_longest(&original, resize)?;
+    let load_ms = ms(start);
+    let start = Instant::now();
+    let (points, scores) = match (file, keypoints) {
+        (Some(file), _) => {
+            let points = read_keypoints(file, (original.width, original.height))?;
+            (points.iter().map(|&p| resized.to_resized(p)).collect(), None)
+        }
+        (None, KeypointSource::Files(_)) => {
+            return Err(Error::Argument(format!("{name}: keypoint files are given per image, and this one has none")));
+        }
+        (None, KeypointSource::Detector { detector, max_keypoints }) => {
+            (detect(&resized.image, *detector, *max_keypoints)?, None)
+        }
+        (None, KeypointSource::ScoreMap { backbone, max_keypoints }) => {
+            let score = backbone.dense(&resized.image)?.score;
+            let score = score.ok_or_else(|| Error::runtime("the backbone graph", "gave no score map"))?;
+            let (w, h) = (resized.image.width, resized.image.height);
+            let points = score_map_keypoints(&score, (w, h), *max_keypoints)?;
+            let at = |p: &[f32; 2]| score[p[1].round() as usize * w + p[0].round() as usize];
+            let values = points.iter().map(at).collect();
+            (points, Some(values))
+        }
+    };
+    let keypoints = points.iter().map(|&p| resized.to_original(p)).collect();
+    Ok(PreparedImage {
+        original,
+        resized,
+        keypoints,
+        model_keypoints: points,
+        scores,
+        load_ms,
+        keypoints_ms: ms(start),
+    })
+}
+
 /// Loads (in `channels`: 1 gray, 3 RGB), checks and resizes two images and gets their
 /// keypoints.
 pub fn prepare_pair(
@@ -157,45 +224,24 @@ pub fn prepare_pair(
     resize: Option<usize>,
     limits: &Limits,
 ) -> Result<PreparedPair> {
-    let start = Instant::now();
-    let originals = [load_image(images[0], channels)?, load_image(images[1], channels)?];
-    for (image, path) in originals.iter().zip(images) {
-        let name = path.display().to_string();
-        image.validate(&name)?;
-        let (w, h) = resized_size(image.width, image.height, resize)?;
-        limits.check_image(&name, w, h)?;
-    }
-    let resized = [resize_longest(&originals[0], resize)?, resize_longest(&originals[1], resize)?];
-    let load_ms = ms(start);
-
-    let start = Instant::now();
-    let original_kp: [Vec<[f32; 2]>; 2] = match keypoints {
-        KeypointSource::Files(files) => [
-            read_keypoints(files[0], (originals[0].width, originals[0].height))?,
-            read_keypoints(files[1], (originals[1].width, originals[1].height))?,
-        ],
-        KeypointSource::Detector { detector, max_keypoints } => {
-            let mut found = Vec::new();
-            for r in &resized {
-                let points = detect(&r.image, *detector, *max_keypoints)?;
-                found.push(points.into_iter().map(|p| r.to_original(p)).collect());
-            }
-            found.try_into().expect("two images")
-        }
-        KeypointSource::ScoreMap { backbone, max_keypoints } => {
-            let mut found = Vec::new();
-            for r in &resized {
-                let score = backbone.dense(&r.image)?.score;
-                let score = score.ok_or_else(|| Error::runtime("the backbone graph", "gave no score map"))?;
-                let points = score_map_keypoints(&score, (r.image.width, r.image.height), *max_keypoints)?;
-                found.push(points.into_iter().map(|p| r.to_original(p)).collect());
-            }
-            found.try_into().expect("two images")
-        }
+    let files: [Option<&Path>; 2] = match keypoints {
+        KeypointSource::Files(files) => files.map(Some),
+        _ => [None, None],
     };
-    let model_keypoints = [0, 1].map(|i| original_kp[i].iter().map(|&p| resized[i].to_resized(p)).collect::<Vec<_>>());
-    let timings = Timings { load_ms, keypoints_ms: ms(start), match_ms: 0.0 };
-    Ok(PreparedPair { originals, resized, keypoints: original_kp, model_keypoints, timings })
+    let mut prepared = Vec::new();
+    for (path, file) in images.iter().zip(files) {
+        prepared.push(prepare_image(path, file, channels, keypoints, resize, limits)?);
+    }
+    let [a, b]: [PreparedImage; 2] = prepared.try_into().map_err(|_| ()).expect("two images");
+    let timings =
+        Timings { load_ms: a.load_ms + b.load_ms, keypoints_ms: a.keypoints_ms + b.keypoints_ms, match_ms: 0.0 };
+    Ok(PreparedPair {
+        originals: [a.original, b.original],
+        resized: [a.resized, b.resized],
+        keypoints: [a.keypoints, b.keypoints],
+        model_keypoints: [a.model_keypoints, b.model_keypoints],
+        timings,
+    })
 }
 
 /// Matches two image files. Returns the report and the original images (for drawing).

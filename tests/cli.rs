@@ -4,23 +4,13 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 use man::geometry::homography::Homography;
 use man::graph::{build_graph, encode, ExportOptions, GraphKind};
 use man::image::Image;
 use man::vision::synthetic::{texture, warp};
 
-fn man(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_man")).args(args).output().expect("man runs")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = man(args);
-    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    assert!(out.status.success(), "man {args:?} failed:\n{text}");
-    text
-}
+use common::{man, ok};
 
 /// Runs man expecting failure; returns stderr.
 fn fails(args: &[&str]) -> String {

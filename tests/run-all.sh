@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
 # The whole test suite. Installs what it needs when missing (a Python venv with onnx,
-# onnxruntime, numpy, Pillow and OpenCV from tests/requirements.txt), points the `ort` feature at the
+# onnxruntime, numpy, Pillow, OpenCV, h5py and pycolmap from tests/requirements.txt), points the `ort` feature at the
 # onnxruntime library of that wheel, then runs every Rust test.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 venv="${MAN_VENV:-$PWD/.venv}"
-if ! "$venv/bin/python" -c "import onnx, onnxruntime, numpy, PIL, cv2" 2>/dev/null; then
-  echo "setting up $venv (onnx, onnxruntime, numpy, Pillow, OpenCV)"
+if ! "$venv/bin/python" -c "import onnx, onnxruntime, numpy, PIL, cv2, h5py, pycolmap" 2>/dev/null; then
+  echo "setting up $venv (onnx, onnxruntime, numpy, Pillow, OpenCV, h5py, pycolmap)"
   python3 -m venv "$venv"
   "$venv/bin/pip" install --quiet --disable-pip-version-check -r tests/requirements.txt
 fi

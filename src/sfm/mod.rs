@@ -1,4 +1,9 @@
-//! Image collections for structure-from-motion: which pairs to match. (Features, matches
-//! and the COLMAP database are to come, see the SfM issue.)
+//! Image collections for structure-from-motion, in the formats hloc and COLMAP read: which
+//! pairs to match, every image's features, every pair's matches, and a COLMAP database.
 
+pub mod colmap;
+pub mod features;
+pub mod h5;
+pub mod jobs;
+pub mod matching;
 pub mod pairs;

@@ -85,6 +85,27 @@ pub fn sequential(names: &[String], window: usize, loop_closure: usize) -> Resul
     Ok(pairs)
 }
 
+/// Reads hloc's pairs file: `name0 name1` per line (blank lines and `#` comments skipped).
+pub fn read_pairs(path: &Path) -> Result<Vec<(String, String)>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let mut pairs = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        match line.split_whitespace().collect::<Vec<_>>()[..] {
+            [a, b] if a != b => pairs.push((a.to_string(), b.to_string())),
+            [_, _] => return Err(Error::data(path.display(), format!("line {}: an image paired with itself", i + 1))),
+            _ => return Err(Error::data(path.display(), format!("line {}: expected `name0 name1`", i + 1))),
+        }
+    }
+    if pairs.is_empty() {
+        return Err(Error::data(path.display(), "no pairs in the file"));
+    }
+    Ok(pairs)
+}
+
 /// Writes pairs as `name0 name1` lines, atomically.
 pub fn write_pairs(path: &Path, pairs: &[(String, String)]) -> Result<()> {
     let text: String = pairs.iter().map(|(a, b)| format!("{a} {b}\n")).collect();
@@ -132,5 +153,10 @@ mod tests {
         assert!(read_image_list(&list).unwrap_err().to_string().contains("`x.png` is listed twice"));
         std::fs::write(&list, "my photo.png\n").unwrap();
         assert!(read_image_list(&list).unwrap_err().to_string().contains("spaces"));
+        let pairs = dir.path().join("pairs.txt");
+        write_pairs(&pairs, &exhaustive(&names(3))).unwrap();
+        assert_eq!(read_pairs(&pairs).unwrap(), exhaustive(&names(3)));
+        std::fs::write(&pairs, "a.jpg b.jpg c.jpg\n").unwrap();
+        assert!(read_pairs(&pairs).unwrap_err().to_string().contains("line 1"));
     }
 }

@@ -4,10 +4,35 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use super::scene::{relative_pose, ScenePair, SceneParams, TexturePool};
+use super::scene::{relative_pose, ScenePair, SceneParams, SceneViews, TexturePool, View};
 use crate::error::{Error, Result};
 use crate::output::write_atomic;
 use crate::vision::load::to_u8;
+
+fn write_png(view: &View, path: &Path) -> Result<()> {
+    let mut png = Vec::new();
+    to_u8(&view.image)
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .map_err(|e| Error::output("", format!("{}: cannot encode ({e})", path.display())))?;
+    write_atomic(path, &png)
+}
+
+/// Writes `count` views of one scene of stream `seed` as `images/NNN.png` and their cameras
+/// (`cameras.json`: per image name K, R and t with x_cam = R·X + t, and the centre).
+pub fn write_views(dir: &Path, params: &SceneParams, textures: &TexturePool, seed: u64, count: usize) -> Result<()> {
+    let images = dir.join("images");
+    std::fs::create_dir_all(&images).map_err(|e| Error::io(&images, e))?;
+    let scene = SceneViews::generate(params, textures, seed, count);
+    let mut cameras = serde_json::Map::new();
+    for (index, view) in scene.views.iter().enumerate() {
+        let name = format!("{index:03}.png");
+        write_png(view, &images.join(&name))?;
+        let c = &view.camera;
+        cameras.insert(name, serde_json::json!({ "K": c.k, "R": c.r, "t": c.t, "centre": c.centre() }));
+    }
+    let json = serde_json::to_string_pretty(&cameras).expect("serialisable");
+    write_atomic(&dir.join("cameras.json"), json.as_bytes())
+}
 
 /// Writes `count` pairs of stream `seed` as `images/NNNN_{0,1}.png` and `pairs.txt` under `dir`.
 pub fn write_holdout(dir: &Path, params: &SceneParams, textures: &TexturePool, seed: u64, count: usize) -> Result<()> {
@@ -18,12 +43,7 @@ pub fn write_holdout(dir: &Path, params: &SceneParams, textures: &TexturePool, s
         let pair = ScenePair::generate(params, textures, seed.wrapping_mul(0xD1B5_4A32_D192_ED03) ^ index as u64);
         let names = [0, 1].map(|v| format!("{index:04}_{v}.png"));
         for (view, name) in pair.views.iter().zip(&names) {
-            let path = images.join(name);
-            let mut png = Vec::new();
-            to_u8(&view.image)
-                .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
-                .map_err(|e| Error::output("", format!("{}: cannot encode ({e})", path.display())))?;
-            write_atomic(&path, &png)?;
+            write_png(view, &images.join(name))?;
         }
         let (r, t) = relative_pose(&pair.views[0].camera, &pair.views[1].camera);
         let mut line = format!("{} {} 0 0", names[0], names[1]);

@@ -285,6 +285,34 @@ impl ScenePair {
     }
 }
 
+/// A random world seen by several cameras on a sideways arc in front of it, all looking at
+/// one point of it: the multi-view scenes of the structure-from-motion test.
+pub struct SceneViews {
+    pub world: World,
+    pub views: Vec<View>,
+}
+
+impl SceneViews {
+    pub fn generate(params: &SceneParams, textures: &TexturePool, seed: u64, count: usize) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let world = random_world(textures, &mut rng);
+        let target = [0.0, 0.0, 7.0];
+        // One camera (the same intrinsics) takes every view, as in most collections.
+        let mut k = None;
+        let views = (0..count)
+            .map(|i| {
+                // -0.5 … 0.5 along the arc: 2.4 m of baseline at 7-14 m from the scene.
+                let s = i as f64 / (count.max(2) - 1) as f64 - 0.5;
+                let centre = [2.4 * s, rng.random_range(-0.15..0.15), 0.6 * (1.0 - 4.0 * s * s)];
+                let mut camera = random_camera(params, &mut rng, centre, target);
+                camera.k = *k.get_or_insert(camera.k);
+                View::render(&world, camera)
+            })
+            .collect();
+        Self { world, views }
+    }
+}
+
 /// Looks from `centre` towards `target`, with a small
 /// roll and random intrinsics.
 fn random_camera(params: &SceneParams, rng: &mut ChaCha8Rng, centre: Vec3, target: Vec3) -> Camera {

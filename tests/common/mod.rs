@@ -37,6 +37,19 @@ pub fn keypoints(count: usize, width: usize, height: usize, seed: u64) -> Vec<[f
         .collect()
 }
 
+/// Runs the `man` binary of this build.
+pub fn man(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_man")).args(args).output().expect("man runs")
+}
+
+/// Runs `man`, which must succeed; returns stdout and stderr.
+pub fn ok(args: &[&str]) -> String {
+    let out = man(args);
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "man {args:?} failed:\n{text}");
+    text
+}
+
 /// The Python of the test venv (set by tests/run-all.sh), with onnx and onnxruntime.
 pub fn python() -> PathBuf {
     let from_env = std::env::var_os("MAN_PYTHON").map(PathBuf::from);

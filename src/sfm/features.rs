@@ -1,0 +1,131 @@
+//! `man extract`: keypoints and MAN's own γ descriptors of every image of a collection, one
+//! backbone run per image, in hloc's `features.h5` layout: a group per image name with
+//! `keypoints` (N, 2) in original pixels ((0, 0) the centre of the top-left pixel),
+//! `descriptors` (D, N), `scores` (N) and `image_size` (W, H).
+
+use std::path::{Path, PathBuf};
+
+use super::h5::{Array, Entry};
+use crate::error::{Error, Result};
+use crate::limits::Limits;
+use crate::pipeline::{prepare_image, KeypointSource};
+use crate::runtime::BackboneGraph;
+
+/// Where an image's keypoints come from besides a detector: `DIR/<image name>.{json,csv,npy}`.
+#[derive(Clone, Debug)]
+pub struct KeypointFiles(pub PathBuf);
+
+impl KeypointFiles {
+    fn for_image(&self, name: &str) -> Result<PathBuf> {
+        ["json", "csv", "txt", "npy"]
+            .iter()
+            .map(|ext| self.0.join(format!("{name}.{ext}")))
+            .find(|p| p.is_file())
+            .ok_or_else(|| {
+                Error::keypoints(self.0.display(), format!("no {name}.json, .csv or .npy for image `{name}`"))
+            })
+    }
+}
+
+/// How features are extracted.
+pub struct Extractor<'a> {
+    pub backbone: &'a BackboneGraph,
+    pub images: &'a Path,
+    pub keypoints: KeypointSource<'a>,
+    pub keypoint_files: Option<KeypointFiles>,
+    pub resize: Option<usize>,
+    pub limits: Limits,
+    /// hloc's `as_half`: every float dataset in float16.
+    pub half: bool,
+}
+
+impl Extractor<'_> {
+    /// An output to complete must hold features of this model's width.
+    pub fn check_resumable(&self, file: &super::h5::H5File, origin: &Path) -> Result<()> {
+        let d = self.backbone.config.descriptor_dim;
+        match file.entries.iter().find(|(_, e)| e.get("descriptors").and_then(|a| a.shape.first()) != Some(&d)) {
+            Some((name, _)) => Err(Error::data(
+                origin.display(),
+                format!("`{name}` has no descriptors of width {d}: features of another model; write elsewhere"),
+            )),
+            None => Ok(()),
+        }
+    }
+
+    /// The features entry of image `name` (relative to the images folder).
+    pub fn extract(&self, name: &str) -> Result<Entry> {
+        let path = self.images.join(name);
+        if !path.is_file() {
+            return Err(Error::data(path.display(), "no such image"));
+        }
+        let file = self.keypoint_files.as_ref().map(|f| f.for_image(name)).transpose()?;
+        let channels = self.backbone.layout.backbone.input_channels();
+        let image = prepare_image(&path, file.as_deref(), channels, &self.keypoints, self.resize, &self.limits)?;
+        let n = image.keypoints.len();
+        let d = self.backbone.config.descriptor_dim;
+        let rows =
+            if n == 0 { Vec::new() } else { self.backbone.describe(&image.resized.image, &image.model_keypoints)? };
+        // hloc stores descriptors as (D, N).
+        let mut columns = vec![0.0; n * d];
+        for (k, row) in rows.chunks_exact(d).enumerate() {
+            for (c, &v) in row.iter().enumerate() {
+                columns[c * n + k] = v;
+            }
+        }
+        let keypoints: Vec<f32> = image.keypoints.iter().flatten().copied().collect();
+        let scores = image.scores.unwrap_or_else(|| vec![1.0; n]);
+        let size = [image.original.width as i64, image.original.height as i64];
+        Ok([
+            ("keypoints".to_string(), Array::f32(vec![n, 2], &keypoints, self.half)),
+            ("descriptors".to_string(), Array::f32(vec![d, n], &columns, self.half)),
+            ("scores".to_string(), Array::f32(vec![n], &scores, self.half)),
+            ("image_size".to_string(), Array::i64(&size)),
+        ]
+        .into())
+    }
+}
+
+/// One image's features as the matcher takes them.
+pub struct Features {
+    pub keypoints: Vec<[f32; 2]>,
+    /// [N · D], row-major.
+    pub descriptors: Vec<f32>,
+    pub image_size: (f32, f32),
+}
+
+impl Features {
+    /// Reads the features entry of `name`, checking it against descriptor width `d`.
+    pub fn read(entry: &Entry, name: &str, d: usize, origin: &Path) -> Result<Self> {
+        let bad = |what: String| Error::data(origin.display(), format!("`{name}`: {what}"));
+        let get = |field: &str| entry.get(field).ok_or_else(|| bad(format!("no `{field}` dataset")));
+        let (kp, desc, size) = (get("keypoints")?, get("descriptors")?, get("image_size")?);
+        let n = kp.shape.first().copied().unwrap_or(0);
+        if kp.shape != [n, 2] {
+            return Err(bad(format!("keypoints of shape {:?}, not (N, 2)", kp.shape)));
+        }
+        if desc.shape != [d, n] {
+            return Err(bad(format!(
+                "descriptors of shape {:?}; this model needs ({d}, {n}): features from a model with another D?",
+                desc.shape
+            )));
+        }
+        let floats = |a: &Array, field: &str| a.to_f32().ok_or_else(|| bad(format!("`{field}` is not float data")));
+        let keypoints: Vec<[f32; 2]> = floats(kp, "keypoints")?.chunks_exact(2).map(|p| [p[0], p[1]]).collect();
+        let columns = floats(desc, "descriptors")?;
+        let mut descriptors = vec![0.0; n * d];
+        for c in 0..d {
+            for k in 0..n {
+                descriptors[k * d + c] = columns[c * n + k];
+            }
+        }
+        let size: Vec<f64> = match size.to_i64() {
+            Some(v) => v.into_iter().map(|x| x as f64).collect(),
+            None => floats(size, "image_size")?.into_iter().map(f64::from).collect(),
+        };
+        let [w, h] = size[..] else { return Err(bad("image_size is not (W, H)".into())) };
+        if !(w >= 1.0 && h >= 1.0) {
+            return Err(bad(format!("image_size ({w}, {h}) is not an image size")));
+        }
+        Ok(Self { keypoints, descriptors, image_size: (w as f32, h as f32) })
+    }
+}

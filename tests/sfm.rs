@@ -1,0 +1,153 @@
+//! Whole collections: `man pairs` → `extract` → `match-pairs` → `colmap --verify`, read by
+//! hloc's readers (h5py) and reconstructed by COLMAP (pycolmap's incremental mapper) against
+//! the ground-truth cameras of a generated multi-view scene; resuming after a kill, shards
+//! and their merge.
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+
+use man::train::holdout::write_views;
+use man::train::scene::{SceneParams, TexturePool};
+use man::vision::synthetic::texture;
+
+use common::ok;
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// `count` views of one generated scene in `dir` (images/, cameras.json). The textures are
+/// large procedural ones, so a plane shows no repeats that would match wrongly.
+fn scene(dir: &Path, count: usize, seed: u64) {
+    let textures = TexturePool::new((0..8).map(|i| texture(1024, 1024, seed * 100 + i)).collect(), 0, 0);
+    write_views(dir, &SceneParams { width: 320, height: 240 }, &textures, seed, count).unwrap();
+}
+
+fn last_json_line(text: &str) -> serde_json::Value {
+    let line = text.lines().rev().find(|l| l.starts_with('{')).expect("a JSON line");
+    serde_json::from_str(line).unwrap()
+}
+
+#[test]
+fn hloc_reads_and_colmap_reconstructs_what_the_collection_commands_write() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    scene(d, 10, 13);
+    let (images, pairs, features, matches) =
+        (d.join("images"), d.join("pairs.txt"), d.join("features.h5"), d.join("matches.h5"));
+    ok(&["pairs", "sequential", "--images", s(&images), "--window", "3", "-o", s(&pairs)]);
+    ok(&["extract", "--images", s(&images), "-o", s(&features)]);
+    let text = ok(&["match-pairs", "--pairs", s(&pairs), "--features", s(&features), "-o", s(&matches)]);
+    assert!(text.contains("24 pairs done, 0 skipped"), "{text}");
+    // hloc's readers: dtypes, shapes, unit descriptors, and the same matches `man match`
+    // finds for the pair on its own.
+    let read = last_json_line(&common::run_python(&[
+        common::script("hloc_check.py").as_os_str(),
+        features.as_os_str(),
+        matches.as_os_str(),
+        pairs.as_os_str(),
+    ]));
+    let first = &read["images"]["000.png"];
+    assert_eq!(first["dtypes"], serde_json::json!(["float32", "float32", "float32", "int64"]));
+    assert_eq!(first["image_size"], serde_json::json!([320, 240]));
+    let n = first["keypoints"].as_array().unwrap().len();
+    assert!(n > 100, "{n} keypoints");
+    assert_eq!(first["descriptor_shape"], serde_json::json!([64, n]));
+    assert!(first["descriptor_norms"].as_array().unwrap().iter().all(|v| (v.as_f64().unwrap() - 1.0).abs() < 1e-4));
+    let report = d.join("pair.json");
+    ok(&["match", s(&images.join("000.png")), s(&images.join("001.png")), "-o", s(&report)]);
+    let direct: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let coordinates = |v: &serde_json::Value| -> Vec<f32> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|p| p.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32))
+            .collect()
+    };
+    assert_eq!(coordinates(&direct["keypoints0"]), coordinates(&first["keypoints"]), "extract and match detect alike");
+    let pair = &read["pairs"][0];
+    assert_eq!(pair["names"], serde_json::json!(["000.png", "001.png"]));
+    assert_eq!(pair["dtypes"], serde_json::json!(["int16", "float16"]));
+    assert!(pair["matches"].as_array().unwrap().len() > 50);
+    assert_eq!(pair["matches"], direct["matches"], "stored features match as the pair does");
+    // COLMAP: every image registered, camera centres where the scene put them.
+    let database = d.join("database.db");
+    let text = ok(&[
+        "colmap",
+        "--database",
+        s(&database),
+        "--features",
+        s(&features),
+        "--matches",
+        s(&matches),
+        "--pairs",
+        s(&pairs),
+        "--verify",
+        "--single-camera",
+    ]);
+    assert!(text.contains("10 images, 24 matched pairs, 24 verified"), "{text}");
+    let rec = d.join("rec");
+    std::fs::create_dir(&rec).unwrap();
+    let result = last_json_line(&common::run_python(&[
+        common::script("colmap_check.py").as_os_str(),
+        database.as_os_str(),
+        images.as_os_str(),
+        d.join("cameras.json").as_os_str(),
+        rec.as_os_str(),
+    ]));
+    eprintln!("COLMAP on 10 generated views: {result}");
+    assert_eq!(result["registered"], 10, "{result}");
+    // Seeds 13-16 gave 0.6 % to 4 % of the cameras' extent: the bound is 5 %.
+    assert!(result["max_centre_error"].as_f64().unwrap() < 0.05, "{result}");
+    assert!(result["mean_reprojection_error_px"].as_f64().unwrap() < 1.5, "{result}");
+}
+
+#[test]
+fn an_interrupted_run_resumes_to_the_same_file_and_shards_merge_to_the_whole() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    scene(d, 8, 5);
+    let (images, pairs, features) = (d.join("images"), d.join("pairs.txt"), d.join("features.h5"));
+    ok(&["pairs", "exhaustive", "--images", s(&images), "-o", s(&pairs)]);
+    ok(&["extract", "--images", s(&images), "-o", s(&features)]);
+    // Shards of the extraction merge into what one run writes.
+    let parts: Vec<_> = (1..=3).map(|k| d.join(format!("features-{k}.h5"))).collect();
+    for (k, part) in parts.iter().enumerate() {
+        ok(&["extract", "--images", s(&images), "--shard", &format!("{}/3", k + 1), "-o", s(part)]);
+    }
+    let merged = d.join("merged.h5");
+    ok(&["merge", s(&parts[0]), s(&parts[1]), s(&parts[2]), "-o", s(&merged)]);
+    assert_eq!(std::fs::read(&merged).unwrap(), std::fs::read(&features).unwrap());
+    let again = ok(&["extract", "--images", s(&images), "-o", s(&features)]);
+    assert!(again.contains("0 images done, 8 skipped"), "{again}");
+    // An uninterrupted run, and one killed after its first save and then rerun.
+    let whole = d.join("whole.h5");
+    ok(&["match-pairs", "--pairs", s(&pairs), "--features", s(&features), "-o", s(&whole)]);
+    let cut = d.join("cut.h5");
+    let args = [
+        "match-pairs",
+        "--pairs",
+        s(&pairs),
+        "--features",
+        s(&features),
+        "--save-every",
+        "3",
+        "--threads",
+        "1",
+        "-o",
+        s(&cut),
+    ];
+    let mut child = Command::new(env!("CARGO_BIN_EXE_man")).args(args).spawn().unwrap();
+    while !cut.exists() {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let partial = man::sfm::h5::H5File::open(&cut).unwrap().entries.len();
+    assert!((3..28).contains(&partial), "killed after {partial} of 28 pairs");
+    let rerun = ok(&args);
+    assert!(rerun.contains(&format!("{} pairs done, {partial} skipped", 28 - partial)), "{rerun}");
+    assert_eq!(std::fs::read(&cut).unwrap(), std::fs::read(&whole).unwrap());
+}
