@@ -56,6 +56,15 @@ fn hloc_reads_and_colmap_reconstructs_what_the_collection_commands_write() {
     assert!(n > 100, "{n} keypoints");
     assert_eq!(first["descriptor_shape"], serde_json::json!([64, n]));
     assert!(first["descriptor_norms"].as_array().unwrap().iter().all(|v| (v.as_f64().unwrap() - 1.0).abs() < 1e-4));
+    // --half writes hloc's float16 features.
+    let half = d.join("half.h5");
+    ok(&["extract", "--images", s(&images), "--half", "-o", s(&half)]);
+    let dtypes = common::run_python(&[
+        "-c".as_ref(),
+        "import h5py, sys; g = h5py.File(sys.argv[1])['003.png']; print([str(g[k].dtype) for k in sorted(g)])".as_ref(),
+        half.as_os_str(),
+    ]);
+    assert!(dtypes.contains("['float16', 'int64', 'float16', 'float16']"), "{dtypes}");
     let report = d.join("pair.json");
     ok(&["match", s(&images.join("000.png")), s(&images.join("001.png")), "-o", s(&report)]);
     let direct: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
@@ -150,4 +159,81 @@ fn an_interrupted_run_resumes_to_the_same_file_and_shards_merge_to_the_whole() {
     let rerun = ok(&args);
     assert!(rerun.contains(&format!("{} pairs done, {partial} skipped", 28 - partial)), "{rerun}");
     assert_eq!(std::fs::read(&cut).unwrap(), std::fs::read(&whole).unwrap());
+}
+
+#[test]
+fn collection_commands_refuse_bad_input_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    scene(d, 3, 2);
+    let (images, pairs, features) = (d.join("images"), d.join("pairs.txt"), d.join("features.h5"));
+    ok(&["pairs", "exhaustive", "--images", s(&images), "-o", s(&pairs)]);
+    ok(&["extract", "--images", s(&images), "-o", s(&features)]);
+    let list = d.join("list.txt");
+    std::fs::write(&list, "000.png\nmissing.png\n").unwrap();
+    let ghost = d.join("ghost-pairs.txt");
+    std::fs::write(&ghost, "000.png ghost.png\n").unwrap();
+    // Features with more keypoints than int16 indexes.
+    let many = d.join("many.h5");
+    let n = 40_000;
+    let mut file = man::sfm::h5::H5File::open(&features).unwrap();
+    let entry = file.entries.get_mut("001.png").unwrap();
+    let keypoints: Vec<f32> = (0..n).flat_map(|i| [(i % 320) as f32, (i / 320 % 240) as f32]).collect();
+    entry.insert("keypoints".into(), man::sfm::h5::Array::f32(vec![n, 2], &keypoints, false));
+    entry.insert("descriptors".into(), man::sfm::h5::Array::f32(vec![64, n], &vec![0.125; 64 * n], false));
+    file.save(&many).unwrap();
+    let wide = d.join("wide");
+    ok(&["init", "--preset", "superglue-size", "-o", s(&wide)]);
+    let matches = d.join("matches.h5");
+    let [f2, f3, none, m, db] = ["f2.h5", "f3.h5", "none.h5", "m.h5", "db.db"].map(|n| d.join(n));
+    let rows: Vec<(Vec<&str>, &str)> = vec![
+        (vec!["extract", "--images", s(&images), "--image-list", s(&list), "-o", s(&f2)], "missing.png: no such image"),
+        (
+            vec!["match-pairs", "--pairs", s(&ghost), "--features", s(&features), "-o", s(&matches)],
+            "no features for `ghost.png`",
+        ),
+        (
+            vec!["match-pairs", "--pairs", s(&pairs), "--features", s(&many), "-o", s(&matches)],
+            "more than matches.h5's int16",
+        ),
+        (
+            vec![
+                "match-pairs",
+                "--pairs",
+                s(&pairs),
+                "--features",
+                s(&features),
+                "--model",
+                s(&wide),
+                "-o",
+                s(&matches),
+            ],
+            "features from a model with another D",
+        ),
+        (vec!["extract", "--images", s(&images), "--model", s(&wide), "-o", s(&features)], "features of another model"),
+        (vec!["match-pairs", "--pairs", s(&pairs), "--features", s(&features), "-o", s(&features)], "is also an input"),
+        (vec!["extract", "--images", s(&images), "--shard", "3/2", "-o", s(&f3)], "not a shard"),
+        (vec!["merge", s(&none), "-o", s(&m)], "no such file"),
+        (
+            vec![
+                "colmap",
+                "--database",
+                s(&db),
+                "--features",
+                s(&features),
+                "--matches",
+                s(&none),
+                "--pairs",
+                s(&pairs),
+            ],
+            "no matches for the pair",
+        ),
+    ];
+    for (args, expected) in rows {
+        let out = common::man(&args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(expected), "man {args:?}: expected `{expected}` in:\n{err}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
+    assert!(!matches.exists() && !db.exists(), "a failed run left an output behind");
 }
