@@ -28,6 +28,7 @@ fn config(checkpoint_every: usize) -> TrainConfig {
         descriptor_loss: 1.0,
         frozen: None,
         balanced_match_loss: false,
+        schedule_steps: None,
     }
 }
 
@@ -105,6 +106,7 @@ fn a_frozen_gamma_trains_the_matcher_only() {
     model.arm_widths = vec![64];
     let gamma = man::Weights::init(&model, 9).unwrap();
     man::weights::save_model_dir(&dir.join("gamma"), &gamma, "test γ").unwrap();
+    std::fs::write(dir.join("gamma/LICENSE"), "γ's license").unwrap();
     std::fs::create_dir_all(dir.join("photos")).unwrap();
     for (i, name) in ["a.png", "b.png"].iter().enumerate() {
         let gray = man::vision::synthetic::texture(200, 150, i as u64);
@@ -140,9 +142,61 @@ fn a_frozen_gamma_trains_the_matcher_only() {
         }
     }
     assert!(backbone > 20 && matcher > 20, "{backbone} γ tensors, {matcher} matcher tensors changed");
+    // The model written holds γ, so γ's license goes beside it.
+    trainer.save_model(&out).unwrap();
+    assert_eq!(std::fs::read_to_string(out.join("LICENSE")).unwrap(), "γ's license");
     // A resume reads the cached pool and goes on from the checkpoint.
     let mut resumed = Trainer::resume(c, &out.join(CHECKPOINT_FILE)).unwrap();
     resumed.run(6, &out, |_| ControlFlow::Continue(())).unwrap();
     assert_eq!(resumed.history.step, 6);
     std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// At 167×125 (W mod 8 = 7, H mod 8 = 5) keypoints near the right and bottom edges have all
+/// four sampling taps outside the stride-8 map: their descriptor is zero before the L2
+/// normalisation, whose backward must stay finite there.
+#[test]
+fn image_sizes_off_the_stride_train_without_nan() {
+    let out = scratch("odd-size");
+    let mut c = config(1000);
+    (c.image_width, c.image_height, c.keypoints, c.random_fraction) = (167, 125, 128, 0.5);
+    let mut trainer = Trainer::new(c, &out).unwrap();
+    let mut steps = 0;
+    trainer
+        .run(6, &out, |event| {
+            if let Event::Step(r) = event {
+                assert!(r.loss.is_finite(), "step {}: loss {}", r.step, r.loss);
+                steps += 1;
+            }
+            ControlFlow::Continue(())
+        })
+        .unwrap();
+    assert_eq!(steps, 6);
+    assert!(trainer.weights().unwrap().params().all(|(_, p)| p.data.iter().all(|v| v.is_finite())));
+    std::fs::remove_dir_all(out).unwrap();
+}
+
+/// With `schedule_steps` in the config, a run stopped at `--steps 4` and resumed to 6 ends
+/// where a straight run to 6 does; without it the resume restarts the schedule warm (its
+/// horizon is each invocation's `--steps`), so the two differ.
+#[test]
+fn a_fixed_schedule_survives_a_resume_to_a_longer_run() {
+    let weights_after = |schedule: Option<usize>, split: bool| {
+        let out = scratch(&format!("schedule-{schedule:?}-{split}"));
+        let mut c = config(1000);
+        c.schedule_steps = schedule;
+        let mut t = Trainer::new(c.clone(), &out).unwrap();
+        if split {
+            t.run(4, &out, |_| ControlFlow::Continue(())).unwrap();
+            drop(t);
+            t = Trainer::resume(c, &out.join(CHECKPOINT_FILE)).unwrap();
+        }
+        t.run(6, &out, |_| ControlFlow::Continue(())).unwrap();
+        let w = t.weights().unwrap();
+        std::fs::remove_dir_all(out).unwrap();
+        w
+    };
+    let same = |a: &man::Weights, b: &man::Weights| a.params().zip(b.params()).all(|((_, x), (_, y))| x == y);
+    assert!(same(&weights_after(Some(6), false), &weights_after(Some(6), true)));
+    assert!(!same(&weights_after(None, false), &weights_after(None, true)));
 }

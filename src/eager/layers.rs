@@ -96,7 +96,10 @@ impl Module for Conv2d {
 
 /// x / max(‖x‖₂, 1e-12) along `dim`, as torch's `F.normalize`.
 pub fn l2_normalize(x: &Tensor, dim: usize) -> candle_core::Result<Tensor> {
-    let norm = x.sqr()?.sum_keepdim(dim)?.sqrt()?.maximum(1e-12)?;
+    // √(‖x‖² + ε²) is max(‖x‖, ε) to f32 precision (the graph's form), and unlike it has a
+    // finite gradient at x = 0: a keypoint whose four taps all fall outside the map samples a
+    // zero descriptor, and √ at 0 would back-propagate NaN.
+    let norm = (x.sqr()?.sum_keepdim(dim)? + 1e-24)?.sqrt()?;
     x.broadcast_div(&norm)
 }
 

@@ -71,6 +71,12 @@ pub struct TrainConfig {
     /// of one mean over all terms.
     #[serde(default)]
     pub balanced_match_loss: bool,
+    /// The cosine schedule's horizon in steps, fixed with the run, so that resuming it to a
+    /// longer `--steps` continues the decay (past the horizon the rate stays at its floor).
+    /// None: the horizon is each invocation's `--steps`, and resuming to a longer one
+    /// restarts the schedule warm.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub schedule_steps: Option<usize>,
 }
 
 impl TrainConfig {
@@ -395,6 +401,7 @@ impl Trainer {
         std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
         let c = &self.config;
         let (peak, warmup, floor) = (c.learning_rate, c.warmup_steps, c.final_lr_fraction);
+        let horizon = c.schedule_steps.unwrap_or(total_steps);
         let (validation_every, checkpoint_every) = (c.validation_every.max(1), c.checkpoint_every.max(1));
         let started = Instant::now();
         let elapsed_before = self.history.elapsed_seconds;
@@ -405,7 +412,7 @@ impl Trainer {
             let pair = self.pair(false, step as u64)?;
             let (losses, _) = self.losses(&pair)?;
             let total = losses.total()?;
-            let lr = learning_rate(step, total_steps, peak, warmup, floor);
+            let lr = learning_rate(step, horizon, peak, warmup, floor);
             self.optimizer.step(&self.params, &total.backward()?, lr)?;
             self.history.step += 1;
             self.history.elapsed_seconds = elapsed_before + started.elapsed().as_secs_f64();
@@ -487,9 +494,23 @@ impl Trainer {
         weights.save(&out.join(crate::weights::WEIGHTS_FILE))?;
         write_atomic(&out.join(crate::weights::CONFIG_FILE), weights.config.to_json().as_bytes())?;
         write_atomic(&out.join("TRAINING.md"), training_report(&self.history, weights.parameter_count()).as_bytes())?;
+        // A frozen γ's license goes with the weights that hold it (ALIKE's BSD-3).
+        let license = self.config.frozen.as_ref().map(|f| f.backbone_from.join("LICENSE")).filter(|l| l.is_file());
+        if let Some(license) = &license {
+            let text = std::fs::read(license).map_err(|e| Error::io(license, e))?;
+            write_atomic(&out.join("LICENSE"), &text)?;
+        }
         let card = out.join("MODEL_CARD.md");
         if !card.exists() {
-            let stub = "# Model card\n\nTrained by `man train`; not yet evaluated. See TRAINING.md for the run.\n";
+            let mut stub =
+                "# Model card\n\nTrained by `man train`; not yet evaluated. See TRAINING.md for the run.\n".to_string();
+            if let Some(frozen) = &self.config.frozen {
+                stub += &format!(
+                    "\nγ is frozen, copied from `{}`{}.\n",
+                    frozen.backbone_from.display(),
+                    if license.is_some() { "; its license is in LICENSE beside the weights" } else { "" }
+                );
+            }
             write_atomic(&card, stub.as_bytes())?;
         }
         Ok(())
