@@ -57,6 +57,8 @@ pub struct Row {
     pub iterations: usize,
     #[serde(serialize_with = "by_name")]
     pub runtime: RuntimeKind,
+    /// tract with our faer kernels (always true for onnxruntime, which has its own).
+    pub kernels: bool,
     pub keypoints: usize,
     pub image: Option<[usize; 2]>,
     pub time: Timing,
@@ -125,6 +127,7 @@ struct Case<'a> {
     form: SinkhornForm,
     iterations: usize,
     runtime: RuntimeKind,
+    kernels: bool,
 }
 
 impl Case<'_> {
@@ -133,7 +136,7 @@ impl Case<'_> {
         options.sinkhorn_iterations = Some(self.iterations);
         options.sinkhorn_form = self.form;
         let bytes = encode(&build_graph(self.weights, &options)?);
-        Model::from_bytes(&bytes, "bench graph", self.runtime, threads)
+        Ok(Model::from_bytes(&bytes, "bench graph", self.runtime, threads)?.with_tract_kernels(self.kernels))
     }
 
     fn row(&self, graph: GraphKind, keypoints: usize, image: Option<[usize; 2]>, time: Timing, flop: u64) -> Row {
@@ -148,6 +151,7 @@ impl Case<'_> {
             sinkhorn: self.form,
             iterations: self.iterations,
             runtime: self.runtime,
+            kernels: self.kernels,
             keypoints,
             image,
             time,
@@ -179,19 +183,29 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                         if iterations == 1 && form == SinkhornForm::Log {
                             continue;
                         }
-                        let case = Case { weights: &weights, preset: &arms_preset, form, iterations, runtime };
-                        let model = case.model(GraphKind::Matcher, options.threads)?.into_matcher()?;
-                        for &k in &options.keypoints {
-                            progress(&format!("matcher {arms_preset} {} {} {k}", form, runtime));
-                            let kp = [keypoints(k, (640, 480), &mut rng), keypoints(k, (640, 480), &mut rng)];
-                            let desc: Vec<f32> = (0..k * d).map(|_| rng.random_range(-1.0..1.0)).collect();
-                            let t = time(options.repeats, || {
-                                model
-                                    .match_descriptors([&kp[0], &kp[1]], [&desc, &desc], [(640.0, 480.0); 2])
-                                    .map(|_| ())
-                            })?;
-                            let flop = matcher_flops(&weights, k, iterations, form);
-                            rows.push(case.row(GraphKind::Matcher, k, None, t, flop));
+                        // tract also without our kernels, side by side, in the main configuration.
+                        let both = runtime == RuntimeKind::Tract && form == scaling && iterations > 1;
+                        for kernels in [true, false].into_iter().take(if both { 2 } else { 1 }) {
+                            let case =
+                                Case { weights: &weights, preset: &arms_preset, form, iterations, runtime, kernels };
+                            let model = case.model(GraphKind::Matcher, options.threads)?.into_matcher()?;
+                            for &k in &options.keypoints {
+                                progress(&format!(
+                                    "matcher {arms_preset} {} {} {k}{}",
+                                    form,
+                                    runtime,
+                                    if kernels { "" } else { " (kernels off)" }
+                                ));
+                                let kp = [keypoints(k, (640, 480), &mut rng), keypoints(k, (640, 480), &mut rng)];
+                                let desc: Vec<f32> = (0..k * d).map(|_| rng.random_range(-1.0..1.0)).collect();
+                                let t = time(options.repeats, || {
+                                    model
+                                        .match_descriptors([&kp[0], &kp[1]], [&desc, &desc], [(640.0, 480.0); 2])
+                                        .map(|_| ())
+                                })?;
+                                let flop = matcher_flops(&weights, k, iterations, form);
+                                rows.push(case.row(GraphKind::Matcher, k, None, t, flop));
+                            }
                         }
                     }
                 }
@@ -201,6 +215,7 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                     form: scaling,
                     iterations: options.iterations,
                     runtime,
+                    kernels: true,
                 };
                 let model = case.model(GraphKind::Full, options.threads)?.into_full()?;
                 let k = 1024;
@@ -239,7 +254,7 @@ fn backbones(options: &BenchOptions, rng: &mut ChaCha8Rng, progress: &dyn Fn(&st
     for (name, weights) in &cases {
         for &runtime in &options.runtimes {
             let scaling = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };
-            let case = Case { weights, preset: name, form: scaling, iterations: 1, runtime };
+            let case = Case { weights, preset: name, form: scaling, iterations: 1, runtime, kernels: true };
             let model = case.model(GraphKind::Backbone, options.threads)?.into_backbone()?;
             for &(w, h) in &options.images {
                 progress(&format!("backbone {name} {} {w}x{h}", runtime));
@@ -253,7 +268,7 @@ fn backbones(options: &BenchOptions, rng: &mut ChaCha8Rng, progress: &dyn Fn(&st
 }
 
 fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
-    let find = |preset: &str, form: SinkhornForm, runtime: RuntimeKind, iterations: usize, k: usize| {
+    let find_with = |preset: &str, form: SinkhornForm, runtime: RuntimeKind, iterations: usize, k: usize, kernels| {
         rows.iter()
             .find(|r| {
                 r.graph == GraphKind::Matcher
@@ -262,9 +277,11 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
                     && r.runtime == runtime
                     && r.iterations == iterations
                     && r.keypoints == k
+                    && r.kernels == kernels
             })
             .map(|r| r.time.median_ms)
     };
+    let find = |preset: &str, form, runtime, iterations, k| find_with(preset, form, runtime, iterations, k, true);
     let scaling = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };
     let (tract, ort) = (RuntimeKind::Tract, RuntimeKind::Ort);
     let t = options.iterations;
@@ -313,6 +330,15 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
                 format!("{preset} tract/ort, multi, scaling, {k} kp"),
                 multi_s.zip(find(preset, scaling, ort, t, k)).map(|(a, b)| a / b),
             );
+            let off = find_with(preset, scaling, tract, t, k, false);
+            push(
+                format!("{preset} tract kernels on/off, multi, scaling, {k} kp"),
+                multi_s.zip(off).map(|(a, b)| a / b),
+            );
+            push(
+                format!("{preset} tract (kernels off)/ort, multi, scaling, {k} kp"),
+                off.zip(find(preset, scaling, ort, t, k)).map(|(a, b)| a / b),
+            );
             push(
                 format!("{preset} log/scaling Sinkhorn, tract, multi, {k} kp"),
                 find(preset, SinkhornForm::Log, tract, t, k).zip(multi_s).map(|(a, b)| a / b),
@@ -357,6 +383,7 @@ pub fn profile(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<Vec<Pr
         let weights = Weights::init(&ModelConfig::preset(preset)?, 0)?;
         let case = Case {
             weights: &weights,
+            kernels: true,
             preset,
             form: SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK },
             iterations: options.iterations,
@@ -443,7 +470,7 @@ pub fn profile_table(profiles: &[Profile]) -> String {
 /// The report as a table.
 pub fn table(report: &BenchReport) -> String {
     let mut s = format!(
-        "threads {}, faer sgemm 1024³: {:.1} GFLOP/s\n\n{:<8} {:<22} {:<6} {:<11} {:>5} {:<6} {:>6} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8} {:>8}\n",
+        "threads {}, faer sgemm 1024³: {:.1} GFLOP/s (rt tract/off: tract without our kernels)\n\n{:<8} {:<22} {:<6} {:<11} {:>5} {:<9} {:>6} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8} {:>8}\n",
         report.threads,
         report.sgemm_gflops_per_s,
         "graph",
@@ -464,13 +491,13 @@ pub fn table(report: &BenchReport) -> String {
     for r in &report.rows {
         let image = r.image.map(|[w, h]| format!("{w}x{h}")).unwrap_or_else(|| "-".into());
         s.push_str(&format!(
-            "{:<8} {:<22} {:<6} {:<11} {:>5} {:<6} {:>6} {:>10} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>8.2} {:>8.1}\n",
+            "{:<8} {:<22} {:<6} {:<11} {:>5} {:<9} {:>6} {:>10} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>8.2} {:>8.1}\n",
             r.graph,
             r.preset,
             r.arms,
             r.sinkhorn,
             r.iterations,
-            r.runtime,
+            if r.kernels { r.runtime.to_string() } else { "tract/off".into() },
             r.keypoints,
             image,
             r.time.first_ms,

@@ -346,7 +346,7 @@ fn bad_graph_requests_and_inputs_are_named() {
     let kp = common::keypoints(4, 32, 32, 2);
     let nan = vec![[1.0, f32::NAN]];
     let e = model.match_images([&im, &im], [&kp, &nan]).unwrap_err().to_string();
-    assert!(e.contains("keypoints1") && e.contains("keypoint 0"), "{e}");
+    assert!(e.contains("keypoints1") && e.contains("keypoint 1 has a non-finite"), "{e}");
     let e = model.match_images([&small, &im], [&kp, &kp]).unwrap_err().to_string();
     assert!(e.contains("image0") && e.contains("7x32"), "{e}");
     let e = tract(&export(&weights, GraphKind::Full, 17, false, 3)).into_backbone().err().unwrap().to_string();
@@ -417,4 +417,46 @@ fn one_model_matches_from_several_threads_at_once() {
         handles.into_iter().map(|h| h.join().unwrap()).collect()
     });
     assert_eq!(together, alone);
+}
+
+/// tract with our faer kernels (`src/runtime/kernels.rs`) against tract without them, on the
+/// same files: the matcher graphs of three presets and a full graph, at odd sizes (M ≠ N,
+/// M = 1, counts off the SIMD width), to the compiler-core tolerance; and the kernels do run.
+#[test]
+fn tract_kernels_on_and_off_agree() {
+    let close = |on: &GraphOutputs, off: &GraphOutputs, case: &str| {
+        let ((shape_a, a), (shape_b, b)) = (on.log_assignment.as_ref().unwrap(), off.log_assignment.as_ref().unwrap());
+        assert_eq!(shape_a, shape_b, "{case}");
+        let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(worst <= 1e-4, "{case}: log_assignment differs by {worst}");
+        assert_eq!(on.matches.matches0, off.matches.matches0, "{case}");
+    };
+    for preset in ["tiny", "tiny-single", "superglue-size"] {
+        let weights = common::weights(preset, 6);
+        let d = weights.config.descriptor_dim;
+        let bytes = export(&weights, GraphKind::Matcher, 17, true, 20);
+        let [on, off] = [true, false].map(|k| tract(&bytes).with_tract_kernels(k).into_matcher().unwrap());
+        for (m, n) in [(1, 7), (37, 53), (130, 64)] {
+            let kp = [common::keypoints(m, 100, 80, 1), common::keypoints(n, 80, 100, 2)];
+            let desc = [common::image(d, m, 3).data, common::image(d, n, 4).data];
+            let sizes = [(100.0, 80.0), (80.0, 100.0)];
+            let run = |g: &man::runtime::MatcherGraph| {
+                g.match_descriptors([&kp[0], &kp[1]], [&desc[0], &desc[1]], sizes).unwrap()
+            };
+            close(&run(&on), &run(&off), &format!("{preset} matcher ({m}, {n})"));
+            let ops = |g: &man::runtime::MatcherGraph| -> usize {
+                let times = g.profile_descriptors([&kp[0], &kp[1]], [&desc[0], &desc[1]], sizes).unwrap();
+                times.iter().filter(|t| t.op == "FaerBatchedMatMul").count()
+            };
+            assert!(ops(&on) > 0, "{preset}: the kernels did not run");
+            assert_eq!(ops(&off), 0, "{preset}: kernels ran though switched off");
+        }
+    }
+    let weights = common::weights("tiny", 7);
+    let bytes = export(&weights, GraphKind::Full, 17, true, 20);
+    let [on, off] = [true, false].map(|k| tract(&bytes).with_tract_kernels(k).into_full().unwrap());
+    let images = [common::image(67, 45, 1), common::image(45, 67, 2)];
+    let kp = [common::keypoints(33, 67, 45, 3), common::keypoints(17, 45, 67, 4)];
+    let run = |g: &man::runtime::FullGraph| g.match_images([&images[0], &images[1]], [&kp[0], &kp[1]]).unwrap();
+    close(&run(&on), &run(&off), "tiny full (33, 17)");
 }

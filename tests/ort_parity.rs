@@ -110,3 +110,21 @@ fn a_missing_onnxruntime_library_says_how_to_install_it() {
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("PROBE") && text.contains("pip install onnxruntime"), "{text}");
 }
+
+/// The superglue-size matcher, where tract's attention runs on our faer kernels, against
+/// onnxruntime at odd sizes.
+#[test]
+fn superglue_size_matcher_with_tract_kernels_agrees_with_onnxruntime() {
+    let weights = common::weights("superglue-size", 8);
+    let d = weights.config.descriptor_dim;
+    let [tract, ort] =
+        both(&weights, GraphKind::Matcher, 20).map(|m| m.with_tract_kernels(true).into_matcher().unwrap());
+    for (m, n) in [(1, 7), (37, 53), (130, 64)] {
+        let kp = [common::keypoints(m, 100, 80, 1), common::keypoints(n, 80, 100, 2)];
+        let desc = [common::image(d, m, 3).data, common::image(d, n, 4).data];
+        let sizes = [(100.0, 80.0), (80.0, 100.0)];
+        let run =
+            |model: &MatcherGraph| model.match_descriptors([&kp[0], &kp[1]], [&desc[0], &desc[1]], sizes).unwrap();
+        assert_same(&run(&tract), &run(&ort), &format!("superglue-size matcher ({m}, {n})"));
+    }
+}

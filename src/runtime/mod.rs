@@ -3,6 +3,7 @@
 //! reading the graph's self-description, checking inputs, answering empty inputs, and turning
 //! outputs into matches.
 
+pub mod kernels;
 #[cfg(feature = "ort")]
 pub mod ort;
 pub mod tract;
@@ -180,6 +181,15 @@ fn describe(proto: &pb::ModelProto, origin: &str) -> Result<(GraphKind, ModelCon
 }
 
 impl Model {
+    /// With tract, builds plans with (`true`, the default unless `MAN_TRACT_KERNELS=off`) or
+    /// without our faer kernels; other runtimes are unaffected.
+    pub fn with_tract_kernels(mut self, on: bool) -> Self {
+        if let Backend::Tract(engine) = &mut self.engine {
+            engine.set_kernels(on);
+        }
+        self
+    }
+
     /// Loads ONNX bytes into a runtime; `origin` names the source in errors.
     pub fn from_bytes(bytes: &[u8], origin: &str, runtime: RuntimeKind, threads: usize) -> Result<Self> {
         let proto =

@@ -32,6 +32,8 @@ pub struct TractEngine {
     /// type, e.g. TDim, for values it derived from shapes).
     outputs: Vec<(String, bool)>,
     threads: usize,
+    /// Whether plans get the faer kernels (`super::kernels`).
+    kernels: bool,
     plans: Mutex<HashMap<Vec<usize>, Plan>>,
 }
 
@@ -65,7 +67,14 @@ impl TractEngine {
                 (o.name.clone(), is_i64)
             })
             .collect();
-        Ok(Self { loaded, input_names, outputs, threads: threads.max(1), plans: Mutex::new(HashMap::new()) })
+        Ok(Self {
+            loaded,
+            input_names,
+            outputs,
+            threads: threads.max(1),
+            kernels: super::kernels::enabled(),
+            plans: Mutex::new(HashMap::new()),
+        })
     }
 
     /// The plan for the shapes of these inputs, optimised once per shape: every symbolic dim
@@ -104,7 +113,12 @@ impl TractEngine {
             ..Default::default()
         };
         let plan = concrete
-            .and_then(|m| m.into_optimized())
+            .and_then(|mut m| {
+                if self.kernels {
+                    super::kernels::rewrite(&mut m)?;
+                }
+                m.into_optimized()
+            })
             .and_then(|m| m.into_runnable_with_options(&options))
             .map_err(tract_err("optimising the graph"))?;
         let mut plans = self.plans.lock().expect("plan cache");
@@ -118,6 +132,12 @@ impl TractEngine {
 }
 
 impl TractEngine {
+    /// Builds plans with or without the faer kernels from now on.
+    pub fn set_kernels(&mut self, on: bool) {
+        self.kernels = on;
+        self.plans.lock().expect("plan cache").clear();
+    }
+
     /// The inputs in the graph's order, each found by its name.
     fn bind(&self, mut inputs: Vec<Input>) -> Result<Vec<Input>> {
         let bound = self

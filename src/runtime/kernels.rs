@@ -1,0 +1,205 @@
+//! tract ops of our own, backed by faer, swapped into tract's typed model by rewrite rules
+//! before tract optimises it: the exported `.onnx` stays portable, and only the pure-Rust
+//! runtime carries them. `MAN_TRACT_KERNELS=off` builds plans without them.
+//!
+//! - `BatchedMatMul`: an EinSum `[b…, m, k] · [b…, k, n] → [b…, m, n]` whose two operands are
+//!   both run-time values (attention's q·kᵀ and probabilities·v). tract packs such operands on
+//!   every call; faer's GEMM reads them with their strides as they are, so a transposed
+//!   operand (kᵀ) costs no copy. It runs on tract's own thread pool.
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::model::Rewriter;
+use tract_onnx::tract_core::ops::einsum::EinSum;
+
+/// Whether plans get our kernels: on unless `MAN_TRACT_KERNELS=off`.
+pub fn enabled() -> bool {
+    std::env::var("MAN_TRACT_KERNELS").map_or(true, |v| v != "off")
+}
+
+/// Replaces every op our kernels do better in `model` (decluttered, concrete shapes).
+pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
+    Rewriter::<()>::default().with_rule_for::<EinSum>("faer-batched-matmul", batched_matmul_rule).rewrite(&(), model)
+}
+
+/// Where an operand's batch axes and its two matrix axes are.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+struct MatrixAxes {
+    batch: Vec<usize>,
+    rows: usize,
+    cols: usize,
+}
+
+/// C = A · B batched over shared leading axes, f32.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct BatchedMatMul {
+    a: MatrixAxes,
+    b: MatrixAxes,
+    c: MatrixAxes,
+    rank: usize,
+}
+
+fn batched_matmul_rule(
+    _: &(),
+    model: &TypedModel,
+    node: &TypedNode,
+    _: &str,
+    op: &EinSum,
+) -> TractResult<Option<TypedModelPatch>> {
+    if op.q_params.is_some() || op.operating_dt != f32::datum_type() || node.inputs.len() != 2 {
+        return Ok(None);
+    }
+    let facts = model.node_input_facts(node.id)?;
+    if facts.iter().any(|f| f.konst.is_some() || f.datum_type != f32::datum_type()) {
+        return Ok(None); // constant weights: tract's packed kernels are the right ones
+    }
+    let Some((kernel, single)) = BatchedMatMul::from_axes(op) else { return Ok(None) };
+    // Batch axes must agree in size (no broadcasting), axes of one tensor only be of size 1,
+    // and every size be known.
+    let (a, b) = (facts[0].shape.as_concrete(), facts[1].shape.as_concrete());
+    let (Some(a), Some(b)) = (a, b) else { return Ok(None) };
+    let batch_differs = kernel.a.batch.iter().zip(&kernel.b.batch).any(|(&i, &j)| a[i] != b[j]);
+    let singles_are_one = single[0].iter().all(|&i| a[i] == 1) && single[1].iter().all(|&j| b[j] == 1);
+    if batch_differs || !singles_are_one || a[kernel.a.cols] != b[kernel.b.rows] {
+        return Ok(None);
+    }
+    Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?))
+}
+
+impl BatchedMatMul {
+    /// The kernel for an EinSum of this form, if it is one: every axis either batch (in A, B
+    /// and C), m (A and C), n (B and C), k (A and B), one each of m, n, k, or a size-1 axis
+    /// of one tensor only (e.g. a head axis of one before a reshape); the sizes of those are
+    /// for the rule to check. Returns the kernel and the size-1 axes per input.
+    fn from_axes(op: &EinSum) -> Option<(Self, [Vec<usize>; 2])> {
+        let rank = op.axes.rank(InOut::Out(0));
+        let (mut m, mut n, mut k) = (None, None, None);
+        let (mut batch, mut single) = (Vec::new(), [Vec::new(), Vec::new()]);
+        for axis in op.axes.iter_all_axes() {
+            let one = |positions: &TVec<usize>| match positions.len() {
+                0 => Some(None),
+                1 => Some(Some(positions[0])),
+                _ => None,
+            };
+            let (pa, pb, pc) = (one(&axis.inputs[0])?, one(&axis.inputs[1])?, one(&axis.outputs[0])?);
+            match (pa, pb, pc) {
+                (Some(i), Some(j), Some(o)) => batch.push((i, j, o)),
+                (Some(i), None, Some(o)) if m.is_none() => m = Some((i, o)),
+                (None, Some(j), Some(o)) if n.is_none() => n = Some((j, o)),
+                (Some(i), Some(j), None) if k.is_none() => k = Some((i, j)),
+                (Some(i), None, None) => single[0].push(i),
+                (None, Some(j), None) => single[1].push(j),
+                (None, None, Some(_)) => {} // a size-1 output axis: left at 1 in the output shape
+                _ => return None,
+            }
+        }
+        let ((ma, mc), (nb, nc), (ka, kb)) = (m?, n?, k?);
+        batch.sort_by_key(|&(_, _, o)| o);
+        let kernel = Self {
+            a: MatrixAxes { batch: batch.iter().map(|t| t.0).collect(), rows: ma, cols: ka },
+            b: MatrixAxes { batch: batch.iter().map(|t| t.1).collect(), rows: kb, cols: nb },
+            c: MatrixAxes { batch: batch.iter().map(|t| t.2).collect(), rows: mc, cols: nc },
+            rank,
+        };
+        Some((kernel, single))
+    }
+
+    fn output_shape<D: Clone + From<usize>>(&self, a: &[D], b: &[D]) -> Vec<D> {
+        let mut shape = vec![D::from(1); self.rank];
+        for (&o, &i) in self.c.batch.iter().zip(&self.a.batch) {
+            shape[o] = a[i].clone();
+        }
+        shape[self.c.rows] = a[self.a.rows].clone();
+        shape[self.c.cols] = b[self.b.cols].clone();
+        shape
+    }
+}
+
+/// Row-major strides of a shape.
+fn strides(shape: &[usize]) -> Vec<usize> {
+    let mut strides = vec![1; shape.len()];
+    for i in (0..shape.len().saturating_sub(1)).rev() {
+        strides[i] = strides[i + 1] * shape[i + 1];
+    }
+    strides
+}
+
+impl Op for BatchedMatMul {
+    fn name(&self) -> StaticName {
+        "FaerBatchedMatMul".into()
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for BatchedMatMul {
+    not_out_of_plan!();
+
+    fn eval(&self, _: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let (a, b) = (inputs[0].try_as_plain_ram()?, inputs[1].try_as_plain_ram()?);
+        let (a, b) = (a.as_slice::<f32>()?, b.as_slice::<f32>()?);
+        let (sa, sb) = (inputs[0].shape(), inputs[1].shape());
+        let shape = self.output_shape(sa, sb);
+        let mut out = Tensor::zero::<f32>(&shape)?;
+        let (ta, tb, tc) = (strides(sa), strides(sb), strides(&shape));
+        let (m, k, n) = (sa[self.a.rows], sa[self.a.cols], sb[self.b.cols]);
+        let batches: usize = self.a.batch.iter().map(|&i| sa[i]).product();
+        // An address, not a pointer, so the closure can go to tract's pool (Send).
+        let c = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
+        let run = |par: faer::Par| {
+            for index in 0..batches {
+                // The batch multi-index, last axis fastest, as offsets into A, B and C.
+                let (mut rest, mut oa, mut ob, mut oc) = (index, 0, 0, 0);
+                for ((&i, &j), &o) in self.a.batch.iter().zip(&self.b.batch).zip(&self.c.batch).rev() {
+                    let at = rest % sa[i];
+                    rest /= sa[i];
+                    (oa, ob, oc) = (oa + at * ta[i], ob + at * tb[j], oc + at * tc[o]);
+                }
+                // SAFETY: each view lies inside its buffer (offsets and strides come from
+                // the buffers' own shapes), and the output views of different batches are
+                // disjoint.
+                unsafe {
+                    let lhs = faer::MatRef::<f32>::from_raw_parts(
+                        a.as_ptr().add(oa),
+                        m,
+                        k,
+                        ta[self.a.rows] as isize,
+                        ta[self.a.cols] as isize,
+                    );
+                    let rhs = faer::MatRef::<f32>::from_raw_parts(
+                        b.as_ptr().add(ob),
+                        k,
+                        n,
+                        tb[self.b.rows] as isize,
+                        tb[self.b.cols] as isize,
+                    );
+                    let dst = faer::MatMut::<f32>::from_raw_parts_mut(
+                        (c as *mut f32).add(oc),
+                        m,
+                        n,
+                        tc[self.c.rows] as isize,
+                        tc[self.c.cols] as isize,
+                    );
+                    faer::linalg::matmul::matmul(dst, faer::Accum::Replace, lhs, rhs, 1.0, par);
+                }
+            }
+        };
+        match tract_linalg::multithread::current_tract_executor() {
+            tract_linalg::multithread::Executor::MultiThread(pool) => {
+                let threads = pool.current_num_threads();
+                pool.install(|| run(faer::Par::rayon(threads)))
+            }
+            _ => run(faer::Par::Seq),
+        }
+        Ok(tvec!(out.into_tvalue()))
+    }
+}
+
+impl TypedOp for BatchedMatMul {
+    as_op!();
+
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let shape = self.output_shape(&inputs[0].shape.to_tvec(), &inputs[1].shape.to_tvec());
+        Ok(tvec!(f32::fact(shape)))
+    }
+}
