@@ -3,7 +3,8 @@
 //! runtime carries them. `MAN_TRACT_KERNELS=off` builds plans without them.
 //!
 //! - `BatchedMatMul`: an EinSum `[b…, m, k] · [b…, k, n] → [b…, m, n]` whose two operands are
-//!   both run-time values (attention's q·kᵀ and probabilities·v). tract packs such operands on
+//!   both run-time values (attention's q·kᵀ and probabilities·v, the scaling-form Sinkhorn's
+//!   matrix-vector products). tract packs such operands on
 //!   every call; faer's GEMM reads them with their strides as they are, so a transposed
 //!   operand (kᵀ) costs no copy. It runs on tract's own thread pool.
 
@@ -22,12 +23,23 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
     Rewriter::<()>::default().with_rule_for::<EinSum>("faer-batched-matmul", batched_matmul_rule).rewrite(&(), model)
 }
 
-/// Where an operand's batch axes and its two matrix axes are.
+/// Where an operand's batch axes and its two matrix axes are; a matrix axis the operand
+/// does not have is of size 1 (a matrix-vector product: the Sinkhorn's uᵀ·K and K·v).
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 struct MatrixAxes {
     batch: Vec<usize>,
-    rows: usize,
-    cols: usize,
+    rows: Option<usize>,
+    cols: Option<usize>,
+}
+
+impl MatrixAxes {
+    fn size(axis: Option<usize>, shape: &[usize]) -> usize {
+        axis.map_or(1, |a| shape[a])
+    }
+
+    fn stride(axis: Option<usize>, strides: &[usize]) -> isize {
+        axis.map_or(1, |a| strides[a] as isize)
+    }
 }
 
 /// C = A · B batched over shared leading axes, f32.
@@ -57,10 +69,11 @@ fn batched_matmul_rule(
     // Batch axes must agree in size (no broadcasting), axes of one tensor only be of size 1,
     // and every size be known.
     let (a, b) = (facts[0].shape.as_concrete(), facts[1].shape.as_concrete());
-    let (Some(a), Some(b)) = (a, b) else { return Ok(None) };
+    let (Some(a), Some(b)) = (a.map(<[usize]>::to_vec), b.map(<[usize]>::to_vec)) else { return Ok(None) };
     let batch_differs = kernel.a.batch.iter().zip(&kernel.b.batch).any(|(&i, &j)| a[i] != b[j]);
     let singles_are_one = single[0].iter().all(|&i| a[i] == 1) && single[1].iter().all(|&j| b[j] == 1);
-    if batch_differs || !singles_are_one || a[kernel.a.cols] != b[kernel.b.rows] {
+    let k_differs = MatrixAxes::size(kernel.a.cols, &a) != MatrixAxes::size(kernel.b.rows, &b);
+    if batch_differs || !singles_are_one || k_differs {
         return Ok(None);
     }
     Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?))
@@ -74,7 +87,7 @@ impl BatchedMatMul {
     fn from_axes(op: &EinSum) -> Option<(Self, [Vec<usize>; 2])> {
         let rank = op.axes.rank(InOut::Out(0));
         let (mut m, mut n, mut k) = (None, None, None);
-        let (mut batch, mut single) = (Vec::new(), [Vec::new(), Vec::new()]);
+        let (mut batch, mut single, mut output_only) = (Vec::new(), [Vec::new(), Vec::new()], Vec::new());
         for axis in op.axes.iter_all_axes() {
             let one = |positions: &TVec<usize>| match positions.len() {
                 0 => Some(None),
@@ -84,21 +97,25 @@ impl BatchedMatMul {
             let (pa, pb, pc) = (one(&axis.inputs[0])?, one(&axis.inputs[1])?, one(&axis.outputs[0])?);
             match (pa, pb, pc) {
                 (Some(i), Some(j), Some(o)) => batch.push((i, j, o)),
-                (Some(i), None, Some(o)) if m.is_none() => m = Some((i, o)),
-                (None, Some(j), Some(o)) if n.is_none() => n = Some((j, o)),
+                (Some(i), None, Some(o)) if m.is_none() => m = Some((Some(i), o)),
+                (None, Some(j), Some(o)) if n.is_none() => n = Some((Some(j), o)),
                 (Some(i), Some(j), None) if k.is_none() => k = Some((i, j)),
                 (Some(i), None, None) => single[0].push(i),
                 (None, Some(j), None) => single[1].push(j),
-                (None, None, Some(_)) => {} // a size-1 output axis: left at 1 in the output shape
+                (None, None, Some(o)) => output_only.push(o),
                 _ => return None,
             }
         }
+        // An output axis of size 1 in neither operand stands for a missing m or n.
+        let mut output_only = output_only.into_iter();
+        let m = m.or_else(|| output_only.next().map(|o| (None, o)));
+        let n = n.or_else(|| output_only.next().map(|o| (None, o)));
         let ((ma, mc), (nb, nc), (ka, kb)) = (m?, n?, k?);
         batch.sort_by_key(|&(_, _, o)| o);
         let kernel = Self {
-            a: MatrixAxes { batch: batch.iter().map(|t| t.0).collect(), rows: ma, cols: ka },
-            b: MatrixAxes { batch: batch.iter().map(|t| t.1).collect(), rows: kb, cols: nb },
-            c: MatrixAxes { batch: batch.iter().map(|t| t.2).collect(), rows: mc, cols: nc },
+            a: MatrixAxes { batch: batch.iter().map(|t| t.0).collect(), rows: ma, cols: Some(ka) },
+            b: MatrixAxes { batch: batch.iter().map(|t| t.1).collect(), rows: Some(kb), cols: nb },
+            c: MatrixAxes { batch: batch.iter().map(|t| t.2).collect(), rows: Some(mc), cols: Some(nc) },
             rank,
         };
         Some((kernel, single))
@@ -109,8 +126,9 @@ impl BatchedMatMul {
         for (&o, &i) in self.c.batch.iter().zip(&self.a.batch) {
             shape[o] = a[i].clone();
         }
-        shape[self.c.rows] = a[self.a.rows].clone();
-        shape[self.c.cols] = b[self.b.cols].clone();
+        let (rows, cols) = (self.c.rows.expect("C has its rows"), self.c.cols.expect("C has its columns"));
+        shape[rows] = self.a.rows.map_or(D::from(1), |r| a[r].clone());
+        shape[cols] = self.b.cols.map_or(D::from(1), |c| b[c].clone());
         shape
     }
 }
@@ -142,7 +160,8 @@ impl EvalOp for BatchedMatMul {
         let shape = self.output_shape(sa, sb);
         let mut out = Tensor::zero::<f32>(&shape)?;
         let (ta, tb, tc) = (strides(sa), strides(sb), strides(&shape));
-        let (m, k, n) = (sa[self.a.rows], sa[self.a.cols], sb[self.b.cols]);
+        let (m, k, n) =
+            (MatrixAxes::size(self.a.rows, sa), MatrixAxes::size(self.a.cols, sa), MatrixAxes::size(self.b.cols, sb));
         let batches: usize = self.a.batch.iter().map(|&i| sa[i]).product();
         // An address, not a pointer, so the closure can go to tract's pool (Send).
         let c = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
@@ -163,22 +182,22 @@ impl EvalOp for BatchedMatMul {
                         a.as_ptr().add(oa),
                         m,
                         k,
-                        ta[self.a.rows] as isize,
-                        ta[self.a.cols] as isize,
+                        MatrixAxes::stride(self.a.rows, &ta),
+                        MatrixAxes::stride(self.a.cols, &ta),
                     );
                     let rhs = faer::MatRef::<f32>::from_raw_parts(
                         b.as_ptr().add(ob),
                         k,
                         n,
-                        tb[self.b.rows] as isize,
-                        tb[self.b.cols] as isize,
+                        MatrixAxes::stride(self.b.rows, &tb),
+                        MatrixAxes::stride(self.b.cols, &tb),
                     );
                     let dst = faer::MatMut::<f32>::from_raw_parts_mut(
                         (c as *mut f32).add(oc),
                         m,
                         n,
-                        tc[self.c.rows] as isize,
-                        tc[self.c.cols] as isize,
+                        MatrixAxes::stride(self.c.rows, &tc),
+                        MatrixAxes::stride(self.c.cols, &tc),
                     );
                     faer::linalg::matmul::matmul(dst, faer::Accum::Replace, lhs, rhs, 1.0, par);
                 }
