@@ -57,7 +57,7 @@ pub struct Row {
     pub iterations: usize,
     #[serde(serialize_with = "by_name")]
     pub runtime: RuntimeKind,
-    /// tract with our faer kernels (always true for onnxruntime, which has its own).
+    /// tract with our faer kernels (`src/runtime/kernels.rs`; never for onnxruntime).
     pub kernels: bool,
     pub keypoints: usize,
     pub image: Option<[usize; 2]>,
@@ -183,9 +183,9 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                         if iterations == 1 && form == SinkhornForm::Log {
                             continue;
                         }
-                        // tract also without our kernels, side by side, in the main configuration.
+                        // tract also with our kernels, side by side, in the main configuration.
                         let both = runtime == RuntimeKind::Tract && form == scaling && iterations > 1;
-                        for kernels in [true, false].into_iter().take(if both { 2 } else { 1 }) {
+                        for kernels in [false, true].into_iter().take(if both { 2 } else { 1 }) {
                             let case =
                                 Case { weights: &weights, preset: &arms_preset, form, iterations, runtime, kernels };
                             let model = case.model(GraphKind::Matcher, options.threads)?.into_matcher()?;
@@ -194,7 +194,7 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                                     "matcher {arms_preset} {} {} {k}{}",
                                     form,
                                     runtime,
-                                    if kernels { "" } else { " (kernels off)" }
+                                    if kernels { " (faer kernels)" } else { "" }
                                 ));
                                 let kp = [keypoints(k, (640, 480), &mut rng), keypoints(k, (640, 480), &mut rng)];
                                 let desc: Vec<f32> = (0..k * d).map(|_| rng.random_range(-1.0..1.0)).collect();
@@ -215,7 +215,7 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                     form: scaling,
                     iterations: options.iterations,
                     runtime,
-                    kernels: true,
+                    kernels: false,
                 };
                 let model = case.model(GraphKind::Full, options.threads)?.into_full()?;
                 let k = 1024;
@@ -254,7 +254,7 @@ fn backbones(options: &BenchOptions, rng: &mut ChaCha8Rng, progress: &dyn Fn(&st
     for (name, weights) in &cases {
         for &runtime in &options.runtimes {
             let scaling = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };
-            let case = Case { weights, preset: name, form: scaling, iterations: 1, runtime, kernels: true };
+            let case = Case { weights, preset: name, form: scaling, iterations: 1, runtime, kernels: false };
             let model = case.model(GraphKind::Backbone, options.threads)?.into_backbone()?;
             for &(w, h) in &options.images {
                 progress(&format!("backbone {name} {} {w}x{h}", runtime));
@@ -281,7 +281,7 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
             })
             .map(|r| r.time.median_ms)
     };
-    let find = |preset: &str, form, runtime, iterations, k| find_with(preset, form, runtime, iterations, k, true);
+    let find = |preset: &str, form, runtime, iterations, k| find_with(preset, form, runtime, iterations, k, false);
     let scaling = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };
     let (tract, ort) = (RuntimeKind::Tract, RuntimeKind::Ort);
     let t = options.iterations;
@@ -330,14 +330,14 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
                 format!("{preset} tract/ort, multi, scaling, {k} kp"),
                 multi_s.zip(find(preset, scaling, ort, t, k)).map(|(a, b)| a / b),
             );
-            let off = find_with(preset, scaling, tract, t, k, false);
+            let faer = find_with(preset, scaling, tract, t, k, true);
             push(
-                format!("{preset} tract kernels on/off, multi, scaling, {k} kp"),
-                multi_s.zip(off).map(|(a, b)| a / b),
+                format!("{preset} tract with/without faer kernels, multi, scaling, {k} kp"),
+                faer.zip(multi_s).map(|(a, b)| a / b),
             );
             push(
-                format!("{preset} tract (kernels off)/ort, multi, scaling, {k} kp"),
-                off.zip(find(preset, scaling, ort, t, k)).map(|(a, b)| a / b),
+                format!("{preset} tract with faer kernels/ort, multi, scaling, {k} kp"),
+                faer.zip(find(preset, scaling, ort, t, k)).map(|(a, b)| a / b),
             );
             push(
                 format!("{preset} log/scaling Sinkhorn, tract, multi, {k} kp"),
@@ -383,7 +383,7 @@ pub fn profile(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<Vec<Pr
         let weights = Weights::init(&ModelConfig::preset(preset)?, 0)?;
         let case = Case {
             weights: &weights,
-            kernels: true,
+            kernels: crate::runtime::kernels::enabled(),
             preset,
             form: SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK },
             iterations: options.iterations,
@@ -470,7 +470,7 @@ pub fn profile_table(profiles: &[Profile]) -> String {
 /// The report as a table.
 pub fn table(report: &BenchReport) -> String {
     let mut s = format!(
-        "threads {}, faer sgemm 1024³: {:.1} GFLOP/s (rt tract/off: tract without our kernels)\n\n{:<8} {:<22} {:<6} {:<11} {:>5} {:<9} {:>6} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8} {:>8}\n",
+        "threads {}, faer sgemm 1024³: {:.1} GFLOP/s (rt tract+faer: tract with our faer kernels)\n\n{:<8} {:<22} {:<6} {:<11} {:>5} {:<10} {:>6} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8} {:>8}\n",
         report.threads,
         report.sgemm_gflops_per_s,
         "graph",
@@ -491,13 +491,13 @@ pub fn table(report: &BenchReport) -> String {
     for r in &report.rows {
         let image = r.image.map(|[w, h]| format!("{w}x{h}")).unwrap_or_else(|| "-".into());
         s.push_str(&format!(
-            "{:<8} {:<22} {:<6} {:<11} {:>5} {:<9} {:>6} {:>10} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>8.2} {:>8.1}\n",
+            "{:<8} {:<22} {:<6} {:<11} {:>5} {:<10} {:>6} {:>10} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>8.2} {:>8.1}\n",
             r.graph,
             r.preset,
             r.arms,
             r.sinkhorn,
             r.iterations,
-            if r.kernels { r.runtime.to_string() } else { "tract/off".into() },
+            if r.kernels { "tract+faer".into() } else { r.runtime.to_string() },
             r.keypoints,
             image,
             r.time.first_ms,

@@ -1,6 +1,8 @@
 //! tract ops of our own, backed by faer, swapped into tract's typed model by rewrite rules
 //! before tract optimises it: the exported `.onnx` stays portable, and only the pure-Rust
-//! runtime carries them. `MAN_TRACT_KERNELS=off` builds plans without them.
+//! runtime carries them. They are off unless `MAN_TRACT_KERNELS=on` (or
+//! `Model::with_tract_kernels(true)`): measured side by side in `man bench`, they are not yet
+//! faster than tract's own kernels (see the README's Performance section).
 //!
 //! - `BatchedMatMul`: an EinSum `[b…, m, k] · [b…, k, n] → [b…, m, n]` whose two operands are
 //!   both run-time values (attention's q·kᵀ and probabilities·v, the scaling-form Sinkhorn's
@@ -13,9 +15,9 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::model::Rewriter;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 
-/// Whether plans get our kernels: on unless `MAN_TRACT_KERNELS=off`.
+/// Whether plans get our kernels by default: only with `MAN_TRACT_KERNELS=on`.
 pub fn enabled() -> bool {
-    std::env::var("MAN_TRACT_KERNELS").map_or(true, |v| v != "off")
+    std::env::var("MAN_TRACT_KERNELS").is_ok_and(|v| v == "on")
 }
 
 /// Replaces every op our kernels do better in `model` (decluttered, concrete shapes).

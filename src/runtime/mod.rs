@@ -181,8 +181,8 @@ fn describe(proto: &pb::ModelProto, origin: &str) -> Result<(GraphKind, ModelCon
 }
 
 impl Model {
-    /// With tract, builds plans with (`true`, the default unless `MAN_TRACT_KERNELS=off`) or
-    /// without our faer kernels; other runtimes are unaffected.
+    /// With tract, builds plans with or without (the default, unless `MAN_TRACT_KERNELS=on`)
+    /// our faer kernels; other runtimes are unaffected.
     pub fn with_tract_kernels(mut self, on: bool) -> Self {
         #[allow(irrefutable_let_patterns)] // tract is the only backend without `--features ort`
         if let Backend::Tract(engine) = &mut self.engine {
