@@ -21,7 +21,7 @@ use man::import::alike::{self, MatcherSource};
 use man::limits::{Limits, MAX_THREADS};
 use man::output::{check_outputs, write_atomic};
 use man::pipeline::{load_model, match_files, KeypointSource, ModelSource};
-use man::runtime::RuntimeKind;
+use man::runtime::{BackboneGraph, RuntimeKind};
 use man::sfm::colmap::{write_database, CameraModel, DatabaseOptions};
 use man::sfm::features::{Extractor, KeypointFiles};
 use man::sfm::h5::H5File;
@@ -349,6 +349,31 @@ impl RunArgs {
         self.model.as_deref().map_or(ModelSource::Default, ModelSource::Dir)
     }
 
+    /// γ's graph, single-threaded (one image per thread).
+    fn backbone(&self) -> man::Result<BackboneGraph> {
+        load_model(self.source(), GraphKind::Backbone, self.pipeline.runtime, 1, None)?.into_backbone()
+    }
+
+    /// The features of images under `images`, with this run's detector, resize and limits.
+    fn extractor<'a>(
+        &'a self,
+        backbone: &'a BackboneGraph,
+        images: &'a std::path::Path,
+        keypoint_files: Option<KeypointFiles>,
+        half: bool,
+    ) -> man::Result<Extractor<'a>> {
+        let pipeline = &self.pipeline;
+        Ok(Extractor {
+            backbone,
+            images,
+            keypoints: pipeline.detector().resolve(&self.source(), pipeline.runtime, 1)?,
+            keypoint_files,
+            resize: pipeline.resize,
+            limits: pipeline.limits(),
+            half,
+        })
+    }
+
     /// One item per thread, each on a single-threaded runtime.
     fn options(&self) -> RunOptions {
         RunOptions { jobs: self.pipeline.threads, save_every: self.save_every }
@@ -571,17 +596,8 @@ fn run(cli: Cli) -> man::Result<()> {
             inputs.extend(run.model.as_deref());
             check_outputs(&inputs, &[("-o", &out)])?;
             let names = run.shard.select(&collection.names()?);
-            let (source, pipeline) = (run.source(), &run.pipeline);
-            let backbone = load_model(source, GraphKind::Backbone, pipeline.runtime, 1, None)?.into_backbone()?;
-            let extractor = Extractor {
-                backbone: &backbone,
-                images: &collection.images,
-                keypoints: pipeline.detector().resolve(&source, pipeline.runtime, 1)?,
-                keypoint_files: keypoints.map(KeypointFiles),
-                resize: pipeline.resize,
-                limits: pipeline.limits(),
-                half,
-            };
+            let backbone = run.backbone()?;
+            let extractor = run.extractor(&backbone, &collection.images, keypoints.map(KeypointFiles), half)?;
             let mut file = H5File::open(&out)?;
             extractor.check_resumable(&file, &out)?;
             let summary = jobs::run(
@@ -606,20 +622,9 @@ fn run(cli: Cli) -> man::Result<()> {
             let (stored, origin) = match (&features, &images) {
                 (Some(path), _) => (H5File::open(path)?, path.clone()),
                 (None, Some(dir)) => {
-                    let backbone =
-                        load_model(source, GraphKind::Backbone, pipeline.runtime, 1, None)?.into_backbone()?;
-                    let extractor = Extractor {
-                        backbone: &backbone,
-                        images: dir,
-                        keypoints: pipeline.detector().resolve(&source, pipeline.runtime, 1)?,
-                        keypoint_files: None,
-                        resize: pipeline.resize,
-                        limits: pipeline.limits(),
-                        half: false,
-                    };
-                    let mut names: Vec<String> = list.iter().flat_map(|(a, b)| [a.clone(), b.clone()]).collect();
-                    names.sort();
-                    names.dedup();
+                    let backbone = run.backbone()?;
+                    let extractor = run.extractor(&backbone, dir, None, false)?;
+                    let names: Vec<String> = man::sfm::pairs::images_of(&list).into_iter().map(String::from).collect();
                     let mut file = H5File::default();
                     jobs::run(
                         &names,

@@ -228,11 +228,8 @@ pub fn prepare_pair(
         KeypointSource::Files(files) => files.map(Some),
         _ => [None, None],
     };
-    let mut prepared = Vec::new();
-    for (path, file) in images.iter().zip(files) {
-        prepared.push(prepare_image(path, file, channels, keypoints, resize, limits)?);
-    }
-    let [a, b]: [PreparedImage; 2] = prepared.try_into().map_err(|_| ()).expect("two images");
+    let prepare = |i: usize| prepare_image(images[i], files[i], channels, keypoints, resize, limits);
+    let [a, b] = [prepare(0)?, prepare(1)?];
     let timings =
         Timings { load_ms: a.load_ms + b.load_ms, keypoints_ms: a.keypoints_ms + b.keypoints_ms, match_ms: 0.0 };
     Ok(PreparedPair {

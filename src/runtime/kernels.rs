@@ -39,8 +39,8 @@ impl MatrixAxes {
         axis.map_or(1, |a| shape[a])
     }
 
-    fn stride(axis: Option<usize>, strides: &[usize]) -> isize {
-        axis.map_or(1, |a| strides[a] as isize)
+    fn stride(axis: Option<usize>, strides: &[isize]) -> isize {
+        axis.map_or(1, |a| strides[a])
     }
 }
 
@@ -135,15 +135,6 @@ impl BatchedMatMul {
     }
 }
 
-/// Row-major strides of a shape.
-fn strides(shape: &[usize]) -> Vec<usize> {
-    let mut strides = vec![1; shape.len()];
-    for i in (0..shape.len().saturating_sub(1)).rev() {
-        strides[i] = strides[i + 1] * shape[i + 1];
-    }
-    strides
-}
-
 impl Op for BatchedMatMul {
     fn name(&self) -> StaticName {
         "FaerBatchedMatMul".into()
@@ -161,7 +152,7 @@ impl EvalOp for BatchedMatMul {
         let (sa, sb) = (inputs[0].shape(), inputs[1].shape());
         let shape = self.output_shape(sa, sb);
         let mut out = Tensor::zero::<f32>(&shape)?;
-        let (ta, tb, tc) = (strides(sa), strides(sb), strides(&shape));
+        let (ta, tb, tc) = (inputs[0].strides(), inputs[1].strides(), out.strides().to_vec());
         let (m, k, n) =
             (MatrixAxes::size(self.a.rows, sa), MatrixAxes::size(self.a.cols, sa), MatrixAxes::size(self.b.cols, sb));
         let batches: usize = self.a.batch.iter().map(|&i| sa[i]).product();
@@ -172,30 +163,30 @@ impl EvalOp for BatchedMatMul {
                 // The batch multi-index, last axis fastest, as offsets into A, B and C.
                 let (mut rest, mut oa, mut ob, mut oc) = (index, 0, 0, 0);
                 for ((&i, &j), &o) in self.a.batch.iter().zip(&self.b.batch).zip(&self.c.batch).rev() {
-                    let at = rest % sa[i];
+                    let at = (rest % sa[i]) as isize;
                     rest /= sa[i];
                     (oa, ob, oc) = (oa + at * ta[i], ob + at * tb[j], oc + at * tc[o]);
                 }
-                // SAFETY: each view lies inside its buffer (offsets and strides come from
-                // the buffers' own shapes), and the output views of different batches are
+                // SAFETY: each view lies inside its buffer (offsets and strides are the
+                // tensors' own), and the output views of different batches are
                 // disjoint.
                 unsafe {
                     let lhs = faer::MatRef::<f32>::from_raw_parts(
-                        a.as_ptr().add(oa),
+                        a.as_ptr().offset(oa),
                         m,
                         k,
-                        MatrixAxes::stride(self.a.rows, &ta),
-                        MatrixAxes::stride(self.a.cols, &ta),
+                        MatrixAxes::stride(self.a.rows, ta),
+                        MatrixAxes::stride(self.a.cols, ta),
                     );
                     let rhs = faer::MatRef::<f32>::from_raw_parts(
-                        b.as_ptr().add(ob),
+                        b.as_ptr().offset(ob),
                         k,
                         n,
-                        MatrixAxes::stride(self.b.rows, &tb),
-                        MatrixAxes::stride(self.b.cols, &tb),
+                        MatrixAxes::stride(self.b.rows, tb),
+                        MatrixAxes::stride(self.b.cols, tb),
                     );
                     let dst = faer::MatMut::<f32>::from_raw_parts_mut(
-                        (c as *mut f32).add(oc),
+                        (c as *mut f32).offset(oc),
                         m,
                         n,
                         MatrixAxes::stride(self.c.rows, &tc),

@@ -198,9 +198,7 @@ pub fn write_database(
     if database.exists() {
         return Err(Error::output(database.display(), "exists: COLMAP databases are written anew, remove it first"));
     }
-    let mut names: Vec<&str> = pairs.iter().flat_map(|(a, b)| [a.as_str(), b.as_str()]).collect();
-    names.sort();
-    names.dedup();
+    let names = super::pairs::images_of(pairs);
     let read = |name: &str| -> Result<Features> {
         let entry = features.0.entries.get(name).ok_or_else(|| {
             Error::data(features.1.display(), format!("no features for `{name}`, which the pairs file names"))
@@ -216,13 +214,14 @@ pub fn write_database(
         let mut db = Connection::open(&tmp).map_err(sql(database))?;
         let tx = db.transaction().map_err(sql(database))?;
         tx.execute_batch(SCHEMA).map_err(sql(database))?;
-        let mut cameras: Vec<(i64, Mat3)> = Vec::new();
+        // Per image: its camera, that camera's (trivial) rig, and the focal prior as K.
+        let mut cameras: Vec<(i64, i64, Mat3)> = Vec::new();
         for (index, (name, f)) in names.iter().zip(&all).enumerate() {
             let (w, h) = (f.image_size.0 as f64, f.image_size.1 as f64);
             let focal = options.focal_factor * w.max(h);
             let k = [[focal, 0.0, w / 2.0], [0.0, focal, h / 2.0], [0.0, 0.0, 1.0]];
-            let camera_id = match (options.single_camera, cameras.first()) {
-                (true, Some(&(id, _))) => id,
+            let (camera_id, rig_id) = match (options.single_camera, cameras.first()) {
+                (true, Some(&(camera, rig, _))) => (camera, rig),
                 _ => {
                     let params = options.camera_model.params(focal, w / 2.0, h / 2.0);
                     tx.execute(
@@ -230,26 +229,19 @@ pub fn write_database(
                         params![options.camera_model.id(), w as i64, h as i64, blob_f64(&params)],
                     )
                     .map_err(sql(database))?;
-                    let id = tx.last_insert_rowid();
-                    tx.execute("INSERT INTO rigs (ref_sensor_id, ref_sensor_type) VALUES (?1, 0)", params![id])
+                    let camera = tx.last_insert_rowid();
+                    tx.execute("INSERT INTO rigs (ref_sensor_id, ref_sensor_type) VALUES (?1, 0)", params![camera])
                         .map_err(sql(database))?;
-                    id
+                    (camera, tx.last_insert_rowid())
                 }
             };
-            cameras.push((camera_id, k));
+            cameras.push((camera_id, rig_id, k));
             let image_id = index as i64 + 1;
             tx.execute(
                 "INSERT INTO images (image_id, name, camera_id) VALUES (?1, ?2, ?3)",
                 params![image_id, name, camera_id],
             )
             .map_err(sql(database))?;
-            let rig_id: i64 = tx
-                .query_row(
-                    "SELECT rig_id FROM rigs WHERE ref_sensor_id = ?1 AND ref_sensor_type = 0",
-                    params![camera_id],
-                    |r| r.get(0),
-                )
-                .map_err(sql(database))?;
             tx.execute("INSERT INTO frames (frame_id, rig_id) VALUES (?1, ?2)", params![image_id, rig_id])
                 .map_err(sql(database))?;
             tx.execute(
@@ -309,7 +301,7 @@ pub fn write_database(
                 let swapped: Vec<[u32; 2]> =
                     pairs_ij.iter().map(|&[i, j]| if swap { [j, i] } else { [i, j] }).collect();
                 let (inliers, config, [f, e, h]) =
-                    verify(&all[first], &all[second], [cameras[first].1, cameras[second].1], &swapped);
+                    verify(&all[first], &all[second], [cameras[first].2, cameras[second].2], &swapped);
                 let identity = [1.0, 0.0, 0.0, 0.0];
                 let data: Vec<u8> = inliers.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
                 tx.execute(

@@ -45,10 +45,7 @@ impl FeatureMatcher<'_> {
 
     /// Checks that every image the pairs name has usable features, before any matching.
     pub fn check(&self, pairs: &[(String, String)]) -> Result<()> {
-        let mut names: Vec<&str> = pairs.iter().flat_map(|(a, b)| [a.as_str(), b.as_str()]).collect();
-        names.sort();
-        names.dedup();
-        names.into_iter().try_for_each(|name| self.features(name).map(|_| ()))
+        super::pairs::images_of(pairs).into_iter().try_for_each(|name| self.features(name).map(|_| ()))
     }
 
     /// The matches entry of one pair.

@@ -106,6 +106,14 @@ pub fn read_pairs(path: &Path) -> Result<Vec<(String, String)>> {
     Ok(pairs)
 }
 
+/// Every image a pairs list names, once each, sorted.
+pub fn images_of(pairs: &[(String, String)]) -> Vec<&str> {
+    let mut names: Vec<&str> = pairs.iter().flat_map(|(a, b)| [a.as_str(), b.as_str()]).collect();
+    names.sort();
+    names.dedup();
+    names
+}
+
 /// Writes pairs as `name0 name1` lines, atomically.
 pub fn write_pairs(path: &Path, pairs: &[(String, String)]) -> Result<()> {
     let text: String = pairs.iter().map(|(a, b)| format!("{a} {b}\n")).collect();
