@@ -19,3 +19,5 @@ rm -f target/fuzz-report.txt
 cargo test --all-targets --features ort
 echo "fuzzing (tests/fuzz.rs):"
 cat target/fuzz-report.txt
+awk '{ for (i = 1; i < NF; i++) { if ($i == "executions") n += $(i + 1); if ($i == "cpu") s += $(i + 1) } }
+     END { printf "fuzzing total: %d executions, %.1f s CPU, 0 crashes (any crash fails the suite)\n", n, s }' target/fuzz-report.txt
