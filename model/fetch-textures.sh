@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Photo textures for `man train`: single photographs bundled in the scikit-image wheel from
 # PyPI (no stereo or multi-view images: those would be evaluation data). Their licenses are
-# listed in model/man-default/MODEL_CARD.md. Usage: bash model/fetch-textures.sh [OUT_DIR]
+# listed in model/man-tiny-generated/MODEL_CARD.md. Usage: bash model/fetch-textures.sh [OUT_DIR]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-target/textures}

@@ -27,8 +27,9 @@ use man::sfm::features::{Extractor, KeypointFiles};
 use man::sfm::h5::H5File;
 use man::sfm::jobs::{self, RunOptions, RunSummary, Shard};
 use man::sfm::matching::{pair_key, FeatureMatcher};
-use man::train::holdout::{write_holdout, write_views};
-use man::train::scene::SceneParams;
+use man::train::holdout::{write_holdout, write_homographic, write_views};
+use man::train::homographic::PhotoPairParams;
+use man::train::scene::{Motion, SceneParams, TexturePool};
 use man::train::trainer::{Event, TrainConfig, Trainer};
 use man::vision::detect::Detector;
 use man::vision::viz::{render, save_png, Colouring};
@@ -173,6 +174,14 @@ enum Command {
         #[arg(long)]
         verify: bool,
     },
+    /// Set a model directory's match threshold (weights.safetensors and config.json), e.g. to
+    /// the one chosen on validation pairs.
+    SetThreshold {
+        /// The model directory.
+        model: PathBuf,
+        /// The new threshold, in (0, 1).
+        threshold: f32,
+    },
     /// Summarise an ONNX file: inputs, outputs, opset, nodes, parameters, embedded config.
     Inspect {
         /// An .onnx file (e.g. from `man export`).
@@ -233,6 +242,23 @@ enum Command {
         /// component, by operator, and the slowest nodes.
         #[arg(long)]
         profile: bool,
+        /// Instead, time the main job as `man match` runs it, stage by stage (decode, detect,
+        /// backbone x2, matcher, full graph, end to end, and the plan building a fresh process
+        /// pays), per runtime, on a generated pair of each `--images` size or on `--pair`.
+        #[arg(long)]
+        pipeline: bool,
+        /// With --pipeline: a real pair to time (comma-separated), at its own size.
+        #[arg(long, value_delimiter = ',', num_args = 1, requires = "pipeline")]
+        pair: Option<Vec<PathBuf>>,
+        /// With --pipeline: the model directory (default: the embedded model).
+        #[arg(long, requires = "pipeline")]
+        model: Option<PathBuf>,
+        /// With --pipeline: keypoints per image.
+        #[arg(long, default_value_t = 1024, requires = "pipeline")]
+        pipeline_keypoints: usize,
+        /// With --pipeline: the keypoint detector.
+        #[arg(long, value_parser = choice::<Detector>(), default_value_t = Detector::Harris, requires = "pipeline")]
+        detector: Detector,
     },
     /// Train a model on generated scenes with the paper's objective (SPEC §6).
     Train {
@@ -265,6 +291,14 @@ enum Command {
         /// structure-from-motion.
         #[arg(long)]
         views: Option<usize>,
+        /// Instead of scene pairs, homographic pairs of the config's validation photographs
+        /// (a frozen-γ config), as Oxford-style sequences NNNN/{img1,img2}.png + H1to2p.
+        #[arg(long, conflicts_with = "views")]
+        homographic: bool,
+        /// Scene pairs with large viewpoint changes (up to 4 m, ±1 rad of roll, 0.5–2× zoom)
+        /// instead of training's small ones: the hold-out a positional shortcut fails.
+        #[arg(long, conflicts_with_all = ["views", "homographic"])]
+        wide: bool,
         /// A stream seed; use one no training run uses.
         #[arg(long, default_value_t = 1_000_003)]
         seed: u64,
@@ -752,7 +786,37 @@ fn run(cli: Cli) -> man::Result<()> {
             backbones_only,
             json,
             profile,
+            pipeline,
+            pair,
+            model,
+            pipeline_keypoints,
+            detector,
         } => {
+            let progress = |case: &str| eprintln!("bench: {case}");
+            if pipeline {
+                let pair = match pair.as_deref() {
+                    None => None,
+                    Some([a, b]) => Some([a.clone(), b.clone()]),
+                    Some(_) => return Err(man::Error::Argument("--pair takes two images, A,B".into())),
+                };
+                let options = man::bench::pipeline::PipelineOptions {
+                    model,
+                    images,
+                    pair,
+                    keypoints: pipeline_keypoints,
+                    detector,
+                    repeats,
+                    threads,
+                    runtimes,
+                };
+                let report = man::bench::pipeline::run(&options, &progress)?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&report).expect("serialisable"));
+                } else {
+                    print!("{}", man::bench::pipeline::table(&report));
+                }
+                return Ok(());
+            }
             let options = man::bench::BenchOptions {
                 presets,
                 keypoints,
@@ -764,7 +828,6 @@ fn run(cli: Cli) -> man::Result<()> {
                 alike: alike.into_iter().filter(|v| v != "none").collect(),
                 backbones_only,
             };
-            let progress = |case: &str| eprintln!("bench: {case}");
             if profile {
                 let profiles = man::bench::profile(&options, &progress)?;
                 if json {
@@ -804,19 +867,46 @@ fn run(cli: Cli) -> man::Result<()> {
         Command::Train { config, steps, out, resume, minutes } => {
             train(&config, steps as usize, &out, resume, minutes)?
         }
-        Command::Generate { config, pairs, views, seed, out } => {
-            let config = TrainConfig::load(&config)?;
+        Command::Generate { config, pairs, views, homographic, wide, seed, out } => {
+            let path = config;
+            let config = TrainConfig::load(&path)?;
             let params = SceneParams { width: config.image_width, height: config.image_height };
+            // A frozen-γ config trains on photographs, not scenes: its scenes are textured
+            // with its validation photographs, which training never sees.
+            let validation_photos = config.frozen.as_ref().map(man::train::frozen::validation_photos).transpose()?;
+            if homographic {
+                let photos = validation_photos.ok_or_else(|| {
+                    man::Error::config(path.display(), "--homographic draws from a frozen-γ config's photographs")
+                })?;
+                let params = PhotoPairParams::new(config.image_width, config.image_height);
+                write_homographic(&out, &photos, &params, seed, pairs)?;
+                println!("wrote {pairs} homographic pairs to {} (NNNN/img1, img2, H1to2p)", out.display());
+                return Ok(());
+            }
+            let textures = match validation_photos {
+                Some(photos) => {
+                    TexturePool::new(photos.iter().map(|p| p.gray().into_owned()).collect(), 0, config.seed)
+                }
+                None => config.texture_pool()?,
+            };
             match views {
                 Some(views) => {
-                    write_views(&out, &params, &config.texture_pool()?, seed, views)?;
+                    write_views(&out, &params, &textures, seed, views)?;
                     println!("wrote {views} views of one scene to {} (images/, cameras.json)", out.display());
                 }
                 None => {
-                    write_holdout(&out, &params, &config.texture_pool()?, seed, pairs)?;
+                    let motion = if wide { Motion::Wide } else { Motion::Small };
+                    write_holdout(&out, &params, &textures, seed, pairs, motion)?;
                     println!("wrote {pairs} pairs to {} (pairs.txt, images/)", out.display());
                 }
             }
+        }
+        Command::SetThreshold { model, threshold } => {
+            let mut weights = load_model_dir(&model)?;
+            weights.set_match_threshold(threshold)?;
+            weights.save(&model.join(man::weights::WEIGHTS_FILE))?;
+            write_atomic(&model.join(man::weights::CONFIG_FILE), weights.config.to_json().as_bytes())?;
+            println!("{}: match threshold {threshold}", model.display());
         }
         Command::Inspect { file } => {
             let bytes = std::fs::read(&file).map_err(|e| man::Error::io(&file, e))?;

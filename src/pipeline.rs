@@ -105,6 +105,28 @@ impl KeypointSource<'_> {
     }
 }
 
+impl KeypointSource<'_> {
+    /// The keypoints a detector or score map finds in `image`, and the score map's value at
+    /// each where the source is one.
+    pub fn detect(&self, image: &Image) -> Result<(Vec<[f32; 2]>, Option<Vec<f32>>)> {
+        match self {
+            KeypointSource::Files(_) => Err(Error::Argument("keypoint files are read, not detected".into())),
+            KeypointSource::Detector { detector, max_keypoints } => {
+                Ok((detect(image, *detector, *max_keypoints)?, None))
+            }
+            KeypointSource::ScoreMap { backbone, max_keypoints } => {
+                let score = backbone.dense(image)?.score;
+                let score = score.ok_or_else(|| Error::runtime("the backbone graph", "gave no score map"))?;
+                let (w, h) = (image.width, image.height);
+                let points = score_map_keypoints(&score, (w, h), *max_keypoints)?;
+                let at = |p: &[f32; 2]| score[p[1].round() as usize * w + p[0].round() as usize];
+                let values = points.iter().map(at).collect();
+                Ok((points, Some(values)))
+            }
+        }
+    }
+}
+
 /// Timings of one pair, in milliseconds.
 #[derive(Clone, Copy, Debug, Default, Serialize)]
 pub struct Timings {
@@ -190,18 +212,7 @@ pub fn prepare_image(
         (None, KeypointSource::Files(_)) => {
             return Err(Error::Argument(format!("{name}: keypoint files are given per image, and this one has none")));
         }
-        (None, KeypointSource::Detector { detector, max_keypoints }) => {
-            (detect(&resized.image, *detector, *max_keypoints)?, None)
-        }
-        (None, KeypointSource::ScoreMap { backbone, max_keypoints }) => {
-            let score = backbone.dense(&resized.image)?.score;
-            let score = score.ok_or_else(|| Error::runtime("the backbone graph", "gave no score map"))?;
-            let (w, h) = (resized.image.width, resized.image.height);
-            let points = score_map_keypoints(&score, (w, h), *max_keypoints)?;
-            let at = |p: &[f32; 2]| score[p[1].round() as usize * w + p[0].round() as usize];
-            let values = points.iter().map(at).collect();
-            (points, Some(values))
-        }
+        (None, source) => source.detect(&resized.image)?,
     };
     let keypoints = points.iter().map(|&p| resized.to_original(p)).collect();
     Ok(PreparedImage {

@@ -264,7 +264,7 @@ fn train_generate_and_eval_from_the_command_line() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let mut config: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(repo("model/train/man-default.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(repo("model/train/man-tiny-generated.json")).unwrap()).unwrap();
     for (key, value) in [
         ("image_width", serde_json::json!(64)),
         ("image_height", serde_json::json!(48)),
@@ -346,7 +346,7 @@ fn hostile_and_careless_inputs_fail_clearly_and_lose_nothing() {
     let typo = dir.path().join("typo.csv");
     std::fs::write(&typo, "1O,10\n").unwrap();
     let mut huge_scene: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(repo("model/train/man-default.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(repo("model/train/man-tiny-generated.json")).unwrap()).unwrap();
     huge_scene["image_width"] = serde_json::json!(100_000);
     huge_scene["image_height"] = serde_json::json!(100_000);
     let huge_scene_path = dir.path().join("huge-scene.json");

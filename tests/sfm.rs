@@ -54,7 +54,11 @@ fn hloc_reads_and_colmap_reconstructs_what_the_collection_commands_write() {
     assert_eq!(first["image_size"], serde_json::json!([320, 240]));
     let n = first["keypoints"].as_array().unwrap().len();
     assert!(n > 100, "{n} keypoints");
-    assert_eq!(first["descriptor_shape"], serde_json::json!([64, n]));
+    let dim = man::weights::Weights::from_safetensors(man::pipeline::DEFAULT_WEIGHTS, "default")
+        .unwrap()
+        .config
+        .descriptor_dim;
+    assert_eq!(first["descriptor_shape"], serde_json::json!([dim, n]));
     assert!(first["descriptor_norms"].as_array().unwrap().iter().all(|v| (v.as_f64().unwrap() - 1.0).abs() < 1e-4));
     // --half writes hloc's float16 features.
     let half = d.join("half.h5");

@@ -84,6 +84,14 @@ pub enum RuntimeKind {
 
 named_choices!(RuntimeKind, "runtime", { Tract => "tract", Ort => "ort" });
 
+/// onnxruntime's graph optimisation level. Every graph runs at `All`; `man bench` also runs
+/// `Extended` (no layout transforms) to show how much of onnxruntime's lead those are.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OrtOptimisation {
+    Extended,
+    All,
+}
+
 /// What a graph run returns beyond the matches, when the graph was exported with it.
 #[derive(Clone, Debug, Default)]
 pub struct GraphOutputs {
@@ -193,12 +201,23 @@ impl Model {
 
     /// Loads ONNX bytes into a runtime; `origin` names the source in errors.
     pub fn from_bytes(bytes: &[u8], origin: &str, runtime: RuntimeKind, threads: usize) -> Result<Self> {
+        Self::from_bytes_at(bytes, origin, runtime, threads, OrtOptimisation::All)
+    }
+
+    /// As `from_bytes`, with onnxruntime at optimisation level `level`.
+    pub fn from_bytes_at(
+        bytes: &[u8],
+        origin: &str,
+        runtime: RuntimeKind,
+        threads: usize,
+        level: OrtOptimisation,
+    ) -> Result<Self> {
         let proto =
             pb::ModelProto::decode(bytes).map_err(|e| Error::graph("", format!("{origin}: not an ONNX file ({e})")))?;
         let (kind, config, output_names) = describe(&proto, origin)?;
         let engine = match runtime {
             RuntimeKind::Tract => Backend::Tract(Box::new(tract::TractEngine::new(&proto, origin, threads)?)),
-            RuntimeKind::Ort => ort_engine(bytes, origin, threads)?,
+            RuntimeKind::Ort => ort_engine(bytes, origin, threads, level)?,
         };
         let layout = Layout::new(&config);
         Ok(Self { kind, config, layout, limits: Limits::default(), output_names, engine })
@@ -392,12 +411,12 @@ impl Model {
 }
 
 #[cfg(feature = "ort")]
-fn ort_engine(bytes: &[u8], origin: &str, threads: usize) -> Result<Backend> {
-    Ok(Backend::Ort(ort::OrtEngine::new(bytes, origin, threads)?))
+fn ort_engine(bytes: &[u8], origin: &str, threads: usize, level: OrtOptimisation) -> Result<Backend> {
+    Ok(Backend::Ort(ort::OrtEngine::new(bytes, origin, threads, level)?))
 }
 
 #[cfg(not(feature = "ort"))]
-fn ort_engine(_: &[u8], _: &str, _: usize) -> Result<Backend> {
+fn ort_engine(_: &[u8], _: &str, _: usize, _: OrtOptimisation) -> Result<Backend> {
     Err(Error::runtime("", "this man was built without onnxruntime: rebuild with `cargo build --features ort`"))
 }
 

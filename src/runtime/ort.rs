@@ -5,10 +5,11 @@ use std::collections::BTreeMap;
 use std::sync::{Mutex, OnceLock};
 
 use ort::environment::Environment;
+use ort::session::builder::GraphOptimizationLevel;
 use ort::session::Session;
 use ort::value::Tensor;
 
-use super::{Input, Output};
+use super::{Input, OrtOptimisation, Output};
 use crate::error::{Error, Result};
 
 /// Where to point `ORT_DYLIB_PATH`, said in every "not found" error.
@@ -39,11 +40,17 @@ pub struct OrtEngine {
 }
 
 impl OrtEngine {
-    pub fn new(bytes: &[u8], origin: &str, threads: usize) -> Result<Self> {
+    pub fn new(bytes: &[u8], origin: &str, threads: usize, level: OrtOptimisation) -> Result<Self> {
         let env = environment()?;
         let fail = |e: ort::Error| Error::runtime(origin, "onnxruntime").caused_by(e);
+        let level = match level {
+            OrtOptimisation::Extended => GraphOptimizationLevel::Level2,
+            OrtOptimisation::All => GraphOptimizationLevel::All,
+        };
         let session = Session::builder(env)
             .map_err(fail)?
+            .with_optimization_level(level)
+            .map_err(|e| fail(e.into()))?
             .with_intra_threads(threads.max(1))
             .map_err(|e| fail(e.into()))?
             .commit_from_memory(bytes)

@@ -171,6 +171,11 @@ pub fn backbone_params(frozen: &FrozenGamma, model: &crate::config::ModelConfig)
     Ok(source.params().filter(|(n, _)| n.starts_with("backbone.")).map(|(n, p)| (n.to_string(), p.clone())).collect())
 }
 
+/// The validation photographs of `frozen`, as RGB, cut as training cuts them.
+pub fn validation_photos(frozen: &FrozenGamma) -> Result<Vec<Image>> {
+    load_photos(&frozen.photos, &frozen.validation_photos, true)
+}
+
 /// The photographs of `dir` named in `names` (`keep`) or all the others, as RGB.
 fn load_photos(dir: &Path, names: &[String], keep: bool) -> Result<Vec<Image>> {
     let mut paths = photo_files(dir, "bash model/fetch-photos.sh")?;
@@ -194,7 +199,7 @@ impl DescriptorPool {
     ) -> Result<Self> {
         let params = PhotoPairParams::new(size.0, size.1);
         let train_photos = load_photos(&frozen.photos, &frozen.validation_photos, false)?;
-        let validation_photos = load_photos(&frozen.photos, &frozen.validation_photos, true)?;
+        let validation_photos = validation_photos(frozen)?;
         let d = weights.config.descriptor_dim;
         let key =
             serde_json::json!({ "frozen": frozen, "size": size, "validation_pairs": validation_pairs, "seed": seed })

@@ -4,17 +4,55 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use super::scene::{relative_pose, ScenePair, SceneParams, SceneViews, TexturePool, View};
+use super::homographic::{PhotoPair, PhotoPairParams};
+use super::scene::{relative_pose, Motion, ScenePair, SceneParams, SceneViews, TexturePool, View};
 use crate::error::{Error, Result};
+use crate::image::Image;
 use crate::output::write_atomic;
 use crate::vision::load::to_u8;
 
-fn write_png(view: &View, path: &Path) -> Result<()> {
+pub(crate) fn write_png(view: &View, path: &Path) -> Result<()> {
     let mut png = Vec::new();
     to_u8(&view.image)
         .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
         .map_err(|e| Error::output("", format!("{}: cannot encode ({e})", path.display())))?;
     write_atomic(path, &png)
+}
+
+/// An RGB image as an 8-bit RGB PNG.
+fn write_rgb_png(image: &Image, path: &Path) -> Result<()> {
+    let (planes, plane) = (image.planes(3), image.width * image.height);
+    let data =
+        (0..3 * plane).map(|i| (planes[(i % 3) * plane + i / 3].clamp(0.0, 1.0) * 255.0).round() as u8).collect();
+    let buffer = image::RgbImage::from_raw(image.width as u32, image.height as u32, data).expect("sized");
+    let mut png = Vec::new();
+    buffer
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .map_err(|e| Error::output("", format!("{}: cannot encode ({e})", path.display())))?;
+    write_atomic(path, &png)
+}
+
+/// Writes `count` homographic pairs of `photos` (as training draws them, stream `seed`) as
+/// Oxford-style sequences `NNNN/{img1,img2}.png` with `H1to2p`, for `man eval-homography`.
+pub fn write_homographic(
+    dir: &Path,
+    photos: &[Image],
+    params: &PhotoPairParams,
+    seed: u64,
+    count: usize,
+) -> Result<()> {
+    for index in 0..count {
+        let pair = PhotoPair::generate(photos, params, seed.wrapping_mul(0xD1B5_4A32_D192_ED03) ^ index as u64);
+        let sequence = dir.join(format!("{index:04}"));
+        std::fs::create_dir_all(&sequence).map_err(|e| Error::io(&sequence, e))?;
+        for (image, name) in pair.images.iter().zip(["img1.png", "img2.png"]) {
+            write_rgb_png(image, &sequence.join(name))?;
+        }
+        let rows: Vec<String> =
+            pair.h01.0.iter().map(|row| row.iter().map(|v| format!("{v:e}")).collect::<Vec<_>>().join(" ")).collect();
+        write_atomic(&sequence.join("H1to2p"), (rows.join("\n") + "\n").as_bytes())?;
+    }
+    Ok(())
 }
 
 /// Writes `count` views of one scene of stream `seed` as `images/NNN.png` and their cameras
@@ -35,12 +73,20 @@ pub fn write_views(dir: &Path, params: &SceneParams, textures: &TexturePool, see
 }
 
 /// Writes `count` pairs of stream `seed` as `images/NNNN_{0,1}.png` and `pairs.txt` under `dir`.
-pub fn write_holdout(dir: &Path, params: &SceneParams, textures: &TexturePool, seed: u64, count: usize) -> Result<()> {
+pub fn write_holdout(
+    dir: &Path,
+    params: &SceneParams,
+    textures: &TexturePool,
+    seed: u64,
+    count: usize,
+    motion: Motion,
+) -> Result<()> {
     let images = dir.join("images");
     std::fs::create_dir_all(&images).map_err(|e| Error::io(&images, e))?;
     let mut lines = String::new();
     for index in 0..count {
-        let pair = ScenePair::generate(params, textures, seed.wrapping_mul(0xD1B5_4A32_D192_ED03) ^ index as u64);
+        let pair =
+            ScenePair::generate_with(params, textures, seed.wrapping_mul(0xD1B5_4A32_D192_ED03) ^ index as u64, motion);
         let names = [0, 1].map(|v| format!("{index:04}_{v}.png"));
         for (view, name) in pair.views.iter().zip(&names) {
             write_png(view, &images.join(name))?;
@@ -69,7 +115,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("man-holdout-{}", std::process::id()));
         let params = SceneParams { width: 64, height: 48 };
         let textures = TexturePool::new(Vec::new(), 2, 0);
-        write_holdout(&dir, &params, &textures, 3, 2).unwrap();
+        write_holdout(&dir, &params, &textures, 3, 2, Motion::Small).unwrap();
         let pairs = read_pairs(&dir.join("pairs.txt")).unwrap();
         let scene = ScenePair::generate(&params, &textures, 3u64.wrapping_mul(0xD1B5_4A32_D192_ED03) ^ 1);
         let (r, t) = relative_pose(&scene.views[0].camera, &scene.views[1].camera);

@@ -272,14 +272,41 @@ impl TexturePool {
     }
 }
 
+/// How far the second camera of a pair moves from the first.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Motion {
+    /// Training's: up to 0.9 m sideways, a roll of at most ±0.15 rad, similar focal lengths.
+    Small,
+    /// A hold-out's large viewpoint changes: up to 4 m sideways and 3 m forward, a roll of up
+    /// to ±1 rad and 0.5–2× zoom (scale changes), so that nearby positions are no hint of a
+    /// match.
+    Wide,
+}
+
 impl ScenePair {
     pub fn generate(params: &SceneParams, textures: &TexturePool, seed: u64) -> Self {
+        Self::generate_with(params, textures, seed, Motion::Small)
+    }
+
+    pub fn generate_with(params: &SceneParams, textures: &TexturePool, seed: u64, motion: Motion) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let world = random_world(textures, &mut rng);
         let camera0 = random_camera(params, &mut rng, [0.0; 3], [0.0, 0.0, 1.0]);
-        let centre = [rng.random_range(-0.9..0.9), rng.random_range(-0.35..0.35), rng.random_range(-0.8..0.8)];
-        let target = [rng.random_range(-1.2..1.2), rng.random_range(-0.6..0.6), rng.random_range(5.0..9.0)];
-        let camera1 = random_camera(params, &mut rng, centre, target);
+        let camera1 = match motion {
+            Motion::Small => {
+                let centre = [rng.random_range(-0.9..0.9), rng.random_range(-0.35..0.35), rng.random_range(-0.8..0.8)];
+                let target = [rng.random_range(-1.2..1.2), rng.random_range(-0.6..0.6), rng.random_range(5.0..9.0)];
+                random_camera(params, &mut rng, centre, target)
+            }
+            Motion::Wide => {
+                let centre = [rng.random_range(-4.0..4.0), rng.random_range(-0.8..0.8), rng.random_range(-1.0..3.0)];
+                let target = [rng.random_range(-1.5..1.5), rng.random_range(-0.8..0.8), rng.random_range(5.0..9.0)];
+                let mut camera = random_camera_with(params, &mut rng, centre, target, 1.0);
+                let zoom = rng.random_range(0.5..2.0);
+                (camera.k[0][0], camera.k[1][1]) = (camera.k[0][0] * zoom, camera.k[1][1] * zoom);
+                camera
+            }
+        };
         let views = [View::render(&world, camera0), View::render(&world, camera1)];
         Self { world, views }
     }
@@ -316,6 +343,11 @@ impl SceneViews {
 /// Looks from `centre` towards `target`, with a small
 /// roll and random intrinsics.
 fn random_camera(params: &SceneParams, rng: &mut ChaCha8Rng, centre: Vec3, target: Vec3) -> Camera {
+    random_camera_with(params, rng, centre, target, 0.15)
+}
+
+/// As `random_camera`, with a roll of up to ±`max_roll` radians.
+fn random_camera_with(params: &SceneParams, rng: &mut ChaCha8Rng, centre: Vec3, target: Vec3, max_roll: f64) -> Camera {
     let (w, h) = (params.width as f64, params.height as f64);
     let focal = w * rng.random_range(0.8..1.25);
     let k = [
@@ -329,7 +361,7 @@ fn random_camera(params: &SceneParams, rng: &mut ChaCha8Rng, centre: Vec3, targe
     let x = scaled(&x, 1.0 / norm(&x));
     let y = cross(&z, &x);
     let look = [x, y, z]; // rows: camera axes in world coordinates
-    let roll = rotation_from_vector(&[0.0, 0.0, rng.random_range(-0.15..0.15)]);
+    let roll = rotation_from_vector(&[0.0, 0.0, rng.random_range(-max_roll..max_roll)]);
     let r = mul(&roll, &look);
     let t = scaled(&mul_vec(&r, &centre), -1.0);
     Camera { k, r, t, width: params.width, height: params.height }
@@ -387,6 +419,35 @@ mod tests {
         let k = [[100.0, 0.0, 49.5], [0.0, 100.0, 39.5], [0.0, 0.0, 1.0]];
         let r = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
         Camera { k, r, t: scaled(&centre, -1.0), width: 100, height: 80 }
+    }
+
+    /// The median image displacement of the wall and pieces seen from view 0 into view 1, in
+    /// pixels at 80 px width, over pairs of a motion.
+    fn median_displacement(motion: Motion) -> f64 {
+        let params = SceneParams { width: 80, height: 60 };
+        let textures = TexturePool::new(Vec::new(), 1, 0);
+        let mut moved = Vec::new();
+        for seed in 0..12 {
+            let pair = ScenePair::generate_with(&params, &textures, seed, motion);
+            let [a, b] = [&pair.views[0].camera, &pair.views[1].camera];
+            for (x, y) in (0..80).step_by(8).flat_map(|x| (0..60).step_by(8).map(move |y| (x as f64, y as f64))) {
+                let Some(hit) = pair.world.cast(&a.centre(), &a.ray(x, y)) else { continue };
+                let point = add(&a.centre(), &scaled(&a.ray(x, y), hit.depth));
+                if let Some((p, _)) =
+                    b.project(&point).filter(|(p, _)| (0.0..80.0).contains(&p[0]) && (0.0..60.0).contains(&p[1]))
+                {
+                    moved.push(((p[0] - x).powi(2) + (p[1] - y).powi(2)).sqrt());
+                }
+            }
+        }
+        moved.sort_by(f64::total_cmp);
+        moved[moved.len() / 2]
+    }
+
+    #[test]
+    fn wide_pairs_move_points_much_further_than_training_pairs() {
+        let (small, wide) = (median_displacement(Motion::Small), median_displacement(Motion::Wide));
+        assert!(wide > 2.0 * small, "median displacement {wide:.1} px (wide) against {small:.1} px (small)");
     }
 
     #[test]

@@ -2,6 +2,8 @@
 //! meaningful on a noisy machine. Every case runs `repeats` times after one warm-up run; the
 //! machine's practical limit is faer's f32 matmul rate on the same threads, in the same run.
 
+pub mod pipeline;
+
 use std::time::Instant;
 
 use rand::{Rng, SeedableRng};
@@ -14,7 +16,7 @@ use crate::graph::sinkhorn::SinkhornForm;
 use crate::graph::{build_graph, encode, flops, ExportOptions, GraphKind};
 use crate::image::Image;
 use crate::layout::Layout;
-use crate::runtime::{Model, NodeTime, RuntimeKind};
+use crate::runtime::{Model, NodeTime, OrtOptimisation, RuntimeKind};
 use crate::weights::Weights;
 
 #[derive(Clone, Debug)]
@@ -59,6 +61,8 @@ pub struct Row {
     pub runtime: RuntimeKind,
     /// tract with our faer kernels (`src/runtime/kernels.rs`; never for onnxruntime).
     pub kernels: bool,
+    /// onnxruntime at optimisation level EXTENDED instead of ALL (no layout transforms).
+    pub ort_extended: bool,
     pub keypoints: usize,
     pub image: Option<[usize; 2]>,
     pub time: Timing,
@@ -128,15 +132,44 @@ struct Case<'a> {
     iterations: usize,
     runtime: RuntimeKind,
     kernels: bool,
+    ort: OrtOptimisation,
 }
 
-impl Case<'_> {
+/// How each runtime is also run in the main configuration: tract with our kernels,
+/// onnxruntime without its layout transforms.
+fn variants(runtime: RuntimeKind) -> [(bool, OrtOptimisation); 2] {
+    match runtime {
+        RuntimeKind::Tract => [(false, OrtOptimisation::All), (true, OrtOptimisation::All)],
+        RuntimeKind::Ort => [(false, OrtOptimisation::All), (false, OrtOptimisation::Extended)],
+    }
+}
+
+impl<'a> Case<'a> {
+    /// What `profile` runs: tract (kernels as `MAN_TRACT_KERNELS` says), scaling Sinkhorn.
+    fn profiled(weights: &'a Weights, preset: &'a str, iterations: usize) -> Self {
+        Case {
+            weights,
+            kernels: crate::runtime::kernels::enabled(),
+            preset,
+            form: SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK },
+            iterations,
+            runtime: RuntimeKind::Tract,
+            ort: OrtOptimisation::All,
+        }
+    }
+
+    /// The runtime as the table names it.
+    fn label(&self) -> String {
+        runtime_label(self.runtime, self.kernels, self.ort == OrtOptimisation::Extended)
+    }
+
     fn model(&self, graph: GraphKind, threads: usize) -> Result<Model> {
         let mut options = ExportOptions::new(graph);
         options.sinkhorn_iterations = Some(self.iterations);
         options.sinkhorn_form = self.form;
         let bytes = encode(&build_graph(self.weights, &options)?);
-        Ok(Model::from_bytes(&bytes, "bench graph", self.runtime, threads)?.with_tract_kernels(self.kernels))
+        Ok(Model::from_bytes_at(&bytes, "bench graph", self.runtime, threads, self.ort)?
+            .with_tract_kernels(self.kernels))
     }
 
     fn row(&self, graph: GraphKind, keypoints: usize, image: Option<[usize; 2]>, time: Timing, flop: u64) -> Row {
@@ -152,12 +185,21 @@ impl Case<'_> {
             iterations: self.iterations,
             runtime: self.runtime,
             kernels: self.kernels,
+            ort_extended: self.ort == OrtOptimisation::Extended,
             keypoints,
             image,
             time,
             gflop: flop as f64 / 1e9,
             gflops_per_s: flop as f64 / (time.median_ms * 1e-3) / 1e9,
         }
+    }
+}
+
+fn runtime_label(runtime: RuntimeKind, kernels: bool, ort_extended: bool) -> String {
+    match (kernels, ort_extended) {
+        (true, _) => "tract+faer".into(),
+        (_, true) => "ort-ext".into(),
+        _ => runtime.to_string(),
     }
 }
 
@@ -183,19 +225,21 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                         if iterations == 1 && form == SinkhornForm::Log {
                             continue;
                         }
-                        // tract also with our kernels, side by side, in the main configuration.
-                        let both = runtime == RuntimeKind::Tract && form == scaling && iterations > 1;
-                        for kernels in [false, true].into_iter().take(if both { 2 } else { 1 }) {
-                            let case =
-                                Case { weights: &weights, preset: &arms_preset, form, iterations, runtime, kernels };
+                        // The runtime's variant too, side by side, in the main configuration.
+                        let both = form == scaling && iterations > 1;
+                        for (kernels, ort) in variants(runtime).into_iter().take(if both { 2 } else { 1 }) {
+                            let case = Case {
+                                weights: &weights,
+                                preset: &arms_preset,
+                                form,
+                                iterations,
+                                runtime,
+                                kernels,
+                                ort,
+                            };
                             let model = case.model(GraphKind::Matcher, options.threads)?.into_matcher()?;
                             for &k in &options.keypoints {
-                                progress(&format!(
-                                    "matcher {arms_preset} {} {} {k}{}",
-                                    form,
-                                    runtime,
-                                    if kernels { " (faer kernels)" } else { "" }
-                                ));
+                                progress(&format!("matcher {arms_preset} {form} {} {k}", case.label()));
                                 let kp = [keypoints(k, (640, 480), &mut rng), keypoints(k, (640, 480), &mut rng)];
                                 let desc: Vec<f32> = (0..k * d).map(|_| rng.random_range(-1.0..1.0)).collect();
                                 let t = time(options.repeats, || {
@@ -209,25 +253,29 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                         }
                     }
                 }
-                let case = Case {
-                    weights: &weights,
-                    preset: &arms_preset,
-                    form: scaling,
-                    iterations: options.iterations,
-                    runtime,
-                    kernels: false,
-                };
-                let model = case.model(GraphKind::Full, options.threads)?.into_full()?;
-                let k = 1024;
-                for &(w, h) in &options.images {
-                    progress(&format!("full {arms_preset} {} {w}x{h}", runtime));
-                    let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
-                    let kp = [keypoints(k, (w, h), &mut rng), keypoints(k, (w, h), &mut rng)];
-                    let t =
-                        time(options.repeats, || model.match_images([&image, &image], [&kp[0], &kp[1]]).map(|_| ()))?;
-                    let flop = 2 * flops::backbone(&weights.layout, h, w)
-                        + matcher_flops(&weights, k, options.iterations, scaling);
-                    rows.push(case.row(GraphKind::Full, k, Some([w, h]), t, flop));
+                for (kernels, ort) in variants(runtime) {
+                    let case = Case {
+                        weights: &weights,
+                        preset: &arms_preset,
+                        form: scaling,
+                        iterations: options.iterations,
+                        runtime,
+                        kernels,
+                        ort,
+                    };
+                    let model = case.model(GraphKind::Full, options.threads)?.into_full()?;
+                    let k = 1024;
+                    for &(w, h) in &options.images {
+                        progress(&format!("full {arms_preset} {} {w}x{h}", case.label()));
+                        let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
+                        let kp = [keypoints(k, (w, h), &mut rng), keypoints(k, (w, h), &mut rng)];
+                        let t = time(options.repeats, || {
+                            model.match_images([&image, &image], [&kp[0], &kp[1]]).map(|_| ())
+                        })?;
+                        let flop = 2 * flops::backbone(&weights.layout, h, w)
+                            + matcher_flops(&weights, k, options.iterations, scaling);
+                        rows.push(case.row(GraphKind::Full, k, Some([w, h]), t, flop));
+                    }
                 }
             }
         }
@@ -235,6 +283,14 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
     rows.extend(backbones(options, &mut rng, progress)?);
     let ratios = ratios(&rows, options, sgemm);
     Ok(BenchReport { threads: options.threads, sgemm_gflops_per_s: sgemm, rows, ratios })
+}
+
+/// Random weights of ALIKE variant `name`'s published shapes (with a `tiny` matcher).
+fn alike_weights(name: &str) -> Result<Weights> {
+    let variant = crate::import::alike::Variant::by_name(name)?;
+    let mut config = ModelConfig::preset("tiny")?;
+    (config.backbone, config.descriptor_dim) = (variant.backbone(), variant.dim);
+    Weights::init(&config, 0)
 }
 
 /// The backbone graphs alone at each image size: the presets' VGG and the ALIKE variants
@@ -245,16 +301,14 @@ fn backbones(options: &BenchOptions, rng: &mut ChaCha8Rng, progress: &dyn Fn(&st
         cases.push((preset.clone(), Weights::init(&ModelConfig::preset(preset)?, 0)?));
     }
     for name in &options.alike {
-        let variant = crate::import::alike::Variant::by_name(name)?;
-        let mut config = ModelConfig::preset("tiny")?;
-        (config.backbone, config.descriptor_dim) = (variant.backbone(), variant.dim);
-        cases.push((format!("alike-{name}"), Weights::init(&config, 0)?));
+        cases.push((format!("alike-{name}"), alike_weights(name)?));
     }
     let mut rows = Vec::new();
     for (name, weights) in &cases {
         for &runtime in &options.runtimes {
             let scaling = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };
-            let case = Case { weights, preset: name, form: scaling, iterations: 1, runtime, kernels: false };
+            let ort = OrtOptimisation::All;
+            let case = Case { weights, preset: name, form: scaling, iterations: 1, runtime, kernels: false, ort };
             let model = case.model(GraphKind::Backbone, options.threads)?.into_backbone()?;
             for &(w, h) in &options.images {
                 progress(&format!("backbone {name} {} {w}x{h}", runtime));
@@ -268,7 +322,8 @@ fn backbones(options: &BenchOptions, rng: &mut ChaCha8Rng, progress: &dyn Fn(&st
 }
 
 fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
-    let find_with = |preset: &str, form: SinkhornForm, runtime: RuntimeKind, iterations: usize, k: usize, kernels| {
+    // A matcher row by its case; `variant` picks tract's kernels or onnxruntime's EXTENDED.
+    let find_with = |preset: &str, form: SinkhornForm, runtime: RuntimeKind, iterations: usize, k: usize, variant| {
         rows.iter()
             .find(|r| {
                 r.graph == GraphKind::Matcher
@@ -277,11 +332,22 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
                     && r.runtime == runtime
                     && r.iterations == iterations
                     && r.keypoints == k
-                    && r.kernels == kernels
+                    && (r.kernels || r.ort_extended) == variant
             })
             .map(|r| r.time.median_ms)
     };
     let find = |preset: &str, form, runtime, iterations, k| find_with(preset, form, runtime, iterations, k, false);
+    let full = |preset: &str, runtime: RuntimeKind, image: [usize; 2], variant: bool| {
+        rows.iter()
+            .find(|r| {
+                r.graph == GraphKind::Full
+                    && r.preset == preset
+                    && r.runtime == runtime
+                    && r.image == Some(image)
+                    && (r.kernels || r.ort_extended) == variant
+            })
+            .map(|r| r.time.median_ms)
+    };
     let scaling = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };
     let (tract, ort) = (RuntimeKind::Tract, RuntimeKind::Ort);
     let t = options.iterations;
@@ -319,6 +385,22 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
         }
     }
     for preset in &options.presets {
+        for &(w, h) in &options.images {
+            let image = [w, h];
+            let ort_full = full(preset, ort, image, false);
+            push(
+                format!("{preset} full graph tract/ort, {w}x{h}"),
+                full(preset, tract, image, false).zip(ort_full).map(|(a, b)| a / b),
+            );
+            push(
+                format!("{preset} full graph tract with faer kernels/ort, {w}x{h}"),
+                full(preset, tract, image, true).zip(ort_full).map(|(a, b)| a / b),
+            );
+            push(
+                format!("{preset} full graph ort EXTENDED/ALL, {w}x{h}"),
+                full(preset, ort, image, true).zip(ort_full).map(|(a, b)| a / b),
+            );
+        }
         let single = format!("{preset}-single");
         for &k in &options.keypoints {
             let multi_s = find(preset, scaling, tract, t, k);
@@ -338,6 +420,10 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
             push(
                 format!("{preset} tract with faer kernels/ort, multi, scaling, {k} kp"),
                 faer.zip(find(preset, scaling, ort, t, k)).map(|(a, b)| a / b),
+            );
+            push(
+                format!("{preset} ort EXTENDED/ALL, multi, scaling, {k} kp"),
+                find_with(preset, scaling, ort, t, k, true).zip(find(preset, scaling, ort, t, k)).map(|(a, b)| a / b),
             );
             push(
                 format!("{preset} log/scaling Sinkhorn, tract, multi, {k} kp"),
@@ -381,14 +467,7 @@ pub fn profile(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<Vec<Pr
     let mut profiles = Vec::new();
     for preset in &options.presets {
         let weights = Weights::init(&ModelConfig::preset(preset)?, 0)?;
-        let case = Case {
-            weights: &weights,
-            kernels: crate::runtime::kernels::enabled(),
-            preset,
-            form: SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK },
-            iterations: options.iterations,
-            runtime: RuntimeKind::Tract,
-        };
+        let case = Case::profiled(&weights, preset, options.iterations);
         let model = case.model(GraphKind::Matcher, options.threads)?.into_matcher()?;
         for &k in &options.keypoints {
             progress(&format!("profile {preset} {k}"));
@@ -398,13 +477,31 @@ pub fn profile(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<Vec<Pr
             run()?; // warm-up: the plan for this shape
             profiles.push(Profile::new(format!("matcher, {k} kp"), preset, &run()?));
         }
-        let backbone = case.model(GraphKind::Backbone, options.threads)?.into_backbone()?;
-        for &(w, h) in &options.images {
-            progress(&format!("profile {preset} backbone {w}x{h}"));
-            let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
-            backbone.profile_dense(&image)?; // warm-up: the plan for this size
-            profiles.push(Profile::new(format!("backbone, {w}x{h}"), preset, &backbone.profile_dense(&image)?));
-        }
+        profiles.extend(profile_backbone(&case, options, &mut rng, progress)?);
+    }
+    for name in &options.alike {
+        let weights = alike_weights(name)?;
+        let preset = format!("alike-{name}");
+        let case = Case::profiled(&weights, &preset, 1);
+        profiles.extend(profile_backbone(&case, options, &mut rng, progress)?);
+    }
+    Ok(profiles)
+}
+
+/// Profiles of the backbone graph of `case` at each image size.
+fn profile_backbone(
+    case: &Case,
+    options: &BenchOptions,
+    rng: &mut ChaCha8Rng,
+    progress: &dyn Fn(&str),
+) -> Result<Vec<Profile>> {
+    let backbone = case.model(GraphKind::Backbone, options.threads)?.into_backbone()?;
+    let mut profiles = Vec::new();
+    for &(w, h) in &options.images {
+        progress(&format!("profile {} backbone {w}x{h}", case.preset));
+        let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
+        backbone.profile_dense(&image)?; // warm-up: the plan for this size
+        profiles.push(Profile::new(format!("backbone, {w}x{h}"), case.preset, &backbone.profile_dense(&image)?));
     }
     Ok(profiles)
 }
@@ -470,7 +567,7 @@ pub fn profile_table(profiles: &[Profile]) -> String {
 /// The report as a table.
 pub fn table(report: &BenchReport) -> String {
     let mut s = format!(
-        "threads {}, faer sgemm 1024³: {:.1} GFLOP/s (rt tract+faer: tract with our faer kernels)\n\n{:<8} {:<22} {:<6} {:<11} {:>5} {:<10} {:>6} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8} {:>8}\n",
+        "threads {}, faer sgemm 1024³: {:.1} GFLOP/s (rt tract+faer: tract with our faer kernels; ort-ext: onnxruntime at EXTENDED, not ALL)\n\n{:<8} {:<22} {:<6} {:<11} {:>5} {:<10} {:>6} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8} {:>8}\n",
         report.threads,
         report.sgemm_gflops_per_s,
         "graph",
@@ -497,7 +594,7 @@ pub fn table(report: &BenchReport) -> String {
             r.arms,
             r.sinkhorn,
             r.iterations,
-            if r.kernels { "tract+faer".into() } else { r.runtime.to_string() },
+            runtime_label(r.runtime, r.kernels, r.ort_extended),
             r.keypoints,
             image,
             r.time.first_ms,
