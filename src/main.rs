@@ -174,14 +174,6 @@ enum Command {
         #[arg(long)]
         verify: bool,
     },
-    /// Set a model directory's match threshold (weights.safetensors and config.json), e.g. to
-    /// the one chosen on validation pairs.
-    SetThreshold {
-        /// The model directory.
-        model: PathBuf,
-        /// The new threshold, in (0, 1).
-        threshold: f32,
-    },
     /// Summarise an ONNX file: inputs, outputs, opset, nodes, parameters, embedded config.
     Inspect {
         /// An .onnx file (e.g. from `man export`).
@@ -900,13 +892,6 @@ fn run(cli: Cli) -> man::Result<()> {
                     println!("wrote {pairs} pairs to {} (pairs.txt, images/)", out.display());
                 }
             }
-        }
-        Command::SetThreshold { model, threshold } => {
-            let mut weights = load_model_dir(&model)?;
-            weights.set_match_threshold(threshold)?;
-            weights.save(&model.join(man::weights::WEIGHTS_FILE))?;
-            write_atomic(&model.join(man::weights::CONFIG_FILE), weights.config.to_json().as_bytes())?;
-            println!("{}: match threshold {threshold}", model.display());
         }
         Command::Inspect { file } => {
             let bytes = std::fs::read(&file).map_err(|e| man::Error::io(&file, e))?;

@@ -105,10 +105,12 @@ impl KeypointSource<'_> {
     }
 }
 
+/// Keypoints, and the score map's value at each where their source is one.
+pub type Detected = (Vec<[f32; 2]>, Option<Vec<f32>>);
+
 impl KeypointSource<'_> {
-    /// The keypoints a detector or score map finds in `image`, and the score map's value at
-    /// each where the source is one.
-    pub fn detect(&self, image: &Image) -> Result<(Vec<[f32; 2]>, Option<Vec<f32>>)> {
+    /// The keypoints a detector or score map finds in `image`.
+    pub fn detect(&self, image: &Image) -> Result<Detected> {
         match self {
             KeypointSource::Files(_) => Err(Error::Argument("keypoint files are read, not detected".into())),
             KeypointSource::Detector { detector, max_keypoints } => {

@@ -184,7 +184,11 @@ fn collection_commands_refuse_bad_input_by_name() {
     let entry = file.entries.get_mut("001.png").unwrap();
     let keypoints: Vec<f32> = (0..n).flat_map(|i| [(i % 320) as f32, (i / 320 % 240) as f32]).collect();
     entry.insert("keypoints".into(), man::sfm::h5::Array::f32(vec![n, 2], &keypoints, false));
-    entry.insert("descriptors".into(), man::sfm::h5::Array::f32(vec![64, n], &vec![0.125; 64 * n], false));
+    let dim = man::weights::Weights::from_safetensors(man::pipeline::DEFAULT_WEIGHTS, "default")
+        .unwrap()
+        .config
+        .descriptor_dim;
+    entry.insert("descriptors".into(), man::sfm::h5::Array::f32(vec![dim, n], &vec![0.125; dim * n], false));
     file.save(&many).unwrap();
     let wide = d.join("wide");
     ok(&["init", "--preset", "superglue-size", "-o", s(&wide)]);

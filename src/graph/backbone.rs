@@ -2,6 +2,7 @@
 //! `alike` (ALIKE's ALNet, stride 1, SPEC §3a), as `layout::BackboneLayout` describes them.
 
 use super::builder::{Attr, Elem, GraphBuilder, Value};
+use super::sampler::{sample_descriptors, taps};
 use crate::layout::{AlikeLayout, BackboneLayout, Conv, VggLayer};
 
 /// What γ gives: the dense map [1, D, H/s, W/s], L2-normalised per pixel, and for `alike`
@@ -31,7 +32,33 @@ fn vgg(g: &mut GraphBuilder, image: &Value, layers: &[VggLayer]) -> Value {
     l2_normalize(g, &x, 1)
 }
 
-fn alike(g: &mut GraphBuilder, image: &Value, layout: &AlikeLayout) -> BackboneOutputs {
+/// γ's descriptors [M, D] at keypoints [M, 2] (image pixels), L2-normalised: the dense map
+/// sampled as SPEC §2 says. For `alike` the 1×1 head runs at the keypoints' four sampling taps
+/// instead of at every pixel (each tap's upsampled features gathered from the maps before
+/// upsampling): the same numbers, without the full-resolution head, its upsampling and its
+/// normalisation, which are most of ALIKE's cost (`man bench --profile --alike n`).
+pub fn descriptors_at(g: &mut GraphBuilder, image: &Value, keypoints: &Value) -> Value {
+    match g.weights().layout.backbone.clone() {
+        BackboneLayout::Vgg(_) => {
+            let dense = backbone(g, image).dense;
+            sample_descriptors(g, &dense, keypoints)
+        }
+        BackboneLayout::Alike(layout) => g.scoped("backbone", |g| {
+            let features = alike_features(g, image, &layout);
+            g.scoped("head_at_keypoints", |g| head_at_keypoints(g, &features, &layout, keypoints))
+        }),
+    }
+}
+
+/// ALIKE up to its aggregation: per block output its aggregation conv, not yet upsampled, with
+/// the image's (H, W) and its padded (H, W), both i64 [2].
+struct AlikeFeatures {
+    parts: Vec<Value>,
+    size: Value,
+    padded_size: Value,
+}
+
+fn alike_features(g: &mut GraphBuilder, image: &Value, layout: &AlikeLayout) -> AlikeFeatures {
     let (padded, size, padded_size) = pad_to_multiple(g, image, layout.pad_multiple as i64);
     let mut x = g.scoped("block1", |g| layout.block1.iter().fold(padded, |x, c| conv(g, &x, c)));
     let mut outputs = vec![x.clone()];
@@ -47,19 +74,18 @@ fn alike(g: &mut GraphBuilder, image: &Value, layout: &AlikeLayout) -> BackboneO
         });
         outputs.push(x.clone());
     }
+    let parts = g
+        .scoped("aggregation", |g| layout.aggregation.iter().zip(&outputs).map(|(a, x)| conv(g, x, &a.conv)).collect());
+    AlikeFeatures { parts, size, padded_size }
+}
+
+fn alike(g: &mut GraphBuilder, image: &Value, layout: &AlikeLayout) -> BackboneOutputs {
+    let AlikeFeatures { parts, size, padded_size } = alike_features(g, image, layout);
     let parts: Vec<Value> = g.scoped("aggregation", |g| {
-        layout
-            .aggregation
+        parts
             .iter()
-            .zip(&outputs)
-            .map(|(agg, x)| {
-                let y = conv(g, x, &agg.conv);
-                if agg.upsample == 1 {
-                    y
-                } else {
-                    upsample_align_corners(g, &y, &padded_size)
-                }
-            })
+            .zip(&layout.aggregation)
+            .map(|(y, agg)| if agg.upsample == 1 { y.clone() } else { upsample_align_corners(g, y, &padded_size) })
             .collect()
     });
     let mut x = g.concat(&parts.iter().collect::<Vec<_>>(), 1);
@@ -74,6 +100,90 @@ fn alike(g: &mut GraphBuilder, image: &Value, layout: &AlikeLayout) -> BackboneO
         let logit = g.slice(&x, &[dim], &[dim + 1], &[1]);
         BackboneOutputs { dense: l2_normalize(g, &dense, 1), score: Some(g.unary("Sigmoid", &logit)) }
     })
+}
+
+/// The dense map of `alike` at the keypoints, bilinearly sampled (stride 1: map position =
+/// pixel), computed per tap: the upsampled features at a tap pixel are a bilinear (align
+/// corners) lookup in each part, and the head is a matrix product on them.
+fn head_at_keypoints(g: &mut GraphBuilder, f: &AlikeFeatures, layout: &AlikeLayout, keypoints: &Value) -> Value {
+    let dim = layout.head.last().expect("a head").out as i64 - 1;
+    let (size, padded) = (g.cast(&f.size, Elem::F32), g.cast(&f.padded_size, Elem::F32));
+    let (first, second) = (g.const_i64(&[0]), g.const_i64(&[1]));
+    let one = g.scalar(1.0);
+    let [h, w, hp, wp] =
+        [(&size, &first), (&size, &second), (&padded, &first), (&padded, &second)].map(|(v, i)| g.gather(v, i, 0));
+    let (max_x, max_y) = (g.sub(&w, &one), g.sub(&h, &one));
+    let (last_xp, last_yp) = (g.sub(&wp, &one), g.sub(&hp, &one));
+    // Per part: its rows [h_k·w_k, C_k], its width and its last pixel.
+    let parts: Vec<(Value, Value, Value, Value, usize)> = f
+        .parts
+        .iter()
+        .zip(&layout.aggregation)
+        .map(|(part, agg)| {
+            let flat = g.reshape(part, &[agg.conv.out as i64, -1]);
+            let rows = g.transpose(&flat, &[1, 0]);
+            let up = g.scalar(agg.upsample as f32);
+            let (wk, hk) = (g.div(&wp, &up), g.div(&hp, &up));
+            (rows, wk.clone(), g.sub(&wk, &one), g.sub(&hk, &one), agg.upsample)
+        })
+        .collect();
+    let x = g.slice(keypoints, &[0], &[1], &[1]);
+    let y = g.slice(keypoints, &[1], &[2], &[1]);
+    let mut sum: Option<Value> = None;
+    for tap in taps(g, &x, &y, &max_x, &max_y) {
+        let features: Vec<Value> = parts
+            .iter()
+            .map(|(rows, width, last_x, last_y, upsample)| {
+                if *upsample == 1 {
+                    return tap.gather(g, rows, width);
+                }
+                // Resize with align_corners: source = target · (in − 1) / (out − 1).
+                let sx = g.mul(&tap.x, last_x);
+                let sx = g.div(&sx, &last_xp);
+                let sy = g.mul(&tap.y, last_y);
+                let sy = g.div(&sy, &last_yp);
+                let mut value: Option<Value> = None;
+                for inner in taps(g, &sx, &sy, last_x, last_y) {
+                    let corner = inner.gather(g, rows, width);
+                    let term = g.mul(&corner, &inner.weight);
+                    value = Some(match value {
+                        None => term,
+                        Some(acc) => g.add(&acc, &term),
+                    });
+                }
+                value.expect("four taps")
+            })
+            .collect();
+        let mut x = g.concat(&features.iter().collect::<Vec<_>>(), 1);
+        for c in &layout.head {
+            x = pointwise_conv(g, &x, c);
+        }
+        let descriptor = g.slice(&x, &[0], &[dim], &[1]);
+        let descriptor = l2_normalize(g, &descriptor, -1);
+        let term = g.mul(&descriptor, &tap.weight);
+        sum = Some(match sum {
+            None => term,
+            Some(acc) => g.add(&acc, &term),
+        });
+    }
+    l2_normalize(g, &sum.expect("four taps"), -1)
+}
+
+/// A 1×1 convolution applied to rows x [M, in] → [M, out], then ReLU if asked.
+fn pointwise_conv(g: &mut GraphBuilder, x: &Value, c: &Conv) -> Value {
+    let weight = g.param(&format!("{}.weight", c.name));
+    let weight = g.reshape(&weight, &[c.out as i64, c.inp as i64]);
+    let weight = g.transpose(&weight, &[1, 0]);
+    let mut y = g.matmul(x, &weight);
+    if c.bias {
+        let bias = g.param(&format!("{}.bias", c.name));
+        y = g.add(&y, &bias);
+    }
+    if c.relu {
+        g.unary("Relu", &y)
+    } else {
+        y
+    }
 }
 
 /// Zero-pads the bottom and right of x [1, C, H, W] to multiples of `multiple`; returns the
@@ -182,5 +292,29 @@ mod tests {
         let out = run(&weights, &[("x", &[1, d], &x)], |g, x| vec![(g.linear(&x[0], "final_proj"), 2)]);
         let expected: Vec<f32> = x.iter().map(|v| 2.0 * v + 1.0).collect();
         assert!(close(&out[0].1, &expected, 1e-5));
+    }
+
+    /// The full graph's per-keypoint ALIKE head gives what sampling the dense map gives, at an
+    /// image size that is padded (70×45 → 96×64) and at keypoints on every edge, for a head
+    /// without (`n`) and with (`l`) `convhead1`.
+    #[test]
+    fn alike_head_at_the_keypoints_equals_sampling_the_dense_map() {
+        for name in ["n", "l"] {
+            let variant = crate::import::alike::Variant::by_name(name).unwrap();
+            let mut config = ModelConfig::preset("tiny").unwrap();
+            (config.backbone, config.descriptor_dim) = (variant.backbone(), variant.dim);
+            let weights = Weights::init(&config, 3).unwrap();
+            let (w, h) = (70, 45);
+            let image: Vec<f32> = (0..3 * w * h).map(|i| ((i * 7919) % 1013) as f32 / 1013.0).collect();
+            let keypoints =
+                [0.0, 0.0, 69.0, 44.0, 69.0, 10.3, 35.7, 44.0, 12.25, 30.5, 0.4, 22.9, 50.5, 0.0, 31.99, 31.01];
+            let out = run(&weights, &[("image", &[1, 3, h, w], &image), ("kp", &[8, 2], &keypoints)], |g, x| {
+                let dense = backbone(g, &x[0]).dense;
+                vec![(descriptors_at(g, &x[0], &x[1]), 2), (sample_descriptors(g, &dense, &x[1]), 2)]
+            });
+            assert_eq!(out[0].0, vec![8, variant.dim]);
+            let worst = out[0].1.iter().zip(&out[1].1).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+            assert!(worst < 1e-5, "alike-{name}: off by {worst}");
+        }
     }
 }

@@ -5,7 +5,7 @@ use tract_onnx::pb;
 
 use super::builder::{Dim, Elem, GraphBuilder, Value, DEFAULT_OPSET};
 use super::sinkhorn::SinkhornForm;
-use super::{arms, aux, backbone, gnn, kenc, matcher, sampler, sinkhorn};
+use super::{arms, aux, backbone, gnn, kenc, matcher, sinkhorn};
 use crate::choice::{named_choices, Choice};
 use crate::config::ArmMode;
 use crate::error::{Error, Result};
@@ -101,8 +101,7 @@ pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::Mod
             let kp0 = keypoints_input(&mut g, io::KEYPOINTS[0], "M", keypoint_doc);
             let kp1 = keypoints_input(&mut g, io::KEYPOINTS[1], "N", keypoint_doc);
             let sides = [(&image0, &kp0), (&image1, &kp1)].map(|(image, kp)| {
-                let dense = backbone::backbone(&mut g, image).dense;
-                let descriptors = sampler::sample_descriptors(&mut g, &dense, kp);
+                let descriptors = backbone::descriptors_at(&mut g, image, kp);
                 (descriptors, image_size(&mut g, image))
             });
             let [(desc0, size0), (desc1, size1)] = sides;

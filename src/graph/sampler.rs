@@ -26,39 +26,64 @@ pub fn sample_descriptors(g: &mut GraphBuilder, dense: &Value, keypoints: &Value
         let pos = g.sub(&scaled, &half);
         let x = g.slice(&pos, &[0], &[1], &[1]);
         let y = g.slice(&pos, &[1], &[2], &[1]);
-        let x0 = g.unary("Floor", &x);
-        let y0 = g.unary("Floor", &y);
-        let x1 = g.add(&x0, &one);
-        let y1 = g.add(&y0, &one);
-        let fx1 = g.sub(&x, &x0);
-        let fy1 = g.sub(&y, &y0);
-        let fx0 = g.sub(&one, &fx1);
-        let fy0 = g.sub(&one, &fy1);
-
         let flat = g.reshape(dense, &[d, -1]);
         let rows = g.transpose(&flat, &[1, 0]);
         let mut sum: Option<Value> = None;
-        for (cx, wx) in [(&x0, &fx0), (&x1, &fx1)] {
-            for (cy, wy) in [(&y0, &fy0), (&y1, &fy1)] {
-                let (xc, x_in) = clamp_to_map(g, cx, &max_x);
-                let (yc, y_in) = clamp_to_map(g, cy, &max_y);
-                let inside = g.mul(&x_in, &y_in);
-                let weight = g.mul(wx, wy);
-                let weight = g.mul(&weight, &inside);
-                let row = g.mul(&yc, &map_w);
-                let flat_index = g.add(&row, &xc);
-                let flat_index = g.cast(&flat_index, Elem::I64);
-                let flat_index = g.reshape(&flat_index, &[-1]);
-                let corner = g.gather(&rows, &flat_index, 0);
-                let term = g.mul(&corner, &weight);
-                sum = Some(match sum {
-                    None => term,
-                    Some(acc) => g.add(&acc, &term),
-                });
-            }
+        for tap in taps(g, &x, &y, &max_x, &max_y) {
+            let corner = tap.gather(g, &rows, &map_w);
+            let term = g.mul(&corner, &tap.weight);
+            sum = Some(match sum {
+                None => term,
+                Some(acc) => g.add(&acc, &term),
+            });
         }
         l2_normalize(g, &sum.expect("four corners"), -1)
     })
+}
+
+/// One of the four bilinear taps of positions [M, 1]: its coordinates clamped into the map
+/// and its weight [M, 1], zero where the tap lies outside the map.
+pub struct Tap {
+    pub x: Value,
+    pub y: Value,
+    pub weight: Value,
+}
+
+impl Tap {
+    /// The rows [M, C] at this tap of a map given as rows [h·w, C] (row-major, `width` w).
+    pub fn gather(&self, g: &mut GraphBuilder, rows: &Value, width: &Value) -> Value {
+        let row = g.mul(&self.y, width);
+        let flat_index = g.add(&row, &self.x);
+        let flat_index = g.cast(&flat_index, Elem::I64);
+        let flat_index = g.reshape(&flat_index, &[-1]);
+        g.gather(rows, &flat_index, 0)
+    }
+}
+
+/// The four bilinear taps of map positions (x, y) [M, 1] on a map whose last pixel is
+/// (max_x, max_y), all as f32.
+pub fn taps(g: &mut GraphBuilder, x: &Value, y: &Value, max_x: &Value, max_y: &Value) -> Vec<Tap> {
+    let one = g.scalar(1.0);
+    let x0 = g.unary("Floor", x);
+    let y0 = g.unary("Floor", y);
+    let x1 = g.add(&x0, &one);
+    let y1 = g.add(&y0, &one);
+    let fx1 = g.sub(x, &x0);
+    let fy1 = g.sub(y, &y0);
+    let fx0 = g.sub(&one, &fx1);
+    let fy0 = g.sub(&one, &fy1);
+    let mut taps = Vec::new();
+    for (cx, wx) in [(&x0, &fx0), (&x1, &fx1)] {
+        for (cy, wy) in [(&y0, &fy0), (&y1, &fy1)] {
+            let (x, x_in) = clamp_to_map(g, cx, max_x);
+            let (y, y_in) = clamp_to_map(g, cy, max_y);
+            let inside = g.mul(&x_in, &y_in);
+            let weight = g.mul(wx, wy);
+            let weight = g.mul(&weight, &inside);
+            taps.push(Tap { x, y, weight });
+        }
+    }
+    taps
 }
 
 /// Clamps a corner coordinate into [0, max] and says (as 0/1) whether it was inside.
