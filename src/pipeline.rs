@@ -12,7 +12,7 @@ use crate::graph::{build_graph, encode, ExportOptions, GraphKind};
 use crate::image::Image;
 use crate::limits::Limits;
 use crate::output::write_atomic;
-use crate::runtime::{BackboneGraph, FullGraph, Model, RuntimeKind};
+use crate::runtime::{BackboneGraph, FullGraph, Model, OrtOptimisation, RuntimeKind};
 use crate::vision::detect::{detect, score_map_keypoints, Detector};
 use crate::vision::keypoints::read_keypoints;
 use crate::vision::load::{load_image, resize_longest, resized_size, Resized};
@@ -41,6 +41,18 @@ pub fn load_model(
     threads: usize,
     threshold: Option<f32>,
 ) -> Result<Model> {
+    load_model_at(source, graph, runtime, threads, threshold, OrtOptimisation::All)
+}
+
+/// As `load_model`, with onnxruntime at optimisation level `level` (for `man bench`).
+pub fn load_model_at(
+    source: ModelSource,
+    graph: GraphKind,
+    runtime: RuntimeKind,
+    threads: usize,
+    threshold: Option<f32>,
+    level: OrtOptimisation,
+) -> Result<Model> {
     let mut weights = match source {
         ModelSource::Onnx(path) if threshold.is_some() => {
             return Err(Error::graph(
@@ -50,7 +62,8 @@ pub fn load_model(
             ))
         }
         ModelSource::Onnx(path) => {
-            let model = Model::load(path, runtime, threads)?;
+            let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+            let model = Model::from_bytes_at(&bytes, &path.display().to_string(), runtime, threads, level)?;
             if model.kind != graph {
                 return Err(Error::graph(
                     path.display(),
@@ -71,7 +84,7 @@ pub fn load_model(
         weights.set_match_threshold(threshold)?;
     }
     let bytes = encode(&build_graph(&weights, &ExportOptions::new(graph))?);
-    Model::from_bytes(&bytes, &format!("the model's {} graph", graph.name()), runtime, threads)
+    Model::from_bytes_at(&bytes, &format!("the model's {} graph", graph.name()), runtime, threads, level)
 }
 
 /// Where keypoints come from.

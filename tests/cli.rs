@@ -414,3 +414,50 @@ fn hostile_and_careless_inputs_fail_clearly_and_lose_nothing() {
     assert_eq!(std::fs::read(&out).unwrap(), b"keep", "an output was written before all could be");
     assert_eq!(std::fs::read(model.join("weights.safetensors")).unwrap(), weights, "a model was replaced");
 }
+
+/// `man bench --pipeline` times every stage of the main job for every runtime variant (tract
+/// with and without our kernels, onnxruntime at ALL and EXTENDED) and relates them.
+#[test]
+fn bench_pipeline_times_every_stage_for_every_runtime() {
+    let model = repo("model/man-tiny-generated");
+    let out = man(&[
+        "bench",
+        "--pipeline",
+        "--images",
+        "96x64",
+        "--repeats",
+        "1",
+        "--model",
+        s(&model),
+        "--pipeline-keypoints",
+        "40",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rows = report["rows"].as_array().unwrap();
+    let median = |runtime: &str, stage: &str| {
+        let row = rows.iter().find(|r| r["runtime"] == runtime && r["stage"] == stage);
+        row.unwrap_or_else(|| panic!("no {runtime} row for {stage}"))["time"]["median_ms"].as_f64().unwrap()
+    };
+    for stage in ["decode + check", "detect x2"] {
+        assert!(median("-", stage) > 0.0, "{stage}");
+    }
+    for runtime in ["tract", "tract+faer", "ort", "ort-ext"] {
+        for stage in [
+            "plan: load the model (fresh process)",
+            "backbone x2",
+            "matcher",
+            "full graph (man match's match stage)",
+            "end to end (decode, detect, full graph, report)",
+        ] {
+            assert!(median(runtime, stage) > 0.0, "{runtime} {stage}");
+        }
+        assert!(median(runtime, "plan: optimise for this size (first run)").is_finite());
+        // The end to end run holds the full graph's run and more.
+        let full = median(runtime, "full graph (man match's match stage)");
+        assert!(median(runtime, "end to end (decode, detect, full graph, report)") > 0.5 * full, "{runtime}");
+    }
+    let ratio = report["ratios"].as_array().unwrap().iter().find(|r| r["name"] == "96x64 matcher: tract/ort");
+    assert!(ratio.unwrap()["value"].as_f64().unwrap() > 0.0);
+}

@@ -137,7 +137,7 @@ struct Case<'a> {
 
 /// How each runtime is also run in the main configuration: tract with our kernels,
 /// onnxruntime without its layout transforms.
-fn variants(runtime: RuntimeKind) -> [(bool, OrtOptimisation); 2] {
+pub(crate) fn variants(runtime: RuntimeKind) -> [(bool, OrtOptimisation); 2] {
     match runtime {
         RuntimeKind::Tract => [(false, OrtOptimisation::All), (true, OrtOptimisation::All)],
         RuntimeKind::Ort => [(false, OrtOptimisation::All), (false, OrtOptimisation::Extended)],
@@ -195,7 +195,7 @@ impl<'a> Case<'a> {
     }
 }
 
-fn runtime_label(runtime: RuntimeKind, kernels: bool, ort_extended: bool) -> String {
+pub(crate) fn runtime_label(runtime: RuntimeKind, kernels: bool, ort_extended: bool) -> String {
     match (kernels, ort_extended) {
         (true, _) => "tract+faer".into(),
         (_, true) => "ort-ext".into(),

@@ -9,8 +9,8 @@ use serde::Serialize;
 use super::{time, Timing};
 use crate::error::{Error, Result};
 use crate::graph::GraphKind;
-use crate::pipeline::{load_model, match_files, prepare_image, KeypointSource, ModelSource};
-use crate::runtime::RuntimeKind;
+use crate::pipeline::{load_model, load_model_at, match_files, prepare_image, KeypointSource, ModelSource};
+use crate::runtime::{OrtOptimisation, RuntimeKind};
 use crate::train::holdout::write_png;
 use crate::train::scene::{ScenePair, SceneParams, TexturePool};
 use crate::vision::detect::Detector;
@@ -30,19 +30,18 @@ pub struct PipelineOptions {
     pub runtimes: Vec<RuntimeKind>,
 }
 
-/// A runtime as the pipeline is timed on it: tract with or without our faer kernels.
+/// A runtime as the pipeline is timed on it: tract with or without our faer kernels,
+/// onnxruntime at ALL or EXTENDED.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 struct Flavour {
     runtime: RuntimeKind,
     kernels: bool,
+    ort: OrtOptimisation,
 }
 
 impl std::fmt::Display for Flavour {
     fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-        match (self.runtime, self.kernels) {
-            (RuntimeKind::Tract, true) => f.write_str("tract+faer"),
-            (runtime, _) => write!(f, "{runtime}"),
-        }
+        f.write_str(&super::runtime_label(self.runtime, self.kernels, self.ort == OrtOptimisation::Extended))
     }
 }
 
@@ -82,13 +81,11 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
         Some(dir) => ModelSource::Dir(dir),
         None => ModelSource::Default,
     };
-    let mut flavours = Vec::new();
-    for &runtime in &options.runtimes {
-        flavours.push(Flavour { runtime, kernels: false });
-        if runtime == RuntimeKind::Tract {
-            flavours.push(Flavour { runtime, kernels: true });
-        }
-    }
+    let flavours: Vec<Flavour> = options
+        .runtimes
+        .iter()
+        .flat_map(|&runtime| super::variants(runtime).map(|(kernels, ort)| Flavour { runtime, kernels, ort }))
+        .collect();
     let keypoints = KeypointSource::Detector { detector: options.detector, max_keypoints: options.keypoints }.resolve(
         &source,
         RuntimeKind::Tract,
@@ -123,8 +120,8 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
             progress(&format!("pipeline {}x{} {flavour}", size[0], size[1]));
             let row = |stage, time| StageRow { image: size, runtime: flavour.to_string(), stage, time };
             let load = |graph| -> Result<crate::runtime::Model> {
-                Ok(load_model(source, graph, flavour.runtime, options.threads, None)?
-                    .with_tract_kernels(flavour.kernels))
+                let model = load_model_at(source, graph, flavour.runtime, options.threads, None, flavour.ort)?;
+                Ok(model.with_tract_kernels(flavour.kernels))
             };
             rows.push(row(PLAN, time(options.repeats, || load(GraphKind::Full).map(|_| ()))?));
             let full = load(GraphKind::Full)?.into_full()?;
@@ -176,7 +173,7 @@ fn ratios(rows: &[StageRow]) -> Vec<super::Ratio> {
     let mut out = Vec::new();
     for [w, h] in images {
         for stage in [PLAN, FIRST_RUN, BACKBONE, MATCHER, FULL, END_TO_END] {
-            for (a, b) in [("tract", "ort"), ("tract+faer", "ort"), ("tract+faer", "tract")] {
+            for (a, b) in [("tract", "ort"), ("tract+faer", "ort"), ("tract+faer", "tract"), ("ort-ext", "ort")] {
                 if let Some((x, y)) = find([w, h], a, stage).zip(find([w, h], b, stage)) {
                     out.push(super::Ratio { name: format!("{w}x{h} {stage}: {a}/{b}"), value: x / y });
                 }

@@ -223,11 +223,6 @@ impl Model {
         Ok(Self { kind, config, layout, limits: Limits::default(), output_names, engine })
     }
 
-    pub fn load(path: &std::path::Path, runtime: RuntimeKind, threads: usize) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-        Self::from_bytes(&bytes, &path.display().to_string(), runtime, threads)
-    }
-
     fn expect_kind(&self, kind: GraphKind) -> Result<()> {
         if self.kind != kind {
             return Err(Error::graph(
