@@ -49,7 +49,7 @@ impl std::fmt::Display for Flavour {
 pub struct StageRow {
     /// (W, H) of the pair as the model sees it.
     pub image: [usize; 2],
-    /// `tract`, `tract+faer` or `ort`; `-` for stages outside the runtime.
+    /// `tract`, `tract+faer`, `ort` or `ort-ext`; `-` for stages outside the runtime.
     pub runtime: String,
     pub stage: &'static str,
     pub time: Timing,
@@ -91,14 +91,14 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
         RuntimeKind::Tract,
         options.threads,
     )?;
+    // What the runtime-free stages need of the model: its input channels and limits.
+    let reference = load_model(source, GraphKind::Full, RuntimeKind::Tract, options.threads, None)?;
+    let (channels, limits) = (reference.layout.backbone.input_channels(), &reference.limits);
     let mut rows = Vec::new();
     for paths in &pairs {
         let paths = [paths[0].as_path(), paths[1].as_path()];
         progress(&format!("pipeline {} {}", paths[0].display(), paths[1].display()));
         // The runtime-free stages, once: what every runtime's end-to-end time also holds.
-        let full = load_model(source, GraphKind::Full, RuntimeKind::Tract, options.threads, None)?.into_full()?;
-        let channels = full.layout.backbone.input_channels();
-        let limits = &full.limits;
         let prepared = [0, 1].map(|i| prepare_image(paths[i], None, channels, &keypoints, None, limits));
         let [a, b] = prepared;
         let prepared = [a?, b?];

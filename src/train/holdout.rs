@@ -9,27 +9,17 @@ use super::scene::{relative_pose, Motion, ScenePair, SceneParams, SceneViews, Te
 use crate::error::{Error, Result};
 use crate::image::Image;
 use crate::output::write_atomic;
-use crate::vision::load::to_u8;
+use crate::vision::load::{to_rgb8, to_u8};
+use crate::vision::viz::save_png;
 
+/// A generated view as an 8-bit gray PNG.
 pub(crate) fn write_png(view: &View, path: &Path) -> Result<()> {
-    let mut png = Vec::new();
-    to_u8(&view.image)
-        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
-        .map_err(|e| Error::output("", format!("{}: cannot encode ({e})", path.display())))?;
-    write_atomic(path, &png)
+    save_png(&to_u8(&view.image), path)
 }
 
-/// An RGB image as an 8-bit RGB PNG.
-fn write_rgb_png(image: &Image, path: &Path) -> Result<()> {
-    let (planes, plane) = (image.planes(3), image.width * image.height);
-    let data =
-        (0..3 * plane).map(|i| (planes[(i % 3) * plane + i / 3].clamp(0.0, 1.0) * 255.0).round() as u8).collect();
-    let buffer = image::RgbImage::from_raw(image.width as u32, image.height as u32, data).expect("sized");
-    let mut png = Vec::new();
-    buffer
-        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
-        .map_err(|e| Error::output("", format!("{}: cannot encode ({e})", path.display())))?;
-    write_atomic(path, &png)
+/// The seed of pair `index` of hold-out stream `seed`.
+fn pair_seed(seed: u64, index: usize) -> u64 {
+    seed.wrapping_mul(0xD1B5_4A32_D192_ED03) ^ index as u64
 }
 
 /// Writes `count` homographic pairs of `photos` (as training draws them, stream `seed`) as
@@ -42,11 +32,11 @@ pub fn write_homographic(
     count: usize,
 ) -> Result<()> {
     for index in 0..count {
-        let pair = PhotoPair::generate(photos, params, seed.wrapping_mul(0xD1B5_4A32_D192_ED03) ^ index as u64);
+        let pair = PhotoPair::generate(photos, params, pair_seed(seed, index));
         let sequence = dir.join(format!("{index:04}"));
         std::fs::create_dir_all(&sequence).map_err(|e| Error::io(&sequence, e))?;
         for (image, name) in pair.images.iter().zip(["img1.png", "img2.png"]) {
-            write_rgb_png(image, &sequence.join(name))?;
+            save_png(&to_rgb8(image), &sequence.join(name))?;
         }
         let rows: Vec<String> =
             pair.h01.0.iter().map(|row| row.iter().map(|v| format!("{v:e}")).collect::<Vec<_>>().join(" ")).collect();
@@ -85,8 +75,7 @@ pub fn write_holdout(
     std::fs::create_dir_all(&images).map_err(|e| Error::io(&images, e))?;
     let mut lines = String::new();
     for index in 0..count {
-        let pair =
-            ScenePair::generate_with(params, textures, seed.wrapping_mul(0xD1B5_4A32_D192_ED03) ^ index as u64, motion);
+        let pair = ScenePair::generate_with(params, textures, pair_seed(seed, index), motion);
         let names = [0, 1].map(|v| format!("{index:04}_{v}.png"));
         for (view, name) in pair.views.iter().zip(&names) {
             write_png(view, &images.join(name))?;

@@ -107,6 +107,14 @@ pub fn to_u8(image: &Image) -> image::GrayImage {
     image::GrayImage::from_raw(image.width as u32, image.height as u32, data).expect("sized")
 }
 
+/// The image as 8-bit RGB (gray replicated), for writing colour images.
+pub fn to_rgb8(image: &Image) -> image::RgbImage {
+    let (planes, plane) = (image.planes(3), image.width * image.height);
+    let data =
+        (0..3 * plane).map(|i| (planes[(i % 3) * plane + i / 3].clamp(0.0, 1.0) * 255.0).round() as u8).collect();
+    image::RgbImage::from_raw(image.width as u32, image.height as u32, data).expect("sized")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

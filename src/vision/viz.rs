@@ -61,8 +61,11 @@ fn confidence_colour(score: f32) -> Rgb<u8> {
     Rgb([red, green, 0])
 }
 
-/// Writes a PNG atomically.
-pub fn save_png(image: &RgbImage, path: &Path) -> Result<()> {
+/// Writes a PNG (any 8-bit gray or RGB buffer) atomically.
+pub fn save_png<P>(image: &image::ImageBuffer<P, Vec<u8>>, path: &Path) -> Result<()>
+where
+    P: image::PixelWithColorType<Subpixel = u8>,
+{
     check_png_path(path)?;
     let mut bytes = Cursor::new(Vec::new());
     image
