@@ -112,4 +112,36 @@ mod tests {
         assert!(dir.join("images/0001_1.png").is_file());
         std::fs::remove_dir_all(dir).unwrap();
     }
+
+    /// Homographic pairs read back as `man eval-homography` reads a sequence: the pair's
+    /// images (RGB, at the view size) and its homography as written.
+    #[test]
+    fn homographic_pairs_read_back_as_oxford_sequences() {
+        let dir = tempfile::tempdir().unwrap();
+        let gray = crate::vision::synthetic::texture(200, 150, 5);
+        let photo = Image { channels: 3, data: gray.data.repeat(3), ..gray };
+        let params = PhotoPairParams::new(64, 48);
+        write_homographic(dir.path(), std::slice::from_ref(&photo), &params, 9, 2).unwrap();
+        let sequences = crate::eval::run::sequence_pairs(&dir.path().join("0001")).unwrap();
+        let (img1, img2, h) = &sequences[0];
+        let expected =
+            PhotoPair::generate(std::slice::from_ref(&photo), &params, 9u64.wrapping_mul(0xD1B5_4A32_D192_ED03) ^ 1);
+        let read = crate::geometry::homography::Homography::read(h).unwrap();
+        for (row, want) in read.0.iter().zip(&expected.h01.0) {
+            for (a, b) in row.iter().zip(want) {
+                assert!((a - b).abs() <= 1e-12 * b.abs().max(1.0), "{a} vs {b}");
+            }
+        }
+        for (path, view) in [img1, img2].into_iter().zip(&expected.images) {
+            let image = crate::vision::load::load_image(path, 3).unwrap();
+            assert_eq!((image.width, image.height), (64, 48));
+            let worst = image
+                .data
+                .iter()
+                .zip(view.planes(3).iter())
+                .map(|(a, b)| (a - b.clamp(0.0, 1.0)).abs())
+                .fold(0.0, f32::max);
+            assert!(worst <= 0.5 / 255.0 + 1e-6, "{}: off by {worst}", path.display());
+        }
+    }
 }
