@@ -2,9 +2,10 @@
 # Evaluates a MAN model with an ALIKE γ against mutual nearest neighbours on the same ALIKE
 # descriptors and keypoints, and against OpenCV SIFT + ratio test scored by the same RANSAC and
 # metrics (--matches): Oxford (bikes, boat, leuven; 640 px, 1024 keypoints), the ScanNet
-# sample (640 px), the detector-oblivious table on Oxford, generated hold-outs with small and
-# with wide viewpoint changes (the shortcut test), and a match-threshold sweep on homographic
-# pairs of the validation photographs (a stream of its own). Text tables go to target/eval/.
+# sample (640 px), the detector-oblivious table on Oxford (SIFT's keypoints given as files
+# too), generated hold-outs with small and with wide viewpoint changes (the shortcut test),
+# and a match-threshold sweep on homographic pairs of the validation photographs (a stream of
+# its own). Text tables go to target/eval/.
 # Usage: bash model/evaluate-alike.sh MODEL_DIR [MAN_BINARY]; MAN_RUNTIME=ort runs the graphs in
 # onnxruntime (same numbers, parity-tested; faster on ALIKE's full-resolution convolutions).
 set -euo pipefail
@@ -42,8 +43,12 @@ done
     --matcher man,nn-mutual --matches target/sift/oxford | tee "$out/oxford.txt"
 "$man" eval "${scannet[@]}" --model "$model" "${rt[@]}" --resize 640 --max-keypoints 1024 \
     --matcher man,nn-mutual --matches target/sift/scannet | tee "$out/scannet.txt"
+: > "$out/detectors.txt"
 for detector in harris shi-tomasi fast grid alike; do
     echo "-- $detector" | tee -a "$out/detectors.txt"
     "$man" eval-homography "${oxford[@]}" --model "$model" "${rt[@]}" --resize 640 --max-keypoints 1024 \
         --detector "$detector" --matcher man,nn-mutual | tee -a "$out/detectors.txt"
 done
+echo "-- sift (OpenCV's keypoints, given as files)" | tee -a "$out/detectors.txt"
+"$man" eval-homography "${oxford[@]}" --model "$model" "${rt[@]}" --resize 640 --keypoints-from target/sift/oxford \
+    --matcher man,nn-mutual | tee -a "$out/detectors.txt"

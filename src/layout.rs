@@ -12,6 +12,9 @@ pub mod io {
     pub const KEYPOINTS: [&str; 2] = ["keypoints0", "keypoints1"];
     pub const DESCRIPTORS: [&str; 2] = ["descriptors0", "descriptors1"];
     pub const IMAGE_SIZES: [&str; 2] = ["image_size0", "image_size1"];
+    /// The descriptors graph's keypoints in and descriptors out (one image).
+    pub const KEYPOINT_SET: &str = "keypoints";
+    pub const DESCRIPTOR_SET: &str = "descriptors";
     pub const DENSE: &str = "dense";
     /// The keypoint score map of backbones that have one (`alike`).
     pub const SCORE: &str = "score";

@@ -20,8 +20,8 @@ use man::graph::{build_graph, encode, inspect, ExportOptions, GraphKind};
 use man::import::alike::{self, MatcherSource};
 use man::limits::{Limits, MAX_THREADS};
 use man::output::{check_outputs, write_atomic};
-use man::pipeline::{load_model, match_files, KeypointSource, ModelSource};
-use man::runtime::{BackboneGraph, RuntimeKind};
+use man::pipeline::{load_model, match_files, Given, KeypointSource, ModelSource};
+use man::runtime::{DescriptorGraph, RuntimeKind};
 use man::sfm::colmap::{write_database, CameraModel, DatabaseOptions};
 use man::sfm::features::{Extractor, KeypointFiles};
 use man::sfm::h5::H5File;
@@ -73,7 +73,8 @@ enum Command {
         /// The model directory to export.
         model: PathBuf,
         /// full: images and keypoints in, matches out; matcher: descriptors in (γ run
-        /// elsewhere); backbone: γ alone, the dense map (and score map) out.
+        /// elsewhere); backbone: γ alone, the dense map (and score map) out; descriptors: an
+        /// image and keypoints in, γ's descriptors there out.
         #[arg(long, value_parser = choice::<GraphKind>(), default_value_t = GraphKind::Full)]
         graph: GraphKind,
         /// ONNX opset, 17 to 21.
@@ -375,22 +376,22 @@ impl RunArgs {
         self.model.as_deref().map_or(ModelSource::Default, ModelSource::Dir)
     }
 
-    /// γ's graph, single-threaded (one image per thread).
-    fn backbone(&self) -> man::Result<BackboneGraph> {
-        load_model(self.source(), GraphKind::Backbone, self.pipeline.runtime, 1, None)?.into_backbone()
+    /// γ's descriptors graph, single-threaded (one image per thread).
+    fn describer(&self) -> man::Result<DescriptorGraph> {
+        load_model(self.source(), GraphKind::Descriptors, self.pipeline.runtime, 1, None)?.into_descriptors()
     }
 
     /// The features of images under `images`, with this run's detector, resize and limits.
     fn extractor<'a>(
         &'a self,
-        backbone: &'a BackboneGraph,
+        describer: &'a DescriptorGraph,
         images: &'a std::path::Path,
         keypoint_files: Option<KeypointFiles>,
         half: bool,
     ) -> man::Result<Extractor<'a>> {
         let pipeline = &self.pipeline;
         Ok(Extractor {
-            backbone,
+            describer,
             images,
             keypoints: pipeline.detector().resolve(&self.source(), pipeline.runtime, 1)?,
             keypoint_files,
@@ -473,6 +474,10 @@ struct EvalArgs {
     /// from model/baselines/opencv_sift.py. Repeatable; each is a row.
     #[arg(long)]
     matches: Vec<PathBuf>,
+    /// Run the model's matchers on each pair's keypoints from its match file in this folder
+    /// (same names and format as --matches) instead of a detector's: e.g. SIFT's keypoints.
+    #[arg(long, conflicts_with = "detector")]
+    keypoints_from: Option<PathBuf>,
     #[command(flatten)]
     pipeline: PipelineArgs,
     /// Write the summaries and per-pair results as JSON.
@@ -622,8 +627,8 @@ fn run(cli: Cli) -> man::Result<()> {
             inputs.extend(run.model.as_deref());
             check_outputs(&inputs, &[("-o", &out)])?;
             let names = run.shard.select(&collection.names()?);
-            let backbone = run.backbone()?;
-            let extractor = run.extractor(&backbone, &collection.images, keypoints.map(KeypointFiles), half)?;
+            let describer = run.describer()?;
+            let extractor = run.extractor(&describer, &collection.images, keypoints.map(KeypointFiles), half)?;
             let mut file = H5File::open(&out)?;
             extractor.check_resumable(&file, &out)?;
             let summary = jobs::run(
@@ -648,8 +653,8 @@ fn run(cli: Cli) -> man::Result<()> {
             let (stored, origin) = match (&features, &images) {
                 (Some(path), _) => (H5File::open(path)?, path.clone()),
                 (None, Some(dir)) => {
-                    let backbone = run.backbone()?;
-                    let extractor = run.extractor(&backbone, dir, None, false)?;
+                    let describer = run.describer()?;
+                    let extractor = run.extractor(&describer, dir, None, false)?;
                     let names: Vec<String> = man::sfm::pairs::images_of(&list).into_iter().map(String::from).collect();
                     let mut file = H5File::default();
                     jobs::run(
@@ -936,7 +941,7 @@ fn match_images(args: MatchArgs) -> man::Result<()> {
     let mut model = load_model(source, GraphKind::Full, p.runtime, p.threads, p.match_threshold)?.into_full()?;
     model.limits = p.limits();
     let keypoints = match (&args.keypoints0, &args.keypoints1) {
-        (Some(k0), Some(k1)) => KeypointSource::Files([k0, k1]),
+        (Some(k0), Some(k1)) => KeypointSource::Given([Given::File(k0), Given::File(k1)]),
         _ => args.pipeline.detector().resolve(&source, p.runtime, p.threads)?,
     };
     let (report, images) = match_files(&model, [&args.image0, &args.image1], &keypoints, args.pipeline.resize)?;
@@ -1051,8 +1056,12 @@ fn evaluate(
             None => ModelSource::Default,
         };
         let p = &args.pipeline;
-        let matcher = PairMatcher::new(kind, source, p.runtime, p.threads, p.detector(), p.resize, p.match_threshold)?
-            .with_limits(p.limits());
+        let mut matcher =
+            PairMatcher::new(kind, source, p.runtime, p.threads, p.detector(), p.resize, p.match_threshold)?
+                .with_limits(p.limits());
+        if let Some(dir) = &args.keypoints_from {
+            matcher = matcher.with_keypoints_from(dir)?;
+        }
         run(&mut report, &matcher)?;
     }
     for dir in &args.matches {

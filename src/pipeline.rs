@@ -14,7 +14,7 @@ use crate::limits::Limits;
 use crate::output::write_atomic;
 use crate::runtime::{BackboneGraph, FullGraph, Model, OrtOptimisation, RuntimeKind};
 use crate::vision::detect::{detect, score_map_keypoints, Detector};
-use crate::vision::keypoints::read_keypoints;
+use crate::vision::keypoints::{check_inside, read_keypoints};
 use crate::vision::load::{load_image, resize_longest, resized_size, Resized};
 use crate::weights::{load_model_dir, Weights};
 
@@ -89,7 +89,9 @@ pub fn load_model_at(
 
 /// Where keypoints come from.
 pub enum KeypointSource<'a> {
-    Files([&'a Path; 2]),
+    /// Each image's keypoints given: keypoint files, or points another detector found (`man
+    /// eval --keypoints-from`).
+    Given([Given<'a>; 2]),
     Detector {
         detector: Detector,
         max_keypoints: usize,
@@ -125,7 +127,7 @@ impl KeypointSource<'_> {
     /// The keypoints a detector or score map finds in `image`.
     pub fn detect(&self, image: &Image) -> Result<Detected> {
         match self {
-            KeypointSource::Files(_) => Err(Error::Argument("keypoint files are read, not detected".into())),
+            KeypointSource::Given(_) => Err(Error::Argument("given keypoints are read, not detected".into())),
             KeypointSource::Detector { detector, max_keypoints } => {
                 Ok((detect(image, *detector, *max_keypoints)?, None))
             }
@@ -200,11 +202,18 @@ pub struct PreparedImage {
     pub keypoints_ms: f64,
 }
 
-/// Loads (in `channels`: 1 gray, 3 RGB), checks and resizes an image; its keypoints come
-/// from `file` when given, from `keypoints` otherwise.
+/// An image's keypoints given rather than detected, in original pixels.
+#[derive(Clone, Copy)]
+pub enum Given<'a> {
+    File(&'a Path),
+    Points(&'a [[f32; 2]]),
+}
+
+/// Loads (in `channels`: 1 gray, 3 RGB), checks and resizes an image; its keypoints are the
+/// `given` ones, or come from `keypoints` otherwise.
 pub fn prepare_image(
     path: &Path,
-    file: Option<&Path>,
+    given: Option<Given>,
     channels: usize,
     keypoints: &KeypointSource,
     resize: Option<usize>,
@@ -219,13 +228,20 @@ pub fn prepare_image(
     let resized = resize_longest(&original, resize)?;
     let load_ms = ms(start);
     let start = Instant::now();
-    let (points, scores) = match (file, keypoints) {
-        (Some(file), _) => {
-            let points = read_keypoints(file, (original.width, original.height))?;
+    let size = (original.width, original.height);
+    let (points, scores) = match (given, keypoints) {
+        (Some(given), _) => {
+            let points = match given {
+                Given::File(file) => read_keypoints(file, size)?,
+                Given::Points(points) => {
+                    check_inside(points, size).map_err(|e| Error::keypoints(&name, e))?;
+                    points.to_vec()
+                }
+            };
             (points.iter().map(|&p| resized.to_resized(p)).collect(), None)
         }
-        (None, KeypointSource::Files(_)) => {
-            return Err(Error::Argument(format!("{name}: keypoint files are given per image, and this one has none")));
+        (None, KeypointSource::Given(_)) => {
+            return Err(Error::Argument(format!("{name}: keypoints are given per image, and this one has none")));
         }
         (None, source) => source.detect(&resized.image)?,
     };
@@ -250,11 +266,11 @@ pub fn prepare_pair(
     resize: Option<usize>,
     limits: &Limits,
 ) -> Result<PreparedPair> {
-    let files: [Option<&Path>; 2] = match keypoints {
-        KeypointSource::Files(files) => files.map(Some),
+    let given = match keypoints {
+        KeypointSource::Given(given) => given.map(Some),
         _ => [None, None],
     };
-    let prepare = |i: usize| prepare_image(images[i], files[i], channels, keypoints, resize, limits);
+    let prepare = |i: usize| prepare_image(images[i], given[i], channels, keypoints, resize, limits);
     let [a, b] = [prepare(0)?, prepare(1)?];
     let timings =
         Timings { load_ms: a.load_ms + b.load_ms, keypoints_ms: a.keypoints_ms + b.keypoints_ms, match_ms: 0.0 };

@@ -12,7 +12,7 @@ use man::graph::{build_graph, encode, ExportOptions, GraphKind};
 use man::image::Image;
 use man::import::alike::{self, MatcherSource, BN_EPS};
 use man::import::pth::{read_pth, Values};
-use man::runtime::{BackboneGraph, Model, RuntimeKind};
+use man::runtime::{BackboneGraph, DescriptorGraph, Model, RuntimeKind};
 use man::{ModelConfig, Weights};
 
 fn import(variant: &str) -> Option<Weights> {
@@ -25,11 +25,6 @@ fn import(variant: &str) -> Option<Weights> {
 fn rgb(width: usize, height: usize, seed: u64) -> Image {
     let planes: Vec<f32> = (0..3).flat_map(|c| common::image(width, height, seed + c).data).collect();
     Image::with_channels(width, height, 3, planes).unwrap()
-}
-
-fn worst(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
 }
 
 /// dense and score of the numpy reference on the unfolded weights.
@@ -58,6 +53,13 @@ fn alike_backbone_matches_an_independent_numpy_implementation() {
         if cfg!(feature = "ort") {
             runtimes.push(RuntimeKind::Ort);
         }
+        let describe_bytes = encode(&build_graph(&weights, &ExportOptions::new(GraphKind::Descriptors)).unwrap());
+        let describers: Vec<(RuntimeKind, DescriptorGraph)> = runtimes
+            .iter()
+            .map(|&r| {
+                (r, Model::from_bytes(&describe_bytes, "alike descriptors", r, 2).unwrap().into_descriptors().unwrap())
+            })
+            .collect();
         let runtimes: Vec<(RuntimeKind, BackboneGraph)> = runtimes
             .into_iter()
             .map(|r| (r, Model::from_bytes(&bytes, "alike backbone", r, 2).unwrap().into_backbone().unwrap()))
@@ -69,15 +71,33 @@ fn alike_backbone_matches_an_independent_numpy_implementation() {
             let out = eager.backbone(&image_tensor(&image, 3).unwrap()).unwrap();
             let eager_dense: Vec<f32> = out.dense.flatten_all().unwrap().to_vec1().unwrap();
             let eager_score: Vec<f32> = out.score.unwrap().flatten_all().unwrap().to_vec1().unwrap();
-            let (dd, ds) = (worst(&eager_dense, &dense), worst(&eager_score, &score));
+            let (dd, ds) = (common::max_abs_diff(&eager_dense, &dense), common::max_abs_diff(&eager_score, &score));
             eprintln!("alike-{variant} {w}x{h} eager: max |Δ dense| {dd:.2e}, max |Δ score| {ds:.2e}");
             assert!(dd <= 1e-4 && ds <= 1e-4, "alike-{variant} {w}x{h} eager: {dd}, {ds}");
             for (runtime, model) in &runtimes {
                 let maps = model.dense(&image).unwrap();
                 assert_eq!(maps.shape, vec![1, weights.config.descriptor_dim, h, w]);
-                let (dd, ds) = (worst(&maps.dense, &dense), worst(&maps.score.unwrap(), &score));
+                let (dd, ds) =
+                    (common::max_abs_diff(&maps.dense, &dense), common::max_abs_diff(&maps.score.unwrap(), &score));
                 eprintln!("alike-{variant} {w}x{h} {runtime}: max |Δ dense| {dd:.2e}, max |Δ score| {ds:.2e}");
                 assert!(dd <= 1e-4 && ds <= 1e-4, "alike-{variant} {w}x{h} {runtime}: {dd}, {ds}");
+            }
+            // The descriptors graph (the head at the keypoints' taps) against sampling eager's
+            // dense map, at keypoints on every edge and corner and inside.
+            let (right, bottom) = ((w - 1) as f32, (h - 1) as f32);
+            let mut keypoints = vec![[0.0, 0.0], [right, bottom], [right, 0.0], [0.0, bottom], [right - 0.3, 5.5]];
+            keypoints.extend(common::keypoints(40, w, h, case as u64));
+            let expected: Vec<f32> = eager
+                .describe(&image_tensor(&image, 3).unwrap(), &keypoints)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            for (runtime, describer) in &describers {
+                let dd = common::max_abs_diff(&describer.describe(&image, &keypoints).unwrap(), &expected);
+                eprintln!("alike-{variant} {w}x{h} {runtime} descriptors graph: max |Δ| {dd:.2e}");
+                assert!(dd <= 1e-4, "alike-{variant} {w}x{h} {runtime} descriptors graph: {dd}");
             }
         }
     }

@@ -5,6 +5,7 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
+use man::choice::Choice;
 use man::geometry::homography::Homography;
 use man::graph::{build_graph, encode, ExportOptions, GraphKind};
 use man::image::Image;
@@ -204,7 +205,7 @@ fn repo(path: &str) -> PathBuf {
 #[test]
 fn export_folder_holds_the_shipped_models_current_graphs() {
     let weights = man::weights::load_model_dir(&repo("model/man-default")).unwrap();
-    for graph in [GraphKind::Full, GraphKind::Matcher, GraphKind::Backbone] {
+    for &graph in GraphKind::ALL {
         let path = repo(&format!("export/man-default-{graph}.onnx"));
         let shipped = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         let current = encode(&build_graph(&weights, &ExportOptions::new(graph)).unwrap());
@@ -446,7 +447,8 @@ fn bench_pipeline_times_every_stage_for_every_runtime() {
     for runtime in ["tract", "tract+faer", "ort", "ort-ext"] {
         for stage in [
             "plan: load the model (fresh process)",
-            "backbone x2",
+            "backbone x2 (dense maps)",
+            "descriptors x2 (γ at the keypoints)",
             "matcher",
             "full graph (man match's match stage)",
             "end to end (decode, detect, full graph, report)",

@@ -165,4 +165,37 @@ fn eval_homography_reports_a_table_and_json() {
     // Descriptors of even a random backbone match a 4–6 px shift: the baseline finds it.
     let nn = &summaries[1];
     assert!(nn["accuracy"][2].as_f64().unwrap() > 0.0, "nn-mutual found no homography: {nn}");
+
+    // Another detector's keypoints, given as match files: points of img1 and where each
+    // homography takes them (every fifth dropped, so counts differ), in a subfolder per sequence.
+    let given = dir.path().join("given");
+    std::fs::create_dir_all(given.join("seq")).unwrap();
+    let points: Vec<[f64; 2]> =
+        (0..90).map(|i| [20.0 + (i % 10) as f64 * 16.0, 15.0 + (i / 10) as f64 * 13.0]).collect();
+    let mut counts = Vec::new();
+    for (k, shift) in [(2, 4.0), (3, -6.0)] {
+        let h = Homography([[1.0, 0.02, shift], [-0.01, 1.0, 3.0], [0.0, 0.0, 1.0]]);
+        let moved: Vec<[f64; 2]> =
+            points.iter().enumerate().filter(|(i, _)| i % 5 != 0).map(|(_, p)| h.map(*p).unwrap()).collect();
+        let array = |p: &[[f64; 2]]| ndarray::Array2::from_shape_fn((p.len(), 2), |(r, c)| p[r][c] as f32);
+        let path = given.join(format!("seq/img1_img{k}_matches.npz"));
+        let mut npz = ndarray_npy::NpzWriter::new(std::fs::File::create(path).unwrap());
+        npz.add_array("keypoints0", &array(&points)).unwrap();
+        npz.add_array("keypoints1", &array(&moved)).unwrap();
+        npz.add_array("matches", &ndarray::Array1::<i64>::from_elem(points.len(), -1)).unwrap();
+        npz.finish().unwrap();
+        counts.push(serde_json::json!([points.len(), moved.len()]));
+    }
+    let run = Command::new(env!("CARGO_BIN_EXE_man"))
+        .args(["eval-homography", seq.to_str().unwrap(), "--matcher", "nn-mutual", "-o", out.to_str().unwrap()])
+        .args(["--keypoints-from", given.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let pairs = report["pairs"]["nn-mutual"].as_array().unwrap();
+    let used: Vec<serde_json::Value> = pairs.iter().map(|p| p["keypoints"].clone()).collect();
+    assert_eq!(used, counts, "the given keypoints, not a detector's");
+    let correct: u64 = pairs.iter().map(|p| p["correct"].as_u64().unwrap()).sum();
+    assert!(correct >= 60, "nn-mutual on exactly corresponding keypoints: only {correct} correct");
 }

@@ -5,6 +5,7 @@ mod common;
 
 use std::ffi::OsStr;
 
+use man::choice::Choice;
 use man::eager::man::image_tensor;
 use man::eager::Man;
 use man::graph::sinkhorn::SinkhornForm;
@@ -66,10 +67,10 @@ fn every_graph_passes_the_onnx_checker_and_runs_in_tract() {
     for preset in ["tiny", "tiny-single"] {
         let weights = common::weights(preset, 7);
         let d = weights.config.descriptor_dim;
-        for graph in [GraphKind::Full, GraphKind::Matcher, GraphKind::Backbone] {
+        for &graph in GraphKind::ALL {
             for opset in [17, 20] {
                 for extras in [false, true] {
-                    if graph == GraphKind::Backbone && extras {
+                    if matches!(graph, GraphKind::Backbone | GraphKind::Descriptors) && extras {
                         continue;
                     }
                     let bytes = export(&weights, graph, opset, extras, 3);
@@ -110,6 +111,14 @@ fn every_graph_passes_the_onnx_checker_and_runs_in_tract() {
                             assert!(maps.score.is_none(), "a vgg backbone has no score map");
                             let shape = maps.shape;
                             assert_eq!(shape, vec![1, d, h0 / 8, w0 / 8]);
+                        }
+                        GraphKind::Descriptors => {
+                            let desc = model.into_descriptors().unwrap().describe(&images[0], &kp0).unwrap();
+                            assert_eq!(desc.len(), kp0.len() * d);
+                            for row in desc.chunks(d) {
+                                let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt();
+                                assert!((norm - 1.0).abs() < 1e-4, "descriptors are unit vectors, not {norm}");
+                            }
                         }
                     }
                 }
@@ -306,6 +315,12 @@ fn matcher_and_backbone_graphs_agree_with_eager() {
             d.flatten_all().unwrap().to_vec1().unwrap()
         })
         .collect();
+    let describer = tract(&export(&weights, GraphKind::Descriptors, 17, false, 1)).into_descriptors().unwrap();
+    for i in 0..2 {
+        let worst = common::max_abs_diff(&describer.describe(&images[i], &kp[i]).unwrap(), &desc[i]);
+        assert!(worst <= 1e-5, "image {i}: the descriptors graph differs from eager by {worst}");
+    }
+    assert!(describer.describe(&images[0], &[]).unwrap().is_empty());
     let matcher = tract(&export(&weights, GraphKind::Matcher, 20, false, 100)).into_matcher().unwrap();
     let out = matcher
         .match_descriptors([&kp[0], &kp[1]], [&desc[0], &desc[1]], [images[0].size(), images[1].size()])

@@ -1,5 +1,5 @@
-//! tract against onnxruntime on the same exported files: full, matcher and backbone graphs,
-//! single and multi arm, several keypoint counts and image sizes.
+//! tract against onnxruntime on the same exported files: full, matcher, backbone and
+//! descriptors graphs, single and multi arm, several keypoint counts and image sizes.
 #![cfg(feature = "ort")]
 
 mod common;
@@ -19,7 +19,7 @@ fn both_form(weights: &Weights, graph: GraphKind, iterations: usize, sinkhorn_fo
         graph,
         opset: 17,
         sinkhorn_iterations: Some(iterations),
-        with_log_assignment: graph != GraphKind::Backbone,
+        with_log_assignment: matches!(graph, GraphKind::Full | GraphKind::Matcher),
         with_aux: false,
     };
     let bytes = encode(&build_graph(weights, &options).unwrap());
@@ -60,7 +60,7 @@ fn full_graph_agrees_across_runtimes() {
 }
 
 #[test]
-fn matcher_and_backbone_graphs_agree_across_runtimes() {
+fn matcher_backbone_and_descriptors_graphs_agree_across_runtimes() {
     for preset in ["tiny", "tiny-single"] {
         let weights = common::weights(preset, 5);
         let d = weights.config.descriptor_dim;
@@ -86,6 +86,13 @@ fn matcher_and_backbone_graphs_agree_across_runtimes() {
             assert_eq!(shape_t, shape_o);
             let worst = dense_t.iter().zip(&dense_o).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
             assert!(worst <= 1e-5, "{preset} backbone {w}x{h}: dense differs by {worst}");
+        }
+        let [tract, ort] = both(&weights, GraphKind::Descriptors, 1).map(|m| m.into_descriptors().unwrap());
+        for (k, w, h) in [(1, 8, 8), (33, 123, 77), (600, 320, 240)] {
+            let (image, kp) = (common::image(w, h, 9), common::keypoints(k, w, h, 10));
+            let worst =
+                common::max_abs_diff(&tract.describe(&image, &kp).unwrap(), &ort.describe(&image, &kp).unwrap());
+            assert!(worst <= 1e-5, "{preset} descriptors {k} at {w}x{h}: differ by {worst}");
         }
     }
 }

@@ -66,7 +66,8 @@ pub struct PipelineReport {
 /// The stages of one runtime (their names, as the table and the ratios give them).
 const PLAN: &str = "plan: load the model (fresh process)";
 const FIRST_RUN: &str = "plan: optimise for this size (first run)";
-const BACKBONE: &str = "backbone x2";
+const BACKBONE: &str = "backbone x2 (dense maps)";
+const DESCRIBE: &str = "descriptors x2 (γ at the keypoints)";
 const MATCHER: &str = "matcher";
 const FULL: &str = "full graph (man match's match stage)";
 const END_TO_END: &str = "end to end (decode, detect, full graph, report)";
@@ -133,8 +134,12 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
                 BACKBONE,
                 time(options.repeats, || images.iter().try_for_each(|i| backbone.dense(i).map(|_| ())))?,
             ));
-            let descriptors = [0, 1].map(|i| backbone.describe(images[i], kp[i]));
-            let [d0, d1] = descriptors;
+            let describer = load(GraphKind::Descriptors)?.into_descriptors()?;
+            rows.push(row(
+                DESCRIBE,
+                time(options.repeats, || (0..2).try_for_each(|i| describer.describe(images[i], kp[i]).map(|_| ())))?,
+            ));
+            let [d0, d1] = [0, 1].map(|i| describer.describe(images[i], kp[i]));
             let (d0, d1) = (d0?, d1?);
             let matcher = load(GraphKind::Matcher)?.into_matcher()?;
             let sizes = [0, 1].map(|i| (images[i].width as f32, images[i].height as f32));
@@ -172,7 +177,7 @@ fn ratios(rows: &[StageRow]) -> Vec<super::Ratio> {
     images.dedup();
     let mut out = Vec::new();
     for [w, h] in images {
-        for stage in [PLAN, FIRST_RUN, BACKBONE, MATCHER, FULL, END_TO_END] {
+        for stage in [PLAN, FIRST_RUN, BACKBONE, DESCRIBE, MATCHER, FULL, END_TO_END] {
             for (a, b) in [("tract", "ort"), ("tract+faer", "ort"), ("tract+faer", "tract"), ("ort-ext", "ort")] {
                 if let Some((x, y)) = find([w, h], a, stage).zip(find([w, h], b, stage)) {
                     out.push(super::Ratio { name: format!("{w}x{h} {stage}: {a}/{b}"), value: x / y });

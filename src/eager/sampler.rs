@@ -42,24 +42,6 @@ pub fn bilinear_taps(keypoints: &[[f32; 2]], (w, h): (usize, usize), stride: usi
     (indices, weights)
 }
 
-/// The same sampling on a host dense map [D, h·w] (row-major): descriptors [M·D], L2-normalised.
-pub fn sample_host(dense: &[f32], d: usize, (w, h): (usize, usize), keypoints: &[[f32; 2]], stride: usize) -> Vec<f32> {
-    let m = keypoints.len();
-    let (indices, weights) = bilinear_taps(keypoints, (w, h), stride);
-    let mut out = vec![0.0f32; m * d];
-    for (tap, (&index, &weight)) in indices.iter().zip(&weights).enumerate() {
-        let row = &mut out[(tap % m) * d..(tap % m + 1) * d];
-        for (c, value) in row.iter_mut().enumerate() {
-            *value += weight * dense[c * w * h + index as usize];
-        }
-    }
-    for row in out.chunks_mut(d) {
-        let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
-        row.iter_mut().for_each(|v| *v /= norm);
-    }
-    out
-}
-
 /// Keypoints as a [M, 2] tensor.
 pub fn keypoint_tensor(keypoints: &[[f32; 2]], device: &Device) -> Result<Tensor> {
     let flat: Vec<f32> = keypoints.iter().flatten().copied().collect();

@@ -16,8 +16,8 @@ use crate::geometry::metrics::EPIPOLAR_THRESHOLD;
 use crate::geometry::Mat3;
 use crate::graph::GraphKind;
 use crate::limits::Limits;
-use crate::pipeline::{load_model, prepare_pair, KeypointSource, ModelSource, PreparedPair};
-use crate::runtime::{BackboneGraph, FullGraph, Model, RuntimeKind};
+use crate::pipeline::{load_model, prepare_pair, Given, KeypointSource, ModelSource, PreparedPair};
+use crate::runtime::{DescriptorGraph, FullGraph, Model, RuntimeKind};
 
 /// Lowe's ratio for `nn-ratio`.
 pub const NN_RATIO: f32 = 0.8;
@@ -40,6 +40,8 @@ enum Matching {
     Model {
         model: Box<ModelMatcher>,
         keypoints: KeypointSource<'static>,
+        /// Instead of `keypoints`, each pair's keypoints from its match file in this folder.
+        keypoints_from: Option<PathBuf>,
         resize: Option<usize>,
     },
     /// Per-pair `.npz` files in SuperGlue's format (keypoints0, keypoints1, matches,
@@ -48,10 +50,10 @@ enum Matching {
     Files(PathBuf),
 }
 
-/// MAN's full graph, or nearest neighbours on the descriptors of the model's backbone.
+/// MAN's full graph, or nearest neighbours on the descriptors of the model's γ.
 enum ModelMatcher {
     Man(FullGraph),
-    Nn(MatcherKind, BackboneGraph),
+    Nn(MatcherKind, DescriptorGraph),
 }
 
 /// Matches of one pair in original pixels, and the time the matcher took.
@@ -77,9 +79,10 @@ impl PairMatcher {
         let load = |graph| load_model(source, graph, runtime, threads, threshold);
         let model = match kind {
             MatcherKind::Man => ModelMatcher::Man(load(GraphKind::Full)?.into_full()?),
-            nn => ModelMatcher::Nn(nn, load(GraphKind::Backbone)?.into_backbone()?),
+            nn => ModelMatcher::Nn(nn, load(GraphKind::Descriptors)?.into_descriptors()?),
         };
-        Ok(Self { name: kind.to_string(), matching: Matching::Model { model: Box::new(model), keypoints, resize } })
+        let matching = Matching::Model { model: Box::new(model), keypoints, keypoints_from: None, resize };
+        Ok(Self { name: kind.to_string(), matching })
     }
 
     /// The same matcher under other resource limits.
@@ -91,6 +94,18 @@ impl PairMatcher {
             }
         }
         self
+    }
+
+    /// The same matcher on every pair's keypoints from its match file in `dir` (in SuperGlue's
+    /// format, as `from_files` reads them), e.g. SIFT's from model/baselines/opencv_sift.py.
+    pub fn with_keypoints_from(mut self, dir: &Path) -> Result<Self> {
+        if !dir.is_dir() {
+            return Err(Error::data(dir.display(), "not a folder of per-pair .npz match files"));
+        }
+        if let Matching::Model { keypoints_from, .. } = &mut self.matching {
+            *keypoints_from = Some(dir.to_path_buf());
+        }
+        Ok(self)
     }
 
     /// Another matcher's results, read from the `.npz` files in `dir`.
@@ -105,13 +120,25 @@ impl PairMatcher {
     /// Matches one pair; `key` names its match file (`{stem0}_{stem1}`, with the sequence's
     /// folder in front for sequences).
     pub fn match_pair(&self, images: [&Path; 2], key: &str) -> Result<PairMatches> {
-        let (model, keypoints, resize) = match &self.matching {
-            Matching::Files(dir) => return read_matches(&dir.join(format!("{key}_matches.npz")), images[0]),
-            Matching::Model { model, keypoints, resize } => (model.as_ref(), keypoints, *resize),
+        let match_file = |dir: &Path| dir.join(format!("{key}_matches.npz"));
+        let (model, keypoints, keypoints_from, resize) = match &self.matching {
+            Matching::Files(dir) => return read_matches(&match_file(dir), images[0]),
+            Matching::Model { model, keypoints, keypoints_from, resize } => {
+                (model.as_ref(), keypoints, keypoints_from, *resize)
+            }
         };
+        let points = match keypoints_from {
+            Some(dir) => {
+                let path = match_file(dir);
+                Some(read_npz_keypoints(&mut open_npz(&path)?, &path)?)
+            }
+            None => None,
+        };
+        let given = points.as_ref().map(|[p0, p1]| KeypointSource::Given([Given::Points(p0), Given::Points(p1)]));
+        let keypoints = given.as_ref().unwrap_or(keypoints);
         let graph: &Model = match model {
             ModelMatcher::Man(full) => full,
-            ModelMatcher::Nn(_, backbone) => backbone,
+            ModelMatcher::Nn(_, describer) => describer,
         };
         let prepared = prepare_pair(images, graph.layout.backbone.input_channels(), keypoints, resize, &graph.limits)?;
         let start = Instant::now();
@@ -119,9 +146,9 @@ impl PairMatcher {
         let kp = &prepared.model_keypoints;
         let matches = match model {
             ModelMatcher::Man(full) => full.match_images([i0, i1], [&kp[0], &kp[1]])?.matches.pairs(),
-            ModelMatcher::Nn(kind, backbone) => {
-                let d = backbone.config.descriptor_dim;
-                let (d0, d1) = (backbone.describe(i0, &kp[0])?, backbone.describe(i1, &kp[1])?);
+            ModelMatcher::Nn(kind, describer) => {
+                let d = describer.config.descriptor_dim;
+                let (d0, d1) = (describer.describe(i0, &kp[0])?, describer.describe(i1, &kp[1])?);
                 let (a, b) = (Descriptors { values: &d0, dim: d }, Descriptors { values: &d1, dim: d });
                 let pairs = if *kind == MatcherKind::NnMutual { nn_mutual(&a, &b) } else { nn_ratio(&a, &b, NN_RATIO) };
                 pairs.into_iter().map(|(i, j)| (i, j, 1.0)).collect()
@@ -140,11 +167,16 @@ impl PairMatcher {
 
 /// A match file in SuperGlue's format: keypoints0 [M, 2], keypoints1 [N, 2] (f32 or f64, in
 /// original pixels), matches [M] (index into keypoints1 or −1, any integer type).
-fn read_matches(path: &Path, image0: &Path) -> Result<PairMatches> {
-    use ndarray_npy::NpzReader;
-    let bad = |message: String| Error::data(path.display(), message);
+type Npz = ndarray_npy::NpzReader<std::fs::File>;
+
+fn open_npz(path: &Path) -> Result<Npz> {
     let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut npz = NpzReader::new(file).map_err(|e| bad("not an npz file".into()).caused_by(e))?;
+    Npz::new(file).map_err(|e| Error::data(path.display(), "not an npz file").caused_by(e))
+}
+
+/// `keypoints0` and `keypoints1` [K, 2] (f32 or f64) of a SuperGlue match file.
+fn read_npz_keypoints(npz: &mut Npz, path: &Path) -> Result<[Vec<[f32; 2]>; 2]> {
+    let bad = |message: String| Error::data(path.display(), message);
     let mut points = |name: &str| -> Result<Vec<[f32; 2]>> {
         let array: ndarray::Array2<f64> = match npz.by_name::<ndarray::OwnedRepr<f32>, ndarray::Ix2>(name) {
             Ok(a) => a.mapv(f64::from),
@@ -155,7 +187,13 @@ fn read_matches(path: &Path, image0: &Path) -> Result<PairMatches> {
         }
         Ok(array.rows().into_iter().map(|r| [r[0] as f32, r[1] as f32]).collect())
     };
-    let keypoints = [points("keypoints0")?, points("keypoints1")?];
+    Ok([points("keypoints0")?, points("keypoints1")?])
+}
+
+fn read_matches(path: &Path, image0: &Path) -> Result<PairMatches> {
+    let bad = |message: String| Error::data(path.display(), message);
+    let mut npz = open_npz(path)?;
+    let keypoints = read_npz_keypoints(&mut npz, path)?;
     let matches: Vec<i64> = match npz.by_name::<ndarray::OwnedRepr<i64>, ndarray::Ix1>("matches") {
         Ok(a) => a.to_vec(),
         Err(_) => npz

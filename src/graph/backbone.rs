@@ -2,7 +2,7 @@
 //! `alike` (ALIKE's ALNet, stride 1, SPEC §3a), as `layout::BackboneLayout` describes them.
 
 use super::builder::{Attr, Elem, GraphBuilder, Value};
-use super::sampler::{sample_descriptors, taps};
+use super::sampler::{interpolate, sample_descriptors, taps, Tap};
 use crate::layout::{AlikeLayout, BackboneLayout, Conv, VggLayer};
 
 /// What γ gives: the dense map [1, D, H/s, W/s], L2-normalised per pixel, and for `alike`
@@ -104,7 +104,10 @@ fn alike(g: &mut GraphBuilder, image: &Value, layout: &AlikeLayout) -> BackboneO
 
 /// The dense map of `alike` at the keypoints, bilinearly sampled (stride 1: map position =
 /// pixel), computed per tap: the upsampled features at a tap pixel are a bilinear (align
-/// corners) lookup in each part, and the head is a matrix product on them.
+/// corners) lookup in each part, and the head is a matrix product on them. The four taps of
+/// all keypoints are stacked into one column [4M, 1] (tap-major), so that each part is looked
+/// up and the head run once for all of them: about a third of the nodes, which is what
+/// tract's plan building pays for (`man bench --pipeline`).
 fn head_at_keypoints(g: &mut GraphBuilder, f: &AlikeFeatures, layout: &AlikeLayout, keypoints: &Value) -> Value {
     let dim = layout.head.last().expect("a head").out as i64 - 1;
     let (size, padded) = (g.cast(&f.size, Elem::F32), g.cast(&f.padded_size, Elem::F32));
@@ -114,59 +117,46 @@ fn head_at_keypoints(g: &mut GraphBuilder, f: &AlikeFeatures, layout: &AlikeLayo
         [(&size, &first), (&size, &second), (&padded, &first), (&padded, &second)].map(|(v, i)| g.gather(v, i, 0));
     let (max_x, max_y) = (g.sub(&w, &one), g.sub(&h, &one));
     let (last_xp, last_yp) = (g.sub(&wp, &one), g.sub(&hp, &one));
-    // Per part: its rows [h_k·w_k, C_k], its width and its last pixel.
-    let parts: Vec<(Value, Value, Value, Value, usize)> = f
+    let x = g.slice(keypoints, &[0], &[1], &[1]);
+    let y = g.slice(keypoints, &[1], &[2], &[1]);
+    let outer = taps(g, &x, &y, &max_x, &max_y);
+    let stack = |g: &mut GraphBuilder, field: fn(&Tap) -> &Value| {
+        let column: Vec<&Value> = outer.iter().map(field).collect();
+        g.concat(&column, 0)
+    };
+    let tap = Tap { x: stack(g, |t| &t.x), y: stack(g, |t| &t.y), weight: stack(g, |t| &t.weight) };
+    let features: Vec<Value> = f
         .parts
         .iter()
         .zip(&layout.aggregation)
         .map(|(part, agg)| {
+            // The part's rows [h_k·w_k, C_k], its width and its last pixel.
             let flat = g.reshape(part, &[agg.conv.out as i64, -1]);
             let rows = g.transpose(&flat, &[1, 0]);
             let up = g.scalar(agg.upsample as f32);
-            let (wk, hk) = (g.div(&wp, &up), g.div(&hp, &up));
-            (rows, wk.clone(), g.sub(&wk, &one), g.sub(&hk, &one), agg.upsample)
+            let (width, height) = (g.div(&wp, &up), g.div(&hp, &up));
+            if agg.upsample == 1 {
+                return tap.gather(g, &rows, &width);
+            }
+            let (last_x, last_y) = (g.sub(&width, &one), g.sub(&height, &one));
+            // Resize with align_corners: source = target · (in − 1) / (out − 1).
+            let sx = g.mul(&tap.x, &last_x);
+            let sx = g.div(&sx, &last_xp);
+            let sy = g.mul(&tap.y, &last_y);
+            let sy = g.div(&sy, &last_yp);
+            interpolate(g, &rows, &width, [&sx, &sy], [&last_x, &last_y])
         })
         .collect();
-    let x = g.slice(keypoints, &[0], &[1], &[1]);
-    let y = g.slice(keypoints, &[1], &[2], &[1]);
-    let mut sum: Option<Value> = None;
-    for tap in taps(g, &x, &y, &max_x, &max_y) {
-        let features: Vec<Value> = parts
-            .iter()
-            .map(|(rows, width, last_x, last_y, upsample)| {
-                if *upsample == 1 {
-                    return tap.gather(g, rows, width);
-                }
-                // Resize with align_corners: source = target · (in − 1) / (out − 1).
-                let sx = g.mul(&tap.x, last_x);
-                let sx = g.div(&sx, &last_xp);
-                let sy = g.mul(&tap.y, last_y);
-                let sy = g.div(&sy, &last_yp);
-                let mut value: Option<Value> = None;
-                for inner in taps(g, &sx, &sy, last_x, last_y) {
-                    let corner = inner.gather(g, rows, width);
-                    let term = g.mul(&corner, &inner.weight);
-                    value = Some(match value {
-                        None => term,
-                        Some(acc) => g.add(&acc, &term),
-                    });
-                }
-                value.expect("four taps")
-            })
-            .collect();
-        let mut x = g.concat(&features.iter().collect::<Vec<_>>(), 1);
-        for c in &layout.head {
-            x = pointwise_conv(g, &x, c);
-        }
-        let descriptor = g.slice(&x, &[0], &[dim], &[1]);
-        let descriptor = l2_normalize(g, &descriptor, -1);
-        let term = g.mul(&descriptor, &tap.weight);
-        sum = Some(match sum {
-            None => term,
-            Some(acc) => g.add(&acc, &term),
-        });
+    let mut x = g.concat(&features.iter().collect::<Vec<_>>(), 1);
+    for c in &layout.head {
+        x = pointwise_conv(g, &x, c);
     }
-    l2_normalize(g, &sum.expect("four taps"), -1)
+    let descriptors = g.slice(&x, &[0], &[dim], &[1]);
+    let descriptors = l2_normalize(g, &descriptors, -1);
+    let weighted = g.mul(&descriptors, &tap.weight);
+    let per_tap = g.reshape(&weighted, &[4, -1, dim]);
+    let sum = g.reduce("ReduceSum", &per_tap, &[0], false);
+    l2_normalize(g, &sum, -1)
 }
 
 /// A 1×1 convolution applied to rows x [M, in] → [M, out], then ReLU if asked.

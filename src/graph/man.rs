@@ -21,9 +21,15 @@ pub enum GraphKind {
     Matcher,
     /// Image in, dense descriptor map out.
     Backbone,
+    /// Image and keypoints in, γ's descriptors there out: what the nearest-neighbour
+    /// baselines, feature extraction and the frozen-γ pool need, without the dense map
+    /// (for `alike`, whose full-resolution head is most of its cost, several times cheaper).
+    Descriptors,
 }
 
-named_choices!(GraphKind, "graph kind", { Full => "full", Matcher => "matcher", Backbone => "backbone" });
+named_choices!(GraphKind, "graph kind", {
+    Full => "full", Matcher => "matcher", Backbone => "backbone", Descriptors => "descriptors"
+});
 
 #[derive(Clone, Debug)]
 pub struct ExportOptions {
@@ -64,8 +70,12 @@ pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::Mod
             crate::limits::MAX_SINKHORN_ITERATIONS
         )));
     }
-    if options.graph == GraphKind::Backbone && (options.with_aux || options.with_log_assignment) {
-        return Err(Error::graph("", "the backbone graph has no log_assignment or auxiliary outputs"));
+    let matches_out = matches!(options.graph, GraphKind::Full | GraphKind::Matcher);
+    if !matches_out && (options.with_aux || options.with_log_assignment) {
+        return Err(Error::graph(
+            "",
+            format!("the {} graph has no log_assignment or auxiliary outputs", options.graph.name()),
+        ));
     }
     if options.with_aux && weights.layout.aux.is_empty() {
         return Err(Error::graph("", "--with-aux: this model has no auxiliary heads"));
@@ -93,6 +103,19 @@ pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::Mod
                 "MAN backbone graph: image [1, {channels}, H, W] -> dense [1, D, H/{stride}, W/{stride}]{}. \
                  Needs H, W >= {min_side}.",
                 if out.score.is_some() { " and score [1, 1, H, W]" } else { "" }
+            )
+        }
+        GraphKind::Descriptors => {
+            let image = g.input(io::IMAGE, Elem::F32, &image_dims("H", "W"), image_doc);
+            let keypoints = keypoints_input(&mut g, io::KEYPOINT_SET, "K", keypoint_doc);
+            let descriptors = backbone::descriptors_at(&mut g, &image, &keypoints);
+            let descriptors = g.unsqueeze(&descriptors, &[0]);
+            let dims = [Dim::Fixed(1), Dim::Named("K"), Dim::Fixed(d)];
+            let out_doc = "descriptors at the keypoints, sampled from the dense map, L2-normalised";
+            g.output(&descriptors, io::DESCRIPTOR_SET, Elem::F32, &dims, out_doc);
+            format!(
+                "MAN descriptors graph: image [1, {channels}, H, W] and keypoints [1, K, 2] -> \
+                 descriptors [1, K, D]. Needs K >= 1 and H, W >= {min_side}."
             )
         }
         GraphKind::Full => {

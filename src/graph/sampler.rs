@@ -28,17 +28,25 @@ pub fn sample_descriptors(g: &mut GraphBuilder, dense: &Value, keypoints: &Value
         let y = g.slice(&pos, &[1], &[2], &[1]);
         let flat = g.reshape(dense, &[d, -1]);
         let rows = g.transpose(&flat, &[1, 0]);
-        let mut sum: Option<Value> = None;
-        for tap in taps(g, &x, &y, &max_x, &max_y) {
-            let corner = tap.gather(g, &rows, &map_w);
-            let term = g.mul(&corner, &tap.weight);
-            sum = Some(match sum {
-                None => term,
-                Some(acc) => g.add(&acc, &term),
-            });
-        }
-        l2_normalize(g, &sum.expect("four corners"), -1)
+        let sampled = interpolate(g, &rows, &map_w, [&x, &y], [&max_x, &max_y]);
+        l2_normalize(g, &sampled, -1)
     })
+}
+
+/// A map given as rows [h·w, C] (row-major, `width` w) bilinearly interpolated at positions
+/// (x, y) [M, 1] in map pixels, the map's last pixel at `last` (x, y): [M, C], corners
+/// outside the map contributing zero.
+pub fn interpolate(g: &mut GraphBuilder, rows: &Value, width: &Value, at: [&Value; 2], last: [&Value; 2]) -> Value {
+    let mut sum: Option<Value> = None;
+    for tap in taps(g, at[0], at[1], last[0], last[1]) {
+        let corner = tap.gather(g, rows, width);
+        let term = g.mul(&corner, &tap.weight);
+        sum = Some(match sum {
+            None => term,
+            Some(acc) => g.add(&acc, &term),
+        });
+    }
+    sum.expect("four corners")
 }
 
 /// One of the four bilinear taps of positions [M, 1]: its coordinates clamped into the map
@@ -72,15 +80,17 @@ pub fn taps(g: &mut GraphBuilder, x: &Value, y: &Value, max_x: &Value, max_y: &V
     let fy1 = g.sub(y, &y0);
     let fx0 = g.sub(&one, &fx1);
     let fy0 = g.sub(&one, &fy1);
+    // Each corner coordinate clamped once, its 0/1 "inside" folded into its weight.
+    let mut clamped = |c: &Value, w: &Value, max: &Value| {
+        let (c, inside) = clamp_to_map(g, c, max);
+        (c, g.mul(w, &inside))
+    };
+    let columns = [clamped(&x0, &fx0, max_x), clamped(&x1, &fx1, max_x)];
+    let rows = [clamped(&y0, &fy0, max_y), clamped(&y1, &fy1, max_y)];
     let mut taps = Vec::new();
-    for (cx, wx) in [(&x0, &fx0), (&x1, &fx1)] {
-        for (cy, wy) in [(&y0, &fy0), (&y1, &fy1)] {
-            let (x, x_in) = clamp_to_map(g, cx, max_x);
-            let (y, y_in) = clamp_to_map(g, cy, max_y);
-            let inside = g.mul(&x_in, &y_in);
-            let weight = g.mul(wx, wy);
-            let weight = g.mul(&weight, &inside);
-            taps.push(Tap { x, y, weight });
+    for (x, wx) in &columns {
+        for (y, wy) in &rows {
+            taps.push(Tap { x: x.clone(), y: y.clone(), weight: g.mul(wx, wy) });
         }
     }
     taps

@@ -15,7 +15,6 @@ use tract_onnx::pb;
 
 use crate::choice::{named_choices, Choice};
 use crate::config::ModelConfig;
-use crate::eager::sampler::sample_host;
 use crate::error::{Error, Result};
 use crate::graph::man::GRAPH_KEY;
 use crate::graph::GraphKind;
@@ -130,6 +129,8 @@ pub struct FullGraph(Model);
 pub struct MatcherGraph(Model);
 /// The backbone graph: an image in, the dense map (and score map) out.
 pub struct BackboneGraph(Model);
+/// The descriptors graph: an image and keypoints in, γ's descriptors there out.
+pub struct DescriptorGraph(Model);
 
 macro_rules! typed_graph {
     ($handle:ident, $kind:expr, $into:ident) => {
@@ -158,6 +159,7 @@ macro_rules! typed_graph {
 typed_graph!(FullGraph, GraphKind::Full, into_full);
 typed_graph!(MatcherGraph, GraphKind::Matcher, into_matcher);
 typed_graph!(BackboneGraph, GraphKind::Backbone, into_backbone);
+typed_graph!(DescriptorGraph, GraphKind::Descriptors, into_descriptors);
 
 /// Reads the self-description of a MAN graph: its kind, config and output names.
 fn describe(proto: &pb::ModelProto, origin: &str) -> Result<(GraphKind, ModelConfig, Vec<String>)> {
@@ -341,18 +343,28 @@ impl BackboneGraph {
         }
     }
 
-    /// Descriptors [K·D] row-major sampled at the keypoints (SPEC §2).
-    pub fn describe(&self, image: &Image, keypoints: &[[f32; 2]]) -> Result<Vec<f32>> {
-        validate_keypoints(keypoints, io::KEYPOINTS[0])?;
-        let maps = self.dense(image)?;
-        let (stride, d) = (self.layout.backbone.stride(), self.config.descriptor_dim);
-        Ok(sample_host(&maps.dense, d, (maps.shape[3], maps.shape[2]), keypoints, stride))
-    }
-
     /// As `dense`, timing every node (tract only).
     pub fn profile_dense(&self, image: &Image) -> Result<Vec<NodeTime>> {
         image.validate(io::IMAGE)?;
         self.engine.profile(vec![self.image_input(io::IMAGE, image)])
+    }
+}
+
+impl DescriptorGraph {
+    /// γ's descriptors [K·D] row-major at the keypoints, sampled as SPEC §2 says.
+    pub fn describe(&self, image: &Image, keypoints: &[[f32; 2]]) -> Result<Vec<f32>> {
+        image.validate(io::IMAGE)?;
+        self.limits.check_image(io::IMAGE, image.width, image.height)?;
+        validate_keypoints(keypoints, io::KEYPOINT_SET)?;
+        self.check_run(&[(image.width, image.height)], keypoints.len(), 0)?;
+        if keypoints.is_empty() {
+            return Ok(Vec::new());
+        }
+        let inputs = vec![self.image_input(io::IMAGE, image), keypoint_input(io::KEYPOINT_SET, keypoints)];
+        match self.engine.run(inputs)?.remove(io::DESCRIPTOR_SET) {
+            Some(Output::F32(_, values)) => Ok(values),
+            _ => Err(Error::runtime("", format!("the descriptors graph gave no f32 `{}` output", io::DESCRIPTOR_SET))),
+        }
     }
 }
 

@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 use super::h5::{Array, Entry};
 use crate::error::{Error, Result};
 use crate::limits::Limits;
-use crate::pipeline::{prepare_image, KeypointSource};
-use crate::runtime::BackboneGraph;
+use crate::pipeline::{prepare_image, Given, KeypointSource};
+use crate::runtime::DescriptorGraph;
 
 /// Where an image's keypoints come from besides a detector: `DIR/<image name>.{json,csv,npy}`.
 #[derive(Clone, Debug)]
@@ -29,7 +29,7 @@ impl KeypointFiles {
 
 /// How features are extracted.
 pub struct Extractor<'a> {
-    pub backbone: &'a BackboneGraph,
+    pub describer: &'a DescriptorGraph,
     pub images: &'a Path,
     pub keypoints: KeypointSource<'a>,
     pub keypoint_files: Option<KeypointFiles>,
@@ -42,7 +42,7 @@ pub struct Extractor<'a> {
 impl Extractor<'_> {
     /// An output to complete must hold features of this model's width.
     pub fn check_resumable(&self, file: &super::h5::H5File, origin: &Path) -> Result<()> {
-        let d = self.backbone.config.descriptor_dim;
+        let d = self.describer.config.descriptor_dim;
         match file.entries.iter().find(|(_, e)| e.get("descriptors").and_then(|a| a.shape.first()) != Some(&d)) {
             Some((name, _)) => Err(Error::data(
                 origin.display(),
@@ -59,12 +59,19 @@ impl Extractor<'_> {
             return Err(Error::data(path.display(), "no such image"));
         }
         let file = self.keypoint_files.as_ref().map(|f| f.for_image(name)).transpose()?;
-        let channels = self.backbone.layout.backbone.input_channels();
-        let image = prepare_image(&path, file.as_deref(), channels, &self.keypoints, self.resize, &self.limits)?;
+        let channels = self.describer.layout.backbone.input_channels();
+        let image = prepare_image(
+            &path,
+            file.as_deref().map(Given::File),
+            channels,
+            &self.keypoints,
+            self.resize,
+            &self.limits,
+        )?;
         let n = image.keypoints.len();
-        let d = self.backbone.config.descriptor_dim;
+        let d = self.describer.config.descriptor_dim;
         let rows =
-            if n == 0 { Vec::new() } else { self.backbone.describe(&image.resized.image, &image.model_keypoints)? };
+            if n == 0 { Vec::new() } else { self.describer.describe(&image.resized.image, &image.model_keypoints)? };
         // hloc stores descriptors as (D, N).
         let mut columns = vec![0.0; n * d];
         for (k, row) in rows.chunks_exact(d).enumerate() {

@@ -188,7 +188,7 @@ fn load_photos(dir: &Path, names: &[String], keep: bool) -> Result<Vec<Image>> {
 
 impl DescriptorPool {
     /// Loads the pool from `cache` when it was made for these settings, or builds it with γ
-    /// (the backbone graph of `weights` in tract) and writes it there.
+    /// (the descriptors graph of `weights` in tract) and writes it there.
     pub fn open(
         frozen: &FrozenGamma,
         weights: &Weights,
@@ -216,8 +216,8 @@ impl DescriptorPool {
             (pool.train, pool.validation) = (train, validation);
             return Ok(pool);
         }
-        let bytes = encode(&build_graph(weights, &ExportOptions::new(GraphKind::Backbone))?);
-        let gamma = Model::from_bytes(&bytes, "the frozen γ", RuntimeKind::Tract, 2)?.into_backbone()?;
+        let bytes = encode(&build_graph(weights, &ExportOptions::new(GraphKind::Descriptors))?);
+        let gamma = Model::from_bytes(&bytes, "the frozen γ", RuntimeKind::Tract, 2)?.into_descriptors()?;
         let bar = indicatif::ProgressBar::new((frozen.pool_pairs + validation_pairs) as u64);
         bar.set_style(
             indicatif::ProgressStyle::with_template("caching γ's descriptors {bar:30} {pos}/{len} pairs, eta {eta}")

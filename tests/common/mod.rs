@@ -79,3 +79,9 @@ pub fn alike_file(name: &str) -> Option<PathBuf> {
     }
     Some(path)
 }
+
+/// The largest elementwise |a − b| of two equally long slices.
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len(), "slices of different lengths");
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
