@@ -231,7 +231,8 @@ enum Command {
         #[arg(long)]
         json: bool,
         /// Instead of timing, profile one tract run of each preset's multi-arm matcher graph
-        /// (per keypoint count) and backbone graph (per image size): node times by spec
+        /// (per keypoint count) and backbone graph (per image size), and of each ALIKE
+        /// variant's backbone and descriptors graph (1024 keypoints): node times by spec
         /// component, by operator, and the slowest nodes.
         #[arg(long)]
         profile: bool,

@@ -434,9 +434,10 @@ fn one_model_matches_from_several_threads_at_once() {
     assert_eq!(together, alone);
 }
 
-/// tract with our faer kernels (`src/runtime/kernels.rs`) against tract without them, on the
-/// same files: the matcher graphs of three presets and a full graph, at odd sizes (M ≠ N,
-/// M = 1, counts off the SIMD width), to the compiler-core tolerance; and the kernels do run.
+/// tract with our faer kernels (`src/runtime/kernels/`) against tract without them, on the
+/// same files: the matcher graphs of three presets, the backbones' convolutions and a full
+/// graph, at odd sizes (M ≠ N, M = 1, counts and image sides off the SIMD width), to the
+/// compiler-core tolerance; and the kernels do run.
 #[test]
 fn tract_kernels_on_and_off_agree() {
     let close = |on: &GraphOutputs, off: &GraphOutputs, case: &str| {
@@ -465,6 +466,25 @@ fn tract_kernels_on_and_off_agree() {
             };
             assert!(ops(&on) > 0, "{preset}: the kernels did not run");
             assert_eq!(ops(&off), 0, "{preset}: kernels ran though switched off");
+        }
+    }
+    for preset in ["tiny", "superglue-size"] {
+        let weights = common::weights(preset, 5);
+        let bytes = export(&weights, GraphKind::Backbone, 17, false, 20);
+        let [on, off] = [true, false].map(|k| tract(&bytes).with_tract_kernels(k).into_backbone().unwrap());
+        for (w, h) in [(67, 45), (33, 70)] {
+            let image = common::image(w, h, 9);
+            let (a, b) = (on.dense(&image).unwrap(), off.dense(&image).unwrap());
+            assert_eq!(a.shape, b.shape, "{preset} {w}x{h}");
+            let worst = common::max_abs_diff(&a.dense, &b.dense);
+            assert!(worst <= 1e-5, "{preset} backbone {w}x{h}: dense maps differ by {worst}");
+            let convs = |g: &man::runtime::BackboneGraph| {
+                g.profile_dense(&image).unwrap().iter().filter(|t| t.op == "FaerConv2d").count()
+            };
+            let man::layout::BackboneLayout::Vgg(layers) = &weights.layout.backbone else { panic!("a VGG preset") };
+            let k_by_k = layers.iter().filter(|l| l.conv.kernel > 1).count();
+            assert_eq!(convs(&on), k_by_k, "{preset}: every k×k convolution on faer");
+            assert_eq!(convs(&off), 0, "{preset}: kernels ran though switched off");
         }
     }
     let weights = common::weights("tiny", 7);

@@ -93,8 +93,10 @@ fn a_resumed_run_continues_exactly() {
     std::fs::remove_dir_all(split).unwrap();
 }
 
-/// With a frozen γ the matcher trains on cached descriptors of homographic photo pairs: γ's
-/// weights come out unchanged, the matcher's change, and the pool is cached for a resume.
+/// With a frozen γ the matcher trains on cached descriptors of homographic photo pairs and
+/// photo-textured scenes: γ's weights come out unchanged, the matcher's change, the pool is
+/// cached for a resume, its scene pairs carry depth labels, and a run can start from a
+/// model's matcher.
 #[test]
 fn a_frozen_gamma_trains_the_matcher_only() {
     let dir = scratch("frozen");
@@ -125,6 +127,8 @@ fn a_frozen_gamma_trains_the_matcher_only() {
         pool_pairs: 3,
         candidates: 48,
         nearest_neighbour_start: None,
+        scene_pairs: 2,
+        matcher_from: None,
     });
     let out = dir.join("run");
     let mut trainer = Trainer::new(c.clone(), &out).unwrap();
@@ -146,9 +150,30 @@ fn a_frozen_gamma_trains_the_matcher_only() {
     trainer.save_model(&out).unwrap();
     assert_eq!(std::fs::read_to_string(out.join("LICENSE")).unwrap(), "γ's license");
     // A resume reads the cached pool and goes on from the checkpoint.
-    let mut resumed = Trainer::resume(c, &out.join(CHECKPOINT_FILE)).unwrap();
+    let mut resumed = Trainer::resume(c.clone(), &out.join(CHECKPOINT_FILE)).unwrap();
     resumed.run(6, &out, |_| ControlFlow::Continue(())).unwrap();
     assert_eq!(resumed.history.step, 6);
+    // The pool: pairs 0..3 homographic (planar: no depth regions), 3 and 4 scenes (small and
+    // wide motion), whose truth has depth regions; the small one has correspondences.
+    let frozen = c.frozen.clone().unwrap();
+    let pool = man::train::frozen::DescriptorPool::open(&frozen, &trained, (96, 64), 1, 5, &out.join("pool")).unwrap();
+    assert_eq!(pool.train.len(), 5);
+    for index in 0..5 {
+        let input = pool.input(false, index, 24, 7);
+        assert_eq!(input.truth.thresholds.is_some(), index >= 3, "pair {index}");
+        if index == 3 {
+            assert!(!input.truth.targets.positives.is_empty(), "scene pair {index} has no positives");
+        }
+    }
+    // A run that starts from the saved model's matcher starts with its parameters.
+    let mut warm = c;
+    warm.frozen.as_mut().unwrap().matcher_from = Some(out.clone());
+    let started = Trainer::new(warm.clone(), &dir.join("warm")).unwrap().weights().unwrap();
+    assert!(started.params().zip(trained.params()).all(|((_, a), (_, b))| a == b));
+    warm.frozen.as_mut().unwrap().nearest_neighbour_start =
+        Some(man::train::frozen::NearestNeighbourStart { score_scale: 30.0, bin_score: 15.0 });
+    let both = Trainer::new(warm, &dir.join("both")).err().unwrap().to_string();
+    assert!(both.contains("not both"), "{both}");
     std::fs::remove_dir_all(dir).unwrap();
 }
 

@@ -484,9 +484,22 @@ pub fn profile(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<Vec<Pr
         let preset = format!("alike-{name}");
         let case = Case::profiled(&weights, &preset, 1);
         profiles.extend(profile_backbone(&case, options, &mut rng, progress)?);
+        // What `man match` runs of γ: the head only at the keypoints' taps.
+        let describer = case.model(GraphKind::Descriptors, options.threads)?.into_descriptors()?;
+        for &(w, h) in &options.images {
+            progress(&format!("profile {preset} descriptors {w}x{h}"));
+            let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
+            let kp = keypoints(PROFILED_DESCRIPTOR_KEYPOINTS, (w, h), &mut rng);
+            describer.profile_at(&image, &kp)?; // warm-up: the plan for this size
+            let case = format!("descriptors, {w}x{h}, {PROFILED_DESCRIPTOR_KEYPOINTS} kp");
+            profiles.push(Profile::new(case, &preset, &describer.profile_at(&image, &kp)?));
+        }
     }
     Ok(profiles)
 }
+
+/// Keypoints of the profiled ALIKE descriptors graphs: `man match`'s default.
+const PROFILED_DESCRIPTOR_KEYPOINTS: usize = 1024;
 
 /// Profiles of the backbone graph of `case` at each image size.
 fn profile_backbone(

@@ -191,7 +191,7 @@ fn describe(proto: &pb::ModelProto, origin: &str) -> Result<(GraphKind, ModelCon
 }
 
 impl Model {
-    /// With tract, builds plans with or without (the default, unless `MAN_TRACT_KERNELS=on`)
+    /// With tract, builds plans with (the default, unless `MAN_TRACT_KERNELS=off`) or without
     /// our faer kernels; other runtimes are unaffected.
     pub fn with_tract_kernels(mut self, on: bool) -> Self {
         #[allow(irrefutable_let_patterns)] // tract is the only backend without `--features ort`
@@ -353,18 +353,31 @@ impl BackboneGraph {
 impl DescriptorGraph {
     /// γ's descriptors [K·D] row-major at the keypoints, sampled as SPEC §2 says.
     pub fn describe(&self, image: &Image, keypoints: &[[f32; 2]]) -> Result<Vec<f32>> {
+        let Some(inputs) = self.inputs(image, keypoints)? else { return Ok(Vec::new()) };
+        match self.engine.run(inputs)?.remove(io::DESCRIPTOR_SET) {
+            Some(Output::F32(_, values)) => Ok(values),
+            _ => Err(Error::runtime("", format!("the descriptors graph gave no f32 `{}` output", io::DESCRIPTOR_SET))),
+        }
+    }
+
+    /// Per-node times of one run of `describe` (tract only; empty without keypoints).
+    pub fn profile_at(&self, image: &Image, keypoints: &[[f32; 2]]) -> Result<Vec<NodeTime>> {
+        match self.inputs(image, keypoints)? {
+            Some(inputs) => self.engine.profile(inputs),
+            None => Ok(Vec::new()),
+        }
+    }
+
+    /// The checked inputs, or None without keypoints.
+    fn inputs(&self, image: &Image, keypoints: &[[f32; 2]]) -> Result<Option<Vec<Input>>> {
         image.validate(io::IMAGE)?;
         self.limits.check_image(io::IMAGE, image.width, image.height)?;
         validate_keypoints(keypoints, io::KEYPOINT_SET)?;
         self.check_run(&[(image.width, image.height)], keypoints.len(), 0)?;
         if keypoints.is_empty() {
-            return Ok(Vec::new());
+            return Ok(None);
         }
-        let inputs = vec![self.image_input(io::IMAGE, image), keypoint_input(io::KEYPOINT_SET, keypoints)];
-        match self.engine.run(inputs)?.remove(io::DESCRIPTOR_SET) {
-            Some(Output::F32(_, values)) => Ok(values),
-            _ => Err(Error::runtime("", format!("the descriptors graph gave no f32 `{}` output", io::DESCRIPTOR_SET))),
-        }
+        Ok(Some(vec![self.image_input(io::IMAGE, image), keypoint_input(io::KEYPOINT_SET, keypoints)]))
     }
 }
 

@@ -1,6 +1,7 @@
 //! Training the matcher on a frozen, pretrained γ (e.g. an imported ALIKE): γ never changes,
-//! so it is run once per view of a fixed pool of homographic photo pairs, and its descriptors
-//! at a generous set of candidate keypoints are cached (in memory and in the run's folder).
+//! so it is run once per view of a fixed pool of pairs (homographic photo pairs, and
+//! generated 3D scenes textured with the same photographs), and its descriptors at a generous
+//! set of candidate keypoints are cached (in memory and in the run's folder).
 //! Every step then draws a fresh subset of the candidates of one pool pair, so the pool is
 //! reused over epochs without the matcher seeing the same keypoint sets twice.
 
@@ -15,6 +16,7 @@ use serde::{Deserialize, Serialize};
 use super::data::photo_files;
 use super::homographic::{PhotoPair, PhotoPairParams};
 use super::labels::PairTruth;
+use super::scene::{Motion, ScenePair, SceneParams, TexturePool, View};
 use crate::error::{Error, Result};
 use crate::graph::{build_graph, encode, ExportOptions, GraphKind};
 use crate::image::Image;
@@ -42,6 +44,22 @@ pub struct FrozenGamma {
     /// Start the matcher as mutual nearest neighbours on γ's descriptors instead of at random.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub nearest_neighbour_start: Option<NearestNeighbourStart>,
+    /// Generated 3D scene pairs in the pool besides the `pool_pairs` homographic ones: the
+    /// piecewise-planar worlds of `scene.rs` textured with the same photographs (in gray),
+    /// alternately with the small camera motion and the wide one (up to ±1 rad of roll and
+    /// 2× zoom). They carry what a homography cannot: parallax, surfaces hiding one another,
+    /// and the depth regions L_dee needs. The validation pairs get the same share of them.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub scene_pairs: usize,
+    /// Start the matcher from the matcher of this model directory (the same model config)
+    /// instead of at random or `nearest_neighbour_start`: a warm start, e.g. from an earlier
+    /// default trained on other data.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub matcher_from: Option<PathBuf>,
+}
+
+fn is_zero(value: &usize) -> bool {
+    *value == 0
 }
 
 /// A matcher that starts where a frozen γ's descriptors already are: every residual branch
@@ -145,10 +163,33 @@ pub struct PoolPair {
 pub struct DescriptorPool {
     pub train: Vec<PoolPair>,
     pub validation: Vec<PoolPair>,
-    train_photos: Vec<Image>,
-    validation_photos: Vec<Image>,
+    /// What the training and the validation pairs are made of.
+    sources: [Sources; 2],
     params: PhotoPairParams,
+    scene: SceneParams,
     pub descriptor_dim: usize,
+}
+
+/// The photographs of one split and how its pairs are made of them: pairs
+/// `0..homographic` homographic, the rest generated scenes textured with the photographs.
+struct Sources {
+    photos: Vec<Image>,
+    textures: TexturePool,
+    homographic: usize,
+}
+
+impl Sources {
+    fn new(photos: Vec<Image>, homographic: usize, seed: u64) -> Self {
+        let textures = TexturePool::new(photos.iter().map(|p| p.gray().into_owned()).collect(), 0, seed);
+        Self { photos, textures, homographic }
+    }
+
+    /// The camera motion of scene pair `index`, alternately small and wide; `None` for a
+    /// homographic pair.
+    fn motion(&self, index: usize) -> Option<Motion> {
+        let scene = index.checked_sub(self.homographic)?;
+        Some(if scene % 2 == 0 { Motion::Small } else { Motion::Wide })
+    }
 }
 
 /// What one step feeds the matcher.
@@ -169,6 +210,24 @@ pub fn backbone_params(frozen: &FrozenGamma, model: &crate::config::ModelConfig)
         ));
     }
     Ok(source.params().filter(|(n, _)| n.starts_with("backbone.")).map(|(n, p)| (n.to_string(), p.clone())).collect())
+}
+
+/// The matcher parameters of `frozen.matcher_from`, checked name by name and shape by shape
+/// against those of the config being trained (`fresh`).
+pub fn matcher_params(from: &Path, fresh: &BTreeMap<String, Param>) -> Result<BTreeMap<String, Param>> {
+    let source = load_model_dir(from)?;
+    let theirs: BTreeMap<&str, &Param> = source.params().collect();
+    fresh
+        .iter()
+        .filter(|(name, _)| !name.starts_with("backbone."))
+        .map(|(name, ours)| match theirs.get(name.as_str()) {
+            Some(p) if p.shape == ours.shape => Ok((name.clone(), (*p).clone())),
+            _ => Err(Error::config(
+                from.display(),
+                format!("its matcher differs from the training config's model at `{name}` (matcher_from needs the same model)"),
+            )),
+        })
+        .collect()
 }
 
 /// The validation photographs of `frozen`, as RGB, cut as training cuts them.
@@ -197,19 +256,21 @@ impl DescriptorPool {
         seed: u64,
         cache: &Path,
     ) -> Result<Self> {
-        let params = PhotoPairParams::new(size.0, size.1);
         let train_photos = load_photos(&frozen.photos, &frozen.validation_photos, false)?;
-        let validation_photos = validation_photos(frozen)?;
         let d = weights.config.descriptor_dim;
         let key =
             serde_json::json!({ "frozen": frozen, "size": size, "validation_pairs": validation_pairs, "seed": seed })
                 .to_string();
+        let validation_scenes = validation_pairs * frozen.scene_pairs / frozen.pool_pairs.max(1);
         let mut pool = Self {
             train: Vec::new(),
             validation: Vec::new(),
-            train_photos,
-            validation_photos,
-            params,
+            sources: [
+                Sources::new(train_photos, frozen.pool_pairs, seed),
+                Sources::new(validation_photos(frozen)?, validation_pairs, seed),
+            ],
+            params: PhotoPairParams::new(size.0, size.1),
+            scene: SceneParams { width: size.0, height: size.1 },
             descriptor_dim: d,
         };
         if let Some((train, validation)) = read_cache(cache, &key, d, seed)? {
@@ -218,20 +279,20 @@ impl DescriptorPool {
         }
         let bytes = encode(&build_graph(weights, &ExportOptions::new(GraphKind::Descriptors))?);
         let gamma = Model::from_bytes(&bytes, "the frozen γ", RuntimeKind::Tract, 2)?.into_descriptors()?;
-        let bar = indicatif::ProgressBar::new((frozen.pool_pairs + validation_pairs) as u64);
+        let counts = [frozen.pool_pairs + frozen.scene_pairs, validation_pairs + validation_scenes];
+        let bar = indicatif::ProgressBar::new((counts[0] + counts[1]) as u64);
         bar.set_style(
             indicatif::ProgressStyle::with_template("caching γ's descriptors {bar:30} {pos}/{len} pairs, eta {eta}")
                 .expect("a valid template"),
         );
-        for (count, validation) in [(frozen.pool_pairs, false), (validation_pairs, true)] {
+        for (count, validation) in [(counts[0], false), (counts[1], true)] {
             for index in 0..count {
                 let pair_seed = pair_seed(seed, index, validation);
-                let photos = if validation { &pool.validation_photos } else { &pool.train_photos };
-                let pair = PhotoPair::generate(photos, &pool.params, pair_seed);
+                let images = pool.images(validation, index, pair_seed);
                 let mut rng = ChaCha8Rng::seed_from_u64(pair_seed ^ 0xC0FFEE);
                 let mut candidates = Vec::new();
                 let mut descriptors = Vec::new();
-                for image in &pair.images {
+                for image in &images {
                     let points = candidate_keypoints(image, frozen.candidates, &mut rng)?;
                     descriptors.push(gamma.describe(image, &points)?);
                     candidates.push(points);
@@ -254,13 +315,37 @@ impl DescriptorPool {
         Ok(pool)
     }
 
+    /// The two views of pair `index` of a split (RGB photographs, gray scenes).
+    fn images(&self, validation: bool, index: usize, seed: u64) -> [Image; 2] {
+        let sources = &self.sources[validation as usize];
+        match sources.motion(index) {
+            None => PhotoPair::generate(&sources.photos, &self.params, seed).images,
+            Some(motion) => {
+                ScenePair::generate_with(&self.scene, &sources.textures, seed, motion).views.map(|v| v.image)
+            }
+        }
+    }
+
+    /// The ground truth of `keypoints` in pair `index` of a split, regenerated from its seed
+    /// (a scene's world and cameras without its images).
+    fn truth(&self, validation: bool, index: usize, seed: u64, keypoints: [&[[f32; 2]]; 2]) -> PairTruth {
+        let sources = &self.sources[validation as usize];
+        match sources.motion(index) {
+            None => PhotoPair::generate(&sources.photos, &self.params, seed).truth(keypoints),
+            Some(motion) => {
+                let (world, cameras) = ScenePair::stage(&self.scene, &sources.textures, seed, motion);
+                let depths = cameras.each_ref().map(|c| View::depth_map(&world, c));
+                PairTruth::of_scene(&world, cameras.each_ref(), [&depths[0], &depths[1]], keypoints)
+            }
+        }
+    }
+
     /// The matcher's input for pool pair `index` with `keypoints` of its candidates per view
     /// drawn by `draw` (a fresh subset every time it is drawn anew).
     pub fn input(&self, validation: bool, index: usize, keypoints: usize, draw: u64) -> PairInput {
-        let (pairs, photos) =
-            if validation { (&self.validation, &self.validation_photos) } else { (&self.train, &self.train_photos) };
-        let entry = &pairs[index % pairs.len()];
-        let pair = PhotoPair::generate(photos, &self.params, entry.seed);
+        let pairs = if validation { &self.validation } else { &self.train };
+        let index = index % pairs.len();
+        let entry = &pairs[index];
         let mut rng = ChaCha8Rng::seed_from_u64(draw);
         let d = self.descriptor_dim;
         let pick = |view: usize, rng: &mut ChaCha8Rng| {
@@ -283,7 +368,7 @@ impl DescriptorPool {
         };
         let (kp0, d0) = pick(0, &mut rng);
         let (kp1, d1) = pick(1, &mut rng);
-        let truth = pair.truth([&kp0, &kp1]);
+        let truth = self.truth(validation, index, entry.seed, [&kp0, &kp1]);
         PairInput {
             keypoints: [kp0, kp1],
             descriptors: [d0, d1],

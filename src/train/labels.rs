@@ -51,12 +51,18 @@ pub struct MatchTargets {
 impl PairTruth {
     pub fn new(pair: &ScenePair, keypoints: [&[[f32; 2]]; 2]) -> Self {
         let [v0, v1] = &pair.views;
-        let truth0 = truths(&pair.world, &v0.camera, &v1.camera, keypoints[0]);
-        let truth1 = truths(&pair.world, &v1.camera, &v0.camera, keypoints[1]);
+        Self::of_scene(&pair.world, [&v0.camera, &v1.camera], [&v0.depth, &v1.depth], keypoints)
+    }
+
+    /// The truth of keypoints in two views of `world` by `cameras`, whose depth maps give the
+    /// depth regions' thresholds.
+    pub fn of_scene(world: &World, cameras: [&Camera; 2], depths: [&[f32]; 2], keypoints: [&[[f32; 2]]; 2]) -> Self {
+        let truth0 = truths(world, cameras[0], cameras[1], keypoints[0]);
+        let truth1 = truths(world, cameras[1], cameras[0], keypoints[1]);
         let targets = match_targets(keypoints, [&truth0, &truth1]);
         Self {
             keypoints: [truth0, truth1],
-            thresholds: Some([otsu_threshold(&v0.depth), otsu_threshold(&v1.depth)]),
+            thresholds: Some([otsu_threshold(depths[0]), otsu_threshold(depths[1])]),
             targets,
         }
     }

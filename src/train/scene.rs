@@ -224,7 +224,6 @@ impl View {
         let centre = camera.centre();
         let focal = 0.5 * (camera.k[0][0] + camera.k[1][1]);
         let mut data = Vec::with_capacity(w * h);
-        let mut depth = Vec::with_capacity(w * h);
         for y in 0..h {
             for x in 0..w {
                 let mut sum = 0.0;
@@ -232,12 +231,20 @@ impl View {
                     sum += world.shade(&centre, &camera.ray(x as f64 + dx, y as f64 + dy), 2.0 * focal);
                 }
                 data.push(0.25 * sum);
-                depth.push(
-                    world.cast(&centre, &camera.ray(x as f64, y as f64)).map_or(f32::NAN, |hit| hit.depth as f32),
-                );
             }
         }
+        let depth = Self::depth_map(world, &camera);
         Self { camera, image: Image { width: w, height: h, channels: 1, data }, depth }
+    }
+
+    /// The camera's depth map (NaN on the sky) without the image: what the labels need of a
+    /// view whose image is not looked at again.
+    pub fn depth_map(world: &World, camera: &Camera) -> Vec<f32> {
+        let centre = camera.centre();
+        (0..camera.height)
+            .flat_map(|y| (0..camera.width).map(move |x| (x, y)))
+            .map(|(x, y)| world.cast(&centre, &camera.ray(x as f64, y as f64)).map_or(f32::NAN, |hit| hit.depth as f32))
+            .collect()
     }
 }
 
@@ -289,6 +296,14 @@ impl ScenePair {
     }
 
     pub fn generate_with(params: &SceneParams, textures: &TexturePool, seed: u64, motion: Motion) -> Self {
+        let (world, [camera0, camera1]) = Self::stage(params, textures, seed, motion);
+        let views = [View::render(&world, camera0), View::render(&world, camera1)];
+        Self { world, views }
+    }
+
+    /// The world and the two cameras of pair `seed`, not rendered: what its ground truth
+    /// needs once its images have been seen.
+    pub fn stage(params: &SceneParams, textures: &TexturePool, seed: u64, motion: Motion) -> (World, [Camera; 2]) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let world = random_world(textures, &mut rng);
         let camera0 = random_camera(params, &mut rng, [0.0; 3], [0.0, 0.0, 1.0]);
@@ -307,8 +322,7 @@ impl ScenePair {
                 camera
             }
         };
-        let views = [View::render(&world, camera0), View::render(&world, camera1)];
-        Self { world, views }
+        (world, [camera0, camera1])
     }
 }
 

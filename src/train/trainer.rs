@@ -14,7 +14,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::data::{load_photos, Sample, SampleParams};
-use super::frozen::{backbone_params, DescriptorPool, FrozenGamma, PairInput, POOL_FILE};
+use super::frozen::{backbone_params, matcher_params, DescriptorPool, FrozenGamma, PairInput, POOL_FILE};
 use super::labels::PairTruth;
 use super::loss::{aux_losses, balanced_match_loss, descriptor_loss, match_loss, Losses};
 use super::optim::{learning_rate, to_param, AdamW, AdamWConfig, VarParams};
@@ -63,8 +63,8 @@ pub struct TrainConfig {
     /// Weight of the descriptor loss on γ (0: the paper's objective only).
     #[serde(default)]
     pub descriptor_loss: f64,
-    /// Train the matcher only, on a frozen pretrained γ, with homographic photo pairs
-    /// (instead of generated scenes).
+    /// Train the matcher only, on a frozen pretrained γ, with a cached pool of homographic
+    /// photo pairs and photo-textured scenes (instead of generated scenes through γ).
     #[serde(default)]
     pub frozen: Option<FrozenGamma>,
     /// Weigh L_match's positives and dustbins half and half (`balanced_match_loss`) instead
@@ -236,8 +236,19 @@ impl Trainer {
             let mut params: BTreeMap<String, Param> =
                 weights.params().map(|(n, p)| (n.to_string(), p.clone())).collect();
             params.extend(backbone_params(frozen, &config.model)?);
-            if let Some(start) = &frozen.nearest_neighbour_start {
-                start.apply(&weights.layout, config.model.descriptor_dim, &mut params)?;
+            match (&frozen.nearest_neighbour_start, &frozen.matcher_from) {
+                (Some(_), Some(_)) => {
+                    return Err(Error::config(
+                        "frozen",
+                        "give `nearest_neighbour_start` or `matcher_from`, not both: they are two starts",
+                    ))
+                }
+                (Some(start), None) => start.apply(&weights.layout, config.model.descriptor_dim, &mut params)?,
+                (None, Some(from)) => {
+                    let matcher = matcher_params(from, &params)?;
+                    params.extend(matcher);
+                }
+                (None, None) => {}
             }
             weights = Weights::from_params(config.model.clone(), params)?;
         }

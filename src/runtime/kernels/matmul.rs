@@ -1,29 +1,14 @@
-//! tract ops of our own, backed by faer, swapped into tract's typed model by rewrite rules
-//! before tract optimises it: the exported `.onnx` stays portable, and only the pure-Rust
-//! runtime carries them. They are off unless `MAN_TRACT_KERNELS=on` (or
-//! `Model::with_tract_kernels(true)`): measured side by side in `man bench`, they are not yet
-//! faster than tract's own kernels (see the README's Performance section).
-//!
-//! - `BatchedMatMul`: an EinSum `[b…, m, k] · [b…, k, n] → [b…, m, n]` whose two operands are
-//!   both run-time values (attention's q·kᵀ and probabilities·v, the scaling-form Sinkhorn's
-//!   matrix-vector products). tract packs such operands on
-//!   every call; faer's GEMM reads them with their strides as they are, so a transposed
-//!   operand (kᵀ) costs no copy. It runs on tract's own thread pool.
+//! `BatchedMatMul`: an EinSum `[b…, m, k] · [b…, k, n] → [b…, m, n]` whose two operands are
+//! both run-time values (attention's q·kᵀ and probabilities·v, the scaling-form Sinkhorn's
+//! matrix-vector products). tract packs such operands on every call; faer's GEMM reads them
+//! with their strides as they are, so a transposed operand (kᵀ) costs no copy. It runs on
+//! tract's own thread pool.
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
-use tract_onnx::tract_core::model::Rewriter;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 
-/// Whether plans get our kernels by default: only with `MAN_TRACT_KERNELS=on`.
-pub fn enabled() -> bool {
-    std::env::var("MAN_TRACT_KERNELS").is_ok_and(|v| v == "on")
-}
-
-/// Replaces every op our kernels do better in `model` (decluttered, concrete shapes).
-pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
-    Rewriter::<()>::default().with_rule_for::<EinSum>("faer-batched-matmul", batched_matmul_rule).rewrite(&(), model)
-}
+use super::on_tract_pool;
 
 /// Where an operand's batch axes and its two matrix axes are; a matrix axis the operand
 /// does not have is of size 1 (a matrix-vector product: the Sinkhorn's uᵀ·K and K·v).
@@ -53,7 +38,7 @@ pub struct BatchedMatMul {
     rank: usize,
 }
 
-fn batched_matmul_rule(
+pub fn rule(
     _: &(),
     model: &TypedModel,
     node: &TypedNode,
@@ -196,13 +181,7 @@ impl EvalOp for BatchedMatMul {
                 }
             }
         };
-        match tract_linalg::multithread::current_tract_executor() {
-            tract_linalg::multithread::Executor::MultiThread(pool) => {
-                let threads = pool.current_num_threads();
-                pool.install(|| run(faer::Par::rayon(threads)))
-            }
-            _ => run(faer::Par::Seq),
-        }
+        on_tract_pool(|threads| run(if threads > 1 { faer::Par::rayon(threads) } else { faer::Par::Seq }));
         Ok(tvec!(out.into_tvalue()))
     }
 }
