@@ -416,6 +416,26 @@ fn hostile_and_careless_inputs_fail_clearly_and_lose_nothing() {
     assert_eq!(std::fs::read(model.join("weights.safetensors")).unwrap(), weights, "a model was replaced");
 }
 
+/// Without onnxruntime's library, `man bench` (both kinds) says so before it times anything,
+/// not after its tract half.
+#[test]
+fn bench_without_onnxruntime_fails_first() {
+    for pipeline in [true, false] {
+        let mut args = vec!["bench", "--images", "96x64", "--keypoints", "40", "--repeats", "1", "--presets", "tiny"];
+        if pipeline {
+            args.extend(["--pipeline", "--pipeline-keypoints", "40"]);
+        }
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_man"))
+            .args(&args)
+            .env_remove("ORT_DYLIB_PATH")
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains("ORT_DYLIB_PATH"), "man {args:?}:\n{err}");
+        assert!(!err.contains("bench:") && !err.contains("panicked"), "man {args:?} timed before failing:\n{err}");
+    }
+}
+
 /// `man bench --pipeline` times every stage of the main job for every runtime variant (tract
 /// with and without our kernels, onnxruntime at ALL and EXTENDED) and relates them.
 #[test]

@@ -460,12 +460,14 @@ fn tract_kernels_on_and_off_agree() {
                 g.match_descriptors([&kp[0], &kp[1]], [&desc[0], &desc[1]], sizes).unwrap()
             };
             close(&run(&on), &run(&off), &format!("{preset} matcher ({m}, {n})"));
-            let ops = |g: &man::runtime::MatcherGraph| -> usize {
+            let ops = |g: &man::runtime::MatcherGraph, op: &str| -> usize {
                 let times = g.profile_descriptors([&kp[0], &kp[1]], [&desc[0], &desc[1]], sizes).unwrap();
-                times.iter().filter(|t| t.op == "FaerBatchedMatMul").count()
+                times.iter().filter(|t| t.op == op).count()
             };
-            assert!(ops(&on) > 0, "{preset}: the kernels did not run");
-            assert_eq!(ops(&off), 0, "{preset}: kernels ran though switched off");
+            for op in ["FaerBatchedMatMul", "FaerPointwise"] {
+                assert!(ops(&on, op) > 0, "{preset}: {op} did not run");
+                assert_eq!(ops(&off, op), 0, "{preset}: {op} ran though switched off");
+            }
         }
     }
     for preset in ["tiny", "superglue-size"] {
@@ -478,13 +480,15 @@ fn tract_kernels_on_and_off_agree() {
             assert_eq!(a.shape, b.shape, "{preset} {w}x{h}");
             let worst = common::max_abs_diff(&a.dense, &b.dense);
             assert!(worst <= 1e-5, "{preset} backbone {w}x{h}: dense maps differ by {worst}");
-            let convs = |g: &man::runtime::BackboneGraph| {
-                g.profile_dense(&image).unwrap().iter().filter(|t| t.op == "FaerConv2d").count()
+            let convs = |g: &man::runtime::BackboneGraph, op: &str| {
+                g.profile_dense(&image).unwrap().iter().filter(|t| t.op == op).count()
             };
             let man::layout::BackboneLayout::Vgg(layers) = &weights.layout.backbone else { panic!("a VGG preset") };
-            let k_by_k = layers.iter().filter(|l| l.conv.kernel > 1).count();
-            assert_eq!(convs(&on), k_by_k, "{preset}: every k×k convolution on faer");
-            assert_eq!(convs(&off), 0, "{preset}: kernels ran though switched off");
+            let one_by_one = layers.iter().filter(|l| l.conv.kernel == 1).count();
+            for (op, count) in [("FaerConv2d", layers.len() - one_by_one), ("FaerPointwise", one_by_one)] {
+                assert_eq!(convs(&on, op), count, "{preset}: every convolution on faer ({op})");
+                assert_eq!(convs(&off, op), 0, "{preset}: kernels ran though switched off");
+            }
         }
     }
     let weights = common::weights("tiny", 7);

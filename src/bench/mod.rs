@@ -210,6 +210,7 @@ fn matcher_flops(weights: &Weights, k: usize, iterations: usize, form: SinkhornF
 
 /// Runs every case and derives the ratios the speed goals are stated in.
 pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchReport> {
+    options.runtimes.iter().try_for_each(|&r| crate::runtime::check_available(r))?;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut rows = Vec::new();
     let scaling = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };

@@ -73,6 +73,7 @@ const FULL: &str = "full graph (man match's match stage)";
 const END_TO_END: &str = "end to end (decode, detect, full graph, report)";
 
 pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<PipelineReport> {
+    options.runtimes.iter().try_for_each(|&r| crate::runtime::check_available(r))?;
     let dir = tempfile::tempdir().map_err(|e| Error::io(std::env::temp_dir(), e))?;
     let pairs = match &options.pair {
         Some(pair) => vec![pair.clone()],

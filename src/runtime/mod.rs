@@ -437,7 +437,24 @@ fn ort_engine(bytes: &[u8], origin: &str, threads: usize, level: OrtOptimisation
 
 #[cfg(not(feature = "ort"))]
 fn ort_engine(_: &[u8], _: &str, _: usize, _: OrtOptimisation) -> Result<Backend> {
-    Err(Error::runtime("", "this man was built without onnxruntime: rebuild with `cargo build --features ort`"))
+    Err(without_ort())
+}
+
+#[cfg(not(feature = "ort"))]
+fn without_ort() -> Error {
+    Error::runtime("", "this man was built without onnxruntime: rebuild with `cargo build --features ort`")
+}
+
+/// Whether `runtime` can run here (onnxruntime: built in and its library found), so that
+/// long work (a benchmark) can say so before it starts rather than after its tract half.
+pub fn check_available(runtime: RuntimeKind) -> Result<()> {
+    match runtime {
+        RuntimeKind::Tract => Ok(()),
+        #[cfg(feature = "ort")]
+        RuntimeKind::Ort => ort::check_available(),
+        #[cfg(not(feature = "ort"))]
+        RuntimeKind::Ort => Err(without_ort()),
+    }
 }
 
 fn keypoint_input(name: &'static str, keypoints: &[[f32; 2]]) -> Input {

@@ -35,6 +35,11 @@ fn environment() -> Result<&'static Environment> {
     .map_err(|e| Error::runtime("", e.clone()))
 }
 
+/// Whether the onnxruntime library loads.
+pub fn check_available() -> Result<()> {
+    environment().map(|_| ())
+}
+
 pub struct OrtEngine {
     session: Mutex<Session>,
 }

@@ -4,8 +4,8 @@
 //! matrix written once (one contiguous row copy per kernel tap and output row, small enough
 //! to stay in cache) and multiplied by the filters [C_out, C_in·k·k] into the output, which
 //! is NCHW as it comes out of the product. Tiles are independent and run on tract's pool.
-//! 1×1 convolutions are left to tract, which turns them into matrix products of constant
-//! weights (its packed kernels).
+//! 1×1 convolutions are matrix products as they lie: tract turns them into EinSums, which
+//! `pointwise::Pointwise` takes.
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;

@@ -45,12 +45,9 @@ pub fn rule(
     _: &str,
     op: &EinSum,
 ) -> TractResult<Option<TypedModelPatch>> {
-    if op.q_params.is_some() || op.operating_dt != f32::datum_type() || node.inputs.len() != 2 {
-        return Ok(None);
-    }
-    let facts = model.node_input_facts(node.id)?;
-    if facts.iter().any(|f| f.konst.is_some() || f.datum_type != f32::datum_type()) {
-        return Ok(None); // constant weights: tract's packed kernels are the right ones
+    let Some(facts) = super::f32_product_facts(model, node, op)? else { return Ok(None) };
+    if facts.iter().any(|f| f.konst.is_some()) {
+        return Ok(None); // constant weights: `Pointwise`'s
     }
     let Some((kernel, single)) = BatchedMatMul::from_axes(op) else { return Ok(None) };
     // Batch axes must agree in size (no broadcasting), axes of one tensor only be of size 1,
@@ -136,10 +133,17 @@ impl EvalOp for BatchedMatMul {
         let (a, b) = (a.as_slice::<f32>()?, b.as_slice::<f32>()?);
         let (sa, sb) = (inputs[0].shape(), inputs[1].shape());
         let shape = self.output_shape(sa, sb);
-        let mut out = Tensor::zero::<f32>(&shape)?;
-        let (ta, tb, tc) = (inputs[0].strides(), inputs[1].strides(), out.strides().to_vec());
         let (m, k, n) =
             (MatrixAxes::size(self.a.rows, sa), MatrixAxes::size(self.a.cols, sa), MatrixAxes::size(self.b.cols, sb));
+        // Zeroing the output would cost a pass over it (a 16 MB attention matrix) for nothing:
+        // the products replace every element, unless there is nothing to sum.
+        let mut out = if k == 0 {
+            Tensor::zero::<f32>(&shape)?
+        } else {
+            // SAFETY: every element is written by the products below (Accum::Replace).
+            unsafe { Tensor::uninitialized::<f32>(&shape)? }
+        };
+        let (ta, tb, tc) = (inputs[0].strides(), inputs[1].strides(), out.strides().to_vec());
         let batches: usize = self.a.batch.iter().map(|&i| sa[i]).product();
         // An address, not a pointer, so the closure can go to tract's pool (Send).
         let c = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;

@@ -7,9 +7,12 @@
 //!
 //! - `matmul::BatchedMatMul`: matrix products of two run-time operands (attention, Sinkhorn).
 //! - `conv::Conv2d`: the backbones' k×k convolutions, as im2col tiles on faer's GEMM.
+//! - `pointwise::Pointwise`: products with constant weights (1×1 convolutions, linear
+//!   layers), the run-time operand read in place.
 
 mod conv;
 mod matmul;
+mod pointwise;
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::model::Rewriter;
@@ -18,6 +21,7 @@ use tract_onnx::tract_core::ops::einsum::EinSum;
 
 pub use conv::Conv2d;
 pub use matmul::BatchedMatMul;
+pub use pointwise::Pointwise;
 
 /// Whether plans get our kernels by default: unless `MAN_TRACT_KERNELS=off`.
 pub fn enabled() -> bool {
@@ -28,8 +32,23 @@ pub fn enabled() -> bool {
 pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
     Rewriter::<()>::default()
         .with_rule_for::<EinSum>("faer-batched-matmul", matmul::rule)
+        .with_rule_for::<EinSum>("faer-pointwise", pointwise::rule)
         .with_rule_for::<Conv>("faer-conv", conv::rule)
         .rewrite(&(), model)
+}
+
+/// The input facts of an EinSum that is a plain f32 product of two f32 operands (what both
+/// product kernels take), or None.
+fn f32_product_facts<'m>(
+    model: &'m TypedModel,
+    node: &TypedNode,
+    op: &EinSum,
+) -> TractResult<Option<TVec<&'m TypedFact>>> {
+    if op.q_params.is_some() || op.operating_dt != f32::datum_type() || node.inputs.len() != 2 {
+        return Ok(None);
+    }
+    let facts = model.node_input_facts(node.id)?;
+    Ok(facts.iter().all(|f| f.datum_type == f32::datum_type()).then_some(facts))
 }
 
 /// Runs `work` on the thread pool tract's plan runs on (one pool for both, not two on the

@@ -1,0 +1,276 @@
+//! `Pointwise`: an EinSum that multiplies the channels of every position of a run-time
+//! tensor by a constant weight matrix, `[p…, k, s…] · W[o, k] → [p…, o, s…]`: the 1×1
+//! convolutions of the backbones (`p` the batch, `s` the pixels) and the matcher's linear
+//! layers (`p` the keypoints, no `s`). tract packs the run-time operand of such a product on
+//! every call (for a 1×1 convolution at full resolution that packing costs twice the
+//! product); faer's GEMM reads it where it lies, a channel-major image as the matrix
+//! [k, pixels], a point-major one as [points, k]. It runs on tract's own thread pool.
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::einsum::EinSum;
+
+use super::on_tract_pool;
+
+/// Per batch element b: `Y_b [s, o] = X_b [s, k] · Wᵀ`, the matrices read with their strides
+/// (`[s, k]` of the input and `[s, o]` of the output: (K, 1) for a point-major tensor, (1, S)
+/// for a channel-major one), the weights `[o, k]` or, `transposed`, `[k, o]`.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct Pointwise {
+    batch: usize,
+    /// S, K, O.
+    sizes: [usize; 3],
+    input_strides: [isize; 2],
+    output_strides: [isize; 2],
+    transposed: bool,
+    output_shape: TVec<usize>,
+}
+
+pub fn rule(
+    _: &(),
+    model: &TypedModel,
+    node: &TypedNode,
+    _: &str,
+    op: &EinSum,
+) -> TractResult<Option<TypedModelPatch>> {
+    let Some(facts) = super::f32_product_facts(model, node, op)? else { return Ok(None) };
+    if facts[0].konst.is_some() || facts[1].konst.is_none() || facts[1].rank() != 2 {
+        return Ok(None);
+    }
+    let (Some(input), Some(weights)) = (facts[0].shape.as_concrete(), facts[1].shape.as_concrete()) else {
+        return Ok(None);
+    };
+    let Some(kernel) = Pointwise::from_axes(op, input, weights) else { return Ok(None) };
+    Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?))
+}
+
+/// What an EinSum axis is to the product.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Role {
+    /// In the input and the output.
+    Free(char),
+    /// Summed: in the input and the weights.
+    K,
+    /// In the weights and the output.
+    O,
+}
+
+impl Pointwise {
+    /// The kernel for an EinSum of this form, if it is one: one axis k in the input and the
+    /// weights only, one axis o in the weights and the output only, the other axes in the
+    /// input and the output in the same order (or of size 1 and in one of them only). Unless
+    /// k and o are both last, the free axes before both are the batch; the rest, the
+    /// matrices' s, must lie on one side of k in the input and on one side of o in the output,
+    /// so that each is one stride.
+    fn from_axes(op: &EinSum, input: &[usize], weights: &[usize]) -> Option<Self> {
+        let rank = op.axes.rank(InOut::Out(0));
+        let (mut input_order, mut output_order) = (vec![None; input.len()], vec![None; rank]);
+        let mut output_shape: TVec<usize> = tvec![1; rank];
+        let mut transposed = false;
+        for axis in op.axes.iter_all_axes() {
+            let (x, w, y) = (&axis.inputs[0], &axis.inputs[1], &axis.outputs[0]);
+            match (x.len(), w.len(), y.len()) {
+                (1, 1, 0) => {
+                    input_order[x[0]] = Some(Role::K);
+                    transposed = w[0] == 0;
+                }
+                (0, 1, 1) => {
+                    output_order[y[0]] = Some(Role::O);
+                    output_shape[y[0]] = weights[w[0]];
+                }
+                (1, 0, 1) => {
+                    input_order[x[0]] = Some(Role::Free(axis.repr));
+                    output_order[y[0]] = Some(Role::Free(axis.repr));
+                    output_shape[y[0]] = input[x[0]];
+                }
+                (1, 0, 0) if input[x[0]] == 1 => {}
+                (0, 0, 1) => {}
+                _ => return None,
+            }
+        }
+        // Size-1 axes count for nothing; what is left of either side, in order.
+        let sized = |order: Vec<Option<Role>>, shape: &[usize]| -> Vec<(Role, usize)> {
+            order.into_iter().zip(shape).filter_map(|(role, &n)| role.map(|r| (r, n))).filter(|&(_, n)| n > 1).collect()
+        };
+        let (x, y) = (sized(input_order, input), sized(output_order, &output_shape));
+        let free = |side: &[(Role, usize)]| {
+            side.iter().filter(|(r, _)| matches!(r, Role::Free(_))).copied().collect::<Vec<_>>()
+        };
+        if free(&x) != free(&y) || x.iter().filter(|(r, _)| *r == Role::K).count() > 1 {
+            return None;
+        }
+        let position = |side: &[(Role, usize)], role: Role| side.iter().position(|(r, _)| *r == role);
+        // k or o of size 1 is absent from its side: then it may stand anywhere, say last.
+        let (at_k, at_o) = (position(&x, Role::K).unwrap_or(x.len()), position(&y, Role::O).unwrap_or(y.len()));
+        // Point-major on both sides, every free axis is s (one product); otherwise the free
+        // axes before both k and o are the batch.
+        let last = |side: &[(Role, usize)], at: usize| at + 1 >= side.len();
+        let batch_axes = if last(&x, at_k) && last(&y, at_o) { 0 } else { at_k.min(at_o) };
+        let batch: usize = x[..batch_axes].iter().map(|(_, n)| n).product();
+        let rest = |side: &[(Role, usize)], at: usize| -> Option<(usize, bool)> {
+            // The free axes after the batch: before the summed (or produced) axis, or after it.
+            let (before, after) = (&side[batch_axes..at.min(side.len())], side.get(at + 1..).unwrap_or(&[]));
+            let size = |axes: &[(Role, usize)]| axes.iter().map(|(_, n)| n).product::<usize>();
+            match (before.is_empty(), after.is_empty()) {
+                (_, true) => Some((size(before), true)),
+                (true, false) => Some((size(after), false)),
+                (false, false) => None,
+            }
+        };
+        let ((s, point_major_in), (s_out, point_major_out)) = (rest(&x, at_k)?, rest(&y, at_o)?);
+        let (k, o) = (weights[usize::from(!transposed)], weights[usize::from(transposed)]);
+        if s != s_out || k != input.iter().product::<usize>() / (batch * s) {
+            return None;
+        }
+        let strides = |point_major: bool, width: usize| {
+            if point_major {
+                [width as isize, 1]
+            } else {
+                [1, s as isize]
+            }
+        };
+        Some(Self {
+            batch,
+            sizes: [s, k, o],
+            input_strides: strides(point_major_in, k),
+            output_strides: strides(point_major_out, o),
+            transposed,
+            output_shape,
+        })
+    }
+}
+
+impl Op for Pointwise {
+    fn name(&self) -> StaticName {
+        "FaerPointwise".into()
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for Pointwise {
+    not_out_of_plan!();
+
+    fn eval(&self, _: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        Ok(tvec!(self.multiply(&inputs[0], &inputs[1])?.into_tvalue()))
+    }
+}
+
+impl Pointwise {
+    fn multiply(&self, input: &Tensor, weights: &Tensor) -> TractResult<Tensor> {
+        let [s, k, o] = self.sizes;
+        let (x, w) = (input.try_as_plain_ram()?, weights.try_as_plain_ram()?);
+        let (x, w) = (x.as_slice::<f32>()?, w.as_slice::<f32>()?);
+        ensure!(
+            x.len() == self.batch * s * k && w.len() == k * o,
+            "FaerPointwise: inputs {:?} and {:?}",
+            input.shape(),
+            weights.shape()
+        );
+        // Wᵀ [k, o].
+        let w = if self.transposed {
+            faer::MatRef::from_row_major_slice(w, k, o)
+        } else {
+            faer::MatRef::from_row_major_slice(w, o, k).transpose()
+        };
+        // SAFETY: every element is written by the products below (Accum::Replace).
+        let mut out = unsafe { Tensor::uninitialized::<f32>(&self.output_shape)? };
+        let mut y = out.try_as_plain_ram_mut()?;
+        let y = y.as_slice_mut::<f32>()?;
+        let ([xs, xk], [ys, yo]) = (self.input_strides, self.output_strides);
+        on_tract_pool(|threads| {
+            let par = if threads > 1 { faer::Par::rayon(threads) } else { faer::Par::Seq };
+            for (x, y) in x.chunks_exact(s * k).zip(y.chunks_exact_mut(s * o)) {
+                // SAFETY: both views lie inside their batch element's slice (strides of a
+                // contiguous [s, k] or [k, s], and [s, o] or [o, s]).
+                let (x, y) = unsafe {
+                    (
+                        faer::MatRef::<f32>::from_raw_parts(x.as_ptr(), s, k, xs, xk),
+                        faer::MatMut::<f32>::from_raw_parts_mut(y.as_mut_ptr(), s, o, ys, yo),
+                    )
+                };
+                faer::linalg::matmul::matmul(y, faer::Accum::Replace, x, w, 1.0, par);
+            }
+        });
+        Ok(out)
+    }
+}
+
+impl TypedOp for Pointwise {
+    as_op!();
+
+    fn output_facts(&self, _: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        Ok(tvec!(f32::fact(&*self.output_shape)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn value(i: usize, salt: usize) -> f32 {
+        ((i * 7919 + salt * 104_729) % 1000) as f32 / 500.0 - 1.0
+    }
+
+    /// The EinSum summed by its definition: every combination of axis values adds
+    /// x · w into y.
+    fn einsum(op: &EinSum, (x, xs): (&[f32], &[usize]), (w, ws): (&[f32], &[usize]), ys: &[usize]) -> Vec<f32> {
+        let axes: Vec<_> = op.axes.iter_all_axes().collect();
+        let size = |a: &Axis| a.inputs[0].first().map(|&i| xs[i]).or(a.inputs[1].first().map(|&i| ws[i])).unwrap_or(1);
+        let sizes: Vec<usize> = axes.iter().map(|a| size(a)).collect();
+        let offset = |positions: &[&TVec<usize>], shape: &[usize], at: &[usize]| -> usize {
+            let mut strides = vec![1; shape.len()];
+            for i in (0..shape.len().saturating_sub(1)).rev() {
+                strides[i] = strides[i + 1] * shape[i + 1];
+            }
+            positions.iter().zip(at).map(|(p, &v)| p.first().map_or(0, |&i| strides[i] * v)).sum()
+        };
+        let mut y = vec![0.0; ys.iter().product()];
+        for flat in 0..sizes.iter().product() {
+            let (mut rest, mut at) = (flat, vec![0; sizes.len()]);
+            for (a, &n) in at.iter_mut().zip(&sizes) {
+                (*a, rest) = (rest % n, rest / n);
+            }
+            let [px, pw, py] = [0, 1, 2].map(|t| -> Vec<&TVec<usize>> {
+                axes.iter().map(|a| if t < 2 { &a.inputs[t] } else { &a.outputs[0] }).collect()
+            });
+            y[offset(&py, ys, &at)] += x[offset(&px, xs, &at)] * w[offset(&pw, ws, &at)];
+        }
+        y
+    }
+
+    /// The forms tract's declutter leaves of 1×1 convolutions and linear layers, against the
+    /// definition: channel-major in and out (two images, and a batch of one dropped), channel-
+    /// major in and point-major out (the transpose folded in), point-major (a size-1 axis in
+    /// and out, two free axes as one), and a batch before both; forms the kernel cannot do in one stride refused.
+    #[test]
+    fn pointwise_is_the_einsum() {
+        let cases: [(&str, &[usize], &[usize]); 7] = [
+            ("NIHW,OI->NOHW", &[2, 3, 5, 7], &[4, 3]),
+            ("IHW,OI->NOHW", &[3, 5, 7], &[4, 3]),
+            ("NIHW,OI->HWO", &[1, 6, 5, 3], &[4, 6]),
+            ("amk,nk->mn", &[1, 37, 6], &[5, 6]),
+            ("mk,kn->amn", &[37, 6], &[6, 5]),
+            ("bks,ok->bso", &[3, 4, 5], &[2, 4]),
+            ("bsk,ok->bso", &[3, 5, 4], &[2, 4]),
+        ];
+        for (expr, xs, ws) in cases {
+            let op = EinSum::new(expr.parse().unwrap(), f32::datum_type());
+            let kernel = Pointwise::from_axes(&op, xs, ws).unwrap_or_else(|| panic!("{expr}: not taken"));
+            let x: Vec<f32> = (0..xs.iter().product()).map(|i| value(i, 1)).collect();
+            let w: Vec<f32> = (0..ws.iter().product()).map(|i| value(i, 2)).collect();
+            let out =
+                kernel.multiply(&Tensor::from_shape(xs, &x).unwrap(), &Tensor::from_shape(ws, &w).unwrap()).unwrap();
+            let expected = einsum(&op, (&x, xs), (&w, ws), out.shape());
+            let out = out.try_as_plain_ram().unwrap();
+            let worst =
+                out.as_slice::<f32>().unwrap().iter().zip(&expected).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+            assert!(worst < 1e-5, "{expr}: off by {worst}");
+        }
+        for (expr, xs, ws) in [("nkhw,ok->hnwo", &[2, 3, 4, 5][..], &[6, 3][..]), ("nk,ok->on", &[2, 3], &[3, 3])] {
+            let op = EinSum::new(expr.parse().unwrap(), f32::datum_type());
+            let taken = Pointwise::from_axes(&op, xs, ws).is_some();
+            assert_eq!(taken, expr == "nk,ok->on", "{expr}");
+        }
+    }
+}
