@@ -2,7 +2,7 @@
 //! `alike` (ALIKE's ALNet, stride 1, SPEC §3a), as `layout::BackboneLayout` describes them.
 
 use super::builder::{Attr, Elem, GraphBuilder, Value};
-use super::sampler::{interpolate, sample_descriptors, taps, Tap};
+use super::sampler::{sample_descriptors, taps, Tap};
 use crate::layout::{AlikeLayout, BackboneLayout, Conv, VggLayer};
 
 /// What γ gives: the dense map [1, D, H/s, W/s], L2-normalised per pixel, and for `alike`
@@ -50,10 +50,10 @@ pub fn descriptors_at(g: &mut GraphBuilder, image: &Value, keypoints: &Value) ->
     }
 }
 
-/// ALIKE up to its aggregation: per block output its aggregation conv, not yet upsampled, with
-/// the image's (H, W) and its padded (H, W), both i64 [2].
+/// ALIKE up to its aggregation: the four blocks' outputs, with the image's (H, W) and its
+/// padded (H, W), both i64 [2].
 struct AlikeFeatures {
-    parts: Vec<Value>,
+    blocks: Vec<Value>,
     size: Value,
     padded_size: Value,
 }
@@ -74,18 +74,23 @@ fn alike_features(g: &mut GraphBuilder, image: &Value, layout: &AlikeLayout) -> 
         });
         outputs.push(x.clone());
     }
-    let parts = g
-        .scoped("aggregation", |g| layout.aggregation.iter().zip(&outputs).map(|(a, x)| conv(g, x, &a.conv)).collect());
-    AlikeFeatures { parts, size, padded_size }
+    AlikeFeatures { blocks: outputs, size, padded_size }
 }
 
 fn alike(g: &mut GraphBuilder, image: &Value, layout: &AlikeLayout) -> BackboneOutputs {
-    let AlikeFeatures { parts, size, padded_size } = alike_features(g, image, layout);
+    let AlikeFeatures { blocks, size, padded_size } = alike_features(g, image, layout);
     let parts: Vec<Value> = g.scoped("aggregation", |g| {
-        parts
+        blocks
             .iter()
             .zip(&layout.aggregation)
-            .map(|(y, agg)| if agg.upsample == 1 { y.clone() } else { upsample_align_corners(g, y, &padded_size) })
+            .map(|(x, agg)| {
+                let y = conv(g, x, &agg.conv);
+                if agg.upsample == 1 {
+                    y
+                } else {
+                    upsample_align_corners(g, &y, &padded_size)
+                }
+            })
             .collect()
     });
     let mut x = g.concat(&parts.iter().collect::<Vec<_>>(), 1);
@@ -103,8 +108,10 @@ fn alike(g: &mut GraphBuilder, image: &Value, layout: &AlikeLayout) -> BackboneO
 }
 
 /// The dense map of `alike` at the keypoints, bilinearly sampled (stride 1: map position =
-/// pixel), computed per tap: the upsampled features at a tap pixel are a bilinear (align
-/// corners) lookup in each part, and the head is a matrix product on them. The four taps of
+/// pixel), computed per tap: the upsampled features at a tap pixel are each block's output
+/// looked up there (at the tap, or at its four corners in a coarser block's grid, align
+/// corners), put through the block's aggregation conv and interpolated, and the head is a
+/// matrix product on them. The four taps of
 /// all keypoints are stacked into one column [4M, 1] (tap-major), so that each part is looked
 /// up and the head run once for all of them: about a third of the nodes, which is what
 /// tract's plan building pays for (`man bench --pipeline`).
@@ -126,17 +133,25 @@ fn head_at_keypoints(g: &mut GraphBuilder, f: &AlikeFeatures, layout: &AlikeLayo
     };
     let tap = Tap { x: stack(g, |t| &t.x), y: stack(g, |t| &t.y), weight: stack(g, |t| &t.weight) };
     let features: Vec<Value> = f
-        .parts
+        .blocks
         .iter()
         .zip(&layout.aggregation)
-        .map(|(part, agg)| {
-            // The part's rows [h_k·w_k, C_k], its width and its last pixel.
-            let flat = g.reshape(part, &[agg.conv.out as i64, -1]);
-            let rows = g.transpose(&flat, &[1, 0]);
+        .map(|(block, agg)| {
+            // The block's output as columns [C_k, h_k·w_k], its width and its last pixel.
+            let map = g.reshape(block, &[agg.conv.inp as i64, -1]);
             let up = g.scalar(agg.upsample as f32);
             let (width, height) = (g.div(&wp, &up), g.div(&hp, &up));
+            // The aggregation conv (1×1, ReLU) at the looked-up pixels only: the values of
+            // convolving the whole map and looking up after, for 4 or 16 rows a keypoint
+            // instead of a full-resolution map (the largest cost of this graph otherwise).
+            let convolved = |g: &mut GraphBuilder, index: &Value| {
+                let columns = g.gather(&map, index, 1);
+                let rows = g.transpose(&columns, &[1, 0]);
+                pointwise_conv(g, &rows, &agg.conv)
+            };
             if agg.upsample == 1 {
-                return tap.gather(g, &rows, &width);
+                let index = tap.index(g, &width);
+                return convolved(g, &index);
             }
             let (last_x, last_y) = (g.sub(&width, &one), g.sub(&height, &one));
             // Resize with align_corners: source = target · (in − 1) / (out − 1).
@@ -144,7 +159,17 @@ fn head_at_keypoints(g: &mut GraphBuilder, f: &AlikeFeatures, layout: &AlikeLayo
             let sx = g.div(&sx, &last_xp);
             let sy = g.mul(&tap.y, &last_y);
             let sy = g.div(&sy, &last_yp);
-            interpolate(g, &rows, &width, [&sx, &sy], [&last_x, &last_y])
+            // The four corners of every tap convolved as one stack, then weighted and summed.
+            let corners = taps(g, &sx, &sy, &last_x, &last_y);
+            let indices: Vec<Value> = corners.iter().map(|c| c.index(g, &width)).collect();
+            let index = g.concat(&indices.iter().collect::<Vec<_>>(), 0);
+            let rows = convolved(g, &index);
+            let per_corner = g.reshape(&rows, &[4, -1, agg.conv.out as i64]);
+            let weights: Vec<&Value> = corners.iter().map(|c| &c.weight).collect();
+            let weights = g.concat(&weights, 0);
+            let weights = g.reshape(&weights, &[4, -1, 1]);
+            let weighted = g.mul(&per_corner, &weights);
+            g.reduce("ReduceSum", &weighted, &[0], false)
         })
         .collect();
     let mut x = g.concat(&features.iter().collect::<Vec<_>>(), 1);

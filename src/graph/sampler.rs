@@ -60,11 +60,16 @@ pub struct Tap {
 impl Tap {
     /// The rows [M, C] at this tap of a map given as rows [h·w, C] (row-major, `width` w).
     pub fn gather(&self, g: &mut GraphBuilder, rows: &Value, width: &Value) -> Value {
+        let index = self.index(g, width);
+        g.gather(rows, &index, 0)
+    }
+
+    /// The flat pixel index (i64 [M]) of this tap in a row-major map of `width` w.
+    pub fn index(&self, g: &mut GraphBuilder, width: &Value) -> Value {
         let row = g.mul(&self.y, width);
         let flat_index = g.add(&row, &self.x);
         let flat_index = g.cast(&flat_index, Elem::I64);
-        let flat_index = g.reshape(&flat_index, &[-1]);
-        g.gather(rows, &flat_index, 0)
+        g.reshape(&flat_index, &[-1])
     }
 }
 
