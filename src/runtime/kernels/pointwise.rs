@@ -17,8 +17,7 @@ use super::on_tract_pool;
 /// for a channel-major one), the weights `[o, k]` or, `transposed`, `[k, o]`.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct Pointwise {
-    batch: usize,
-    /// S, K, O.
+    /// S, K, O (the batch follows from the output's shape).
     sizes: [usize; 3],
     input_strides: [isize; 2],
     output_strides: [isize; 2],
@@ -130,7 +129,6 @@ impl Pointwise {
             }
         };
         Some(Self {
-            batch,
             sizes: [s, k, o],
             input_strides: strides(point_major_in, k),
             output_strides: strides(point_major_out, o),
@@ -161,8 +159,9 @@ impl Pointwise {
         let [s, k, o] = self.sizes;
         let (x, w) = (input.try_as_plain_ram()?, weights.try_as_plain_ram()?);
         let (x, w) = (x.as_slice::<f32>()?, w.as_slice::<f32>()?);
+        let batch = self.output_shape.iter().product::<usize>() / (s * o);
         ensure!(
-            x.len() == self.batch * s * k && w.len() == k * o,
+            x.len() == batch * s * k && w.len() == k * o,
             "FaerPointwise: inputs {:?} and {:?}",
             input.shape(),
             weights.shape()
