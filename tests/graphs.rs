@@ -468,6 +468,10 @@ fn tract_kernels_on_and_off_agree() {
                 assert!(ops(&on, op) > 0, "{preset}: {op} did not run");
                 assert_eq!(ops(&off, op), 0, "{preset}: {op} ran though switched off");
             }
+            // Every attention fused: one per GNN layer and image.
+            let attentions = 2 * weights.layout.gnn.len();
+            assert_eq!(ops(&on, "FaerAttention"), attentions, "{preset} ({m}, {n}): attentions fused");
+            assert_eq!(ops(&off, "FaerAttention"), 0, "{preset}: fused though switched off");
         }
     }
     for preset in ["tiny", "superglue-size"] {

@@ -13,18 +13,18 @@ use super::on_tract_pool;
 /// Where an operand's batch axes and its two matrix axes are; a matrix axis the operand
 /// does not have is of size 1 (a matrix-vector product: the Sinkhorn's uᵀ·K and K·v).
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
-struct MatrixAxes {
-    batch: Vec<usize>,
-    rows: Option<usize>,
-    cols: Option<usize>,
+pub(super) struct MatrixAxes {
+    pub batch: Vec<usize>,
+    pub rows: Option<usize>,
+    pub cols: Option<usize>,
 }
 
 impl MatrixAxes {
-    fn size(axis: Option<usize>, shape: &[usize]) -> usize {
+    pub fn size(axis: Option<usize>, shape: &[usize]) -> usize {
         axis.map_or(1, |a| shape[a])
     }
 
-    fn stride(axis: Option<usize>, strides: &[isize]) -> isize {
+    pub fn stride(axis: Option<usize>, strides: &[isize]) -> isize {
         axis.map_or(1, |a| strides[a])
     }
 }
@@ -32,9 +32,9 @@ impl MatrixAxes {
 /// C = A · B batched over shared leading axes, f32.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct BatchedMatMul {
-    a: MatrixAxes,
-    b: MatrixAxes,
-    c: MatrixAxes,
+    pub(super) a: MatrixAxes,
+    pub(super) b: MatrixAxes,
+    pub(super) c: MatrixAxes,
     rank: usize,
 }
 
@@ -45,25 +45,28 @@ pub fn rule(
     _: &str,
     op: &EinSum,
 ) -> TractResult<Option<TypedModelPatch>> {
-    let Some(facts) = super::f32_product_facts(model, node, op)? else { return Ok(None) };
-    if facts.iter().any(|f| f.konst.is_some()) {
-        return Ok(None); // constant weights: `Pointwise`'s
-    }
-    let Some((kernel, single)) = BatchedMatMul::from_axes(op) else { return Ok(None) };
-    // Batch axes must agree in size (no broadcasting), axes of one tensor only be of size 1,
-    // and every size be known.
-    let (a, b) = (facts[0].shape.as_concrete(), facts[1].shape.as_concrete());
-    let (Some(a), Some(b)) = (a.map(<[usize]>::to_vec), b.map(<[usize]>::to_vec)) else { return Ok(None) };
-    let batch_differs = kernel.a.batch.iter().zip(&kernel.b.batch).any(|(&i, &j)| a[i] != b[j]);
-    let singles_are_one = single[0].iter().all(|&i| a[i] == 1) && single[1].iter().all(|&j| b[j] == 1);
-    let k_differs = MatrixAxes::size(kernel.a.cols, &a) != MatrixAxes::size(kernel.b.rows, &b);
-    if batch_differs || !singles_are_one || k_differs {
-        return Ok(None);
-    }
+    let Some(kernel) = BatchedMatMul::for_node(model, node, op)? else { return Ok(None) };
     Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?))
 }
 
 impl BatchedMatMul {
+    /// The kernel for this EinSum node, if it is a product of two run-time f32 operands in a
+    /// form the kernel does: batch axes that agree in size (no broadcasting), axes of one
+    /// tensor only of size 1, and every size known.
+    pub(super) fn for_node(model: &TypedModel, node: &TypedNode, op: &EinSum) -> TractResult<Option<Self>> {
+        let Some(facts) = super::f32_product_facts(model, node, op)? else { return Ok(None) };
+        if facts.iter().any(|f| f.konst.is_some()) {
+            return Ok(None); // constant weights: `Pointwise`'s
+        }
+        let Some((kernel, single)) = Self::from_axes(op) else { return Ok(None) };
+        let (a, b) = (facts[0].shape.as_concrete(), facts[1].shape.as_concrete());
+        let (Some(a), Some(b)) = (a, b) else { return Ok(None) };
+        let batch_differs = kernel.a.batch.iter().zip(&kernel.b.batch).any(|(&i, &j)| a[i] != b[j]);
+        let singles_are_one = single[0].iter().all(|&i| a[i] == 1) && single[1].iter().all(|&j| b[j] == 1);
+        let k_differs = MatrixAxes::size(kernel.a.cols, a) != MatrixAxes::size(kernel.b.rows, b);
+        Ok((!batch_differs && singles_are_one && !k_differs).then_some(kernel))
+    }
+
     /// The kernel for an EinSum of this form, if it is one: every axis either batch (in A, B
     /// and C), m (A and C), n (B and C), k (A and B), one each of m, n, k, or a size-1 axis
     /// of one tensor only (e.g. a head axis of one before a reshape); the sizes of those are
@@ -105,7 +108,7 @@ impl BatchedMatMul {
         Some((kernel, single))
     }
 
-    fn output_shape<D: Clone + From<usize>>(&self, a: &[D], b: &[D]) -> Vec<D> {
+    pub(super) fn output_shape<D: Clone + From<usize>>(&self, a: &[D], b: &[D]) -> Vec<D> {
         let mut shape = vec![D::from(1); self.rank];
         for (&o, &i) in self.c.batch.iter().zip(&self.a.batch) {
             shape[o] = a[i].clone();
@@ -115,6 +118,27 @@ impl BatchedMatMul {
         shape[cols] = self.b.cols.map_or(D::from(1), |c| b[c].clone());
         shape
     }
+}
+
+/// The offsets of batch `index` (its multi-index over batch axes of `sizes`, the last
+/// fastest) into tensors whose batch axes are `axes` (one list per tensor, in the same order)
+/// with `strides`.
+pub(super) fn batch_offsets<const T: usize>(
+    index: usize,
+    sizes: &[usize],
+    axes: [&[usize]; T],
+    strides: [&[isize]; T],
+) -> [isize; T] {
+    let mut offsets = [0; T];
+    let mut rest = index;
+    for (axis, &size) in sizes.iter().enumerate().rev() {
+        let at = (rest % size) as isize;
+        rest /= size;
+        for t in 0..T {
+            offsets[t] += at * strides[t][axes[t][axis]];
+        }
+    }
+    offsets
 }
 
 impl Op for BatchedMatMul {
@@ -144,18 +168,14 @@ impl EvalOp for BatchedMatMul {
             unsafe { Tensor::uninitialized::<f32>(&shape)? }
         };
         let (ta, tb, tc) = (inputs[0].strides(), inputs[1].strides(), out.strides().to_vec());
-        let batches: usize = self.a.batch.iter().map(|&i| sa[i]).product();
+        let sizes: Vec<usize> = self.a.batch.iter().map(|&i| sa[i]).collect();
+        let batches: usize = sizes.iter().product();
         // An address, not a pointer, so the closure can go to tract's pool (Send).
         let c = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
         let run = |par: faer::Par| {
             for index in 0..batches {
-                // The batch multi-index, last axis fastest, as offsets into A, B and C.
-                let (mut rest, mut oa, mut ob, mut oc) = (index, 0, 0, 0);
-                for ((&i, &j), &o) in self.a.batch.iter().zip(&self.b.batch).zip(&self.c.batch).rev() {
-                    let at = (rest % sa[i]) as isize;
-                    rest /= sa[i];
-                    (oa, ob, oc) = (oa + at * ta[i], ob + at * tb[j], oc + at * tc[o]);
-                }
+                let [oa, ob, oc] =
+                    batch_offsets(index, &sizes, [&self.a.batch, &self.b.batch, &self.c.batch], [ta, tb, &tc]);
                 // SAFETY: each view lies inside its buffer (offsets and strides are the
                 // tensors' own), and the output views of different batches are
                 // disjoint.

@@ -5,11 +5,14 @@
 //! by side (the README's Performance section has the figures: the convolutions halve the
 //! default model's descriptors graph).
 //!
-//! - `matmul::BatchedMatMul`: matrix products of two run-time operands (attention, Sinkhorn).
+//! - `attention::Attention`: softmax(q·k)·v fused, by blocks of queries (the GNN's attention).
+//! - `matmul::BatchedMatMul`: the other matrix products of two run-time operands (the
+//!   Sinkhorn's, the arms' scores).
 //! - `conv::Conv2d`: the backbones' k×k convolutions, as im2col tiles on faer's GEMM.
 //! - `pointwise::Pointwise`: products with constant weights (1×1 convolutions, linear
 //!   layers), the run-time operand read in place.
 
+mod attention;
 mod conv;
 mod matmul;
 mod pointwise;
@@ -18,7 +21,9 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::model::Rewriter;
 use tract_onnx::tract_core::ops::cnn::Conv;
 use tract_onnx::tract_core::ops::einsum::EinSum;
+use tract_onnx::tract_core::ops::nn::Softmax;
 
+pub use attention::Attention;
 pub use conv::Conv2d;
 pub use matmul::BatchedMatMul;
 pub use pointwise::Pointwise;
@@ -30,6 +35,9 @@ pub fn enabled() -> bool {
 
 /// Replaces every op our kernels do better in `model` (decluttered, concrete shapes).
 pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
+    // Attention first: its rule takes the two products around a softmax, which the others
+    // would otherwise take one by one.
+    Rewriter::<()>::default().with_rule_for::<Softmax>("faer-attention", attention::rule).rewrite(&(), model)?;
     Rewriter::<()>::default()
         .with_rule_for::<EinSum>("faer-batched-matmul", matmul::rule)
         .with_rule_for::<EinSum>("faer-pointwise", pointwise::rule)
