@@ -191,12 +191,18 @@ impl EvalOp for Attention {
         let softmax = RowSoftmax::new(keys)?;
         // An address, not a pointer, so the jobs can go to tract's pool (Send).
         let o = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
-        let job = |job: usize, scores: &mut Vec<f32>| -> TractResult<()> {
+        // A block's scores in a tensor of tract's (aligned) rather than a Vec: tract's softmax
+        // kernels treat a row's unaligned head apart from its body, so the numbers would
+        // otherwise depend on where the allocator put the buffer.
+        let buffer = || Tensor::zero::<f32>(&[block.min(queries) * keys]);
+        let job = |job: usize, buffer: &mut TractResult<Tensor>| -> TractResult<()> {
             let (batch, first) = (job / blocks, job % blocks * block);
             let rows = block.min(queries - first);
             let [oq, ok, ov, oo] =
                 batch_offsets(batch, &sizes, [&qa.batch, &ka.batch, v_batch, &self.values.c.batch], [tq, tk, tv, &to]);
-            scores.resize(rows * keys, 0.0);
+            let buffer = buffer.as_mut().map_err(|e| format_err!("allocating a block of scores: {e}"))?;
+            let mut plain = buffer.try_as_plain_ram_mut()?;
+            let scores = &mut plain.as_slice_mut::<f32>()?[..rows * keys];
             // SAFETY: each view lies inside its buffer (offsets and strides are the tensors'
             // own, the block's rows within the queries), and the output blocks of different
             // jobs are disjoint.
@@ -242,9 +248,9 @@ impl EvalOp for Attention {
         on_tract_pool(|threads| {
             use rayon::prelude::*;
             if threads > 1 {
-                (0..jobs).into_par_iter().try_for_each_init(Vec::new, |scores, index| job(index, scores))
+                (0..jobs).into_par_iter().try_for_each_init(buffer, |scores, index| job(index, scores))
             } else {
-                let mut scores = Vec::new();
+                let mut scores = buffer();
                 (0..jobs).try_for_each(|index| job(index, &mut scores))
             }
         })?;

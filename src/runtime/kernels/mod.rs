@@ -8,22 +8,26 @@
 //! - `attention::Attention`: softmax(q·k)·v fused, by blocks of queries (the GNN's attention).
 //! - `matmul::BatchedMatMul`: the other matrix products of two run-time operands (the
 //!   Sinkhorn's, the arms' scores).
+//! - `broadcast::RowBroadcastAdd`: sums with rows broadcast over leading axes (the Sinkhorn's).
 //! - `conv::Conv2d`: the backbones' k×k convolutions, as im2col tiles on faer's GEMM.
 //! - `pointwise::Pointwise`: products with constant weights (1×1 convolutions, linear
 //!   layers), the run-time operand read in place.
 
 mod attention;
+mod broadcast;
 mod conv;
 mod matmul;
 mod pointwise;
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::model::Rewriter;
+use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cnn::Conv;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::nn::Softmax;
 
 pub use attention::Attention;
+pub use broadcast::RowBroadcastAdd;
 pub use conv::Conv2d;
 pub use matmul::BatchedMatMul;
 pub use pointwise::Pointwise;
@@ -42,6 +46,7 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
         .with_rule_for::<EinSum>("faer-batched-matmul", matmul::rule)
         .with_rule_for::<EinSum>("faer-pointwise", pointwise::rule)
         .with_rule_for::<Conv>("faer-conv", conv::rule)
+        .with_rule_for::<TypedBinOp>("row-broadcast-add", broadcast::rule)
         .rewrite(&(), model)
 }
 

@@ -1,0 +1,172 @@
+//! `RowBroadcastAdd`: x + y where y holds whole rows broadcast over some of x's leading axes,
+//! e.g. [A, M, N] + [A, 1, N] (the Sinkhorn's z + v, once per block and at the end). tract's
+//! Add takes a generic, single-threaded path for these when an axis that is not broadcast
+//! (the arms) comes before the one that is; here each output row is one vectorisable loop and
+//! the rows are split over tract's pool. Broadcasts along the last axis (a column, [A, M, 1])
+//! stay tract's: it has a fast kernel for them.
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::binary::TypedBinOp;
+use tract_onnx::tract_core::ops::math::Add;
+
+use super::on_tract_pool;
+
+/// Rows per task: enough work per task (at N of a few hundred) to outweigh handing it out.
+const ROWS_PER_TASK: usize = 16;
+
+/// x + y, f32, y broadcast over x by whole rows; `row_first`: y is the first input.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct RowBroadcastAdd {
+    row_first: bool,
+}
+
+pub fn rule(
+    _: &(),
+    model: &TypedModel,
+    node: &TypedNode,
+    _: &str,
+    op: &TypedBinOp,
+) -> TractResult<Option<TypedModelPatch>> {
+    if !op.0.is::<Add>() || op.1.is_some() {
+        return Ok(None);
+    }
+    let facts = model.node_input_facts(node.id)?;
+    if facts.iter().any(|f| f.datum_type != f32::datum_type()) {
+        return Ok(None);
+    }
+    let (Some(a), Some(b)) = (facts[0].shape.as_concrete(), facts[1].shape.as_concrete()) else { return Ok(None) };
+    let Some(row_first) = [false, true].into_iter().find(|&row_first| {
+        let (full, row) = if row_first { (b, a) } else { (a, b) };
+        is_row_broadcast(full, row)
+    }) else {
+        return Ok(None);
+    };
+    Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, RowBroadcastAdd { row_first })?))
+}
+
+/// Whether `row` broadcasts over `full` by whole rows: the same rank and last axis (longer
+/// than one), every other axis equal or 1, and at least one of them broadcast.
+fn is_row_broadcast(full: &[usize], row: &[usize]) -> bool {
+    let rank = full.len();
+    rank >= 2
+        && row.len() == rank
+        && full[rank - 1] > 1
+        && row[rank - 1] == full[rank - 1]
+        && full.iter().zip(row).all(|(&f, &r)| r == f || r == 1)
+        && full.iter().zip(row).any(|(&f, &r)| r != f)
+}
+
+impl RowBroadcastAdd {
+    fn add(&self, x: &Tensor, y: &Tensor) -> TractResult<Tensor> {
+        let (x, y) = if self.row_first { (y, x) } else { (x, y) };
+        let (shape, row_shape) = (x.shape(), y.shape());
+        let n = shape[shape.len() - 1];
+        // y's strides as seen from x's index: 0 along its broadcast axes.
+        let natural = Tensor::natural_strides(row_shape);
+        let row_strides: Vec<usize> = row_shape
+            .iter()
+            .zip(natural.iter())
+            .map(|(&size, &stride)| if size == 1 { 0 } else { stride as usize })
+            .collect();
+        let (xs, ys) = (x.try_as_plain_ram()?, y.try_as_plain_ram()?);
+        let (xs, ys) = (xs.as_slice::<f32>()?, ys.as_slice::<f32>()?);
+        // SAFETY: every element is written below (the tasks' chunks cover the output).
+        let mut out = unsafe { Tensor::uninitialized::<f32>(shape)? };
+        {
+            let mut plain = out.try_as_plain_ram_mut()?;
+            let out = plain.as_slice_mut::<f32>()?;
+            let task = |(index, rows): (usize, &mut [f32])| {
+                for (r, out_row) in rows.chunks_mut(n).enumerate() {
+                    let row = index * ROWS_PER_TASK + r;
+                    // The row's multi-index over x's leading axes, last fastest, as y's offset.
+                    let (mut rest, mut offset) = (row, 0);
+                    for axis in (0..shape.len() - 1).rev() {
+                        offset += rest % shape[axis] * row_strides[axis];
+                        rest /= shape[axis];
+                    }
+                    let (x_row, y_row) = (&xs[row * n..(row + 1) * n], &ys[offset..offset + n]);
+                    for ((o, a), b) in out_row.iter_mut().zip(x_row).zip(y_row) {
+                        *o = a + b;
+                    }
+                }
+            };
+            on_tract_pool(|threads| {
+                use rayon::prelude::*;
+                if threads > 1 {
+                    out.par_chunks_mut(n * ROWS_PER_TASK).enumerate().for_each(task);
+                } else {
+                    out.chunks_mut(n * ROWS_PER_TASK).enumerate().for_each(task);
+                }
+            });
+        }
+        Ok(out)
+    }
+}
+
+impl Op for RowBroadcastAdd {
+    fn name(&self) -> StaticName {
+        "RowBroadcastAdd".into()
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for RowBroadcastAdd {
+    not_out_of_plan!();
+
+    fn eval(&self, _: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        Ok(tvec!(self.add(&inputs[0], &inputs[1])?.into_tvalue()))
+    }
+}
+
+impl TypedOp for RowBroadcastAdd {
+    as_op!();
+
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        Ok(tvec!(f32::fact(inputs[if self.row_first { 1 } else { 0 }].shape.clone())))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The sum against its definition, for rows broadcast over the middle axis (the
+    /// Sinkhorn's), over the first, over both, and as either input; forms tract does well
+    /// itself (columns, equal shapes) or that are not row broadcasts are left to it.
+    #[test]
+    fn row_broadcast_add_is_the_sum() {
+        let value = |i: usize, seed: usize| ((i * 7919 + seed * 104_729) % 1009) as f32 / 1009.0;
+        let cases: [(&[usize], &[usize]); 4] =
+            [(&[3, 37, 53], &[3, 1, 53]), (&[3, 37, 53], &[1, 37, 53]), (&[2, 5, 7], &[1, 1, 7]), (&[40, 3], &[1, 3])];
+        for (full, row) in cases {
+            let x: Vec<f32> = (0..full.iter().product()).map(|i| value(i, 1)).collect();
+            let y: Vec<f32> = (0..row.iter().product()).map(|i| value(i, 2)).collect();
+            let (xt, yt) = (Tensor::from_shape(full, &x).unwrap(), Tensor::from_shape(row, &y).unwrap());
+            for row_first in [false, true] {
+                assert!(is_row_broadcast(full, row), "{full:?} + {row:?}");
+                let kernel = RowBroadcastAdd { row_first };
+                let out = if row_first { kernel.add(&yt, &xt) } else { kernel.add(&xt, &yt) }.unwrap();
+                assert_eq!(out.shape(), full);
+                let out = out.try_as_plain_ram().unwrap();
+                let out = out.as_slice::<f32>().unwrap();
+                let strides = Tensor::natural_strides(full);
+                for (i, &got) in out.iter().enumerate() {
+                    // y's element at x's index with the broadcast axes at 0.
+                    let mut j = 0;
+                    for axis in 0..full.len() {
+                        let at = i / strides[axis] as usize % full[axis];
+                        j = j * row[axis] + if row[axis] == 1 { 0 } else { at };
+                    }
+                    assert_eq!(got, x[i] + y[j], "{full:?} + {row:?} at {i}");
+                }
+            }
+        }
+        for (full, other) in
+            [(&[3, 5, 7][..], &[3, 5, 1][..]), (&[3, 5, 7], &[3, 5, 7]), (&[3, 1, 7], &[1, 5, 7]), (&[5, 1], &[1, 1])]
+        {
+            assert!(!is_row_broadcast(full, other), "{full:?} + {other:?} is tract's");
+        }
+    }
+}
