@@ -1,4 +1,4 @@
-//! tract ops of our own, backed by faer, swapped into tract's typed model by rewrite rules
+//! tract ops of our own (the products on faer), swapped into tract's typed model by rewrite rules
 //! before tract optimises it: the exported `.onnx` stays portable, and only the pure-Rust
 //! runtime carries them. They are on unless `MAN_TRACT_KERNELS=off` (or
 //! `Model::with_tract_kernels(false)`); `man bench` times tract with and without them side
