@@ -5,8 +5,8 @@
 # neighbour start and 500-step schedule). Two runs at a time, one thread each; the first builds
 # the descriptor pool and the others share it (hard links: the pool's key is the same). Each
 # run resumes where it stopped, so the script can be rerun after an interruption.
-# Usage: bash model/ablation-alike.sh [MAN_BINARY]; then, per model, MAN_RUNTIME=ort bash
-# model/evaluate-ablation.sh.
+# Usage: bash model/ablation-alike.sh [MAN_BINARY]; then MAN_RUNTIME=ort bash
+# model/evaluate-ablation-alike.sh.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 man=${1:-target/debug/man}

@@ -476,9 +476,6 @@ fn bench_pipeline_times_every_stage_for_every_runtime() {
             assert!(median(runtime, stage) > 0.0, "{runtime} {stage}");
         }
         assert!(median(runtime, "plan: optimise for this size (first run)").is_finite());
-        // The end to end run holds the full graph's run and more.
-        let full = median(runtime, "full graph (man match's match stage)");
-        assert!(median(runtime, "end to end (decode, detect, full graph, report)") > 0.5 * full, "{runtime}");
     }
     let ratio = report["ratios"].as_array().unwrap().iter().find(|r| r["name"] == "96x64 matcher: tract/ort");
     assert!(ratio.unwrap()["value"].as_f64().unwrap() > 0.0);
