@@ -36,7 +36,7 @@ pub fn sample_descriptors(g: &mut GraphBuilder, dense: &Value, keypoints: &Value
 /// A map given as rows [h·w, C] (row-major, `width` w) bilinearly interpolated at positions
 /// (x, y) [M, 1] in map pixels, the map's last pixel at `last` (x, y): [M, C], corners
 /// outside the map contributing zero.
-pub fn interpolate(g: &mut GraphBuilder, rows: &Value, width: &Value, at: [&Value; 2], last: [&Value; 2]) -> Value {
+fn interpolate(g: &mut GraphBuilder, rows: &Value, width: &Value, at: [&Value; 2], last: [&Value; 2]) -> Value {
     let mut sum: Option<Value> = None;
     for tap in taps(g, at[0], at[1], last[0], last[1]) {
         let corner = tap.gather(g, rows, width);
