@@ -16,7 +16,7 @@ ORT_DYLIB_PATH="$("$MAN_PYTHON" -c 'import glob, os, onnxruntime; print(sorted(g
 export ORT_DYLIB_PATH
 
 rm -f target/fuzz-report.txt
-cargo test --all-targets --features ort
+cargo test --workspace --all-targets --features ort
 echo "fuzzing (tests/fuzz.rs):"
 cat target/fuzz-report.txt
 awk '{ for (i = 1; i < NF; i++) { if ($i == "executions") n += $(i + 1); if ($i == "cpu") s += $(i + 1) } }

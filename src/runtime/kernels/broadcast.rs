@@ -86,9 +86,7 @@ impl RowBroadcastAdd {
                         rest /= shape[axis];
                     }
                     let (x_row, y_row) = (&xs[row * n..(row + 1) * n], &ys[offset..offset + n]);
-                    for ((o, a), b) in out_row.iter_mut().zip(x_row).zip(y_row) {
-                        *o = a + b;
-                    }
+                    man_simd::add(out_row, x_row, y_row);
                 }
             };
             on_tract_pool(|threads| {

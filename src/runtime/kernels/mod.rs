@@ -8,6 +8,8 @@
 //! - `attention::Attention`: softmax(q·k)·v fused, by blocks of queries (the GNN's attention).
 //! - `matmul::BatchedMatMul`: the other matrix products of two run-time operands (the
 //!   Sinkhorn's, the arms' scores).
+//! - `sinkhorn::SinkhornSweep`: an iteration of the scaling-form Sinkhorn (K·b, then aᵀ·K) in
+//!   one pass over K.
 //! - `broadcast::RowBroadcastAdd`: sums with rows broadcast over leading axes (the Sinkhorn's).
 //! - `conv::Conv2d`: the backbones' k×k convolutions, as im2col tiles on faer's GEMM.
 //! - `pointwise::Pointwise`: products with constant weights (1×1 convolutions, linear
@@ -18,6 +20,7 @@ mod broadcast;
 mod conv;
 mod matmul;
 mod pointwise;
+mod sinkhorn;
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::model::Rewriter;
@@ -31,6 +34,7 @@ pub use broadcast::RowBroadcastAdd;
 pub use conv::Conv2d;
 pub use matmul::BatchedMatMul;
 pub use pointwise::Pointwise;
+pub use sinkhorn::SinkhornSweep;
 
 /// Whether plans get our kernels by default: unless `MAN_TRACT_KERNELS=off`.
 pub fn enabled() -> bool {
@@ -39,9 +43,12 @@ pub fn enabled() -> bool {
 
 /// Replaces every op our kernels do better in `model` (decluttered, concrete shapes).
 pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
-    // Attention first: its rule takes the two products around a softmax, which the others
-    // would otherwise take one by one.
-    Rewriter::<()>::default().with_rule_for::<Softmax>("faer-attention", attention::rule).rewrite(&(), model)?;
+    // Attention and the Sinkhorn's sweeps first: their rules take several products and the
+    // ops between them, which the others would otherwise take one by one.
+    Rewriter::<()>::default()
+        .with_rule_for::<Softmax>("faer-attention", attention::rule)
+        .with_rule_for::<EinSum>("sinkhorn-sweep", sinkhorn::rule)
+        .rewrite(&(), model)?;
     Rewriter::<()>::default()
         .with_rule_for::<EinSum>("faer-batched-matmul", matmul::rule)
         .with_rule_for::<EinSum>("faer-pointwise", pointwise::rule)

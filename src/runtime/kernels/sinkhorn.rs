@@ -1,0 +1,277 @@
+//! `SinkhornSweep`: one iteration of the scaling-form Sinkhorn's two matrix-vector products,
+//! a = μ ⊙ 1 / (K·b) and then aᵀ·K, in one pass over the kernel K [A, M+1, N+1]. As separate
+//! products each reads all of K (50 MB at 2048 keypoints, beyond any cache): here each row
+//! of K gives its dot product with b and then, still in L1, its share of aᵀ·K, so K crosses
+//! memory once per iteration instead of twice. The graph has the iteration as an EinSum, a Recip, a
+//! Mul by μ and a second EinSum (as tract declutters `a = mu / (K·b)`, `aᵀ·K`); the rule takes
+//! all four.
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::binary::TypedBinOp;
+use tract_onnx::tract_core::ops::einsum::EinSum;
+use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
+use tract_onnx::tract_core::ops::math::{Mul, Recip};
+
+use super::matmul::{BatchedMatMul, MatrixAxes};
+use super::on_tract_pool;
+
+/// Rows of K a task sums into its own part of aᵀ·K: a fixed number, not one per thread, so
+/// the order of the sums (and the result) does not depend on the pool.
+const TASK_ROWS: usize = 256;
+
+/// Inputs K [A, R, C], b [A, 1, C] and μ [1, R, 1] or [A, R, 1]; outputs a [A, R, 1] and
+/// aᵀ·K [A, 1, C].
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct SinkhornSweep;
+
+/// The node feeding `node`'s input `slot`, if that node's single output goes to `node` alone.
+fn sole_producer<'m>(model: &'m TypedModel, node: &TypedNode, slot: usize) -> Option<&'m TypedNode> {
+    let producer = model.node(node.inputs[slot].node);
+    let single = producer.outputs.len() == 1 && producer.outputs[0].successors.len() == 1;
+    (single && !model.outputs.contains(&node.inputs[slot])).then_some(producer)
+}
+
+/// `axes` are those of a plain [batch, rows, cols] operand of rank 3.
+fn is_batch_rows_cols(axes: &MatrixAxes) -> bool {
+    axes.batch == [0] && axes.rows == Some(1) && axes.cols == Some(2)
+}
+
+/// The rule, on the iteration's second product aᵀ·K.
+pub fn rule(
+    _: &(),
+    model: &TypedModel,
+    node: &TypedNode,
+    _: &str,
+    op: &EinSum,
+) -> TractResult<Option<TypedModelPatch>> {
+    // aᵀ·K: a [A, R, 1] read as rows of one, K [A, R, C], the result [A, 1, C].
+    let Some(transposed) = BatchedMatMul::for_node(model, node, op)? else { return Ok(None) };
+    let kernel = node.inputs[1];
+    let Some(k_shape) = model.outlet_fact(kernel)?.shape.as_concrete().map(|s| s.to_vec()) else { return Ok(None) };
+    let &[arms, rows, cols] = k_shape.as_slice() else { return Ok(None) };
+    let a_reads = transposed.a.batch == [0] && transposed.a.rows.is_none() && transposed.a.cols == Some(1);
+    if !a_reads || !is_batch_rows_cols(&transposed.b) || !is_batch_rows_cols(&transposed.c) {
+        return Ok(None);
+    }
+    if rows == 0
+        || cols == 0
+        || model.outlet_fact(OutletId::new(node.id, 0))?.shape.as_concrete() != Some(&[arms, 1, cols])
+    {
+        return Ok(None);
+    }
+    // a = μ · recip(K·b): a Mul of μ and a Recip of the first product, each read by the next
+    // alone.
+    let scale = model.node(node.inputs[0].node);
+    let Some(mul) = scale.op_as::<TypedBinOp>() else { return Ok(None) };
+    if !mul.0.is::<Mul>() || mul.1.is_some() || scale.inputs.len() != 2 {
+        return Ok(None);
+    }
+    let Some(recip_slot) = (0..2).find(|&slot| {
+        sole_producer(model, scale, slot)
+            .and_then(|n| n.op_as::<ElementWiseOp>())
+            .is_some_and(|e| e.0.is::<Recip>() && e.1.is_none())
+    }) else {
+        return Ok(None);
+    };
+    let recip = model.node(scale.inputs[recip_slot].node);
+    let mu = scale.inputs[1 - recip_slot];
+    let Some(product) = sole_producer(model, recip, 0) else { return Ok(None) };
+    let Some(product_op) = product.op_as::<EinSum>() else { return Ok(None) };
+    let Some(forward) = BatchedMatMul::for_node(model, product, product_op)? else { return Ok(None) };
+    // K·b: K as is, b [A, 1, C] read as columns of one, the result [A, R, 1].
+    let b = product.inputs[1];
+    let b_reads = forward.b.batch == [0] && forward.b.rows == Some(2) && forward.b.cols.is_none();
+    if product.inputs[0] != kernel || !is_batch_rows_cols(&forward.a) || !b_reads || !is_batch_rows_cols(&forward.c) {
+        return Ok(None);
+    }
+    let shape = |outlet: OutletId| model.outlet_fact(outlet).map(|f| f.shape.as_concrete().map(|s| s.to_vec()));
+    let mu_shape = shape(mu)?;
+    let mu_fits = mu_shape == Some(vec![1, rows, 1]) || mu_shape == Some(vec![arms, rows, 1]);
+    let facts_fit = shape(b)? == Some(vec![arms, 1, cols])
+        && shape(OutletId::new(scale.id, 0))? == Some(vec![arms, rows, 1])
+        && model.outlet_fact(mu)?.datum_type == f32::datum_type();
+    if !mu_fits || !facts_fit {
+        return Ok(None);
+    }
+    let mut patch = TypedModelPatch::default();
+    let taps =
+        [kernel, b, mu].iter().map(|&outlet| patch.tap_model(model, outlet)).collect::<TractResult<TVec<_>>>()?;
+    let fused = patch.wire_node(format!("{}.sweep", node.name), SinkhornSweep, &taps)?;
+    patch.shunt_outside(model, OutletId::new(scale.id, 0), fused[0])?;
+    patch.shunt_outside(model, OutletId::new(node.id, 0), fused[1])?;
+    Ok(Some(patch))
+}
+
+impl SinkhornSweep {
+    /// a and aᵀ·K of K [arms, rows, cols], b [arms, cols], μ (`rows` or `arms · rows`).
+    fn sweep(k: &[f32], b: &[f32], mu: &[f32], [arms, rows, cols]: [usize; 3]) -> TractResult<(Tensor, Tensor)> {
+        let mut a = Tensor::zero::<f32>(&[arms, rows, 1])?;
+        let mut kta = Tensor::zero::<f32>(&[arms, 1, cols])?;
+        if rows == 0 || cols == 0 {
+            return Ok((a, kta));
+        }
+        let tasks_per_arm = rows.div_ceil(TASK_ROWS);
+        // Each task's rows of a and part of aᵀ·K, the parts summed in task order at the end.
+        let mut parts = vec![0f32; arms * tasks_per_arm * cols];
+        {
+            let mut plain = a.try_as_plain_ram_mut()?;
+            let a = plain.as_slice_mut::<f32>()?;
+            let task_rows = a.chunks_mut(rows).flat_map(|arm| arm.chunks_mut(TASK_ROWS));
+            let tasks = task_rows.zip(parts.chunks_mut(cols)).enumerate();
+            let task = |(index, (a, part)): (usize, (&mut [f32], &mut [f32]))| {
+                let (arm, first) = (index / tasks_per_arm, index % tasks_per_arm * TASK_ROWS);
+                let b = &b[arm * cols..][..cols];
+                let mu = if mu.len() == rows { mu } else { &mu[arm * rows..][..rows] };
+                for (r, a) in a.iter_mut().enumerate() {
+                    let row = &k[(arm * rows + first + r) * cols..][..cols];
+                    *a = man_simd::row_sweep(row, b, part, mu[first + r]);
+                }
+            };
+            on_tract_pool(|threads| {
+                use rayon::prelude::*;
+                if threads > 1 {
+                    tasks.collect::<Vec<_>>().into_par_iter().for_each(task)
+                } else {
+                    tasks.for_each(task)
+                }
+            });
+        }
+        {
+            let mut plain = kta.try_as_plain_ram_mut()?;
+            for (arm, out) in plain.as_slice_mut::<f32>()?.chunks_mut(cols).enumerate() {
+                for part in parts[arm * tasks_per_arm * cols..][..tasks_per_arm * cols].chunks(cols) {
+                    out.iter_mut().zip(part).for_each(|(o, p)| *o += p);
+                }
+            }
+        }
+        Ok((a, kta))
+    }
+}
+
+impl Op for SinkhornSweep {
+    fn name(&self) -> StaticName {
+        "SinkhornSweep".into()
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for SinkhornSweep {
+    not_out_of_plan!();
+
+    fn eval(&self, _: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let &[arms, rows, cols] = inputs[0].shape() else { bail!("SinkhornSweep: K must be [A, R, C]") };
+        let plain = inputs.iter().map(|t| t.try_as_plain_ram()).collect::<TractResult<TVec<_>>>()?;
+        let [k, b, mu] = [0, 1, 2].map(|i| plain[i].as_slice::<f32>());
+        let (a, kta) = Self::sweep(k?, b?, mu?, [arms, rows, cols])?;
+        Ok(tvec!(a.into_tvalue(), kta.into_tvalue()))
+    }
+}
+
+impl TypedOp for SinkhornSweep {
+    as_op!();
+
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let k = inputs[0].shape.to_tvec();
+        let [arms, rows, cols] = k.as_slice() else { bail!("SinkhornSweep: K must be [A, R, C]") };
+        let one = TDim::Val(1);
+        Ok(tvec!(f32::fact([arms.clone(), rows.clone(), one.clone()]), f32::fact([arms.clone(), one, cols.clone()])))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tract_onnx::tract_core::ops::math::{mul, recip};
+
+    /// K·b, Recip, Mul by μ and aᵀ·K as the decluttered graph has them.
+    fn iteration(arms: usize, rows: usize, cols: usize, mu_per_arm: bool) -> TypedModel {
+        let mut model = TypedModel::default();
+        let k = model.add_source("k", f32::fact([arms, rows, cols])).unwrap();
+        let b = model.add_source("b", f32::fact([arms, 1, cols])).unwrap();
+        let mu = model.add_source("mu", f32::fact([if mu_per_arm { arms } else { 1 }, rows, 1])).unwrap();
+        let forward = EinSum::new("amk,abk->amn".parse().unwrap(), f32::datum_type());
+        let kb = model.wire_node("kb", forward, &[k, b]).unwrap();
+        let inverse = model.wire_node("recip", recip(), &kb).unwrap();
+        let a = model.wire_node("a", mul(), &[mu, inverse[0]]).unwrap();
+        let transposed = EinSum::new("akb,akn->amn".parse().unwrap(), f32::datum_type());
+        let kta = model.wire_node("kta", transposed, &[a[0], k]).unwrap();
+        model.select_output_outlets(&[a[0], kta[0]]).unwrap();
+        model
+    }
+
+    /// The fused sweep against the two products by their definitions: one and several
+    /// tasks per arm (the last partial), blocks of one row (C above the block size), μ
+    /// shared by the arms or per arm.
+    #[test]
+    fn sweep_is_both_products_of_one_iteration() {
+        for (arms, rows, cols, mu_per_arm) in
+            [(3, 38, 54, false), (2, 600, 7, true), (1, 5, 70_000, false), (3, 1, 1, true)]
+        {
+            let value = |seed: usize| move |i: usize| ((i * 7919 + seed * 104_729) % 1009) as f32 / 1009.0 + 0.1;
+            let data = |len: usize, seed: usize| (0..len).map(value(seed)).collect::<Vec<f32>>();
+            let mu_len = if mu_per_arm { arms * rows } else { rows };
+            let (k, b, mu) = (data(arms * rows * cols, 1), data(arms * cols, 2), data(mu_len, 3));
+            let mut model = iteration(arms, rows, cols, mu_per_arm);
+            let anchor = model.nodes().iter().find(|n| n.name == "kta").unwrap().clone();
+            let patch = rule(&(), &model, &anchor, "kta", anchor.op_as::<EinSum>().unwrap()).unwrap().expect("fuses");
+            patch.apply(&mut model).unwrap();
+            let model = model.into_compact().unwrap();
+            assert_eq!(model.nodes().iter().filter(|n| n.op_is::<SinkhornSweep>()).count(), 1);
+            assert!(!model.nodes().iter().any(|n| n.op_is::<EinSum>()), "both products fused away");
+            let inputs = [(&k, vec![arms, rows, cols]), (&b, vec![arms, 1, cols]), (&mu, vec![mu_len / rows, rows, 1])]
+                .map(|(data, shape)| Tensor::from_shape(&shape, data).unwrap().into_tvalue());
+            let got = model.into_runnable().unwrap().run(inputs.into_iter().collect()).unwrap();
+            let plain = [0, 1].map(|i| got[i].try_as_plain_ram().unwrap());
+            let (got_a, got_kta) = (plain[0].as_slice::<f32>().unwrap(), plain[1].as_slice::<f32>().unwrap());
+            assert_eq!((got[0].shape(), got[1].shape()), (&[arms, rows, 1][..], &[arms, 1, cols][..]));
+            for arm in 0..arms {
+                let kernel = |r: usize, c: usize| k[(arm * rows + r) * cols + c] as f64;
+                let a: Vec<f64> = (0..rows)
+                    .map(|r| {
+                        let kb: f64 = (0..cols).map(|c| kernel(r, c) * b[arm * cols + c] as f64).sum();
+                        mu[if mu_per_arm { arm * rows + r } else { r }] as f64 / kb
+                    })
+                    .collect();
+                for r in 0..rows {
+                    let got = got_a[arm * rows + r] as f64;
+                    assert!((got - a[r]).abs() <= 1e-5 * a[r], "({arms}, {rows}, {cols}) a[{arm}, {r}]");
+                }
+                for c in 0..cols {
+                    let want: f64 = (0..rows).map(|r| a[r] * kernel(r, c)).sum();
+                    let got = got_kta[arm * cols + c] as f64;
+                    assert!((got - want).abs() <= 1e-5 * want, "({arms}, {rows}, {cols}) aᵀK[{arm}, {c}]");
+                }
+            }
+        }
+    }
+
+    /// An iteration whose first product reads another kernel, or whose a is a model output
+    /// before its Mul, is left alone.
+    #[test]
+    fn sweep_refuses_other_kernels_and_shared_intermediates() {
+        for case in ["other kernel", "recip read elsewhere"] {
+            let (arms, rows, cols) = (2, 6, 5);
+            let mut model = TypedModel::default();
+            let k = model.add_source("k", f32::fact([arms, rows, cols])).unwrap();
+            let other = model.add_source("other", f32::fact([arms, rows, cols])).unwrap();
+            let b = model.add_source("b", f32::fact([arms, 1, cols])).unwrap();
+            let mu = model.add_source("mu", f32::fact([1, rows, 1])).unwrap();
+            let forward = EinSum::new("amk,abk->amn".parse().unwrap(), f32::datum_type());
+            let first = if case == "other kernel" { other } else { k };
+            let kb = model.wire_node("kb", forward, &[first, b]).unwrap();
+            let inverse = model.wire_node("recip", recip(), &kb).unwrap();
+            let a = model.wire_node("a", mul(), &[mu, inverse[0]]).unwrap();
+            let transposed = EinSum::new("akb,akn->amn".parse().unwrap(), f32::datum_type());
+            let kta = model.wire_node("kta", transposed, &[a[0], k]).unwrap();
+            let mut outputs = vec![kta[0]];
+            if case == "recip read elsewhere" {
+                outputs.push(inverse[0]);
+            }
+            model.select_output_outlets(&outputs).unwrap();
+            let anchor = model.nodes().iter().find(|n| n.name == "kta").unwrap();
+            assert!(rule(&(), &model, anchor, "kta", anchor.op_as::<EinSum>().unwrap()).unwrap().is_none(), "{case}");
+        }
+    }
+}
