@@ -8,6 +8,7 @@
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::array::Slice;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
@@ -47,17 +48,24 @@ pub fn rule(
 ) -> TractResult<Option<TypedModelPatch>> {
     // aᵀ·K: a [A, R, 1] read as rows of one, K [A, R, C], the result [A, 1, C].
     let Some(transposed) = BatchedMatMul::for_node(model, node, op)? else { return Ok(None) };
-    let kernel = node.inputs[1];
+    // The last iteration's product may read only K's first columns (tract slices K when the
+    // rest of the result goes unused): the sweep then takes all of K and slices its result,
+    // which saves copying K.
+    let (kernel, kept_cols) = match model.node(node.inputs[1].node).op_as::<Slice>() {
+        Some(slice) if slice.axis == 2 && slice.start == TDim::Val(0) => {
+            (model.node(node.inputs[1].node).inputs[0], slice.end.to_usize().ok())
+        }
+        _ => (node.inputs[1], None),
+    };
     let Some(k_shape) = model.outlet_fact(kernel)?.shape.as_concrete().map(|s| s.to_vec()) else { return Ok(None) };
     let &[arms, rows, cols] = k_shape.as_slice() else { return Ok(None) };
     let a_reads = transposed.a.batch == [0] && transposed.a.rows.is_none() && transposed.a.cols == Some(1);
     if !a_reads || !is_batch_rows_cols(&transposed.b) || !is_batch_rows_cols(&transposed.c) {
         return Ok(None);
     }
-    if rows == 0
-        || cols == 0
-        || model.outlet_fact(OutletId::new(node.id, 0))?.shape.as_concrete() != Some(&[arms, 1, cols])
-    {
+    let result_cols = kept_cols.unwrap_or(cols);
+    let result_fits = model.outlet_fact(OutletId::new(node.id, 0))?.shape.as_concrete() == Some(&[arms, 1, result_cols]);
+    if rows == 0 || cols == 0 || result_cols > cols || !result_fits {
         return Ok(None);
     }
     // a = μ · recip(K·b): a Mul of μ and a Recip of the first product, each read by the next
@@ -99,7 +107,11 @@ pub fn rule(
         [kernel, b, mu].iter().map(|&outlet| patch.tap_model(model, outlet)).collect::<TractResult<TVec<_>>>()?;
     let fused = patch.wire_node(format!("{}.sweep", node.name), SinkhornSweep, &taps)?;
     patch.shunt_outside(model, OutletId::new(scale.id, 0), fused[0])?;
-    patch.shunt_outside(model, OutletId::new(node.id, 0), fused[1])?;
+    let result = match kept_cols {
+        Some(end) => patch.wire_node(format!("{}.sweep.columns", node.name), Slice::new(2, 0, end), &[fused[1]])?[0],
+        None => fused[1],
+    };
+    patch.shunt_outside(model, OutletId::new(node.id, 0), result)?;
     Ok(Some(patch))
 }
 
@@ -185,8 +197,9 @@ mod tests {
     use super::*;
     use tract_onnx::tract_core::ops::math::{mul, recip};
 
-    /// K·b, Recip, Mul by μ and aᵀ·K as the decluttered graph has them.
-    fn iteration(arms: usize, rows: usize, cols: usize, mu_per_arm: bool) -> TypedModel {
+    /// K·b, Recip, Mul by μ and aᵀ·K as the decluttered graph has them; aᵀ·K of K's first
+    /// `kept` columns only if given (a slice of K, as in the last iteration).
+    fn iteration(arms: usize, rows: usize, cols: usize, mu_per_arm: bool, kept: Option<usize>) -> TypedModel {
         let mut model = TypedModel::default();
         let k = model.add_source("k", f32::fact([arms, rows, cols])).unwrap();
         let b = model.add_source("b", f32::fact([arms, 1, cols])).unwrap();
@@ -196,36 +209,47 @@ mod tests {
         let inverse = model.wire_node("recip", recip(), &kb).unwrap();
         let a = model.wire_node("a", mul(), &[mu, inverse[0]]).unwrap();
         let transposed = EinSum::new("akb,akn->amn".parse().unwrap(), f32::datum_type());
-        let kta = model.wire_node("kta", transposed, &[a[0], k]).unwrap();
+        let k_read = match kept {
+            Some(end) => model.wire_node("k.columns", Slice::new(2, 0, end), &[k]).unwrap()[0],
+            None => k,
+        };
+        let kta = model.wire_node("kta", transposed, &[a[0], k_read]).unwrap();
         model.select_output_outlets(&[a[0], kta[0]]).unwrap();
         model
     }
 
     /// The fused sweep against the two products by their definitions: one and several
     /// tasks per arm (the last partial), blocks of one row (C above the block size), μ
-    /// shared by the arms or per arm.
+    /// shared by the arms or per arm, and the last iteration's product of a slice of K.
     #[test]
     fn sweep_is_both_products_of_one_iteration() {
-        for (arms, rows, cols, mu_per_arm) in
-            [(3, 38, 54, false), (2, 600, 7, true), (1, 5, 70_000, false), (3, 1, 1, true)]
-        {
+        for (arms, rows, cols, mu_per_arm, kept) in [
+            (3, 38, 54, false, None),
+            (2, 600, 7, true, None),
+            (1, 5, 70_000, false, None),
+            (3, 1, 1, true, None),
+            (3, 38, 54, false, Some(53)),
+        ] {
             let value = |seed: usize| move |i: usize| ((i * 7919 + seed * 104_729) % 1009) as f32 / 1009.0 + 0.1;
             let data = |len: usize, seed: usize| (0..len).map(value(seed)).collect::<Vec<f32>>();
             let mu_len = if mu_per_arm { arms * rows } else { rows };
             let (k, b, mu) = (data(arms * rows * cols, 1), data(arms * cols, 2), data(mu_len, 3));
-            let mut model = iteration(arms, rows, cols, mu_per_arm);
+            let mut model = iteration(arms, rows, cols, mu_per_arm, kept);
             let anchor = model.nodes().iter().find(|n| n.name == "kta").unwrap().clone();
             let patch = rule(&(), &model, &anchor, "kta", anchor.op_as::<EinSum>().unwrap()).unwrap().expect("fuses");
             patch.apply(&mut model).unwrap();
             let model = model.into_compact().unwrap();
             assert_eq!(model.nodes().iter().filter(|n| n.op_is::<SinkhornSweep>()).count(), 1);
             assert!(!model.nodes().iter().any(|n| n.op_is::<EinSum>()), "both products fused away");
+            let slices = model.nodes().iter().filter(|n| n.op_is::<Slice>()).count();
+            assert_eq!(slices, kept.is_some() as usize, "the result sliced, K not");
+            let kept = kept.unwrap_or(cols);
             let inputs = [(&k, vec![arms, rows, cols]), (&b, vec![arms, 1, cols]), (&mu, vec![mu_len / rows, rows, 1])]
                 .map(|(data, shape)| Tensor::from_shape(&shape, data).unwrap().into_tvalue());
             let got = model.into_runnable().unwrap().run(inputs.into_iter().collect()).unwrap();
             let plain = [0, 1].map(|i| got[i].try_as_plain_ram().unwrap());
             let (got_a, got_kta) = (plain[0].as_slice::<f32>().unwrap(), plain[1].as_slice::<f32>().unwrap());
-            assert_eq!((got[0].shape(), got[1].shape()), (&[arms, rows, 1][..], &[arms, 1, cols][..]));
+            assert_eq!((got[0].shape(), got[1].shape()), (&[arms, rows, 1][..], &[arms, 1, kept][..]));
             for arm in 0..arms {
                 let kernel = |r: usize, c: usize| k[(arm * rows + r) * cols + c] as f64;
                 let a: Vec<f64> = (0..rows)
@@ -238,9 +262,9 @@ mod tests {
                     let got = got_a[arm * rows + r] as f64;
                     assert!((got - a[r]).abs() <= 1e-5 * a[r], "({arms}, {rows}, {cols}) a[{arm}, {r}]");
                 }
-                for c in 0..cols {
+                for c in 0..kept {
                     let want: f64 = (0..rows).map(|r| a[r] * kernel(r, c)).sum();
-                    let got = got_kta[arm * cols + c] as f64;
+                    let got = got_kta[arm * kept + c] as f64;
                     assert!((got - want).abs() <= 1e-5 * want, "({arms}, {rows}, {cols}) aᵀK[{arm}, {c}]");
                 }
             }
