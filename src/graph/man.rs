@@ -200,8 +200,9 @@ fn matcher_core(
     let features = arms::arms(g, &f0, &f1);
     let scores = arms::score_matrices(g, &features);
     let transport = sinkhorn::add_dustbins(g, &scores);
-    let log_assignment = sinkhorn::sinkhorn(g, &transport, iterations, options.sinkhorn_form);
-    let per_arm = matcher::mutual_matches(g, &log_assignment);
+    let potentials = sinkhorn::sinkhorn(g, &transport, iterations, options.sinkhorn_form);
+    let inner = sinkhorn::inner_log_assignment(g, &transport, &potentials);
+    let per_arm = matcher::mutual_matches(g, &inner);
     let matches = match config.arms {
         ArmMode::Single => per_arm,
         ArmMode::Multi => matcher::intersect(g, &per_arm),
@@ -215,6 +216,7 @@ fn matcher_core(
     g.output(&matches.scores0, io::MATCHING_SCORES[0], Elem::F32, &m("M"), score_doc);
     g.output(&matches.scores1, io::MATCHING_SCORES[1], Elem::F32, &m("N"), score_doc);
     if options.with_log_assignment {
+        let log_assignment = sinkhorn::log_assignment(g, &transport, &potentials);
         let p = g.unsqueeze(&log_assignment, &[0]);
         let arms = Dim::Fixed(g.layout().arms.len() as i64);
         let dims = [Dim::Fixed(1), arms, Dim::Named("M+1"), Dim::Named("N+1")];

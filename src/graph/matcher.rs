@@ -11,15 +11,14 @@ pub struct Matches {
     pub scores1: Value,
 }
 
-/// P [A, M+1, N+1] → per-arm matches [A, M], [A, N] on the inner M×N block.
-pub fn mutual_matches(g: &mut GraphBuilder, log_assignment: &Value) -> Matches {
+/// P's keypoint block [A, M, N] → per-arm matches [A, M], [A, N].
+pub fn mutual_matches(g: &mut GraphBuilder, inner: &Value) -> Matches {
     let threshold = g.weights().config.match_threshold;
     g.scoped("matcher", |g| {
-        let inner = g.slice(log_assignment, &[0, 0], &[-1, -1], &[1, 2]); // [A, M, N]
-        let inner_t = g.transpose(&inner, &[0, 2, 1]); // [A, N, M]
-        let max0 = g.reduce("ReduceMax", &inner, &[2], false);
+        let inner_t = g.transpose(inner, &[0, 2, 1]); // [A, N, M]
+        let max0 = g.reduce("ReduceMax", inner, &[2], false);
         let last = vec![("axis", Attr::Int(2)), ("keepdims", Attr::Int(0))];
-        let indices0 = g.op("ArgMax", &[&inner], last);
+        let indices0 = g.op("ArgMax", &[inner], last);
         let last = vec![("axis", Attr::Int(2)), ("keepdims", Attr::Int(0))];
         let indices1 = g.op("ArgMax", &[&inner_t], last);
 
@@ -104,12 +103,8 @@ mod tests {
         let mut weights = Weights::init(&ModelConfig::preset("tiny").unwrap(), 0).unwrap();
         weights.set_match_threshold(0.5).unwrap();
         let arms = [[[0.7, 0.1], [0.1, 0.6]], [[0.8, 0.1], [0.1, 0.4]], [[0.55, 0.2], [0.1, 0.9]]];
-        let p: Vec<f32> = arms
-            .iter()
-            .flat_map(|arm| (0..9).map(move |k| if k / 3 < 2 && k % 3 < 2 { arm[k / 3][k % 3] } else { 0.01f32 }))
-            .map(f32::ln)
-            .collect();
-        let out = run(&weights, &[("p", &[3, 3, 3], &p)], |g, x| {
+        let p: Vec<f32> = arms.iter().flatten().flatten().map(|&x: &f32| x.ln()).collect();
+        let out = run(&weights, &[("p", &[3, 2, 2], &p)], |g, x| {
             let per_arm = mutual_matches(g, &x[0]);
             let m = intersect(g, &per_arm);
             vec![(m.matches0, 1), (m.matches1, 1), (m.scores0, 1), (m.scores1, 1)]

@@ -9,6 +9,8 @@ use super::builder::{GraphBuilder, Value};
 
 /// The transport problem of one pair: the score matrix with dustbins and its marginals.
 pub struct Transport {
+    /// The arms' scores [A, M, N], Z without its dustbins.
+    pub scores: Value,
     /// Z [A, M+1, N+1].
     pub z: Value,
     /// log_mu [1, M+1, 1] = [−log(M+N)]×M ++ [log N − log(M+N)].
@@ -56,7 +58,7 @@ pub fn add_dustbins(g: &mut GraphBuilder, scores: &Value) -> Transport {
         let n_dim = g.dims(scores, 2, 3);
         let log_mu = marginal(g, &norm, &m_dim, &n);
         let log_nu = marginal(g, &norm, &n_dim, &m);
-        Transport { z, log_mu, log_nu, norm }
+        Transport { scores: scores.clone(), z, log_mu, log_nu, norm }
     })
 }
 
@@ -101,8 +103,16 @@ impl SinkhornForm {
     pub const DEFAULT_BLOCK: usize = 25;
 }
 
-/// Transport → log assignment, in the chosen form.
-pub fn sinkhorn(g: &mut GraphBuilder, transport: &Transport, iterations: usize, form: SinkhornForm) -> Value {
+/// The Sinkhorn's result: the log potentials, from which P = Z + u + v + log(M+N).
+pub struct Potentials {
+    /// u [A, M+1, 1].
+    pub u: Value,
+    /// v [A, 1, N+1].
+    pub v: Value,
+}
+
+/// Transport → potentials after `iterations` updates, in the chosen form.
+pub fn sinkhorn(g: &mut GraphBuilder, transport: &Transport, iterations: usize, form: SinkhornForm) -> Potentials {
     match form {
         SinkhornForm::Log => log_sinkhorn(g, transport, iterations),
         SinkhornForm::Scaling { block } => scaling_sinkhorn(g, transport, iterations, block.max(1)),
@@ -112,9 +122,9 @@ pub fn sinkhorn(g: &mut GraphBuilder, transport: &Transport, iterations: usize, 
 /// The scaling form. With potentials (u, v) and c = rowmax(Z + v0), K = exp(Z + v0 − c), the
 /// log updates become a = mu / (K·b), b = nu / (Kᵀ·a) with u = log a − c, v = v0 + log b:
 /// the same iterates as the log form, exactly in real arithmetic.
-pub fn scaling_sinkhorn(g: &mut GraphBuilder, transport: &Transport, iterations: usize, block: usize) -> Value {
+pub fn scaling_sinkhorn(g: &mut GraphBuilder, transport: &Transport, iterations: usize, block: usize) -> Potentials {
     let arms = g.layout().arms.len() as i64;
-    let Transport { z, log_mu, log_nu, norm } = transport;
+    let Transport { z, log_mu, log_nu, .. } = transport;
     g.scoped("sinkhorn", |g| {
         let mu = g.unary("Exp", log_mu); // [1, M+1, 1]
         let log_nu_row = g.reshape(log_nu, &[1, 1, -1]);
@@ -162,18 +172,16 @@ pub fn scaling_sinkhorn(g: &mut GraphBuilder, transport: &Transport, iterations:
             done += steps;
         }
         let u = u.expect("at least one iteration (validated)");
-        let v_row = v0.expect("at least one iteration (validated)");
-        let p = g.add(z, &u);
-        let p = g.add(&p, &v_row);
-        g.sub(&p, norm)
+        let v = v0.expect("at least one iteration (validated)");
+        Potentials { u, v }
     })
 }
 
-/// Transport → log assignment P = Z + u + v + log(M+N) [A, M+1, N+1] after `iterations`
-/// updates `u = log_mu − LSE_j(Z + v)`, `v = log_nu − LSE_i(Z + u)` from u = v = 0.
-pub fn log_sinkhorn(g: &mut GraphBuilder, transport: &Transport, iterations: usize) -> Value {
+/// Transport → potentials after `iterations` updates `u = log_mu − LSE_j(Z + v)`,
+/// `v = log_nu − LSE_i(Z + u)` from u = v = 0.
+pub fn log_sinkhorn(g: &mut GraphBuilder, transport: &Transport, iterations: usize) -> Potentials {
     let arms = g.layout().arms.len() as i64;
-    let Transport { z, log_mu, log_nu, norm } = transport;
+    let Transport { z, log_mu, log_nu, .. } = transport;
     g.scoped("sinkhorn", |g| {
         let zt = g.transpose(z, &[0, 2, 1]);
         let mut v_row: Option<Value> = None;
@@ -196,10 +204,30 @@ pub fn log_sinkhorn(g: &mut GraphBuilder, transport: &Transport, iterations: usi
             v_row = Some(v_t);
         }
         let u = u.expect("at least one iteration (validated)");
-        let v_row = v_row.expect("at least one iteration (validated)");
-        let p = g.add(z, &u);
-        let p = g.add(&p, &v_row);
-        g.sub(&p, norm)
+        let v = v_row.expect("at least one iteration (validated)");
+        Potentials { u, v }
+    })
+}
+
+/// The log assignment P = Z + u + v + log(M+N) [A, M+1, N+1], dustbins included.
+pub fn log_assignment(g: &mut GraphBuilder, transport: &Transport, potentials: &Potentials) -> Value {
+    g.scoped("sinkhorn", |g| {
+        let p = g.add(&transport.z, &potentials.u);
+        let p = g.add(&p, &potentials.v);
+        g.sub(&p, &transport.norm)
+    })
+}
+
+/// P's keypoint block P[:, :M, :N] [A, M, N], from the scores rather than by slicing P: what
+/// the matches read, without writing out and copying the whole of P (tract otherwise slices
+/// Z twice, 50 MB each at 2048 keypoints).
+pub fn inner_log_assignment(g: &mut GraphBuilder, transport: &Transport, potentials: &Potentials) -> Value {
+    g.scoped("sinkhorn", |g| {
+        let u = g.slice(&potentials.u, &[0], &[-1], &[1]); // [A, M, 1]
+        let v = g.slice(&potentials.v, &[0], &[-1], &[2]); // [A, 1, N]
+        let p = g.add(&transport.scores, &u);
+        let p = g.add(&p, &v);
+        g.sub(&p, &transport.norm)
     })
 }
 
@@ -220,7 +248,9 @@ mod tests {
         for form in [SinkhornForm::Log, SinkhornForm::Scaling { block: 7 }] {
             let out = run(&weights, &[("scores", &[1, m, n], &scores)], |g, x| {
                 let transport = add_dustbins(g, &x[0]);
-                vec![(sinkhorn(g, &transport, 200, form), 3)]
+                let potentials = sinkhorn(g, &transport, 200, form);
+                let inner = inner_log_assignment(g, &transport, &potentials);
+                vec![(log_assignment(g, &transport, &potentials), 3), (inner, 3)]
             });
             let (shape, p) = &out[0];
             assert_eq!(shape, &[1, m + 1, n + 1]);
@@ -234,6 +264,10 @@ mod tests {
             nu.push(m as f32 / k);
             assert!(close(&rows, &mu, 1e-5), "{form:?}: rows {rows:?}, μ {mu:?}");
             assert!(close(&cols, &nu, 1e-5), "{form:?}: columns {cols:?}, ν {nu:?}");
+            let (inner_shape, inner) = &out[1];
+            assert_eq!(inner_shape, &[1, m, n]);
+            let block: Vec<f32> = (0..m).flat_map(|i| (0..n).map(move |j| p[i * (n + 1) + j])).collect();
+            assert!(close(inner, &block, 1e-6), "{form:?}: the inner block is P[:M, :N]");
         }
     }
 }
