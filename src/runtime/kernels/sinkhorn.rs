@@ -64,7 +64,8 @@ pub fn rule(
         return Ok(None);
     }
     let result_cols = kept_cols.unwrap_or(cols);
-    let result_fits = model.outlet_fact(OutletId::new(node.id, 0))?.shape.as_concrete() == Some(&[arms, 1, result_cols]);
+    let result_fits =
+        model.outlet_fact(OutletId::new(node.id, 0))?.shape.as_concrete() == Some(&[arms, 1, result_cols]);
     if rows == 0 || cols == 0 || result_cols > cols || !result_fits {
         return Ok(None);
     }
