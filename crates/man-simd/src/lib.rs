@@ -11,19 +11,22 @@ pub fn add(out: &mut [f32], x: &[f32], y: &[f32]) {
     }
 }
 
-/// One row of a Sinkhorn iteration's sweep over its kernel K: a = μ · recip(row·b), then
-/// part += a · row (the row still in L1 from the dot product); returns a. The numbers are
-/// those of a dot product followed by tract's Recip and Mul.
-pub fn row_sweep(row: &[f32], b: &[f32], part: &mut [f32], mu: f32) -> f32 {
+/// One row of a Sinkhorn iteration's sweep over its kernel K: `(row, b, part, μ)` → a = μ ·
+/// recip(row·b), then part += a · row (the row still in L1 from the dot product); returns a.
+/// The numbers are those of a dot product followed by tract's Recip and Mul.
+pub type RowSweep = fn(&[f32], &[f32], &mut [f32], f32) -> f32;
+
+/// The row kernel for this CPU, chosen once per sweep rather than per row.
+pub fn row_sweep_kernel() -> RowSweep {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         // SAFETY: the CPU has the features the kernel is compiled for.
-        return unsafe { row_sweep_avx2(row, b, part, mu) };
+        return |row, b, part, mu| unsafe { row_sweep_avx2(row, b, part, mu) };
     }
-    row_sweep_portable(row, b, part, mu)
+    row_sweep_portable
 }
 
-/// [`row_sweep`] without SIMD intrinsics (other CPUs; also the reference the tests hold the
+/// The row kernel without SIMD intrinsics (other CPUs; also the reference the tests hold the
 /// intrinsics to).
 pub fn row_sweep_portable(row: &[f32], b: &[f32], part: &mut [f32], mu: f32) -> f32 {
     let n = row.len().min(b.len()).min(part.len());
@@ -89,7 +92,7 @@ mod tests {
             let start: Vec<f32> = (0..n).map(|i| value(i, 3)).collect();
             let dot: f64 = row.iter().zip(&b).map(|(&x, &y)| x as f64 * y as f64).sum();
             let want_a = 0.7 / dot;
-            for kernel in [row_sweep as fn(&[f32], &[f32], &mut [f32], f32) -> f32, row_sweep_portable] {
+            for kernel in [row_sweep_kernel(), row_sweep_portable] {
                 let mut part = start.clone();
                 let a = kernel(&row, &b, &mut part, 0.7) as f64;
                 assert!((a - want_a).abs() <= 1e-6 * want_a, "n {n}: a {a} against {want_a}");

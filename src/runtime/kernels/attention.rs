@@ -14,7 +14,7 @@ use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
 
 use super::matmul::{batch_offsets, BatchedMatMul, MatrixAxes};
-use super::on_tract_pool;
+use super::{on_tract_pool, sole_consumer};
 
 /// The scores of one block of queries, in floats: 512 KB, half an L2 cache of this class of
 /// machine, so a block's scores stay in cache between the softmax and the second product.
@@ -36,17 +36,6 @@ pub struct Attention {
     /// `b` (then v is its `a`, and the product is the transposed (probabilities·v)ᵀ = vᵀ·pᵀ).
     values: BatchedMatMul,
     probabilities_first: bool,
-}
-
-/// The node that alone reads `node`'s single output, which is not a model output.
-fn sole_consumer<'m>(model: &'m TypedModel, node: &TypedNode) -> Option<&'m TypedNode> {
-    if node.outputs.len() != 1 || model.outputs.contains(&OutletId::new(node.id, 0)) {
-        return None;
-    }
-    match node.outputs[0].successors.as_slice() {
-        [only] => Some(model.node(only.node)),
-        _ => None,
-    }
 }
 
 pub fn rule(

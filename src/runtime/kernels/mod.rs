@@ -6,8 +6,8 @@
 //! default model's descriptors graph).
 //!
 //! - `attention::Attention`: softmax(q·k)·v fused, by blocks of queries (the GNN's attention).
-//! - `matmul::BatchedMatMul`: the other matrix products of two run-time operands (the
-//!   Sinkhorn's, the arms' scores).
+//! - `matmul::BatchedMatMul`: the other matrix products of two run-time operands (the arms'
+//!   scores, the Sinkhorn's products that are not in a sweep).
 //! - `sinkhorn::SinkhornSweep`: an iteration of the scaling-form Sinkhorn (K·b, then aᵀ·K) in
 //!   one pass over K.
 //! - `broadcast::RowBroadcastAdd`: sums with rows broadcast over leading axes (the Sinkhorn's).
@@ -69,6 +69,17 @@ fn f32_product_facts<'m>(
     }
     let facts = model.node_input_facts(node.id)?;
     Ok(facts.iter().all(|f| f.datum_type == f32::datum_type()).then_some(facts))
+}
+
+/// The node that alone reads `node`'s single output, which is not a model output.
+fn sole_consumer<'m>(model: &'m TypedModel, node: &TypedNode) -> Option<&'m TypedNode> {
+    if node.outputs.len() != 1 || model.outputs.contains(&OutletId::new(node.id, 0)) {
+        return None;
+    }
+    match node.outputs[0].successors.as_slice() {
+        [only] => Some(model.node(only.node)),
+        _ => None,
+    }
 }
 
 /// Runs `work` on the thread pool tract's plan runs on (one pool for both, not two on the

@@ -2,9 +2,9 @@
 //! a = μ ⊙ 1 / (K·b) and then aᵀ·K, in one pass over the kernel K [A, M+1, N+1]. As separate
 //! products each reads all of K (50 MB at 2048 keypoints, beyond any cache): here each row
 //! of K gives its dot product with b and then, still in L1, its share of aᵀ·K, so K crosses
-//! memory once per iteration instead of twice. The graph has the iteration as an EinSum, a Recip, a
-//! Mul by μ and a second EinSum (as tract declutters `a = mu / (K·b)`, `aᵀ·K`); the rule takes
-//! all four.
+//! memory once per iteration instead of twice. The graph has the iteration as an EinSum, a
+//! Recip, a Mul by μ and a second EinSum (as tract declutters `a = mu / (K·b)`, `aᵀ·K`); the
+//! rule takes all four.
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
@@ -15,7 +15,7 @@ use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
 use tract_onnx::tract_core::ops::math::{Mul, Recip};
 
 use super::matmul::{BatchedMatMul, MatrixAxes};
-use super::on_tract_pool;
+use super::{on_tract_pool, sole_consumer};
 
 /// Rows of K a task sums into its own part of aᵀ·K: a fixed number, not one per thread, so
 /// the order of the sums (and the result) does not depend on the pool.
@@ -26,11 +26,10 @@ const TASK_ROWS: usize = 256;
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct SinkhornSweep;
 
-/// The node feeding `node`'s input `slot`, if that node's single output goes to `node` alone.
+/// The node feeding `node`'s input `slot`, if `node` alone reads it.
 fn sole_producer<'m>(model: &'m TypedModel, node: &TypedNode, slot: usize) -> Option<&'m TypedNode> {
     let producer = model.node(node.inputs[slot].node);
-    let single = producer.outputs.len() == 1 && producer.outputs[0].successors.len() == 1;
-    (single && !model.outputs.contains(&node.inputs[slot])).then_some(producer)
+    (sole_consumer(model, producer).map(|n| n.id) == Some(node.id)).then_some(producer)
 }
 
 /// `axes` are those of a plain [batch, rows, cols] operand of rank 3.
@@ -125,6 +124,7 @@ impl SinkhornSweep {
             return Ok((a, kta));
         }
         let tasks_per_arm = rows.div_ceil(TASK_ROWS);
+        let row_sweep = man_simd::row_sweep_kernel();
         // Each task's rows of a and part of aᵀ·K, the parts summed in task order at the end.
         let mut parts = vec![0f32; arms * tasks_per_arm * cols];
         {
@@ -138,7 +138,7 @@ impl SinkhornSweep {
                 let mu = if mu.len() == rows { mu } else { &mu[arm * rows..][..rows] };
                 for (r, a) in a.iter_mut().enumerate() {
                     let row = &k[(arm * rows + first + r) * cols..][..cols];
-                    *a = man_simd::row_sweep(row, b, part, mu[first + r]);
+                    *a = row_sweep(row, b, part, mu[first + r]);
                 }
             };
             on_tract_pool(|threads| {
