@@ -147,13 +147,7 @@ impl RowSoftmax {
     }
 }
 
-impl Op for Attention {
-    fn name(&self) -> StaticName {
-        "FaerAttention".into()
-    }
-
-    op_as_typed_op!();
-}
+named_op!(Attention, "FaerAttention");
 
 impl EvalOp for Attention {
     not_out_of_plan!();

@@ -102,13 +102,7 @@ impl RowBroadcastAdd {
     }
 }
 
-impl Op for RowBroadcastAdd {
-    fn name(&self) -> StaticName {
-        "RowBroadcastAdd".into()
-    }
-
-    op_as_typed_op!();
-}
+named_op!(RowBroadcastAdd, "RowBroadcastAdd");
 
 impl EvalOp for RowBroadcastAdd {
     not_out_of_plan!();

@@ -114,13 +114,7 @@ impl Conv2d {
     }
 }
 
-impl Op for Conv2d {
-    fn name(&self) -> StaticName {
-        "FaerConv2d".into()
-    }
-
-    op_as_typed_op!();
-}
+named_op!(Conv2d, "FaerConv2d");
 
 impl EvalOp for Conv2d {
     not_out_of_plan!();

@@ -141,13 +141,7 @@ pub(super) fn batch_offsets<const T: usize>(
     offsets
 }
 
-impl Op for BatchedMatMul {
-    fn name(&self) -> StaticName {
-        "FaerBatchedMatMul".into()
-    }
-
-    op_as_typed_op!();
-}
+named_op!(BatchedMatMul, "FaerBatchedMatMul");
 
 impl EvalOp for BatchedMatMul {
     not_out_of_plan!();

@@ -15,6 +15,19 @@
 //! - `pointwise::Pointwise`: products with constant weights (1×1 convolutions, linear
 //!   layers), the run-time operand read in place.
 
+/// tract's `Op` for a kernel: its name in profiles, and the typed op it is.
+macro_rules! named_op {
+    ($op:ty, $name:literal) => {
+        impl Op for $op {
+            fn name(&self) -> StaticName {
+                $name.into()
+            }
+
+            op_as_typed_op!();
+        }
+    };
+}
+
 mod attention;
 mod broadcast;
 mod conv;

@@ -138,13 +138,7 @@ impl Pointwise {
     }
 }
 
-impl Op for Pointwise {
-    fn name(&self) -> StaticName {
-        "FaerPointwise".into()
-    }
-
-    op_as_typed_op!();
-}
+named_op!(Pointwise, "FaerPointwise");
 
 impl EvalOp for Pointwise {
     not_out_of_plan!();

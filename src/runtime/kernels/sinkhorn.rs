@@ -162,13 +162,7 @@ impl SinkhornSweep {
     }
 }
 
-impl Op for SinkhornSweep {
-    fn name(&self) -> StaticName {
-        "SinkhornSweep".into()
-    }
-
-    op_as_typed_op!();
-}
+named_op!(SinkhornSweep, "SinkhornSweep");
 
 impl EvalOp for SinkhornSweep {
     not_out_of_plan!();
