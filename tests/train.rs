@@ -129,6 +129,7 @@ fn a_frozen_gamma_trains_the_matcher_only() {
         nearest_neighbour_start: None,
         scene_pairs: 2,
         matcher_from: None,
+        view_change: Some(man::train::homographic::ViewChange { max_rotation: 1.6, max_scale: 3.0, perspective: 0.2 }),
     });
     let out = dir.join("run");
     let mut trainer = Trainer::new(c.clone(), &out).unwrap();

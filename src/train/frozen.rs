@@ -14,7 +14,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::data::photo_files;
-use super::homographic::{PhotoPair, PhotoPairParams};
+use super::homographic::{PhotoPair, PhotoPairParams, ViewChange};
 use super::labels::PairTruth;
 use super::scene::{Motion, ScenePair, SceneParams, TexturePool, View};
 use crate::error::{Error, Result};
@@ -56,6 +56,10 @@ pub struct FrozenGamma {
     /// default trained on other data.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub matcher_from: Option<PathBuf>,
+    /// How far the views of the homographic pairs (training and validation) may differ;
+    /// absent, up to 1 rad of rotation, 2× scale and 0.2 perspective.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub view_change: Option<ViewChange>,
 }
 
 fn is_zero(value: &usize) -> bool {
@@ -269,7 +273,7 @@ impl DescriptorPool {
                 Sources::new(train_photos, frozen.pool_pairs, seed),
                 Sources::new(validation_photos(frozen)?, validation_pairs, seed),
             ],
-            params: PhotoPairParams::new(size.0, size.1),
+            params: PhotoPairParams::with_change(size.0, size.1, &frozen.view_change.unwrap_or_default()),
             scene: SceneParams { width: size.0, height: size.1 },
             descriptor_dim: d,
         };

@@ -8,6 +8,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
+use serde::{Deserialize, Serialize};
 
 use super::labels::{match_targets, KeypointTruth, PairTruth};
 use crate::geometry::homography::{dlt, Homography};
@@ -29,7 +30,30 @@ pub struct PhotoPairParams {
 
 impl PhotoPairParams {
     pub fn new(width: usize, height: usize) -> Self {
-        Self { width, height, max_rotation: 1.0, max_scale: 2.0, perspective: 0.2 }
+        Self::with_change(width, height, &ViewChange::default())
+    }
+
+    pub fn with_change(width: usize, height: usize, change: &ViewChange) -> Self {
+        let ViewChange { max_rotation, max_scale, perspective } = *change;
+        Self { width, height, max_rotation, max_scale, perspective }
+    }
+}
+
+/// How far the two views of a homographic pair may differ, as a training config states it.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ViewChange {
+    /// Largest rotation between the views, radians.
+    pub max_rotation: f64,
+    /// Largest scale change between the views.
+    pub max_scale: f64,
+    /// Corner displacement of each view, as a share of its size.
+    pub perspective: f64,
+}
+
+impl Default for ViewChange {
+    fn default() -> Self {
+        Self { max_rotation: 1.0, max_scale: 2.0, perspective: 0.2 }
     }
 }
 
