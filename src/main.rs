@@ -594,6 +594,7 @@ fn choice<T: Choice>() -> impl TypedValueParser<Value = T> {
 }
 
 fn main() -> ExitCode {
+    man::runtime::keep_freed_memory();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -226,8 +226,9 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                         if iterations == 1 && form == SinkhornForm::Log {
                             continue;
                         }
-                        // The runtime's variant too, side by side, in the main configuration.
-                        let both = form == scaling && iterations > 1;
+                        // The runtime's variant too, side by side, in the main configuration (and
+                        // tract's kernels in the 1-iteration graph, for their Sinkhorn share).
+                        let both = form == scaling && (iterations > 1 || runtime == RuntimeKind::Tract);
                         for (kernels, ort) in variants(runtime).into_iter().take(if both { 2 } else { 1 }) {
                             let case = Case {
                                 weights: &weights,
@@ -406,10 +407,6 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
         for &k in &options.keypoints {
             let multi_s = find(preset, scaling, tract, t, k);
             push(
-                format!("{preset} multi/single arm, tract, scaling, {k} kp"),
-                multi_s.zip(find(&single, scaling, tract, t, k)).map(|(a, b)| a / b),
-            );
-            push(
                 format!("{preset} tract/ort, multi, scaling, {k} kp"),
                 multi_s.zip(find(preset, scaling, ort, t, k)).map(|(a, b)| a / b),
             );
@@ -430,18 +427,29 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
                 format!("{preset} log/scaling Sinkhorn, tract, multi, {k} kp"),
                 find(preset, SinkhornForm::Log, tract, t, k).zip(multi_s).map(|(a, b)| a / b),
             );
-            push(
-                format!("{preset} Sinkhorn share of matcher time, tract, scaling, {k} kp"),
-                multi_s.zip(find(preset, scaling, tract, 1, k)).map(|(full, one)| (full - one) / full),
-            );
             let config = ModelConfig::preset(preset).ok();
-            push(
-                format!("{preset} matcher without Sinkhorn GFLOP/s / sgemm GFLOP/s, tract, {k} kp"),
-                config.zip(find(preset, scaling, tract, 1, k)).map(|(c, ms)| {
-                    let flop = flops::matcher_without_sinkhorn(&Layout::new(&c), c.descriptor_dim, k, k);
-                    flop as f64 / (ms * 1e-3) / 1e9 / sgemm
-                }),
-            );
+            for kernels in [false, true] {
+                let label = if kernels { "tract with faer kernels" } else { "tract" };
+                let (multi, one) = (
+                    find_with(preset, scaling, tract, t, k, kernels),
+                    find_with(preset, scaling, tract, 1, k, kernels),
+                );
+                push(
+                    format!("{preset} multi/single arm, {label}, scaling, {k} kp"),
+                    multi.zip(find_with(&single, scaling, tract, t, k, kernels)).map(|(a, b)| a / b),
+                );
+                push(
+                    format!("{preset} Sinkhorn share of matcher time, {label}, scaling, {k} kp"),
+                    multi.zip(one).map(|(full, one)| (full - one) / full),
+                );
+                push(
+                    format!("{preset} matcher without Sinkhorn GFLOP/s / sgemm GFLOP/s, {label}, {k} kp"),
+                    config.as_ref().zip(one).map(|(c, ms)| {
+                        let flop = flops::matcher_without_sinkhorn(&Layout::new(c), c.descriptor_dim, k, k);
+                        flop as f64 / (ms * 1e-3) / 1e9 / sgemm
+                    }),
+                );
+            }
         }
     }
     out

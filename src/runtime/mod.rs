@@ -445,6 +445,24 @@ fn without_ort() -> Error {
     Error::runtime("", "this man was built without onnxruntime: rebuild with `cargo build --features ort`")
 }
 
+/// Keeps memory freed in this process for its next allocations instead of returning it to the
+/// system. A tract plan allocates a fresh tensor for each op's output, and at 2048 keypoints
+/// many are 50 MB, above glibc's largest mmap threshold (32 MB): each was mapped, faulted in
+/// page by page and unmapped again, 50–65 ms per tensor in the profile and a tenth of the
+/// matcher's time (onnxruntime reuses an arena of its own). With glibc's mmap off and its trim
+/// threshold at 1 GiB, they come from the heap and stay there. The process keeps its peak
+/// memory until it exits, which suits a command-line run: the `man` binary calls this first;
+/// a program using the library decides for its own process. Elsewhere than on glibc it does
+/// nothing.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; glibc serialises it against allocations.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_MAX, 0);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
+}
+
 /// Whether `runtime` can run here (onnxruntime: built in and its library found), so that
 /// long work (a benchmark) can say so before it starts rather than after its tract half.
 pub fn check_available(runtime: RuntimeKind) -> Result<()> {

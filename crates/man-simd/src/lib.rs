@@ -11,6 +11,18 @@ pub fn add(out: &mut [f32], x: &[f32], y: &[f32]) {
     }
 }
 
+/// One row of a column-wise argmax taken row by row: where `row` (row `index` of the matrix)
+/// is above the best so far of a column, it becomes the best and `index` its argmax. Strictly
+/// above, so the first of equal maxima stays, as in tract's ArgMax; NaN never wins.
+pub fn argmax_update(row: &[f32], best: &mut [f32], argmax: &mut [i64], index: i64) {
+    for ((x, b), i) in row.iter().zip(best.iter_mut()).zip(argmax.iter_mut()) {
+        if *x > *b {
+            *b = *x;
+            *i = index;
+        }
+    }
+}
+
 /// One row of a Sinkhorn iteration's sweep over its kernel K: `(row, b, part, μ)` → a = μ ·
 /// recip(row·b), then part += a · row (the row still in L1 from the dot product); returns a.
 /// The numbers are those of a dot product followed by tract's Recip and Mul.
@@ -102,6 +114,17 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn argmax_update_keeps_the_first_of_equal_maxima() {
+        let rows = [[1.0, 5.0, f32::NAN, -1.0], [3.0, 5.0, 2.0, f32::NAN], [3.0, 4.0, f32::NAN, -2.0]];
+        let (mut best, mut argmax) = ([f32::MIN; 4], [0i64; 4]);
+        for (r, row) in rows.iter().enumerate() {
+            argmax_update(row, &mut best, &mut argmax, r as i64);
+        }
+        assert_eq!(argmax, [1, 0, 1, 0]);
+        assert_eq!(best, [3.0, 5.0, 2.0, -1.0]);
     }
 
     #[test]

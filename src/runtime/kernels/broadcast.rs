@@ -62,13 +62,7 @@ impl RowBroadcastAdd {
         let (x, y) = if self.row_first { (y, x) } else { (x, y) };
         let (shape, row_shape) = (x.shape(), y.shape());
         let n = shape[shape.len() - 1];
-        // y's strides as seen from x's index: 0 along its broadcast axes.
-        let natural = Tensor::natural_strides(row_shape);
-        let row_strides: Vec<usize> = row_shape
-            .iter()
-            .zip(natural.iter())
-            .map(|(&size, &stride)| if size == 1 { 0 } else { stride as usize })
-            .collect();
+        let offsets = RowOffsets::new(shape, row_shape);
         let (xs, ys) = (x.try_as_plain_ram()?, y.try_as_plain_ram()?);
         let (xs, ys) = (xs.as_slice::<f32>()?, ys.as_slice::<f32>()?);
         // SAFETY: every element is written below (the tasks' chunks cover the output).
@@ -79,12 +73,7 @@ impl RowBroadcastAdd {
             let task = |(index, rows): (usize, &mut [f32])| {
                 for (r, out_row) in rows.chunks_mut(n).enumerate() {
                     let row = index * ROWS_PER_TASK + r;
-                    // The row's multi-index over x's leading axes, last fastest, as y's offset.
-                    let (mut rest, mut offset) = (row, 0);
-                    for axis in (0..shape.len() - 1).rev() {
-                        offset += rest % shape[axis] * row_strides[axis];
-                        rest /= shape[axis];
-                    }
+                    let offset = offsets.of(row);
                     let (x_row, y_row) = (&xs[row * n..(row + 1) * n], &ys[offset..offset + n]);
                     man_simd::add(out_row, x_row, y_row);
                 }
@@ -99,6 +88,34 @@ impl RowBroadcastAdd {
             });
         }
         Ok(out)
+    }
+}
+
+/// Where each row of a tensor of shape `full` finds its row in one of the same rank and last
+/// axis whose other axes are `full`'s or 1.
+pub(super) struct RowOffsets {
+    full: Vec<usize>,
+    /// The row tensor's strides as seen from `full`'s index: 0 along its broadcast axes.
+    strides: Vec<usize>,
+}
+
+impl RowOffsets {
+    pub(super) fn new(full: &[usize], row: &[usize]) -> Self {
+        let natural = Tensor::natural_strides(row);
+        let strides =
+            row.iter().zip(natural.iter()).map(|(&size, &stride)| if size == 1 { 0 } else { stride as usize });
+        Self { full: full.to_vec(), strides: strides.collect() }
+    }
+
+    /// The offset of the row for `full`'s row `row` (rows counted over the leading axes, last
+    /// fastest).
+    pub(super) fn of(&self, row: usize) -> usize {
+        let (mut rest, mut offset) = (row, 0);
+        for axis in (0..self.full.len() - 1).rev() {
+            offset += rest % self.full[axis] * self.strides[axis];
+            rest /= self.full[axis];
+        }
+        offset
     }
 }
 

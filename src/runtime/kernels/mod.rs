@@ -10,7 +10,10 @@
 //!   scores, the Sinkhorn's products that are not in a sweep).
 //! - `sinkhorn::SinkhornSweep`: an iteration of the scaling-form Sinkhorn (K·b, then aᵀ·K) in
 //!   one pass over K.
+//! - `shifted_exp::ShiftedExp`: exp(z + v − rowmax) and its row sums in one pass (the
+//!   Sinkhorn's block start).
 //! - `broadcast::RowBroadcastAdd`: sums with rows broadcast over leading axes (the Sinkhorn's).
+//! - `argmax::ColumnArgMax`: ArgMax over an axis that is not the last, rows read in order.
 //! - `conv::Conv2d`: the backbones' k×k convolutions, as im2col tiles on faer's GEMM.
 //! - `pointwise::Pointwise`: products with constant weights (1×1 convolutions, linear
 //!   layers), the run-time operand read in place.
@@ -28,11 +31,13 @@ macro_rules! named_op {
     };
 }
 
+mod argmax;
 mod attention;
 mod broadcast;
 mod conv;
 mod matmul;
 mod pointwise;
+mod shifted_exp;
 mod sinkhorn;
 
 use tract_onnx::prelude::*;
@@ -40,13 +45,16 @@ use tract_onnx::tract_core::model::Rewriter;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cnn::Conv;
 use tract_onnx::tract_core::ops::einsum::EinSum;
-use tract_onnx::tract_core::ops::nn::Softmax;
+use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
+use tract_onnx::tract_core::ops::nn::{Reduce, Softmax};
 
+pub use argmax::ColumnArgMax;
 pub use attention::Attention;
 pub use broadcast::RowBroadcastAdd;
 pub use conv::Conv2d;
 pub use matmul::BatchedMatMul;
 pub use pointwise::Pointwise;
+pub use shifted_exp::ShiftedExp;
 pub use sinkhorn::SinkhornSweep;
 
 /// Whether plans get our kernels by default: unless `MAN_TRACT_KERNELS=off`.
@@ -56,17 +64,19 @@ pub fn enabled() -> bool {
 
 /// Replaces every op our kernels do better in `model` (decluttered, concrete shapes).
 pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
-    // Attention and the Sinkhorn's sweeps first: their rules take several products and the
-    // ops between them, which the others would otherwise take one by one.
+    // Attention, the Sinkhorn's sweeps and block starts first: their rules take several ops,
+    // which the others would otherwise take one by one.
     Rewriter::<()>::default()
         .with_rule_for::<Softmax>("faer-attention", attention::rule)
         .with_rule_for::<EinSum>("sinkhorn-sweep", sinkhorn::rule)
+        .with_rule_for::<ElementWiseOp>("shifted-exp", shifted_exp::rule)
         .rewrite(&(), model)?;
     Rewriter::<()>::default()
         .with_rule_for::<EinSum>("faer-batched-matmul", matmul::rule)
         .with_rule_for::<EinSum>("faer-pointwise", pointwise::rule)
         .with_rule_for::<Conv>("faer-conv", conv::rule)
         .with_rule_for::<TypedBinOp>("row-broadcast-add", broadcast::rule)
+        .with_rule_for::<Reduce>("column-argmax", argmax::rule)
         .rewrite(&(), model)
 }
 

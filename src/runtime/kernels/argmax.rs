@@ -1,0 +1,136 @@
+//! `ColumnArgMax`: ArgMax over an axis that is not the last (the matcher's argmax over the
+//! rows of each arm's assignment, [A, M, N] → [A, 1, N]). tract walks each output element's
+//! strided column on its own, 50 MB of scattered reads at 2048 keypoints (about 90 ms, the
+//! costliest op after the GNN's and the Sinkhorn's); here the rows are read in order, each
+//! updating the best of every column it crosses, and the columns are split over tract's pool.
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
+
+use super::on_tract_pool;
+
+/// Columns per task: a slice of every row long enough for a vectorised update.
+const COLUMNS_PER_TASK: usize = 512;
+
+/// The argmax over `axis` (not the last) of an f32 tensor, the first of equal maxima (tract's
+/// `ArgMax(false)`), as i64 with `axis` kept at 1.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct ColumnArgMax {
+    axis: usize,
+}
+
+pub fn rule(
+    _: &(),
+    model: &TypedModel,
+    node: &TypedNode,
+    _: &str,
+    op: &Reduce,
+) -> TractResult<Option<TypedModelPatch>> {
+    let fact = model.outlet_fact(node.inputs[0])?;
+    let Some(rank) = fact.shape.as_concrete().map(|s| s.len()) else { return Ok(None) };
+    let &[axis] = op.axes.as_slice() else { return Ok(None) };
+    if op.reducer != Reducer::ArgMax(false) || fact.datum_type != f32::datum_type() || axis + 1 >= rank {
+        return Ok(None);
+    }
+    Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, ColumnArgMax { axis })?))
+}
+
+impl ColumnArgMax {
+    fn argmax(&self, x: &Tensor) -> TractResult<Tensor> {
+        let shape = x.shape();
+        let rows = shape[self.axis];
+        let columns: usize = shape[self.axis + 1..].iter().product();
+        let mut out_shape = shape.to_vec();
+        out_shape[self.axis] = 1;
+        let mut argmax = Tensor::zero::<i64>(&out_shape)?;
+        if columns == 0 || rows == 0 {
+            return Ok(argmax);
+        }
+        let plain = x.try_as_plain_ram()?;
+        let x = plain.as_slice::<f32>()?;
+        {
+            let mut out = argmax.try_as_plain_ram_mut()?;
+            let out = out.as_slice_mut::<i64>()?;
+            let tasks_per_outer = columns.div_ceil(COLUMNS_PER_TASK);
+            let task = |(index, argmax): (usize, &mut [i64])| {
+                let (o, first) = (index / tasks_per_outer, index % tasks_per_outer * COLUMNS_PER_TASK);
+                let mut best = vec![f32::MIN; argmax.len()];
+                for r in 0..rows {
+                    let row = &x[(o * rows + r) * columns + first..][..argmax.len()];
+                    man_simd::argmax_update(row, &mut best, argmax, r as i64);
+                }
+            };
+            let chunks = out.chunks_mut(columns).flat_map(|outer| outer.chunks_mut(COLUMNS_PER_TASK)).enumerate();
+            on_tract_pool(|threads| {
+                use rayon::prelude::*;
+                if threads > 1 {
+                    chunks.collect::<Vec<_>>().into_par_iter().for_each(task)
+                } else {
+                    chunks.for_each(task)
+                }
+            });
+        }
+        Ok(argmax)
+    }
+}
+
+named_op!(ColumnArgMax, "ColumnArgMax");
+
+impl EvalOp for ColumnArgMax {
+    not_out_of_plan!();
+
+    fn eval(&self, _: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        Ok(tvec!(self.argmax(&inputs[0])?.into_tvalue()))
+    }
+}
+
+impl TypedOp for ColumnArgMax {
+    as_op!();
+
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let mut shape = inputs[0].shape.to_tvec();
+        shape[self.axis] = TDim::Val(1);
+        Ok(tvec!(i64::fact(shape)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn argmax_model(shape: &[usize], axis: usize) -> TypedModel {
+        let mut model = TypedModel::default();
+        let x = model.add_source("x", f32::fact(shape)).unwrap();
+        let argmax = model.wire_node("argmax", Reduce::new(tvec![axis], Reducer::ArgMax(false)), &[x]).unwrap();
+        model.select_output_outlets(&argmax).unwrap();
+        model
+    }
+
+    fn rewritten(model: &TypedModel) -> Option<TypedModel> {
+        let node = model.nodes().iter().find(|n| n.name == "argmax").unwrap();
+        let patch = rule(&(), model, node, "argmax", node.op_as::<Reduce>().unwrap()).unwrap()?;
+        let mut model = model.clone();
+        patch.apply(&mut model).unwrap();
+        Some(model)
+    }
+
+    /// Against tract's own Reduce on the same tensor: the middle axis (the matcher's) with
+    /// several column tasks and the last partial, the first axis, ties (many equal values)
+    /// and a single row; the last axis is left to tract.
+    #[test]
+    fn column_argmax_is_tracts_argmax() {
+        for (shape, axis) in [(vec![3, 37, 1100], 1), (vec![5, 4, 3], 0), (vec![2, 50, 7], 1), (vec![2, 1, 9], 1)] {
+            let len: usize = shape.iter().product();
+            // Values from a small set, so that columns hold ties.
+            let x: Vec<f32> = (0..len).map(|i| ((i * 7919) % 13) as f32 - 6.0).collect();
+            let x = Tensor::from_shape(&shape, &x).unwrap();
+            let tracts = argmax_model(&shape, axis);
+            let ours = rewritten(&tracts).expect("taken");
+            assert!(ours.nodes().iter().any(|n| n.op_is::<ColumnArgMax>()));
+            let run = |m: TypedModel| m.into_runnable().unwrap().run(tvec![x.clone().into_tvalue()]).unwrap().remove(0);
+            assert_eq!(run(ours), run(tracts), "{shape:?} over {axis}");
+        }
+        assert!(rewritten(&argmax_model(&[2, 3, 4], 2)).is_none(), "the last axis is tract's");
+    }
+}
