@@ -495,6 +495,8 @@ fn tract_kernels_on_and_off_agree() {
                 assert_eq!(convs(&on, op), count, "{preset}: every convolution on faer ({op})");
                 assert_eq!(convs(&off, op), 0, "{preset}: kernels ran though switched off");
             }
+            assert!(convs(&on, "MaxPool2d") > 0, "{preset}: the pools are ours");
+            assert_eq!(convs(&off, "MaxPool2d"), 0, "{preset}: pools ran though switched off");
         }
     }
     let weights = common::weights("tiny", 7);

@@ -11,6 +11,19 @@ pub fn add(out: &mut [f32], x: &[f32], y: &[f32]) {
     }
 }
 
+/// One input row of a max pooling whose windows of `k` tile the row: each output takes the
+/// larger of itself and its window's values, by tract's comparison (`out < v`), so NaN inputs
+/// are passed over as in tract.
+pub fn max_pool_row(out: &mut [f32], row: &[f32], k: usize) {
+    for (o, window) in out.iter_mut().zip(row.chunks_exact(k)) {
+        for &v in window {
+            if *o < v {
+                *o = v;
+            }
+        }
+    }
+}
+
 /// One row of a column-wise argmax taken row by row: where `row` (row `index` of the matrix)
 /// is above the best so far of a column, it becomes the best and `index` its argmax. Strictly
 /// above, so the first of equal maxima stays, as in tract's ArgMax; NaN never wins.

@@ -15,6 +15,7 @@
 //! - `broadcast::RowBroadcastAdd`: sums with rows broadcast over leading axes (the Sinkhorn's).
 //! - `argmax::ColumnArgMax`: ArgMax over an axis that is not the last, rows read in order.
 //! - `conv::Conv2d`: the backbones' k×k convolutions, as im2col tiles on faer's GEMM.
+//! - `pool::MaxPool2d`: max pooling by windows that tile the image, planes over the pool.
 //! - `pointwise::Pointwise`: products with constant weights (1×1 convolutions, linear
 //!   layers), the run-time operand read in place.
 
@@ -37,13 +38,14 @@ mod broadcast;
 mod conv;
 mod matmul;
 mod pointwise;
+mod pool;
 mod shifted_exp;
 mod sinkhorn;
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::model::Rewriter;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
-use tract_onnx::tract_core::ops::cnn::Conv;
+use tract_onnx::tract_core::ops::cnn::{Conv, MaxPool};
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
 use tract_onnx::tract_core::ops::nn::{Reduce, Softmax};
@@ -54,6 +56,7 @@ pub use broadcast::RowBroadcastAdd;
 pub use conv::Conv2d;
 pub use matmul::BatchedMatMul;
 pub use pointwise::Pointwise;
+pub use pool::MaxPool2d;
 pub use shifted_exp::ShiftedExp;
 pub use sinkhorn::SinkhornSweep;
 
@@ -75,6 +78,7 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
         .with_rule_for::<EinSum>("faer-batched-matmul", matmul::rule)
         .with_rule_for::<EinSum>("faer-pointwise", pointwise::rule)
         .with_rule_for::<Conv>("faer-conv", conv::rule)
+        .with_rule_for::<MaxPool>("max-pool", pool::rule)
         .with_rule_for::<TypedBinOp>("row-broadcast-add", broadcast::rule)
         .with_rule_for::<Reduce>("column-argmax", argmax::rule)
         .rewrite(&(), model)
