@@ -273,7 +273,7 @@ impl DescriptorPool {
                 Sources::new(train_photos, frozen.pool_pairs, seed),
                 Sources::new(validation_photos(frozen)?, validation_pairs, seed),
             ],
-            params: PhotoPairParams::with_change(size.0, size.1, &frozen.view_change.unwrap_or_default()),
+            params: PhotoPairParams { width: size.0, height: size.1, change: frozen.view_change.unwrap_or_default() },
             scene: SceneParams { width: size.0, height: size.1 },
             descriptor_dim: d,
         };

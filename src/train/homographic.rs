@@ -15,27 +15,17 @@ use crate::geometry::homography::{dlt, Homography};
 use crate::geometry::linalg::mul;
 use crate::image::Image;
 
-/// How views are drawn.
+/// How views are drawn: their size and how far the two may differ.
 #[derive(Clone, Debug)]
 pub struct PhotoPairParams {
     pub width: usize,
     pub height: usize,
-    /// Largest rotation of view 1 against view 0, radians.
-    pub max_rotation: f64,
-    /// Largest scale change between the views (view 1 sees up to this much more or less).
-    pub max_scale: f64,
-    /// Corner displacement of each view, as a share of its size: the perspective strength.
-    pub perspective: f64,
+    pub change: ViewChange,
 }
 
 impl PhotoPairParams {
     pub fn new(width: usize, height: usize) -> Self {
-        Self::with_change(width, height, &ViewChange::default())
-    }
-
-    pub fn with_change(width: usize, height: usize, change: &ViewChange) -> Self {
-        let ViewChange { max_rotation, max_scale, perspective } = *change;
-        Self { width, height, max_rotation, max_scale, perspective }
+        Self { width, height, change: ViewChange::default() }
     }
 }
 
@@ -43,11 +33,11 @@ impl PhotoPairParams {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ViewChange {
-    /// Largest rotation between the views, radians.
+    /// Largest rotation of view 1 against view 0, radians.
     pub max_rotation: f64,
-    /// Largest scale change between the views.
+    /// Largest scale change between the views (view 1 sees up to this much more or less).
     pub max_scale: f64,
-    /// Corner displacement of each view, as a share of its size.
+    /// Corner displacement of each view, as a share of its size: the perspective strength.
     pub perspective: f64,
 }
 
@@ -76,8 +66,8 @@ impl PhotoPair {
         // share of the photo; view 1 sees the same centre, rotated and rescaled.
         let (pw, ph) = (photo.width as f64, photo.height as f64);
         let size0 = rng.random_range(0.35..0.8) * pw.min(ph * w / h);
-        let scale = params.max_scale.powf(rng.random_range(-1.0..1.0));
-        let rotation = rng.random_range(-params.max_rotation..params.max_rotation);
+        let scale = params.change.max_scale.powf(rng.random_range(-1.0..1.0));
+        let rotation = rng.random_range(-params.change.max_rotation..params.change.max_rotation);
         let centre = [pw * rng.random_range(0.35..0.65), ph * rng.random_range(0.35..0.65)];
         let views = [(size0, 0.0), (size0 / scale, rotation)]
             .map(|(size, angle)| view_homography(centre, size, angle, params, &mut rng));
@@ -140,8 +130,8 @@ fn view_homography(
     let photo: Vec<[f64; 2]> = corners
         .iter()
         .map(|[u, v]| {
-            let jitter =
-                [rng.random_range(-1.0..1.0) * params.perspective, rng.random_range(-1.0..1.0) * params.perspective];
+            let strength = params.change.perspective;
+            let jitter = [rng.random_range(-1.0..1.0) * strength, rng.random_range(-1.0..1.0) * strength];
             let (dx, dy) = ((u + jitter[0]) * half[0], (v + jitter[1]) * half[1]);
             [centre[0] + c * dx - s * dy, centre[1] + s * dx + c * dy]
         })
@@ -223,7 +213,8 @@ mod tests {
     /// patches), and the truth makes them positives.
     #[test]
     fn the_homography_maps_view_0_onto_view_1() {
-        let params = PhotoPairParams { max_rotation: 0.5, ..PhotoPairParams::new(160, 120) };
+        let mut params = PhotoPairParams::new(160, 120);
+        params.change.max_rotation = 0.5;
         let pair = PhotoPair::generate(&[photo()], &params, 11);
         let kp0: Vec<[f32; 2]> =
             (0..60).map(|i| [20.0 + (i % 10) as f32 * 12.0, 20.0 + (i / 10) as f32 * 14.0]).collect();

@@ -8,7 +8,7 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
 
-use super::on_tract_pool;
+use super::for_each_task;
 
 /// Columns per task: a slice of every row long enough for a vectorised update.
 const COLUMNS_PER_TASK: usize = 512;
@@ -62,14 +62,7 @@ impl ColumnArgMax {
                 }
             };
             let chunks = out.chunks_mut(columns).flat_map(|outer| outer.chunks_mut(COLUMNS_PER_TASK)).enumerate();
-            on_tract_pool(|threads| {
-                use rayon::prelude::*;
-                if threads > 1 {
-                    chunks.collect::<Vec<_>>().into_par_iter().for_each(task)
-                } else {
-                    chunks.for_each(task)
-                }
-            });
+            for_each_task(chunks, task);
         }
         Ok(argmax)
     }

@@ -10,7 +10,7 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::math::Add;
 
-use super::on_tract_pool;
+use super::for_each_task;
 
 /// Rows per task: enough work per task (at N of a few hundred) to outweigh handing it out.
 const ROWS_PER_TASK: usize = 16;
@@ -78,14 +78,7 @@ impl RowBroadcastAdd {
                     man_simd::add(out_row, x_row, y_row);
                 }
             };
-            on_tract_pool(|threads| {
-                use rayon::prelude::*;
-                if threads > 1 {
-                    out.par_chunks_mut(n * ROWS_PER_TASK).enumerate().for_each(task);
-                } else {
-                    out.chunks_mut(n * ROWS_PER_TASK).enumerate().for_each(task);
-                }
-            });
+            for_each_task(out.chunks_mut(n * ROWS_PER_TASK).enumerate(), task);
         }
         Ok(out)
     }

@@ -109,6 +109,31 @@ fn sole_consumer<'m>(model: &'m TypedModel, node: &TypedNode) -> Option<&'m Type
     }
 }
 
+/// Runs `task` on each of `tasks` on tract's pool (in order on this thread when the pool has
+/// one thread or there is none), stopping at the first error.
+fn try_for_each_task<T: Send>(
+    tasks: impl Iterator<Item = T> + Send,
+    task: impl Fn(T) -> TractResult<()> + Sync + Send,
+) -> TractResult<()> {
+    on_tract_pool(|threads| {
+        use rayon::prelude::*;
+        if threads > 1 {
+            tasks.collect::<Vec<_>>().into_par_iter().try_for_each(task)
+        } else {
+            tasks.into_iter().try_for_each(task)
+        }
+    })
+}
+
+/// `try_for_each_task` for tasks that cannot fail.
+fn for_each_task<T: Send>(tasks: impl Iterator<Item = T> + Send, task: impl Fn(T) + Sync + Send) {
+    try_for_each_task(tasks, |t| {
+        task(t);
+        Ok(())
+    })
+    .expect("the tasks return no errors")
+}
+
 /// Runs `work` on the thread pool tract's plan runs on (one pool for both, not two on the
 /// same cores), telling it how many threads that pool has.
 fn on_tract_pool<R: Send>(work: impl FnOnce(usize) -> R + Send) -> R {

@@ -9,7 +9,7 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::MaxPool;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
-use super::on_tract_pool;
+use super::for_each_task;
 
 /// Max pooling of [N, C, H, W] by `kernel` windows that tile it → [N, C, H / kh, W / kw].
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
@@ -69,14 +69,7 @@ impl MaxPool2d {
                 }
             };
             let planes = x.chunks_exact(h * w).zip(out.chunks_exact_mut(oh * ow));
-            on_tract_pool(|threads| {
-                use rayon::prelude::*;
-                if threads > 1 {
-                    planes.collect::<Vec<_>>().into_par_iter().for_each(task)
-                } else {
-                    planes.for_each(task)
-                }
-            });
+            for_each_task(planes, task);
         }
         Ok(out)
     }

@@ -15,7 +15,7 @@ use tract_onnx::tract_core::ops::math::{Add, Exp, Sub};
 use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
 
 use super::broadcast::RowOffsets;
-use super::{on_tract_pool, sole_consumer};
+use super::{sole_consumer, try_for_each_task};
 
 /// Rows per task: whole rows of a few thousand floats, several per task to outweigh handing
 /// it out.
@@ -114,12 +114,17 @@ impl ShiftedExp {
             None => None,
         };
         // SAFETY: every element is written below (the tasks' chunks cover all three).
-        let mut out = unsafe { [Tensor::uninitialized::<f32>(shape)?, Tensor::uninitialized::<f32>(&column)?] };
-        let mut sums = unsafe { Tensor::uninitialized::<f32>(&column)? };
+        let mut out = unsafe {
+            [
+                Tensor::uninitialized::<f32>(shape)?,
+                Tensor::uninitialized::<f32>(&column)?,
+                Tensor::uninitialized::<f32>(&column)?,
+            ]
+        };
         {
-            let [k, c] = &mut out;
+            let [k, c, s] = &mut out;
             let (mut k, mut c, mut s) =
-                (k.try_as_plain_ram_mut()?, c.try_as_plain_ram_mut()?, sums.try_as_plain_ram_mut()?);
+                (k.try_as_plain_ram_mut()?, c.try_as_plain_ram_mut()?, s.try_as_plain_ram_mut()?);
             let (k, c, s) = (k.as_slice_mut::<f32>()?, c.as_slice_mut::<f32>()?, s.as_slice_mut::<f32>()?);
             let task = |(index, ((k, c), s)): (usize, TaskRows)| -> TractResult<()> {
                 for (r, ((k, c), s)) in k.chunks_mut(n).zip(c.iter_mut()).zip(s.iter_mut()).enumerate() {
@@ -135,17 +140,9 @@ impl ShiftedExp {
             };
             let chunks =
                 k.chunks_mut(n * ROWS_PER_TASK).zip(c.chunks_mut(ROWS_PER_TASK)).zip(s.chunks_mut(ROWS_PER_TASK));
-            on_tract_pool(|threads| {
-                use rayon::prelude::*;
-                if threads > 1 {
-                    chunks.collect::<Vec<_>>().into_par_iter().enumerate().try_for_each(task)
-                } else {
-                    chunks.enumerate().try_for_each(task)
-                }
-            })?;
+            try_for_each_task(chunks.enumerate(), task)?;
         }
-        let [k, c] = out;
-        Ok([k, c, sums])
+        Ok(out)
     }
 }
 

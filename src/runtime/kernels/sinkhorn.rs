@@ -15,7 +15,7 @@ use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
 use tract_onnx::tract_core::ops::math::{Mul, Recip};
 
 use super::matmul::{BatchedMatMul, MatrixAxes};
-use super::{on_tract_pool, sole_consumer};
+use super::{for_each_task, sole_consumer};
 
 /// Rows of K a task sums into its own part of aᵀ·K: a fixed number, not one per thread, so
 /// the order of the sums (and the result) does not depend on the pool.
@@ -141,14 +141,7 @@ impl SinkhornSweep {
                     *a = row_sweep(row, b, part, mu[first + r]);
                 }
             };
-            on_tract_pool(|threads| {
-                use rayon::prelude::*;
-                if threads > 1 {
-                    tasks.collect::<Vec<_>>().into_par_iter().for_each(task)
-                } else {
-                    tasks.for_each(task)
-                }
-            });
+            for_each_task(tasks, task);
         }
         {
             let mut plain = kta.try_as_plain_ram_mut()?;
