@@ -244,8 +244,9 @@ enum Command {
         /// With --pipeline: a real pair to time (comma-separated), at its own size.
         #[arg(long, value_delimiter = ',', num_args = 1, requires = "pipeline")]
         pair: Option<Vec<PathBuf>>,
-        /// With --pipeline: the model directory (default: the embedded model).
-        #[arg(long, requires = "pipeline")]
+        /// With --pipeline: the model directory (default: the embedded model); with --profile:
+        /// profile this model's graphs instead of the presets'.
+        #[arg(long)]
         model: Option<PathBuf>,
         /// With --pipeline: keypoints per image.
         #[arg(long, default_value_t = 1024, requires = "pipeline")]
@@ -792,6 +793,9 @@ fn run(cli: Cli) -> man::Result<()> {
             detector,
         } => {
             let progress = |case: &str| eprintln!("bench: {case}");
+            if model.is_some() && !pipeline && !profile {
+                return Err(man::Error::Argument("--model goes with --pipeline or --profile".into()));
+            }
             if pipeline {
                 let pair = match pair.as_deref() {
                     None => None,
@@ -826,6 +830,7 @@ fn run(cli: Cli) -> man::Result<()> {
                 runtimes,
                 alike: alike.into_iter().filter(|v| v != "none").collect(),
                 backbones_only,
+                model,
             };
             if profile {
                 let profiles = man::bench::profile(&options, &progress)?;

@@ -278,6 +278,7 @@ fn tract_profiles_account_for_every_component() {
         runtimes: vec![RuntimeKind::Tract],
         alike: vec![],
         backbones_only: false,
+        model: None,
     };
     let profiles = man::bench::profile(&options, &|_| {}).unwrap();
     assert_eq!(profiles.len(), 2, "one matcher and one backbone profile");
@@ -290,6 +291,14 @@ fn tract_profiles_account_for_every_component() {
     // lost their nodes (or timed nothing) would not.
     let ms = |component: &str| profiles[0].by_component.iter().find(|(c, _)| c == component).map_or(0.0, |c| c.1);
     assert!(ms("gnn") > 0.0 && ms("sinkhorn") > 0.0, "{:?}", profiles[0].by_component);
+
+    // A model directory's graphs instead: the shipped default's matcher, its ALIKE backbone and
+    // the descriptors graph `man match` runs.
+    let options = man::bench::BenchOptions { model: Some("model/man-default".into()), ..options };
+    let profiles = man::bench::profile(&options, &|_| {}).unwrap();
+    let cases: Vec<_> = profiles.iter().map(|p| p.case.as_str()).collect();
+    assert_eq!(cases, ["matcher, 24 kp", "backbone, 40x32", "descriptors, 40x32, 1024 kp"]);
+    assert!(profiles.iter().all(|p| p.total_ms > 0.0 && p.preset == "model/man-default"));
 }
 
 #[test]
@@ -491,8 +500,8 @@ fn tract_kernels_on_and_off_agree() {
             };
             let man::layout::BackboneLayout::Vgg(layers) = &weights.layout.backbone else { panic!("a VGG preset") };
             let one_by_one = layers.iter().filter(|l| l.conv.kernel == 1).count();
-            for (op, count) in [("FaerConv2d", layers.len() - one_by_one), ("FaerPointwise", one_by_one)] {
-                assert_eq!(convs(&on, op), count, "{preset}: every convolution on faer ({op})");
+            for (op, count) in [("DirectConv2d", layers.len() - one_by_one), ("FaerPointwise", one_by_one)] {
+                assert_eq!(convs(&on, op), count, "{preset}: every convolution ours ({op})");
                 assert_eq!(convs(&off, op), 0, "{preset}: kernels ran though switched off");
             }
             assert!(convs(&on, "MaxPool2d") > 0, "{preset}: the pools are ours");

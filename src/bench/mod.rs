@@ -32,6 +32,9 @@ pub struct BenchOptions {
     pub alike: Vec<String>,
     /// Time only the backbone graphs (no matcher or full graphs).
     pub backbones_only: bool,
+    /// Profile this model directory's graphs (as `man match` builds them) instead of the
+    /// presets' and ALIKE variants'.
+    pub model: Option<std::path::PathBuf>,
 }
 
 #[derive(Clone, Copy, Debug, Serialize)]
@@ -470,22 +473,26 @@ pub struct Profile {
 }
 
 /// Profiles the tract matcher graph (scaling form) for each preset and keypoint count, and the
-/// backbone graph for each image size.
+/// backbone graph for each image size; or, with `options.model`, that model's graphs at its own
+/// Sinkhorn iterations.
 pub fn profile(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<Vec<Profile>> {
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut profiles = Vec::new();
+    if let Some(dir) = &options.model {
+        let weights = crate::weights::load_model_dir(dir)?;
+        let label = dir.display().to_string();
+        let case = Case::profiled(&weights, &label, weights.config.sinkhorn_iterations);
+        profiles.extend(profile_matcher(&case, options, &mut rng, progress)?);
+        profiles.extend(profile_backbone(&case, options, &mut rng, progress)?);
+        if weights.config.backbone.kind == crate::config::BackboneKind::Alike {
+            profiles.extend(profile_descriptors(&case, options, &mut rng, progress)?);
+        }
+        return Ok(profiles);
+    }
     for preset in &options.presets {
         let weights = Weights::init(&ModelConfig::preset(preset)?, 0)?;
         let case = Case::profiled(&weights, preset, options.iterations);
-        let model = case.model(GraphKind::Matcher, options.threads)?.into_matcher()?;
-        for &k in &options.keypoints {
-            progress(&format!("profile {preset} {k}"));
-            let kp = [keypoints(k, (640, 480), &mut rng), keypoints(k, (640, 480), &mut rng)];
-            let desc: Vec<f32> = (0..k * weights.config.descriptor_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
-            let run = || model.profile_descriptors([&kp[0], &kp[1]], [&desc, &desc], [(640.0, 480.0); 2]);
-            run()?; // warm-up: the plan for this shape
-            profiles.push(Profile::new(format!("matcher, {k} kp"), preset, &run()?));
-        }
+        profiles.extend(profile_matcher(&case, options, &mut rng, progress)?);
         profiles.extend(profile_backbone(&case, options, &mut rng, progress)?);
     }
     for name in &options.alike {
@@ -493,16 +500,49 @@ pub fn profile(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<Vec<Pr
         let preset = format!("alike-{name}");
         let case = Case::profiled(&weights, &preset, 1);
         profiles.extend(profile_backbone(&case, options, &mut rng, progress)?);
-        // What `man match` runs of γ: the head only at the keypoints' taps.
-        let describer = case.model(GraphKind::Descriptors, options.threads)?.into_descriptors()?;
-        for &(w, h) in &options.images {
-            progress(&format!("profile {preset} descriptors {w}x{h}"));
-            let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
-            let kp = keypoints(PROFILED_DESCRIPTOR_KEYPOINTS, (w, h), &mut rng);
-            describer.profile_at(&image, &kp)?; // warm-up: the plan for this size
-            let case = format!("descriptors, {w}x{h}, {PROFILED_DESCRIPTOR_KEYPOINTS} kp");
-            profiles.push(Profile::new(case, &preset, &describer.profile_at(&image, &kp)?));
-        }
+        profiles.extend(profile_descriptors(&case, options, &mut rng, progress)?);
+    }
+    Ok(profiles)
+}
+
+/// Profiles of the multi-arm matcher graph of `case` at each keypoint count.
+fn profile_matcher(
+    case: &Case,
+    options: &BenchOptions,
+    rng: &mut ChaCha8Rng,
+    progress: &dyn Fn(&str),
+) -> Result<Vec<Profile>> {
+    let model = case.model(GraphKind::Matcher, options.threads)?.into_matcher()?;
+    let dim = case.weights.config.descriptor_dim;
+    let mut profiles = Vec::new();
+    for &k in &options.keypoints {
+        progress(&format!("profile {} {k}", case.preset));
+        let kp = [keypoints(k, (640, 480), rng), keypoints(k, (640, 480), rng)];
+        let desc: Vec<f32> = (0..k * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let run = || model.profile_descriptors([&kp[0], &kp[1]], [&desc, &desc], [(640.0, 480.0); 2]);
+        run()?; // warm-up: the plan for this shape
+        profiles.push(Profile::new(format!("matcher, {k} kp"), case.preset, &run()?));
+    }
+    Ok(profiles)
+}
+
+/// Profiles of what `man match` runs of an ALIKE γ, the head only at the keypoints' taps, at
+/// each image size.
+fn profile_descriptors(
+    case: &Case,
+    options: &BenchOptions,
+    rng: &mut ChaCha8Rng,
+    progress: &dyn Fn(&str),
+) -> Result<Vec<Profile>> {
+    let describer = case.model(GraphKind::Descriptors, options.threads)?.into_descriptors()?;
+    let mut profiles = Vec::new();
+    for &(w, h) in &options.images {
+        progress(&format!("profile {} descriptors {w}x{h}", case.preset));
+        let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
+        let kp = keypoints(PROFILED_DESCRIPTOR_KEYPOINTS, (w, h), rng);
+        describer.profile_at(&image, &kp)?; // warm-up: the plan for this size
+        let label = format!("descriptors, {w}x{h}, {PROFILED_DESCRIPTOR_KEYPOINTS} kp");
+        profiles.push(Profile::new(label, case.preset, &describer.profile_at(&image, &kp)?));
     }
     Ok(profiles)
 }

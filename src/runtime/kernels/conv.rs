@@ -1,9 +1,12 @@
 //! `Conv2d`: a k×k convolution (NCHW, one group, stride 1, no dilation, f32), the backbones'
-//! 3×3 convolutions, as im2col tiles on faer's GEMM. tract gathers the patches of such a
-//! convolution lazily inside its matrix kernel; here each tile of output pixels has its patch
-//! matrix written once (one contiguous row copy per kernel tap and output row, small enough
-//! to stay in cache) and multiplied by the filters [C_out, C_in·k·k] into the output, which
-//! is NCHW as it comes out of the product. Tiles are independent and run on tract's pool.
+//! 3×3 convolutions, computed directly (`man_simd::conv_row`: four output channels by 16
+//! pixels in registers, each input value loaded once for the four). tract gathers the patches
+//! of such a convolution lazily inside its matrix kernel after padding the whole input; a
+//! patch matrix on faer's GEMM (this kernel's first form) spent more on writing and packing
+//! the patches than on the products when there are few output channels (ALIKE's 16 and 32:
+//! its full-resolution 16→16 convolution ran at a quarter of sgemm's rate) and was level with
+//! the direct form at VGG's 64. Blocks of output rows are independent and run on tract's
+//! pool, each with its input rows zero-padded into a buffer small enough to stay in cache.
 //! 1×1 convolutions are matrix products as they lie: tract turns them into EinSums, which
 //! `pointwise::Pointwise` takes.
 
@@ -14,9 +17,9 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 
 use super::on_tract_pool;
 
-/// Patch-matrix entries per tile: 128 K floats, half a megabyte, so a tile's patches and its
-/// output stay in a core's cache while the product reads them.
-const TILE_ENTRIES: usize = 128 * 1024;
+/// Padded input entries of one block of output rows: 64 K floats, a quarter of a megabyte, so
+/// the rows a block reads stay in a core's cache.
+const WINDOW_ENTRIES: usize = 64 * 1024;
 
 /// The convolution of an input [N, C_in, H, W] with filters [C_out, C_in, kh, kw] and a bias
 /// ([C_out], or one value for all) into [N, C_out, H + pad_top + pad_bottom − kh + 1, …],
@@ -74,100 +77,78 @@ impl Conv2d {
         let out_w = (w + left + right + 1).checked_sub(self.kernel[1]).filter(|&v| v > 0)?;
         Some((out_h, out_w))
     }
-
-    /// Writes the patch matrix [C_in·kh·kw, pixels] of the output pixels `first..first +
-    /// pixels` (row-major over the output plane) of one input image [C_in, h, w].
-    fn patches(&self, image: &[f32], (h, w): (usize, usize), out_w: usize, first: usize, patches: &mut [f32]) {
-        let pixels = patches.len() / (image.len() / (h * w) * self.kernel[0] * self.kernel[1]);
-        let [top, _, left, _] = self.padding;
-        let mut rows = patches.chunks_exact_mut(pixels);
-        for channel in image.chunks_exact(h * w) {
-            for dy in 0..self.kernel[0] {
-                for dx in 0..self.kernel[1] {
-                    let row = rows.next().expect("one patch row per channel and tap");
-                    let mut done = 0;
-                    while done < pixels {
-                        // One run along an output row: the input row it reads, zeros where the
-                        // kernel hangs over the padding.
-                        let (y, x) = ((first + done) / out_w, (first + done) % out_w);
-                        let run = (out_w - x).min(pixels - done);
-                        let target = &mut row[done..done + run];
-                        match (y + dy).checked_sub(top).filter(|&iy| iy < h) {
-                            None => target.fill(0.0),
-                            Some(iy) => {
-                                // Output x reads input x + dx − left: inside the row for x in
-                                // [left − dx, w + left − dx), a plain copy there.
-                                let source = &channel[iy * w..(iy + 1) * w];
-                                let inside = |x: usize| (x + dx).clamp(left, w + left) - left;
-                                let (from, to) = (inside(x), inside(x + run));
-                                let lead = (from + left).saturating_sub(x + dx).min(run);
-                                target[..lead].fill(0.0);
-                                target[lead..lead + to - from].copy_from_slice(&source[from..to]);
-                                target[lead + to - from..].fill(0.0);
-                            }
-                        }
-                        done += run;
-                    }
-                }
-            }
-        }
-    }
 }
 
-named_op!(Conv2d, "FaerConv2d");
+named_op!(Conv2d, "DirectConv2d");
 
 impl EvalOp for Conv2d {
     not_out_of_plan!();
 
     fn eval(&self, _: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        Ok(tvec!(self.convolve(&inputs, TILE_ENTRIES)?.into_tvalue()))
+        Ok(tvec!(self.convolve(&inputs, WINDOW_ENTRIES)?.into_tvalue()))
     }
 }
 
 impl Conv2d {
-    /// The output, in tiles of about `tile_entries` patch-matrix entries.
-    fn convolve(&self, inputs: &[TValue], tile_entries: usize) -> TractResult<Tensor> {
+    /// The output in blocks of output rows whose padded input rows fill about
+    /// `window_entries` floats.
+    fn convolve(&self, inputs: &[TValue], window_entries: usize) -> TractResult<Tensor> {
         let (input, filters, bias) = (&inputs[0], &inputs[1], &inputs[2]);
-        let &[n, c_in, h, w] = input.shape() else { bail!("FaerConv2d: input {:?} is not NCHW", input.shape()) };
+        let &[n, c_in, h, w] = input.shape() else { bail!("DirectConv2d: input {:?} is not NCHW", input.shape()) };
         let c_out = filters.shape()[0];
-        let (out_h, out_w) = self.output_size(h, w).context("FaerConv2d: the kernel is larger than the input")?;
+        let (out_h, out_w) = self.output_size(h, w).context("DirectConv2d: the kernel is larger than the input")?;
         let (image, filters, bias) = (input.try_as_plain_ram()?, filters.try_as_plain_ram()?, bias.try_as_plain_ram()?);
         let (image, filters, bias) = (image.as_slice::<f32>()?, filters.as_slice::<f32>()?, bias.as_slice::<f32>()?);
-        let depth = c_in * self.kernel[0] * self.kernel[1];
+        let packed = man_simd::PackedFilters::new(filters, bias, c_out, c_in, self.kernel);
+        let [kh, kw] = self.kernel;
+        let [top, _, left, _] = self.padding;
+        let padded_w = out_w + kw - 1;
+        let rows = (window_entries / (c_in * padded_w)).saturating_sub(kh - 1).clamp(1, out_h);
+        let blocks = out_h.div_ceil(rows);
         let plane = out_h * out_w;
-        // SAFETY: every element is written below (each belongs to one tile, which fills it
-        // with the bias before adding the product).
+        // SAFETY: every element is written below: each output row by the block holding it.
         let mut out = unsafe { Tensor::uninitialized::<f32>(&[n, c_out, out_h, out_w])? };
-        let tile = (tile_entries / depth).max(16).min(plane);
-        let tiles = plane.div_ceil(tile);
-        // An address, not a pointer, so the tiles can go to tract's pool (Send); each writes
-        // only its own columns of the output.
+        // An address, not a pointer, so the blocks can go to tract's pool (Send); each writes
+        // only its own rows of the output.
         let output = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
-        let lhs = faer::MatRef::from_row_major_slice(filters, c_out, depth);
-        let run_tile = |index: usize, patches: &mut Vec<f32>| {
-            let (batch, first) = (index / tiles, index % tiles * tile);
-            let pixels = tile.min(plane - first);
-            patches.resize(depth * pixels, 0.0);
+        let run_block = |index: usize, window: &mut Vec<f32>| {
+            let (batch, first) = (index / blocks, index % blocks * rows);
+            let count = rows.min(out_h - first);
+            let window_rows = count + kh - 1;
+            // The input rows the block reads, zero-padded: channel c's row first + r − top at
+            // window[(c * window_rows + r) * padded_w + left ..].
+            window.clear();
+            window.resize(c_in * window_rows * padded_w, 0.0);
             let image = &image[batch * c_in * h * w..(batch + 1) * c_in * h * w];
-            self.patches(image, (h, w), out_w, first, patches);
-            let rhs = faer::MatRef::from_row_major_slice(patches, depth, pixels);
-            // SAFETY: rows of `c_out` channels, `pixels` columns from `first` of this batch's
-            // output planes: inside the output, and disjoint from every other tile's.
-            let start = unsafe { (output as *mut f32).add(batch * c_out * plane + first) };
-            for channel in 0..c_out {
-                let row = unsafe { std::slice::from_raw_parts_mut(start.add(channel * plane), pixels) };
-                row.fill(bias[if bias.len() == 1 { 0 } else { channel }]);
+            for (channel, rows) in image.chunks_exact(h * w).zip(window.chunks_exact_mut(window_rows * padded_w)) {
+                for (r, row) in rows.chunks_exact_mut(padded_w).enumerate() {
+                    if let Some(y) = (first + r).checked_sub(top).filter(|&y| y < h) {
+                        let copied = w.min(padded_w - left);
+                        row[left..left + copied].copy_from_slice(&channel[y * w..][..copied]);
+                    }
+                }
             }
-            let dst = unsafe { faer::MatMut::<f32>::from_raw_parts_mut(start, c_out, pixels, plane as isize, 1) };
-            faer::linalg::matmul::matmul(dst, faer::Accum::Add, lhs, rhs, 1.0, faer::Par::Seq);
+            for r in 0..count {
+                let window = man_simd::Window {
+                    data: &window[r * padded_w..],
+                    channel_stride: window_rows * padded_w,
+                    row_stride: padded_w,
+                };
+                // SAFETY: row first + r of each of this batch's output planes: inside the
+                // output, and written by this block only.
+                unsafe {
+                    let start = (output as *mut f32).add(batch * c_out * plane + (first + r) * out_w);
+                    man_simd::conv_row(&packed, window, start, plane, out_w);
+                }
+            }
         };
         on_tract_pool(|threads| {
             use rayon::iter::{IndexedParallelIterator, IntoParallelIterator, ParallelIterator};
-            let per_task = (n * tiles).div_ceil(4 * threads).max(1);
-            (0..n * tiles)
+            let per_task = (n * blocks).div_ceil(4 * threads).max(1);
+            (0..n * blocks)
                 .into_par_iter()
                 .with_min_len(per_task)
-                .for_each_init(Vec::new, |patches, index| run_tile(index, patches));
+                .for_each_init(Vec::new, |window, index| run_block(index, window));
         });
         Ok(out)
     }
@@ -179,9 +160,9 @@ impl TypedOp for Conv2d {
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
         let (input, filters) = (inputs[0].shape.as_concrete(), inputs[1].shape.as_concrete());
         let (Some(&[n, _, h, w]), Some(&[c_out, ..])) = (input, filters) else {
-            bail!("FaerConv2d needs concrete NCHW shapes, not {:?}", inputs[0].shape)
+            bail!("DirectConv2d needs concrete NCHW shapes, not {:?}", inputs[0].shape)
         };
-        let (out_h, out_w) = self.output_size(h, w).context("FaerConv2d: the kernel is larger than the input")?;
+        let (out_h, out_w) = self.output_size(h, w).context("DirectConv2d: the kernel is larger than the input")?;
         Ok(tvec!(f32::fact([n, c_out, out_h, out_w])))
     }
 }
@@ -190,8 +171,8 @@ impl TypedOp for Conv2d {
 mod tests {
     use super::*;
 
-    /// The patches and product against the convolution's definition, summed directly, at a
-    /// size where tiles split output rows, with uneven padding and a non-square kernel.
+    /// Against the convolution's definition, summed here, with uneven padding and a
+    /// non-square kernel, in blocks of rows and in one.
     #[test]
     fn conv2d_is_the_convolution() {
         let (n, c_in, h, w, c_out) = (2, 3, 7, 9, 5);
@@ -205,29 +186,32 @@ mod tests {
             Tensor::from_shape(&[c_out, c_in, 3, 2], &filters).unwrap().into_tvalue(),
             Tensor::from_shape(&[c_out], &bias).unwrap().into_tvalue(),
         );
-        // 16 pixels a tile: tiles that start and end inside output rows.
-        let out = op.convolve(&inputs, 16 * c_in * 6).unwrap();
+        // Windows of four padded input rows: blocks of two output rows, the last one short;
+        // and the whole image in one block.
         let (out_h, out_w) = (h + 2 - 3 + 1, w + 1 - 2 + 1);
-        assert_eq!(out.shape(), &[n, c_out, out_h, out_w]);
-        let out = out.try_as_plain_ram().unwrap();
-        let out = out.as_slice::<f32>().unwrap();
-        for (b, o, y, x) in (0..n).flat_map(|b| {
-            (0..c_out).flat_map(move |o| (0..out_h).flat_map(move |y| (0..out_w).map(move |x| (b, o, y, x))))
-        }) {
-            let mut sum = bias[o];
-            for c in 0..c_in {
-                for dy in 0..3 {
-                    for dx in 0..2 {
-                        let (iy, ix) = (y as i64 + dy as i64 - 1, x as i64 + dx as i64);
-                        if (0..h as i64).contains(&iy) && (0..w as i64).contains(&ix) {
-                            let pixel = image[((b * c_in + c) * h + iy as usize) * w + ix as usize];
-                            sum += filters[((o * c_in + c) * 3 + dy) * 2 + dx] * pixel;
+        for window in [4 * c_in * (out_w + 1), 1 << 20] {
+            let out = op.convolve(&inputs, window).unwrap();
+            assert_eq!(out.shape(), &[n, c_out, out_h, out_w]);
+            let out = out.try_as_plain_ram().unwrap();
+            let out = out.as_slice::<f32>().unwrap();
+            for (b, o, y, x) in (0..n).flat_map(|b| {
+                (0..c_out).flat_map(move |o| (0..out_h).flat_map(move |y| (0..out_w).map(move |x| (b, o, y, x))))
+            }) {
+                let mut sum = bias[o];
+                for c in 0..c_in {
+                    for dy in 0..3 {
+                        for dx in 0..2 {
+                            let (iy, ix) = (y as i64 + dy as i64 - 1, x as i64 + dx as i64);
+                            if (0..h as i64).contains(&iy) && (0..w as i64).contains(&ix) {
+                                let pixel = image[((b * c_in + c) * h + iy as usize) * w + ix as usize];
+                                sum += filters[((o * c_in + c) * 3 + dy) * 2 + dx] * pixel;
+                            }
                         }
                     }
                 }
+                let got = out[((b * c_out + o) * out_h + y) * out_w + x];
+                assert!((got - sum).abs() < 1e-5, "({b}, {o}, {y}, {x}): {got} against {sum}");
             }
-            let got = out[((b * c_out + o) * out_h + y) * out_w + x];
-            assert!((got - sum).abs() < 1e-5, "({b}, {o}, {y}, {x}): {got} against {sum}");
         }
     }
 }

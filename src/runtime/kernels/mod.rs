@@ -14,7 +14,8 @@
 //!   Sinkhorn's block start).
 //! - `broadcast::RowBroadcastAdd`: sums with rows broadcast over leading axes (the Sinkhorn's).
 //! - `argmax::ColumnArgMax`: ArgMax over an axis that is not the last, rows read in order.
-//! - `conv::Conv2d`: the backbones' k×k convolutions, as im2col tiles on faer's GEMM.
+//! - `conv::Conv2d`: the backbones' k×k convolutions, computed directly (four output channels
+//!   at a time in registers).
 //! - `pool::MaxPool2d`: max pooling by windows that tile the image, planes over the pool.
 //! - `pointwise::Pointwise`: products with constant weights (1×1 convolutions, linear
 //!   layers), the run-time operand read in place.

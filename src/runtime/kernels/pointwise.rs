@@ -4,13 +4,18 @@
 //! layers (`p` the keypoints, no `s`). tract packs the run-time operand of such a product on
 //! every call (for a 1×1 convolution at full resolution that packing costs twice the
 //! product); faer's GEMM reads it where it lies, a channel-major image as the matrix
-//! [k, pixels], a point-major one as [points, k]. It runs on tract's own thread pool.
+//! [k, pixels], a point-major one as [points, k]. A constant bias added to the product (a
+//! convolution's, which tract's declutter leaves as an Add after the EinSum, and which it then
+//! adds plane by plane at about 4 ns an element) is taken in: the output starts as the bias
+//! and the product is accumulated into it. It runs on tract's own thread pool.
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::einsum::EinSum;
+use tract_onnx::tract_core::ops::math::Add;
 
-use super::on_tract_pool;
+use super::{on_tract_pool, sole_consumer};
 
 /// Per batch element b: `Y_b [s, o] = X_b [s, k] · Wᵀ`, the matrices read with their strides
 /// (`[s, k]` of the input and `[s, o]` of the output: (K, 1) for a point-major tensor, (1, S)
@@ -23,6 +28,8 @@ pub struct Pointwise {
     output_strides: [isize; 2],
     transposed: bool,
     output_shape: TVec<usize>,
+    /// A third input: O values (or one) added to every position's output.
+    biased: bool,
 }
 
 pub fn rule(
@@ -39,8 +46,46 @@ pub fn rule(
     let (Some(input), Some(weights)) = (facts[0].shape.as_concrete(), facts[1].shape.as_concrete()) else {
         return Ok(None);
     };
-    let Some(kernel) = Pointwise::from_axes(op, input, weights) else { return Ok(None) };
-    Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?))
+    let Some(mut kernel) = Pointwise::from_axes(op, input, weights) else { return Ok(None) };
+    let Some((add, bias)) = bias_added(model, node, op, &kernel.output_shape)? else {
+        return Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?));
+    };
+    kernel.biased = true;
+    let mut patch = TypedModelPatch::default();
+    let taps = [node.inputs[0], node.inputs[1], bias]
+        .iter()
+        .map(|&outlet| patch.tap_model(model, outlet))
+        .collect::<TractResult<TVec<_>>>()?;
+    let fused = patch.wire_node(format!("{}.biased", node.name), kernel, &taps)?;
+    patch.shunt_outside(model, OutletId::new(add.id, 0), fused[0])?;
+    Ok(Some(patch))
+}
+
+/// The Add that alone reads the product and adds a constant bias along o to it (of O values
+/// or one, the rest of its axes 1), and the bias's outlet.
+fn bias_added<'m>(
+    model: &'m TypedModel,
+    node: &TypedNode,
+    op: &EinSum,
+    output: &[usize],
+) -> TractResult<Option<(&'m TypedNode, OutletId)>> {
+    let Some(add) = sole_consumer(model, node) else { return Ok(None) };
+    if !add.op_as::<TypedBinOp>().is_some_and(|op| op.0.is::<Add>() && op.1.is_none()) {
+        return Ok(None);
+    }
+    let product = OutletId::new(node.id, 0);
+    let Some(&bias) = add.inputs.iter().find(|&&i| i != product) else { return Ok(None) };
+    let fact = model.outlet_fact(bias)?;
+    let o_axis = op.axes.iter_all_axes().find(|a| a.inputs[0].is_empty() && a.inputs[1].len() == 1);
+    let o_axis = o_axis.and_then(|a| a.outputs[0].first().copied());
+    let along_o = |shape: &[usize]| {
+        shape.len() == output.len()
+            && shape.iter().enumerate().all(|(i, &n)| n == 1 || (Some(i) == o_axis && n == output[i]))
+    };
+    let same_output = model.outlet_fact(OutletId::new(add.id, 0))?.shape.as_concrete() == Some(output);
+    let bias_shape = fact.shape.as_concrete().map(|s| s.to_vec());
+    let fits = fact.konst.is_some() && fact.datum_type == f32::datum_type() && bias_shape.is_some_and(|s| along_o(&s));
+    Ok((fits && same_output).then_some((add, bias)))
 }
 
 /// What an EinSum axis is to the product.
@@ -134,6 +179,7 @@ impl Pointwise {
             output_strides: strides(point_major_out, o),
             transposed,
             output_shape,
+            biased: false,
         })
     }
 }
@@ -144,12 +190,12 @@ impl EvalOp for Pointwise {
     not_out_of_plan!();
 
     fn eval(&self, _: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        Ok(tvec!(self.multiply(&inputs[0], &inputs[1])?.into_tvalue()))
+        Ok(tvec!(self.multiply(&inputs[0], &inputs[1], inputs.get(2).map(|b| &**b))?.into_tvalue()))
     }
 }
 
 impl Pointwise {
-    fn multiply(&self, input: &Tensor, weights: &Tensor) -> TractResult<Tensor> {
+    fn multiply(&self, input: &Tensor, weights: &Tensor, bias: Option<&Tensor>) -> TractResult<Tensor> {
         let [s, k, o] = self.sizes;
         let (x, w) = (input.try_as_plain_ram()?, weights.try_as_plain_ram()?);
         let (x, w) = (x.as_slice::<f32>()?, w.as_slice::<f32>()?);
@@ -166,11 +212,33 @@ impl Pointwise {
         } else {
             faer::MatRef::from_row_major_slice(w, o, k).transpose()
         };
-        // SAFETY: every element is written by the products below (Accum::Replace).
+        // SAFETY: every element is written below: by the bias, or by the products
+        // (Accum::Replace).
         let mut out = unsafe { Tensor::uninitialized::<f32>(&self.output_shape)? };
         let mut y = out.try_as_plain_ram_mut()?;
         let y = y.as_slice_mut::<f32>()?;
         let ([xs, xk], [ys, yo]) = (self.input_strides, self.output_strides);
+        let accumulate = match bias {
+            None => faer::Accum::Replace,
+            Some(bias) => {
+                let bias = bias.try_as_plain_ram()?;
+                let bias = bias.as_slice::<f32>()?;
+                ensure!(bias.len() == o || bias.len() == 1, "FaerPointwise: a bias of {} values for {o}", bias.len());
+                let of = |j: usize| bias[if bias.len() == 1 { 0 } else { j }];
+                for y in y.chunks_exact_mut(s * o) {
+                    if yo == 1 {
+                        // Point-major: each point's row of o is the bias.
+                        for row in y.chunks_exact_mut(o) {
+                            row.iter_mut().enumerate().for_each(|(j, v)| *v = of(j));
+                        }
+                    } else {
+                        // Channel-major: output channel j's plane is its bias.
+                        y.chunks_exact_mut(s).enumerate().for_each(|(j, plane)| plane.fill(of(j)));
+                    }
+                }
+                faer::Accum::Add
+            }
+        };
         on_tract_pool(|threads| {
             let par = if threads > 1 { faer::Par::rayon(threads) } else { faer::Par::Seq };
             for (x, y) in x.chunks_exact(s * k).zip(y.chunks_exact_mut(s * o)) {
@@ -182,7 +250,7 @@ impl Pointwise {
                         faer::MatMut::<f32>::from_raw_parts_mut(y.as_mut_ptr(), s, o, ys, yo),
                     )
                 };
-                faer::linalg::matmul::matmul(y, faer::Accum::Replace, x, w, 1.0, par);
+                faer::linalg::matmul::matmul(y, accumulate, x, w, 1.0, par);
             }
         });
         Ok(out)
@@ -252,8 +320,9 @@ mod tests {
             let kernel = Pointwise::from_axes(&op, xs, ws).unwrap_or_else(|| panic!("{expr}: not taken"));
             let x: Vec<f32> = (0..xs.iter().product()).map(|i| value(i, 1)).collect();
             let w: Vec<f32> = (0..ws.iter().product()).map(|i| value(i, 2)).collect();
-            let out =
-                kernel.multiply(&Tensor::from_shape(xs, &x).unwrap(), &Tensor::from_shape(ws, &w).unwrap()).unwrap();
+            let out = kernel
+                .multiply(&Tensor::from_shape(xs, &x).unwrap(), &Tensor::from_shape(ws, &w).unwrap(), None)
+                .unwrap();
             let expected = einsum(&op, (&x, xs), (&w, ws), out.shape());
             let out = out.try_as_plain_ram().unwrap();
             let worst =
@@ -264,6 +333,47 @@ mod tests {
             let op = EinSum::new(expr.parse().unwrap(), f32::datum_type());
             let taken = Pointwise::from_axes(&op, xs, ws).is_some();
             assert_eq!(taken, expr == "nk,ok->on", "{expr}");
+        }
+    }
+
+    /// A constant bias added after the product, taken in, against tract's own EinSum and Add
+    /// on the same values: per output channel of a channel-major image, per column of a
+    /// point-major product, and one value for all; a bias that varies along another axis is
+    /// left to tract.
+    #[test]
+    fn a_bias_after_the_product_is_taken_in() {
+        // (product, x's shape, w's shape, the bias's shape, whether the kernel takes it in)
+        let cases = [
+            ("NIHW,OI->NOHW", &[2, 3, 5, 7][..], &[4, 3][..], &[1, 4, 1, 1][..], true),
+            ("amk,nk->amn", &[1, 37, 6], &[5, 6], &[1, 1, 5], true),
+            ("NIHW,OI->NOHW", &[1, 3, 5, 7], &[4, 3], &[1, 1, 1, 1], true),
+            ("NIHW,OI->NOHW", &[1, 3, 5, 7], &[4, 3], &[1, 1, 5, 1], false),
+        ];
+        for (expr, xs, ws, bs, taken) in cases {
+            let mut model = TypedModel::default();
+            let x = model.add_source("x", f32::fact(xs)).unwrap();
+            let w: Vec<f32> = (0..ws.iter().product()).map(|i| value(i, 2)).collect();
+            let w = model.add_const("w", Tensor::from_shape(ws, &w).unwrap()).unwrap();
+            let b: Vec<f32> = (0..bs.iter().product()).map(|i| value(i, 3)).collect();
+            let b = model.add_const("b", Tensor::from_shape(bs, &b).unwrap()).unwrap();
+            let op = EinSum::new(expr.parse().unwrap(), f32::datum_type());
+            let product = model.wire_node("product", op, &[x, w]).unwrap();
+            let sum = model.wire_node("add", TypedBinOp(Box::new(Add), None), &[product[0], b]).unwrap();
+            model.select_output_outlets(&sum).unwrap();
+            let mut ours = model.clone();
+            Rewriter::<()>::default().with_rule_for::<EinSum>("pointwise", rule).rewrite(&(), &mut ours).unwrap();
+            let biased = ours.nodes().iter().any(|n| n.op_as::<Pointwise>().is_some_and(|p| p.biased));
+            assert_eq!(biased, taken, "{expr} + {bs:?}");
+            let input: Vec<f32> = (0..xs.iter().product()).map(|i| value(i, 1)).collect();
+            let input = Tensor::from_shape(xs, &input).unwrap();
+            let run =
+                |m: TypedModel| m.into_runnable().unwrap().run(tvec![input.clone().into_tvalue()]).unwrap().remove(0);
+            let (a, b) = (run(ours), run(model));
+            assert_eq!(a.shape(), b.shape());
+            let (a, b) = (a.try_as_plain_ram().unwrap(), b.try_as_plain_ram().unwrap());
+            let (a, b) = (a.as_slice::<f32>().unwrap(), b.as_slice::<f32>().unwrap());
+            let worst = a.iter().zip(b).map(|(p, q)| (p - q).abs()).fold(0.0, f32::max);
+            assert!(worst < 1e-5, "{expr} + {bs:?}: off by {worst}");
         }
     }
 }
