@@ -98,6 +98,14 @@ fn alike_backbone_matches_an_independent_numpy_implementation() {
                 let dd = common::max_abs_diff(&describer.describe(&image, &keypoints).unwrap(), &expected);
                 eprintln!("alike-{variant} {w}x{h} {runtime} descriptors graph: max |Δ| {dd:.2e}");
                 assert!(dd <= 1e-4, "alike-{variant} {w}x{h} {runtime} descriptors graph: {dd}");
+                if *runtime == RuntimeKind::Tract {
+                    // Held above with our kernels in the plan (tract's default here).
+                    let ops: Vec<String> =
+                        describer.profile_at(&image, &keypoints).unwrap().into_iter().map(|t| t.op).collect();
+                    for op in ["DirectConv2d", "GatherPixels", "MaxPool2d", "FaerPointwise"] {
+                        assert!(ops.iter().any(|o| o == op), "alike-{variant} descriptors graph: {op} did not run");
+                    }
+                }
             }
         }
     }

@@ -58,6 +58,16 @@ fn max_pool_row_by_size(out: &mut [f32], row: &[f32], k: usize) {
     }
 }
 
+/// out[i] = values[at[i]] (over the shorter of `out` and `at`).
+///
+/// # Panics
+/// If an index is outside `values`.
+pub fn gather(out: &mut [f32], values: &[f32], at: &[usize]) {
+    for (o, &i) in out.iter_mut().zip(at) {
+        *o = values[i];
+    }
+}
+
 /// One row of a column-wise argmax taken row by row: where `row` (row `index` of the matrix)
 /// is above the best so far of a column, it becomes the best and `index` its argmax. Strictly
 /// above, so the first of equal maxima stays, as in tract's ArgMax; NaN never wins.
@@ -428,6 +438,13 @@ mod tests {
         }
         assert_eq!(argmax, [1, 0, 1, 0]);
         assert_eq!(best, [3.0, 5.0, 2.0, -1.0]);
+    }
+
+    #[test]
+    fn gather_reads_each_index() {
+        let mut out = [0.0; 3];
+        gather(&mut out, &[1.0, 2.0, 3.0, 4.0], &[3, 0, 3]);
+        assert_eq!(out, [4.0, 1.0, 4.0]);
     }
 
     #[test]

@@ -117,14 +117,20 @@ impl Conv2d {
             let window_rows = count + kh - 1;
             // The input rows the block reads, zero-padded: channel c's row first + r − top at
             // window[(c * window_rows + r) * padded_w + left ..].
-            window.clear();
+            // Each entry written once (zeroing the whole buffer first cost as much as copying).
             window.resize(c_in * window_rows * padded_w, 0.0);
             let image = &image[batch * c_in * h * w..(batch + 1) * c_in * h * w];
             for (channel, rows) in image.chunks_exact(h * w).zip(window.chunks_exact_mut(window_rows * padded_w)) {
                 for (r, row) in rows.chunks_exact_mut(padded_w).enumerate() {
-                    if let Some(y) = (first + r).checked_sub(top).filter(|&y| y < h) {
-                        let copied = w.min(padded_w - left);
-                        row[left..left + copied].copy_from_slice(&channel[y * w..][..copied]);
+                    match (first + r).checked_sub(top).filter(|&y| y < h) {
+                        None => row.fill(0.0),
+                        Some(y) => {
+                            let (lead, rest) = row.split_at_mut(left);
+                            let (inside, trail) = rest.split_at_mut(w);
+                            lead.fill(0.0);
+                            inside.copy_from_slice(&channel[y * w..][..w]);
+                            trail.fill(0.0);
+                        }
                     }
                 }
             }

@@ -16,6 +16,8 @@
 //! - `argmax::ColumnArgMax`: ArgMax over an axis that is not the last, rows read in order.
 //! - `conv::Conv2d`: the backbones' k×k convolutions, computed directly (four output channels
 //!   at a time in registers).
+//! - `gather::GatherPixels`: a Gather over a map's pixels, read where the map lies (no copy
+//!   to reshape it first).
 //! - `pool::MaxPool2d`: max pooling by windows that tile the image, planes over the pool.
 //! - `pointwise::Pointwise`: products with constant weights (1×1 convolutions, linear
 //!   layers), the run-time operand read in place.
@@ -37,6 +39,7 @@ mod argmax;
 mod attention;
 mod broadcast;
 mod conv;
+mod gather;
 mod matmul;
 mod pointwise;
 mod pool;
@@ -45,6 +48,7 @@ mod sinkhorn;
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::model::Rewriter;
+use tract_onnx::tract_core::ops::array::Gather;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cnn::{Conv, MaxPool};
 use tract_onnx::tract_core::ops::einsum::EinSum;
@@ -55,6 +59,7 @@ pub use argmax::ColumnArgMax;
 pub use attention::Attention;
 pub use broadcast::RowBroadcastAdd;
 pub use conv::Conv2d;
+pub use gather::GatherPixels;
 pub use matmul::BatchedMatMul;
 pub use pointwise::Pointwise;
 pub use pool::MaxPool2d;
@@ -82,6 +87,7 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
         .with_rule_for::<MaxPool>("max-pool", pool::rule)
         .with_rule_for::<TypedBinOp>("row-broadcast-add", broadcast::rule)
         .with_rule_for::<Reduce>("column-argmax", argmax::rule)
+        .with_rule_for::<Gather>("gather-pixels", gather::rule)
         .rewrite(&(), model)
 }
 
