@@ -20,7 +20,7 @@ use man::graph::{build_graph, encode, inspect, ExportOptions, GraphKind};
 use man::import::alike::{self, MatcherSource};
 use man::limits::{Limits, MAX_THREADS};
 use man::output::{check_outputs, write_atomic};
-use man::pipeline::{load_model, match_files, Given, KeypointSource, ModelSource};
+use man::pipeline::{load_model, load_pair_graphs, match_files, Given, KeypointSource, ModelSource};
 use man::runtime::{DescriptorGraph, RuntimeKind};
 use man::sfm::colmap::{write_database, CameraModel, DatabaseOptions};
 use man::sfm::features::{Extractor, KeypointFiles};
@@ -945,8 +945,8 @@ fn match_images(args: MatchArgs) -> man::Result<()> {
         man::vision::viz::check_png_path(viz)?;
     }
     let p = &args.pipeline;
-    let mut model = load_model(source, GraphKind::Full, p.runtime, p.threads, p.match_threshold)?.into_full()?;
-    model.limits = p.limits();
+    let mut model = load_pair_graphs(source, p.runtime, p.threads, p.match_threshold)?;
+    model.set_limits(p.limits());
     let keypoints = match (&args.keypoints0, &args.keypoints1) {
         (Some(k0), Some(k1)) => KeypointSource::Given([Given::File(k0), Given::File(k1)]),
         _ => args.pipeline.detector().resolve(&source, p.runtime, p.threads)?,

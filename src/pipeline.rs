@@ -12,7 +12,7 @@ use crate::graph::{build_graph, encode, ExportOptions, GraphKind};
 use crate::image::Image;
 use crate::limits::Limits;
 use crate::output::write_atomic;
-use crate::runtime::{BackboneGraph, FullGraph, Model, OrtOptimisation, RuntimeKind};
+use crate::runtime::{BackboneGraph, Model, OrtOptimisation, PairGraphs, RuntimeKind};
 use crate::vision::detect::{detect, score_map_keypoints, Detector};
 use crate::vision::keypoints::{check_inside, read_keypoints};
 use crate::vision::load::{load_image, resize_longest, resized_size, Resized};
@@ -26,14 +26,14 @@ pub const DEFAULT_WEIGHTS: &[u8] = include_bytes!("../model/man-default/weights.
 pub enum ModelSource<'a> {
     /// The model embedded in the binary.
     Default,
-    /// A model directory (config + weights); its full graph is built on the fly.
+    /// A model directory (config + weights); its graphs are built on the fly.
     Dir(&'a Path),
     /// An exported full graph.
     Onnx(&'a Path),
 }
 
-/// Loads one graph of a model source into a runtime (`man match` uses the full graph, the
-/// nearest-neighbour baselines the backbone), with the model's match threshold or `threshold`.
+/// Loads one graph of a model source into a runtime (`man match` uses the descriptors and
+/// matcher graphs, or an exported full graph; the nearest-neighbour baselines the backbone), with the model's match threshold or `threshold`.
 pub fn load_model(
     source: ModelSource,
     graph: GraphKind,
@@ -85,6 +85,35 @@ pub fn load_model_at(
     }
     let bytes = encode(&build_graph(&weights, &ExportOptions::new(graph))?);
     Model::from_bytes_at(&bytes, &format!("the model's {} graph", graph.name()), runtime, threads, level)
+}
+
+/// What `man match` runs on a pair (`PairGraphs` says why two graphs): an exported file's
+/// full graph, or the descriptors and matcher graphs of a model directory or the default.
+pub fn load_pair_graphs(
+    source: ModelSource,
+    runtime: RuntimeKind,
+    threads: usize,
+    threshold: Option<f32>,
+) -> Result<PairGraphs> {
+    load_pair_graphs_at(source, runtime, threads, threshold, OrtOptimisation::All)
+}
+
+/// As `load_pair_graphs`, with onnxruntime at optimisation level `level` (for `man bench`).
+pub fn load_pair_graphs_at(
+    source: ModelSource,
+    runtime: RuntimeKind,
+    threads: usize,
+    threshold: Option<f32>,
+    level: OrtOptimisation,
+) -> Result<PairGraphs> {
+    let load = |graph, threshold| load_model_at(source, graph, runtime, threads, threshold, level);
+    Ok(match source {
+        ModelSource::Onnx(_) => PairGraphs::Full(load(GraphKind::Full, threshold)?.into_full()?),
+        ModelSource::Default | ModelSource::Dir(_) => PairGraphs::Staged {
+            describer: load(GraphKind::Descriptors, None)?.into_descriptors()?,
+            matcher: load(GraphKind::Matcher, threshold)?.into_matcher()?,
+        },
+    })
 }
 
 /// Where keypoints come from.
@@ -285,12 +314,13 @@ pub fn prepare_pair(
 
 /// Matches two image files. Returns the report and the original images (for drawing).
 pub fn match_files(
-    model: &FullGraph,
+    model: &PairGraphs,
     images: [&Path; 2],
     keypoints: &KeypointSource,
     resize: Option<usize>,
 ) -> Result<(MatchReport, [Image; 2])> {
-    let pair = prepare_pair(images, model.layout.backbone.input_channels(), keypoints, resize, &model.limits)?;
+    let reference = model.model();
+    let pair = prepare_pair(images, reference.layout.backbone.input_channels(), keypoints, resize, &reference.limits)?;
     let start = Instant::now();
     let model_kp = &pair.model_keypoints;
     let out = model.match_images([&pair.resized[0].image, &pair.resized[1].image], [&model_kp[0], &model_kp[1]])?;

@@ -470,8 +470,9 @@ fn bench_pipeline_times_every_stage_for_every_runtime() {
             "backbone x2 (dense maps)",
             "descriptors x2 (γ at the keypoints)",
             "matcher",
-            "full graph (man match's match stage)",
-            "end to end (decode, detect, full graph, report)",
+            "man match's match stage (descriptors x2, matcher)",
+            "full graph (one ONNX graph, as exported)",
+            "end to end (decode, detect, match stage, report)",
         ] {
             assert!(median(runtime, stage) > 0.0, "{runtime} {stage}");
         }

@@ -310,13 +310,12 @@ fn backbones(options: &BenchOptions, rng: &mut ChaCha8Rng, progress: &dyn Fn(&st
     }
     let mut rows = Vec::new();
     for (name, weights) in &cases {
-        for &runtime in &options.runtimes {
+        for (runtime, (kernels, ort)) in options.runtimes.iter().flat_map(|&r| variants(r).map(|v| (r, v))) {
             let scaling = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };
-            let ort = OrtOptimisation::All;
-            let case = Case { weights, preset: name, form: scaling, iterations: 1, runtime, kernels: false, ort };
+            let case = Case { weights, preset: name, form: scaling, iterations: 1, runtime, kernels, ort };
             let model = case.model(GraphKind::Backbone, options.threads)?.into_backbone()?;
             for &(w, h) in &options.images {
-                progress(&format!("backbone {name} {} {w}x{h}", runtime));
+                progress(&format!("backbone {name} {} {w}x{h}", case.label()));
                 let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
                 let t = time(options.repeats, || model.dense(&image).map(|_| ()))?;
                 rows.push(case.row(GraphKind::Backbone, 0, Some([w, h]), t, flops::backbone(&weights.layout, h, w)));
@@ -362,30 +361,42 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
             out.push(Ratio { name, value });
         }
     };
-    let backbone = |preset: &str, runtime: RuntimeKind, image: [usize; 2]| {
+    // A backbone row; `variant` as for `find_with`.
+    let backbone = |preset: &str, runtime: RuntimeKind, image: [usize; 2], variant: bool| {
         rows.iter()
             .find(|r| {
-                r.graph == GraphKind::Backbone && r.preset == preset && r.runtime == runtime && r.image == Some(image)
+                r.graph == GraphKind::Backbone
+                    && r.preset == preset
+                    && r.runtime == runtime
+                    && r.image == Some(image)
+                    && (r.kernels || r.ort_extended) == variant
             })
             .map(|r| r.time.median_ms)
     };
-    for (w, h) in &options.images {
-        for variant in &options.alike {
+    let alikes: Vec<String> = options.alike.iter().map(|v| format!("alike-{v}")).collect();
+    for &(w, h) in &options.images {
+        let image = [w, h];
+        for alike in &alikes {
             for preset in &options.presets {
                 for runtime in [tract, ort] {
-                    let alike = format!("alike-{variant}");
                     push(
                         format!("{alike} / {preset} (vgg) backbone, {runtime}, {w}x{h}"),
-                        backbone(&alike, runtime, [*w, *h])
-                            .zip(backbone(preset, runtime, [*w, *h]))
+                        backbone(alike, runtime, image, false)
+                            .zip(backbone(preset, runtime, image, false))
                             .map(|(a, b)| a / b),
                     );
                 }
             }
-            let alike = format!("alike-{variant}");
+        }
+        for name in options.presets.iter().chain(&alikes) {
+            let ort_time = backbone(name, ort, image, false);
             push(
-                format!("{alike} backbone tract/ort, {w}x{h}"),
-                backbone(&alike, tract, [*w, *h]).zip(backbone(&alike, ort, [*w, *h])).map(|(a, b)| a / b),
+                format!("{name} backbone tract/ort, {w}x{h}"),
+                backbone(name, tract, image, false).zip(ort_time).map(|(a, b)| a / b),
+            );
+            push(
+                format!("{name} backbone tract with faer kernels/ort, {w}x{h}"),
+                backbone(name, tract, image, true).zip(ort_time).map(|(a, b)| a / b),
             );
         }
     }

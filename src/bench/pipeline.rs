@@ -9,7 +9,10 @@ use serde::Serialize;
 use super::{time, Timing};
 use crate::error::{Error, Result};
 use crate::graph::GraphKind;
-use crate::pipeline::{load_model, load_model_at, match_files, prepare_image, KeypointSource, ModelSource};
+use crate::pipeline::{
+    load_model_at, load_pair_graphs, load_pair_graphs_at, match_files, prepare_image, KeypointSource, ModelSource,
+};
+use crate::runtime::PairGraphs;
 use crate::runtime::{OrtOptimisation, RuntimeKind};
 use crate::train::holdout::write_png;
 use crate::train::scene::{ScenePair, SceneParams, TexturePool};
@@ -69,8 +72,9 @@ const FIRST_RUN: &str = "plan: optimise for this size (first run)";
 const BACKBONE: &str = "backbone x2 (dense maps)";
 const DESCRIBE: &str = "descriptors x2 (γ at the keypoints)";
 const MATCHER: &str = "matcher";
-const FULL: &str = "full graph (man match's match stage)";
-const END_TO_END: &str = "end to end (decode, detect, full graph, report)";
+const MATCH_STAGE: &str = "man match's match stage (descriptors x2, matcher)";
+const FULL: &str = "full graph (one ONNX graph, as exported)";
+const END_TO_END: &str = "end to end (decode, detect, match stage, report)";
 
 pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<PipelineReport> {
     options.runtimes.iter().try_for_each(|&r| crate::runtime::check_available(r))?;
@@ -94,7 +98,8 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
         options.threads,
     )?;
     // What the runtime-free stages need of the model: its input channels and limits.
-    let reference = load_model(source, GraphKind::Full, RuntimeKind::Tract, options.threads, None)?;
+    let reference = load_pair_graphs(source, RuntimeKind::Tract, options.threads, None)?;
+    let reference = reference.model();
     let (channels, limits) = (reference.layout.backbone.input_channels(), &reference.limits);
     let mut rows = Vec::new();
     for paths in &pairs {
@@ -125,10 +130,15 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
                 let model = load_model_at(source, graph, flavour.runtime, options.threads, None, flavour.ort)?;
                 Ok(model.with_tract_kernels(flavour.kernels))
             };
-            rows.push(row(PLAN, time(options.repeats, || load(GraphKind::Full).map(|_| ()))?));
-            let full = load(GraphKind::Full)?.into_full()?;
-            let full_time = time(options.repeats, || full.match_images(images, kp).map(|_| ()))?;
-            let first = full_time.first_ms - full_time.median_ms;
+            // What a `man match` process loads and plans: the descriptors and matcher graphs.
+            let load_pair = || -> Result<PairGraphs> {
+                let pair = load_pair_graphs_at(source, flavour.runtime, options.threads, None, flavour.ort)?;
+                Ok(pair.with_tract_kernels(flavour.kernels))
+            };
+            rows.push(row(PLAN, time(options.repeats, || load_pair().map(|_| ()))?));
+            let pair = load_pair()?;
+            let stage_time = time(options.repeats, || pair.match_images(images, kp).map(|_| ()))?;
+            let first = stage_time.first_ms - stage_time.median_ms;
             rows.push(row(FIRST_RUN, Timing { first_ms: first, median_ms: first, min_ms: first, max_ms: first }));
             let backbone = load(GraphKind::Backbone)?.into_backbone()?;
             rows.push(row(
@@ -148,10 +158,12 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
                 MATCHER,
                 time(options.repeats, || matcher.match_descriptors(kp, [&d0, &d1], sizes).map(|_| ()))?,
             ));
-            rows.push(row(FULL, full_time));
+            rows.push(row(MATCH_STAGE, stage_time));
+            let full = load(GraphKind::Full)?.into_full()?;
+            rows.push(row(FULL, time(options.repeats, || full.match_images(images, kp).map(|_| ()))?));
             rows.push(row(
                 END_TO_END,
-                time(options.repeats, || match_files(&full, paths, &keypoints, None).map(|_| ()))?,
+                time(options.repeats, || match_files(&pair, paths, &keypoints, None).map(|_| ()))?,
             ));
         }
     }
@@ -178,7 +190,7 @@ fn ratios(rows: &[StageRow]) -> Vec<super::Ratio> {
     images.dedup();
     let mut out = Vec::new();
     for [w, h] in images {
-        for stage in [PLAN, FIRST_RUN, BACKBONE, DESCRIBE, MATCHER, FULL, END_TO_END] {
+        for stage in [PLAN, FIRST_RUN, BACKBONE, DESCRIBE, MATCHER, MATCH_STAGE, FULL, END_TO_END] {
             for (a, b) in [("tract", "ort"), ("tract+faer", "ort"), ("tract+faer", "tract"), ("ort-ext", "ort")] {
                 if let Some((x, y)) = find([w, h], a, stage).zip(find([w, h], b, stage)) {
                     out.push(super::Ratio { name: format!("{w}x{h} {stage}: {a}/{b}"), value: x / y });

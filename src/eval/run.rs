@@ -16,8 +16,8 @@ use crate::geometry::metrics::EPIPOLAR_THRESHOLD;
 use crate::geometry::Mat3;
 use crate::graph::GraphKind;
 use crate::limits::Limits;
-use crate::pipeline::{load_model, prepare_pair, Given, KeypointSource, ModelSource, PreparedPair};
-use crate::runtime::{DescriptorGraph, FullGraph, Model, RuntimeKind};
+use crate::pipeline::{load_model, load_pair_graphs, prepare_pair, Given, KeypointSource, ModelSource, PreparedPair};
+use crate::runtime::{DescriptorGraph, Model, PairGraphs, RuntimeKind};
 
 /// Lowe's ratio for `nn-ratio`.
 pub const NN_RATIO: f32 = 0.8;
@@ -50,9 +50,11 @@ enum Matching {
     Files(PathBuf),
 }
 
-/// MAN's full graph, or nearest neighbours on the descriptors of the model's γ.
+/// MAN's graphs as `man match` runs them, or nearest neighbours on the descriptors of the
+/// model's γ.
+#[allow(clippy::large_enum_variant)] // one per evaluation, boxed in `Matching`
 enum ModelMatcher {
-    Man(FullGraph),
+    Man(PairGraphs),
     Nn(MatcherKind, DescriptorGraph),
 }
 
@@ -78,7 +80,7 @@ impl PairMatcher {
         let keypoints = keypoints.resolve(&source, runtime, threads)?;
         let load = |graph| load_model(source, graph, runtime, threads, threshold);
         let model = match kind {
-            MatcherKind::Man => ModelMatcher::Man(load(GraphKind::Full)?.into_full()?),
+            MatcherKind::Man => ModelMatcher::Man(load_pair_graphs(source, runtime, threads, threshold)?),
             nn => ModelMatcher::Nn(nn, load(GraphKind::Descriptors)?.into_descriptors()?),
         };
         let matching = Matching::Model { model: Box::new(model), keypoints, keypoints_from: None, resize };
@@ -89,7 +91,7 @@ impl PairMatcher {
     pub fn with_limits(mut self, limits: Limits) -> Self {
         if let Matching::Model { model, .. } = &mut self.matching {
             match model.as_mut() {
-                ModelMatcher::Man(graph) => graph.limits = limits,
+                ModelMatcher::Man(graphs) => graphs.set_limits(limits),
                 ModelMatcher::Nn(_, graph) => graph.limits = limits,
             }
         }
@@ -137,7 +139,7 @@ impl PairMatcher {
         let given = points.as_ref().map(|[p0, p1]| KeypointSource::Given([Given::Points(p0), Given::Points(p1)]));
         let keypoints = given.as_ref().unwrap_or(keypoints);
         let graph: &Model = match model {
-            ModelMatcher::Man(full) => full,
+            ModelMatcher::Man(graphs) => graphs.model(),
             ModelMatcher::Nn(_, describer) => describer,
         };
         let prepared = prepare_pair(images, graph.layout.backbone.input_channels(), keypoints, resize, &graph.limits)?;
@@ -145,7 +147,7 @@ impl PairMatcher {
         let [i0, i1] = [&prepared.resized[0].image, &prepared.resized[1].image];
         let kp = &prepared.model_keypoints;
         let matches = match model {
-            ModelMatcher::Man(full) => full.match_images([i0, i1], [&kp[0], &kp[1]])?.matches.pairs(),
+            ModelMatcher::Man(graphs) => graphs.match_images([i0, i1], [&kp[0], &kp[1]])?.matches.pairs(),
             ModelMatcher::Nn(kind, describer) => {
                 let d = describer.config.descriptor_dim;
                 let (d0, d1) = (describer.describe(i0, &kp[0])?, describer.describe(i1, &kp[1])?);

@@ -194,11 +194,16 @@ impl Model {
     /// With tract, builds plans with (the default, unless `MAN_TRACT_KERNELS=off`) or without
     /// our faer kernels; other runtimes are unaffected.
     pub fn with_tract_kernels(mut self, on: bool) -> Self {
+        self.set_tract_kernels(on);
+        self
+    }
+
+    /// `with_tract_kernels` in place.
+    pub fn set_tract_kernels(&mut self, on: bool) {
         #[allow(irrefutable_let_patterns)] // tract is the only backend without `--features ort`
         if let Backend::Tract(engine) = &mut self.engine {
             engine.set_kernels(on);
         }
-        self
     }
 
     /// Loads ONNX bytes into a runtime; `origin` names the source in errors.
@@ -260,6 +265,69 @@ impl FullGraph {
             keypoint_input(io::KEYPOINTS[1], keypoints[1]),
         ];
         self.collect(self.engine.run(inputs)?)
+    }
+}
+
+/// What `man match` runs on a pair: an exported full graph as it is, or (for a model the
+/// runtime builds the graphs of) γ's descriptors graph on each image and then the matcher
+/// graph: the same ops on the same values. Two graphs because tract types and declutters a
+/// graph with ALIKE's size-dependent padding anew for every image size, and in the full graph
+/// the whole matcher with it (its unrolled Sinkhorn is most of the nodes), where the matcher
+/// graph is typed once at load; and because the second image's descriptors then run in the
+/// memory the first's freed, which a fresh process would otherwise fault in twice.
+#[allow(clippy::large_enum_variant)] // one per process: its size does not matter
+pub enum PairGraphs {
+    Full(FullGraph),
+    Staged { describer: DescriptorGraph, matcher: MatcherGraph },
+}
+
+impl PairGraphs {
+    /// The model it runs (the matcher's, for two graphs).
+    pub fn model(&self) -> &Model {
+        match self {
+            Self::Full(full) => full,
+            Self::Staged { matcher, .. } => matcher,
+        }
+    }
+
+    /// With tract, plans with or without our kernels, for every graph it runs.
+    pub fn with_tract_kernels(mut self, on: bool) -> Self {
+        match &mut self {
+            Self::Full(full) => full.set_tract_kernels(on),
+            Self::Staged { describer, matcher } => {
+                describer.set_tract_kernels(on);
+                matcher.set_tract_kernels(on);
+            }
+        }
+        self
+    }
+
+    /// What one run may take, for every graph it runs.
+    pub fn set_limits(&mut self, limits: Limits) {
+        match self {
+            Self::Full(full) => full.limits = limits,
+            Self::Staged { describer, matcher } => {
+                describer.limits = limits;
+                matcher.limits = limits;
+            }
+        }
+    }
+
+    /// Images and keypoints → matches, each input checked under its name in the full graph.
+    pub fn match_images(&self, images: [&Image; 2], keypoints: [&[[f32; 2]]; 2]) -> Result<GraphOutputs> {
+        match self {
+            Self::Full(full) => full.match_images(images, keypoints),
+            Self::Staged { describer, matcher } => {
+                for i in 0..2 {
+                    images[i].validate(io::IMAGES[i])?;
+                    describer.limits.check_image(io::IMAGES[i], images[i].width, images[i].height)?;
+                    validate_keypoints(keypoints[i], io::KEYPOINTS[i])?;
+                }
+                let [d0, d1] = [0, 1].map(|i| describer.describe(images[i], keypoints[i]));
+                let sizes = images.map(|im| (im.width as f32, im.height as f32));
+                matcher.match_descriptors(keypoints, [&d0?, &d1?], sizes)
+            }
+        }
     }
 }
 
