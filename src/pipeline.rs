@@ -87,8 +87,10 @@ pub fn load_model_at(
     Model::from_bytes_at(&bytes, &format!("the model's {} graph", graph.name()), runtime, threads, level)
 }
 
-/// What `man match` runs on a pair (`PairGraphs` says why two graphs): an exported file's
-/// full graph, or the descriptors and matcher graphs of a model directory or the default.
+/// What `man match` runs on a pair: an exported file's full graph; for a model directory or
+/// the default, in tract the descriptors and matcher graphs (`PairGraphs` says why two), in
+/// onnxruntime the full graph, which it plans once for any size and runs faster than the two
+/// (`man bench --pipeline`: 181 against 219 ms at 640×480).
 pub fn load_pair_graphs(
     source: ModelSource,
     runtime: RuntimeKind,
@@ -107,12 +109,12 @@ pub fn load_pair_graphs_at(
     level: OrtOptimisation,
 ) -> Result<PairGraphs> {
     let load = |graph, threshold| load_model_at(source, graph, runtime, threads, threshold, level);
-    Ok(match source {
-        ModelSource::Onnx(_) => PairGraphs::Full(load(GraphKind::Full, threshold)?.into_full()?),
-        ModelSource::Default | ModelSource::Dir(_) => PairGraphs::Staged {
+    Ok(match (source, runtime) {
+        (ModelSource::Default | ModelSource::Dir(_), RuntimeKind::Tract) => PairGraphs::Staged {
             describer: load(GraphKind::Descriptors, None)?.into_descriptors()?,
             matcher: load(GraphKind::Matcher, threshold)?.into_matcher()?,
         },
+        _ => PairGraphs::Full(load(GraphKind::Full, threshold)?.into_full()?),
     })
 }
 

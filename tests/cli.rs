@@ -470,7 +470,7 @@ fn bench_pipeline_times_every_stage_for_every_runtime() {
             "backbone x2 (dense maps)",
             "descriptors x2 (γ at the keypoints)",
             "matcher",
-            "man match's match stage (descriptors x2, matcher)",
+            "man match's match stage",
             "full graph (one ONNX graph, as exported)",
             "end to end (decode, detect, match stage, report)",
         ] {

@@ -72,7 +72,7 @@ const FIRST_RUN: &str = "plan: optimise for this size (first run)";
 const BACKBONE: &str = "backbone x2 (dense maps)";
 const DESCRIBE: &str = "descriptors x2 (γ at the keypoints)";
 const MATCHER: &str = "matcher";
-const MATCH_STAGE: &str = "man match's match stage (descriptors x2, matcher)";
+const MATCH_STAGE: &str = "man match's match stage";
 const FULL: &str = "full graph (one ONNX graph, as exported)";
 const END_TO_END: &str = "end to end (decode, detect, match stage, report)";
 

@@ -268,13 +268,14 @@ impl FullGraph {
     }
 }
 
-/// What `man match` runs on a pair: an exported full graph as it is, or (for a model the
-/// runtime builds the graphs of) γ's descriptors graph on each image and then the matcher
-/// graph: the same ops on the same values. Two graphs because tract types and declutters a
-/// graph with ALIKE's size-dependent padding anew for every image size, and in the full graph
-/// the whole matcher with it (its unrolled Sinkhorn is most of the nodes), where the matcher
-/// graph is typed once at load; and because the second image's descriptors then run in the
-/// memory the first's freed, which a fresh process would otherwise fault in twice.
+/// What `man match` runs on a pair: a full graph, or γ's descriptors graph on each image and
+/// then the matcher graph, the same ops on the same values (what tract runs of a model it
+/// builds the graphs of; `pipeline::load_pair_graphs` chooses). Two graphs because tract
+/// types and declutters a graph with ALIKE's size-dependent padding anew for every image
+/// size, and in the full graph the whole matcher with it (its unrolled Sinkhorn is most of the
+/// nodes), where the matcher graph is typed once at load; and because the second image's
+/// descriptors then run in the memory the first's freed, which a fresh process would
+/// otherwise fault in twice.
 #[allow(clippy::large_enum_variant)] // one per process: its size does not matter
 pub enum PairGraphs {
     Full(FullGraph),
