@@ -474,7 +474,7 @@ fn tract_kernels_on_and_off_agree() {
                 times.iter().filter(|t| t.op == op).count()
             };
             for op in
-                ["FaerBatchedMatMul", "FaerPointwise", "RowBroadcastAdd", "SinkhornSweep", "ShiftedExp", "ColumnArgMax"]
+                ["FaerBatchedMatMul", "FaerPointwise", "RowBroadcast", "SinkhornSweep", "ShiftedExp", "ColumnArgMax"]
             {
                 assert!(ops(&on, op) > 0, "{preset}: {op} did not run");
                 assert_eq!(ops(&off, op), 0, "{preset}: {op} ran though switched off");

@@ -11,6 +11,13 @@ pub fn add(out: &mut [f32], x: &[f32], y: &[f32]) {
     }
 }
 
+/// out = x · y, element by element (over the shortest of the three).
+pub fn mul(out: &mut [f32], x: &[f32], y: &[f32]) {
+    for ((o, a), b) in out.iter_mut().zip(x).zip(y) {
+        *o = a * b;
+    }
+}
+
 /// One input row of a max pooling whose windows of `k` tile the row: each output takes the
 /// larger of itself and its window's values, by tract's comparison (`out < v`), so NaN inputs
 /// are passed over as in tract.
@@ -448,10 +455,12 @@ mod tests {
     }
 
     #[test]
-    fn add_sums_element_by_element() {
+    fn add_and_mul_go_element_by_element() {
         let (x, y) = ([1.0, 2.0, 3.5], [0.5, -2.0, 4.0]);
         let mut out = [0.0; 3];
         add(&mut out, &x, &y);
         assert_eq!(out, [1.5, 0.0, 7.5]);
+        mul(&mut out, &x, &y);
+        assert_eq!(out, [0.5, -4.0, 14.0]);
     }
 }

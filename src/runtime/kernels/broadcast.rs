@@ -1,24 +1,34 @@
-//! `RowBroadcastAdd`: x + y where y holds whole rows broadcast over some of x's leading axes,
-//! e.g. [A, M, N] + [A, 1, N] (the Sinkhorn's z + v, once per block and at the end). tract's
-//! Add takes a generic, single-threaded path for these when an axis that is not broadcast
-//! (the arms) comes before the one that is; here each output row is one vectorisable loop and
-//! the rows are split over tract's pool. Broadcasts along the last axis (a column, [A, M, 1])
-//! stay tract's: it has a fast kernel for them.
+//! `RowBroadcast`: x + y or x · y where y holds whole rows broadcast over some of x's leading
+//! axes, e.g. [A, M, N] + [A, 1, N] (the Sinkhorn's z + v, once per block and at the end) or
+//! [1, C, H, W] · [1, 1, H, W] (ALIKE's dense map times the reciprocal of its per-pixel norm).
+//! tract takes a generic, single-threaded path for these when an axis that is not broadcast
+//! comes before the one that is (about 4 ns an element for the ALIKE product); here each
+//! output row is one vectorisable loop and the rows are split over tract's pool. Broadcasts
+//! along the last axis (a column, [A, M, 1]) stay tract's: it has a fast kernel for them.
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
-use tract_onnx::tract_core::ops::math::Add;
+use tract_onnx::tract_core::ops::math::{Add, Mul};
 
 use super::for_each_task;
 
 /// Rows per task: enough work per task (at N of a few hundred) to outweigh handing it out.
 const ROWS_PER_TASK: usize = 16;
 
-/// x + y, f32, y broadcast over x by whole rows; `row_first`: y is the first input.
+/// x + y or x · y, f32, y broadcast over x by whole rows; `row_first`: y is the first input.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
-pub struct RowBroadcastAdd {
+pub struct RowBroadcast {
+    op: Arithmetic,
     row_first: bool,
+}
+
+/// The elementwise operations taken (both commutative, so the order of the inputs does not
+/// change the numbers).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+enum Arithmetic {
+    Add,
+    Mul,
 }
 
 pub fn rule(
@@ -28,7 +38,12 @@ pub fn rule(
     _: &str,
     op: &TypedBinOp,
 ) -> TractResult<Option<TypedModelPatch>> {
-    if !op.0.is::<Add>() || op.1.is_some() {
+    let arithmetic = match &op.0 {
+        o if o.is::<Add>() => Arithmetic::Add,
+        o if o.is::<Mul>() => Arithmetic::Mul,
+        _ => return Ok(None),
+    };
+    if op.1.is_some() {
         return Ok(None);
     }
     let facts = model.node_input_facts(node.id)?;
@@ -42,7 +57,8 @@ pub fn rule(
     }) else {
         return Ok(None);
     };
-    Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, RowBroadcastAdd { row_first })?))
+    let kernel = RowBroadcast { op: arithmetic, row_first };
+    Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?))
 }
 
 /// Whether `row` broadcasts over `full` by whole rows: the same rank and last axis (longer
@@ -57,8 +73,8 @@ fn is_row_broadcast(full: &[usize], row: &[usize]) -> bool {
         && full.iter().zip(row).any(|(&f, &r)| r != f)
 }
 
-impl RowBroadcastAdd {
-    fn add(&self, x: &Tensor, y: &Tensor) -> TractResult<Tensor> {
+impl RowBroadcast {
+    fn apply(&self, x: &Tensor, y: &Tensor) -> TractResult<Tensor> {
         let (x, y) = if self.row_first { (y, x) } else { (x, y) };
         let (shape, row_shape) = (x.shape(), y.shape());
         let n = shape[shape.len() - 1];
@@ -75,7 +91,10 @@ impl RowBroadcastAdd {
                     let row = index * ROWS_PER_TASK + r;
                     let offset = offsets.of(row);
                     let (x_row, y_row) = (&xs[row * n..(row + 1) * n], &ys[offset..offset + n]);
-                    man_simd::add(out_row, x_row, y_row);
+                    match self.op {
+                        Arithmetic::Add => man_simd::add(out_row, x_row, y_row),
+                        Arithmetic::Mul => man_simd::mul(out_row, x_row, y_row),
+                    }
                 }
             };
             for_each_task(out.chunks_mut(n * ROWS_PER_TASK).enumerate(), task);
@@ -112,17 +131,17 @@ impl RowOffsets {
     }
 }
 
-named_op!(RowBroadcastAdd, "RowBroadcastAdd");
+named_op!(RowBroadcast, "RowBroadcast");
 
-impl EvalOp for RowBroadcastAdd {
+impl EvalOp for RowBroadcast {
     not_out_of_plan!();
 
     fn eval(&self, _: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        Ok(tvec!(self.add(&inputs[0], &inputs[1])?.into_tvalue()))
+        Ok(tvec!(self.apply(&inputs[0], &inputs[1])?.into_tvalue()))
     }
 }
 
-impl TypedOp for RowBroadcastAdd {
+impl TypedOp for RowBroadcast {
     as_op!();
 
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
@@ -134,11 +153,11 @@ impl TypedOp for RowBroadcastAdd {
 mod tests {
     use super::*;
 
-    /// The sum against its definition, for rows broadcast over the middle axis (the
-    /// Sinkhorn's), over the first, over both, and as either input; forms tract does well
-    /// itself (columns, equal shapes) or that are not row broadcasts are left to it.
+    /// The sum and the product against their definitions, for rows broadcast over the middle
+    /// axis (the Sinkhorn's), over the first, over both, and as either input; forms tract does
+    /// well itself (columns, equal shapes) or that are not row broadcasts are left to it.
     #[test]
-    fn row_broadcast_add_is_the_sum() {
+    fn row_broadcast_is_the_sum_or_the_product() {
         let value = |i: usize, seed: usize| ((i * 7919 + seed * 104_729) % 1009) as f32 / 1009.0;
         let cases: [(&[usize], &[usize]); 4] =
             [(&[3, 37, 53], &[3, 1, 53]), (&[3, 37, 53], &[1, 37, 53]), (&[2, 5, 7], &[1, 1, 7]), (&[40, 3], &[1, 3])];
@@ -146,10 +165,11 @@ mod tests {
             let x: Vec<f32> = (0..full.iter().product()).map(|i| value(i, 1)).collect();
             let y: Vec<f32> = (0..row.iter().product()).map(|i| value(i, 2)).collect();
             let (xt, yt) = (Tensor::from_shape(full, &x).unwrap(), Tensor::from_shape(row, &y).unwrap());
-            for row_first in [false, true] {
+            for (row_first, op) in [false, true].into_iter().flat_map(|r| [(r, Arithmetic::Add), (r, Arithmetic::Mul)])
+            {
                 assert!(is_row_broadcast(full, row), "{full:?} + {row:?}");
-                let kernel = RowBroadcastAdd { row_first };
-                let out = if row_first { kernel.add(&yt, &xt) } else { kernel.add(&xt, &yt) }.unwrap();
+                let kernel = RowBroadcast { op, row_first };
+                let out = if row_first { kernel.apply(&yt, &xt) } else { kernel.apply(&xt, &yt) }.unwrap();
                 assert_eq!(out.shape(), full);
                 let out = out.try_as_plain_ram().unwrap();
                 let out = out.as_slice::<f32>().unwrap();
@@ -161,7 +181,11 @@ mod tests {
                         let at = i / strides[axis] as usize % full[axis];
                         j = j * row[axis] + if row[axis] == 1 { 0 } else { at };
                     }
-                    assert_eq!(got, x[i] + y[j], "{full:?} + {row:?} at {i}");
+                    let want = match op {
+                        Arithmetic::Add => x[i] + y[j],
+                        Arithmetic::Mul => x[i] * y[j],
+                    };
+                    assert_eq!(got, want, "{full:?} {op:?} {row:?} at {i}");
                 }
             }
         }

@@ -12,7 +12,8 @@
 //!   one pass over K.
 //! - `shifted_exp::ShiftedExp`: exp(z + v − rowmax) and its row sums in one pass (the
 //!   Sinkhorn's block start).
-//! - `broadcast::RowBroadcastAdd`: sums with rows broadcast over leading axes (the Sinkhorn's).
+//! - `broadcast::RowBroadcast`: sums and products with rows broadcast over leading axes (the
+//!   Sinkhorn's z + v, ALIKE's normalisation).
 //! - `argmax::ColumnArgMax`: ArgMax over an axis that is not the last, rows read in order.
 //! - `conv::Conv2d`: the backbones' k×k convolutions, computed directly (four output channels
 //!   at a time in registers).
@@ -57,7 +58,7 @@ use tract_onnx::tract_core::ops::nn::{Reduce, Softmax};
 
 pub use argmax::ColumnArgMax;
 pub use attention::Attention;
-pub use broadcast::RowBroadcastAdd;
+pub use broadcast::RowBroadcast;
 pub use conv::Conv2d;
 pub use gather::GatherPixels;
 pub use matmul::BatchedMatMul;
@@ -85,7 +86,7 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
         .with_rule_for::<EinSum>("faer-pointwise", pointwise::rule)
         .with_rule_for::<Conv>("faer-conv", conv::rule)
         .with_rule_for::<MaxPool>("max-pool", pool::rule)
-        .with_rule_for::<TypedBinOp>("row-broadcast-add", broadcast::rule)
+        .with_rule_for::<TypedBinOp>("row-broadcast", broadcast::rule)
         .with_rule_for::<Reduce>("column-argmax", argmax::rule)
         .with_rule_for::<Gather>("gather-pixels", gather::rule)
         .rewrite(&(), model)
