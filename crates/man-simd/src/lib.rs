@@ -18,6 +18,38 @@ pub fn mul(out: &mut [f32], x: &[f32], y: &[f32]) {
     }
 }
 
+/// out += a · x, element by element (over the shorter of the two): a multiply, then an add, as
+/// tract's resampling adds each tap.
+pub fn axpy(out: &mut [f32], a: f32, x: &[f32]) {
+    for (o, v) in out.iter_mut().zip(x) {
+        *o += a * v;
+    }
+}
+
+/// One row resampled along itself: out[i] = Σ_k weights[i·w + k] · row[indices[i·w + k]] for
+/// w = `window`, the taps added in order from zero, skipping zero weights (tract's resampling,
+/// term for term); 0 where `extrapolated[i]`.
+pub fn resample_row(
+    out: &mut [f32],
+    row: &[f32],
+    window: usize,
+    indices: &[usize],
+    weights: &[f32],
+    extrapolated: &[bool],
+) {
+    for (i, o) in out.iter_mut().enumerate() {
+        let mut sum = 0.0;
+        if !extrapolated[i] {
+            for (&at, &w) in indices[i * window..][..window].iter().zip(&weights[i * window..][..window]) {
+                if w != 0.0 {
+                    sum += w * row[at];
+                }
+            }
+        }
+        *o = sum;
+    }
+}
+
 /// One input row of a max pooling whose windows of `k` tile the row: each output takes the
 /// larger of itself and its window's values, by tract's comparison (`out < v`), so NaN inputs
 /// are passed over as in tract.
@@ -445,6 +477,16 @@ mod tests {
         }
         assert_eq!(argmax, [1, 0, 1, 0]);
         assert_eq!(best, [3.0, 5.0, 2.0, -1.0]);
+    }
+
+    #[test]
+    fn resampling_adds_the_weighted_taps() {
+        let mut out = [1.0; 3];
+        axpy(&mut out, 2.0, &[1.0, -1.0, 0.5]);
+        assert_eq!(out, [3.0, -1.0, 2.0]);
+        let row = [10.0, 20.0, 30.0];
+        resample_row(&mut out, &row, 2, &[0, 1, 1, 2, 2, 2], &[0.5, 0.5, 0.25, 0.75, 1.0, 0.0], &[false, false, true]);
+        assert_eq!(out, [15.0, 27.5, 0.0]);
     }
 
     #[test]

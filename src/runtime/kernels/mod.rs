@@ -19,6 +19,7 @@
 //!   at a time in registers).
 //! - `gather::GatherPixels`: a Gather over a map's pixels, read where the map lies (no copy
 //!   to reshape it first).
+//! - `resize::Resize2d`: Resize of a map's height and width, plane by plane over the pool.
 //! - `pool::MaxPool2d`: max pooling by windows that tile the image, planes over the pool.
 //! - `pointwise::Pointwise`: products with constant weights (1×1 convolutions, linear
 //!   layers), the run-time operand read in place.
@@ -44,6 +45,7 @@ mod gather;
 mod matmul;
 mod pointwise;
 mod pool;
+mod resize;
 mod shifted_exp;
 mod sinkhorn;
 
@@ -54,6 +56,7 @@ use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cnn::{Conv, MaxPool};
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
+use tract_onnx::tract_core::ops::nn::resize::Resize;
 use tract_onnx::tract_core::ops::nn::{Reduce, Softmax};
 
 pub use argmax::ColumnArgMax;
@@ -64,6 +67,7 @@ pub use gather::GatherPixels;
 pub use matmul::BatchedMatMul;
 pub use pointwise::Pointwise;
 pub use pool::MaxPool2d;
+pub use resize::Resize2d;
 pub use shifted_exp::ShiftedExp;
 pub use sinkhorn::SinkhornSweep;
 
@@ -89,6 +93,7 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
         .with_rule_for::<TypedBinOp>("row-broadcast", broadcast::rule)
         .with_rule_for::<Reduce>("column-argmax", argmax::rule)
         .with_rule_for::<Gather>("gather-pixels", gather::rule)
+        .with_rule_for::<Resize>("resize-2d", resize::rule)
         .rewrite(&(), model)
 }
 
