@@ -175,7 +175,8 @@ impl KeypointSource<'_> {
     }
 }
 
-/// Timings of one pair, in milliseconds.
+/// Timings of one pair, in milliseconds. The two images are loaded and their keypoints found
+/// at the same time, so `load_ms` and `keypoints_ms` are the slower image's.
 #[derive(Clone, Copy, Debug, Default, Serialize)]
 pub struct Timings {
     pub load_ms: f64,
@@ -289,7 +290,7 @@ pub fn prepare_image(
 }
 
 /// Loads (in `channels`: 1 gray, 3 RGB), checks and resizes two images and gets their
-/// keypoints.
+/// keypoints, one image on another thread (the detectors run on one core each).
 pub fn prepare_pair(
     images: [&Path; 2],
     channels: usize,
@@ -302,9 +303,16 @@ pub fn prepare_pair(
         _ => [None, None],
     };
     let prepare = |i: usize| prepare_image(images[i], given[i], channels, keypoints, resize, limits);
-    let [a, b] = [prepare(0)?, prepare(1)?];
-    let timings =
-        Timings { load_ms: a.load_ms + b.load_ms, keypoints_ms: a.keypoints_ms + b.keypoints_ms, match_ms: 0.0 };
+    let (a, b) = std::thread::scope(|scope| {
+        let second = scope.spawn(|| prepare(1));
+        (prepare(0), second.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)))
+    });
+    let [a, b] = [a?, b?];
+    let timings = Timings {
+        load_ms: a.load_ms.max(b.load_ms),
+        keypoints_ms: a.keypoints_ms.max(b.keypoints_ms),
+        match_ms: 0.0,
+    };
     Ok(PreparedPair {
         originals: [a.original, b.original],
         resized: [a.resized, b.resized],
