@@ -308,11 +308,8 @@ pub fn prepare_pair(
         (prepare(0), second.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)))
     });
     let [a, b] = [a?, b?];
-    let timings = Timings {
-        load_ms: a.load_ms.max(b.load_ms),
-        keypoints_ms: a.keypoints_ms.max(b.keypoints_ms),
-        match_ms: 0.0,
-    };
+    let timings =
+        Timings { load_ms: a.load_ms.max(b.load_ms), keypoints_ms: a.keypoints_ms.max(b.keypoints_ms), match_ms: 0.0 };
     Ok(PreparedPair {
         originals: [a.original, b.original],
         resized: [a.resized, b.resized],
