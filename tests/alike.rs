@@ -75,6 +75,14 @@ fn alike_backbone_matches_an_independent_numpy_implementation() {
             eprintln!("alike-{variant} {w}x{h} eager: max |Δ dense| {dd:.2e}, max |Δ score| {ds:.2e}");
             assert!(dd <= 1e-4 && ds <= 1e-4, "alike-{variant} {w}x{h} eager: {dd}, {ds}");
             for (runtime, model) in &runtimes {
+                if *runtime == RuntimeKind::Tract {
+                    // The head's 1×1 convolution is one product (tract's declutter would split
+                    // it over the concatenated parts and the two output slices).
+                    let times = model.profile_dense(&image).unwrap();
+                    let head: Vec<_> = times.iter().filter(|t| t.node.contains("convhead")).collect();
+                    assert!(head.iter().all(|t| !t.node.contains("split")), "alike-{variant}: the head was split");
+                    assert!(head.iter().any(|t| t.op == "FaerPointwise"), "alike-{variant}: the head is not ours");
+                }
                 let maps = model.dense(&image).unwrap();
                 assert_eq!(maps.shape, vec![1, weights.config.descriptor_dim, h, w]);
                 let (dd, ds) =

@@ -105,7 +105,15 @@ impl TractEngine {
                     let fact = InferenceFact::dt_shape(f32::datum_type(), &input.shape);
                     model = model.with_input_fact(index, fact).map_err(tract_err("setting an input's shape"))?;
                 }
-                model.into_typed().and_then(|m| m.into_decluttered())
+                model
+                    .into_typed()
+                    .and_then(|mut m| {
+                        if self.kernels {
+                            super::kernels::rewrite_before_declutter(&mut m)?;
+                        }
+                        Ok(m)
+                    })
+                    .and_then(|m| m.into_decluttered())
             }
         };
         let options = RunOptions {

@@ -97,6 +97,12 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
         .rewrite(&(), model)
 }
 
+/// What our kernels take before tract's declutter, in plans built per input shape: 1×1
+/// convolutions, which declutter would otherwise split (`pointwise::conv_rule`).
+pub fn rewrite_before_declutter(model: &mut TypedModel) -> TractResult<()> {
+    Rewriter::<()>::default().with_rule_for::<Conv>("pointwise-conv", pointwise::conv_rule).rewrite(&(), model)
+}
+
 /// The input facts of an EinSum that is a plain f32 product of two f32 operands (what both
 /// product kernels take), or None.
 fn f32_product_facts<'m>(

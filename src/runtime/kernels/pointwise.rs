@@ -12,8 +12,10 @@
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
+use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::math::Add;
+use tract_onnx::tract_core::ops::nn::DataFormat;
 
 use super::{on_tract_pool, sole_consumer};
 
@@ -59,6 +61,58 @@ pub fn rule(
     let fused = patch.wire_node(format!("{}.biased", node.name), kernel, &taps)?;
     patch.shunt_outside(model, OutletId::new(add.id, 0), fused[0])?;
     Ok(Some(patch))
+}
+
+/// A 1×1 convolution (stride 1, unpadded, one group, NCHW, f32, with its bias) as the
+/// channel-major product it is, taken before tract's declutter: declutter turns it into an
+/// EinSum and, when its input is a Concat or its output is sliced (ALIKE's dense head: four
+/// parts in, the descriptors and the score out), splits it into a product per part and
+/// slice and adds them up (8 products and their sums written at full resolution instead of
+/// one). Plans built per shape only (the shapes must be concrete).
+pub fn conv_rule(
+    _: &(),
+    model: &TypedModel,
+    node: &TypedNode,
+    _: &str,
+    op: &Conv,
+) -> TractResult<Option<TypedModelPatch>> {
+    let spec = &op.pool_spec;
+    let plain = op.q_params.is_none()
+        && op.group == 1
+        && op.kernel_fmt == KernelFormat::OIHW
+        && spec.data_format == DataFormat::NCHW
+        && spec.rank() == 2
+        && spec.kernel_shape.iter().all(|&k| k == 1)
+        && spec.strides().iter().all(|&s| s == 1)
+        && node.inputs.len() == 3;
+    if !plain {
+        return Ok(None);
+    }
+    let facts = model.node_input_facts(node.id)?;
+    let concrete = |i: usize| facts[i].shape.as_concrete().map(|s| s.to_vec());
+    let (Some(input), Some(filters), Some(bias)) = (concrete(0), concrete(1), concrete(2)) else { return Ok(None) };
+    let output = model.outlet_fact(OutletId::new(node.id, 0))?.shape.as_concrete().map(|s| s.to_vec());
+    let bias_len: usize = bias.iter().product();
+    let fits = facts.iter().all(|f| f.datum_type == f32::datum_type())
+        && facts[1].konst.is_some()
+        && input.len() == 4
+        && filters.len() == 4
+        && filters[1] == input[1]
+        && (bias_len == 1 || bias_len == filters[0])
+        && output.as_deref() == Some(&[input[0], filters[0], input[2], input[3]][..]);
+    if !fits {
+        return Ok(None);
+    }
+    let s = input[2] * input[3];
+    let kernel = Pointwise {
+        sizes: [s, input[1], filters[0]],
+        input_strides: [1, s as isize],
+        output_strides: [1, s as isize],
+        transposed: false,
+        output_shape: output.expect("checked").into(),
+        biased: true,
+    };
+    Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?))
 }
 
 /// The Add that alone reads the product and adds a constant bias along o to it (of O values
