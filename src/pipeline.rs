@@ -33,7 +33,8 @@ pub enum ModelSource<'a> {
 }
 
 /// Loads one graph of a model source into a runtime (`man match` uses the descriptors and
-/// matcher graphs, or an exported full graph; the nearest-neighbour baselines the backbone), with the model's match threshold or `threshold`.
+/// matcher graphs, or an exported full graph; the nearest-neighbour baselines the
+/// descriptors), with the model's match threshold or `threshold`.
 pub fn load_model(
     source: ModelSource,
     graph: GraphKind,

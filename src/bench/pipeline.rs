@@ -10,10 +10,9 @@ use super::{time, Timing};
 use crate::error::{Error, Result};
 use crate::graph::GraphKind;
 use crate::pipeline::{
-    load_model_at, load_pair_graphs, load_pair_graphs_at, match_files, prepare_image, KeypointSource, ModelSource,
+    load_model, load_model_at, load_pair_graphs_at, match_files, prepare_image, KeypointSource, ModelSource,
 };
-use crate::runtime::PairGraphs;
-use crate::runtime::{OrtOptimisation, RuntimeKind};
+use crate::runtime::{OrtOptimisation, PairGraphs, RuntimeKind};
 use crate::train::holdout::write_png;
 use crate::train::scene::{ScenePair, SceneParams, TexturePool};
 use crate::vision::detect::Detector;
@@ -97,9 +96,9 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
         RuntimeKind::Tract,
         options.threads,
     )?;
-    // What the runtime-free stages need of the model: its input channels and limits.
-    let reference = load_pair_graphs(source, RuntimeKind::Tract, options.threads, None)?;
-    let reference = reference.model();
+    // What the runtime-free stages need of the model: its input channels and limits (from the
+    // descriptors graph, the cheapest to load).
+    let reference = load_model(source, GraphKind::Descriptors, RuntimeKind::Tract, options.threads, None)?;
     let (channels, limits) = (reference.layout.backbone.input_channels(), &reference.limits);
     let mut rows = Vec::new();
     for paths in &pairs {

@@ -319,14 +319,11 @@ impl PairGraphs {
         match self {
             Self::Full(full) => full.match_images(images, keypoints),
             Self::Staged { describer, matcher } => {
-                for i in 0..2 {
-                    images[i].validate(io::IMAGES[i])?;
-                    describer.limits.check_image(io::IMAGES[i], images[i].width, images[i].height)?;
-                    validate_keypoints(keypoints[i], io::KEYPOINTS[i])?;
-                }
-                let [d0, d1] = [0, 1].map(|i| describer.describe(images[i], keypoints[i]));
+                let describe =
+                    |i: usize| describer.describe_as(images[i], keypoints[i], [io::IMAGES[i], io::KEYPOINTS[i]]);
+                let (d0, d1) = (describe(0)?, describe(1)?);
                 let sizes = images.map(|im| (im.width as f32, im.height as f32));
-                matcher.match_descriptors(keypoints, [&d0?, &d1?], sizes)
+                matcher.match_descriptors(keypoints, [&d0, &d1], sizes)
             }
         }
     }
@@ -422,7 +419,13 @@ impl BackboneGraph {
 impl DescriptorGraph {
     /// γ's descriptors [K·D] row-major at the keypoints, sampled as SPEC §2 says.
     pub fn describe(&self, image: &Image, keypoints: &[[f32; 2]]) -> Result<Vec<f32>> {
-        let Some(inputs) = self.inputs(image, keypoints)? else { return Ok(Vec::new()) };
+        self.describe_as(image, keypoints, [io::IMAGE, io::KEYPOINT_SET])
+    }
+
+    /// As `describe`, a bad input named as `names` ([image, keypoints]) say: what a graph
+    /// that runs this one for its own inputs calls them.
+    fn describe_as(&self, image: &Image, keypoints: &[[f32; 2]], names: [&str; 2]) -> Result<Vec<f32>> {
+        let Some(inputs) = self.inputs(image, keypoints, names)? else { return Ok(Vec::new()) };
         match self.engine.run(inputs)?.remove(io::DESCRIPTOR_SET) {
             Some(Output::F32(_, values)) => Ok(values),
             _ => Err(Error::runtime("", format!("the descriptors graph gave no f32 `{}` output", io::DESCRIPTOR_SET))),
@@ -431,17 +434,17 @@ impl DescriptorGraph {
 
     /// Per-node times of one run of `describe` (tract only; empty without keypoints).
     pub fn profile_at(&self, image: &Image, keypoints: &[[f32; 2]]) -> Result<Vec<NodeTime>> {
-        match self.inputs(image, keypoints)? {
+        match self.inputs(image, keypoints, [io::IMAGE, io::KEYPOINT_SET])? {
             Some(inputs) => self.engine.profile(inputs),
             None => Ok(Vec::new()),
         }
     }
 
-    /// The checked inputs, or None without keypoints.
-    fn inputs(&self, image: &Image, keypoints: &[[f32; 2]]) -> Result<Option<Vec<Input>>> {
-        image.validate(io::IMAGE)?;
-        self.limits.check_image(io::IMAGE, image.width, image.height)?;
-        validate_keypoints(keypoints, io::KEYPOINT_SET)?;
+    /// The checked inputs, or None without keypoints; a bad one named as `names` say.
+    fn inputs(&self, image: &Image, keypoints: &[[f32; 2]], names: [&str; 2]) -> Result<Option<Vec<Input>>> {
+        image.validate(names[0])?;
+        self.limits.check_image(names[0], image.width, image.height)?;
+        validate_keypoints(keypoints, names[1])?;
         self.check_run(&[(image.width, image.height)], keypoints.len(), 0)?;
         if keypoints.is_empty() {
             return Ok(None);

@@ -32,33 +32,11 @@ pub struct Conv2d {
 }
 
 pub fn rule(_: &(), model: &TypedModel, node: &TypedNode, _: &str, op: &Conv) -> TractResult<Option<TypedModelPatch>> {
-    let spec = &op.pool_spec;
-    let plain = op.q_params.is_none()
-        && op.group == 1
-        && op.kernel_fmt == KernelFormat::OIHW
-        && spec.data_format == DataFormat::NCHW
-        && spec.rank() == 2
-        && spec.strides().iter().all(|&s| s == 1)
-        && spec.dilations().iter().all(|&d| d == 1)
-        && spec.kernel_shape.iter().product::<usize>() > 1
-        && node.inputs.len() == 3;
-    if !plain {
+    let Some(PlainConv { input, filters }) = PlainConv::of(model, node, op)? else { return Ok(None) };
+    if filters[2] * filters[3] == 1 {
         return Ok(None);
     }
-    let facts = model.node_input_facts(node.id)?;
-    if facts.iter().any(|f| f.datum_type != f32::datum_type()) {
-        return Ok(None);
-    }
-    let (Some(input), Some(filters), Some(bias)) =
-        (facts[0].shape.as_concrete(), facts[1].shape.as_concrete(), facts[2].shape.as_concrete())
-    else {
-        return Ok(None);
-    };
-    let bias_len: usize = bias.iter().product();
-    if input.len() != 4 || filters.len() != 4 || filters[1] != input[1] || (bias_len != 1 && bias_len != filters[0]) {
-        return Ok(None);
-    }
-    let padding = spec.computed_padding(&input[2..]);
+    let padding = op.pool_spec.computed_padding(&input[2..]);
     let kernel = Conv2d {
         kernel: [filters[2], filters[3]],
         padding: [padding[0].pad_before, padding[0].pad_after, padding[1].pad_before, padding[1].pad_after],
@@ -67,6 +45,40 @@ pub fn rule(_: &(), model: &TypedModel, node: &TypedNode, _: &str, op: &Conv) ->
         return Ok(None);
     }
     Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?))
+}
+
+/// The concrete shapes of a convolution our kernels can take: f32, one group, NCHW input,
+/// OIHW filters, stride 1, no dilation, and a bias of C_out values or one (this kernel's k×k
+/// ones, and `pointwise::conv_rule`'s 1×1 ones).
+pub(super) struct PlainConv {
+    pub input: [usize; 4],
+    pub filters: [usize; 4],
+}
+
+impl PlainConv {
+    pub fn of(model: &TypedModel, node: &TypedNode, op: &Conv) -> TractResult<Option<Self>> {
+        let spec = &op.pool_spec;
+        let plain = op.q_params.is_none()
+            && op.group == 1
+            && op.kernel_fmt == KernelFormat::OIHW
+            && spec.data_format == DataFormat::NCHW
+            && spec.rank() == 2
+            && spec.strides().iter().all(|&s| s == 1)
+            && spec.dilations().iter().all(|&d| d == 1)
+            && node.inputs.len() == 3;
+        let facts = model.node_input_facts(node.id)?;
+        if !plain || facts.iter().any(|f| f.datum_type != f32::datum_type()) {
+            return Ok(None);
+        }
+        let shape = |i: usize| facts[i].shape.as_concrete().map(|s| s.to_vec());
+        let (Some(input), Some(filters), Some(bias)) = (shape(0), shape(1), shape(2)) else { return Ok(None) };
+        let (Ok(input), Ok(filters)) = (<[usize; 4]>::try_from(input), <[usize; 4]>::try_from(filters)) else {
+            return Ok(None);
+        };
+        let bias_len: usize = bias.iter().product();
+        let fits = filters[1] == input[1] && (bias_len == 1 || bias_len == filters[0]);
+        Ok(fits.then_some(Self { input, filters }))
+    }
 }
 
 impl Conv2d {

@@ -12,11 +12,11 @@
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
-use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
+use tract_onnx::tract_core::ops::cnn::Conv;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::math::Add;
-use tract_onnx::tract_core::ops::nn::DataFormat;
 
+use super::conv::PlainConv;
 use super::{on_tract_pool, sole_consumer};
 
 /// Per batch element b: `Y_b [s, o] = X_b [s, k] · Wᵀ`, the matrices read with their strides
@@ -76,40 +76,20 @@ pub fn conv_rule(
     _: &str,
     op: &Conv,
 ) -> TractResult<Option<TypedModelPatch>> {
-    let spec = &op.pool_spec;
-    let plain = op.q_params.is_none()
-        && op.group == 1
-        && op.kernel_fmt == KernelFormat::OIHW
-        && spec.data_format == DataFormat::NCHW
-        && spec.rank() == 2
-        && spec.kernel_shape.iter().all(|&k| k == 1)
-        && spec.strides().iter().all(|&s| s == 1)
-        && node.inputs.len() == 3;
-    if !plain {
+    let Some(PlainConv { input, filters }) = PlainConv::of(model, node, op)? else { return Ok(None) };
+    let [n, c_in, h, w] = input;
+    let output = [n, filters[0], h, w];
+    let unpadded = model.outlet_fact(OutletId::new(node.id, 0))?.shape.as_concrete() == Some(&output[..]);
+    if filters[2] * filters[3] != 1 || !unpadded || model.outlet_fact(node.inputs[1])?.konst.is_none() {
         return Ok(None);
     }
-    let facts = model.node_input_facts(node.id)?;
-    let concrete = |i: usize| facts[i].shape.as_concrete().map(|s| s.to_vec());
-    let (Some(input), Some(filters), Some(bias)) = (concrete(0), concrete(1), concrete(2)) else { return Ok(None) };
-    let output = model.outlet_fact(OutletId::new(node.id, 0))?.shape.as_concrete().map(|s| s.to_vec());
-    let bias_len: usize = bias.iter().product();
-    let fits = facts.iter().all(|f| f.datum_type == f32::datum_type())
-        && facts[1].konst.is_some()
-        && input.len() == 4
-        && filters.len() == 4
-        && filters[1] == input[1]
-        && (bias_len == 1 || bias_len == filters[0])
-        && output.as_deref() == Some(&[input[0], filters[0], input[2], input[3]][..]);
-    if !fits {
-        return Ok(None);
-    }
-    let s = input[2] * input[3];
+    let s = h * w;
     let kernel = Pointwise {
-        sizes: [s, input[1], filters[0]],
+        sizes: [s, c_in, filters[0]],
         input_strides: [1, s as isize],
         output_strides: [1, s as isize],
         transposed: false,
-        output_shape: output.expect("checked").into(),
+        output_shape: output.into(),
         biased: true,
     };
     Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?))
