@@ -4,6 +4,10 @@
 //! assertions for the test suite, where these loops are not vectorised and every unaligned
 //! load carries a check, 5–8× slower.
 
+mod attention;
+
+pub use attention::{attend, attend_portable, PackedHead, Strided};
+
 /// out = x + y, element by element (over the shortest of the three).
 pub fn add(out: &mut [f32], x: &[f32], y: &[f32]) {
     for ((o, a), b) in out.iter_mut().zip(x).zip(y) {

@@ -1,30 +1,22 @@
 //! `Attention`: softmax(q·k)·v, the three ops of one attention as the GNN's graph has them (an
 //! EinSum of two run-time operands, a Softmax along the keys, an EinSum of the probabilities
-//! with v), in one pass over blocks of queries. Each block's scores are computed, normalised
-//! and multiplied by v while they are in cache, so the [h, M, N] scores tensor is never
-//! written out: unfused, it is written by the first product, read and written by the softmax
-//! and read by the second product (16 MB each time per attention at 1024 keypoints).
+//! with v), in one pass over groups of queries (`man_simd::attend`). Each group's scores are
+//! computed, normalised and multiplied by v while they are in L1, so the [h, M, N] scores
+//! tensor is never written out: unfused, it is written by the first product, read and written
+//! by the softmax and read by the second product (16 MB each time per attention at 1024
+//! keypoints).
 
-use tract_linalg::element_wise::ElementWise;
-use tract_linalg::reduce::{MapReduce, Reduce};
-use tract_linalg::routines::{Func, SoftmaxRowsF32};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
 
 use super::matmul::{batch_offsets, BatchedMatMul, MatrixAxes};
-use super::{on_tract_pool, sole_consumer};
+use super::{for_each_task, sole_consumer, try_for_each_task};
 
-/// The scores of one block of queries, in floats: 512 KB, half an L2 cache of this class of
-/// machine, so a block's scores stay in cache between the softmax and the second product.
-const BLOCK_SCORES: usize = 1 << 17;
-
-/// Queries per block for `keys` keys: as many as fit BLOCK_SCORES, at least 16 (fewer make
-/// faer pack k and v too often for too little work) and at most 256.
-fn query_block(keys: usize) -> usize {
-    (BLOCK_SCORES / keys.max(1)).clamp(16, 256)
-}
+/// Queries per task: eight of the kernel's groups of six, so that a head's queries make
+/// enough tasks for the pool and each task enough work for its start.
+const QUERIES_PER_TASK: usize = 48;
 
 /// softmax(q·k)·v batched over the shared leading axes, f32. Inputs q, k, v as the two
 /// EinSums read them.
@@ -111,42 +103,6 @@ impl Attention {
     }
 }
 
-/// Softmax of contiguous rows with tract's own kernels, so the numbers are those of tract's
-/// Softmax op (which picks the same kernels for the same row lengths).
-enum RowSoftmax {
-    /// Whole rows in one kernel (rows of a multiple of 4).
-    Rows(SoftmaxRowsF32),
-    /// The maximum, then the exponentials and their sum, then the scaling.
-    Steps { max: Box<dyn Reduce<f32>>, exp_sum: Box<dyn MapReduce<f32, f32>>, scale: Box<dyn ElementWise<f32, f32>> },
-}
-
-impl RowSoftmax {
-    fn new(row_len: usize) -> TractResult<Self> {
-        if let Some(rows) = tract_linalg::routines::softmax_rows_f32().filter(|_| row_len.is_multiple_of(4)) {
-            return Ok(Self::Rows(rows));
-        }
-        Ok(Self::Steps {
-            max: Func::ReduceMax.reduce_f32()?,
-            exp_sum: Func::Softmax2.map_reduce_f32()?,
-            scale: Func::MulByScalar.ew_f32_param()?,
-        })
-    }
-
-    fn run(&self, data: &mut [f32], row_len: usize) -> TractResult<()> {
-        match self {
-            Self::Rows(kernel) => kernel(data, row_len),
-            Self::Steps { max, exp_sum, scale } => {
-                for row in data.chunks_mut(row_len) {
-                    let max = max.run(row)?;
-                    let sum = exp_sum.run_with_params(row, max)?;
-                    scale.run_with_params(row, sum.recip())?;
-                }
-            }
-        }
-        Ok(())
-    }
-}
-
 named_op!(Attention, "FaerAttention");
 
 impl EvalOp for Attention {
@@ -158,8 +114,8 @@ impl EvalOp for Attention {
         let (q, k, v) = (q?, k?, v?);
         let [sq, sk, sv] = [0, 1, 2].map(|i| inputs[i].shape());
         let [tq, tk, tv] = [0, 1, 2].map(|i| inputs[i].strides());
-        // SAFETY: every element is written below: each (batch, query, d) by one block's
-        // product (Accum::Replace), the rule having refused empty tensors.
+        // SAFETY: every element is written below: each (batch, query, d) by its task, the
+        // rule having refused empty tensors.
         let mut out = unsafe { Tensor::uninitialized::<f32>(&self.output_shape(sq, sk, sv))? };
         let to = out.strides().to_vec();
         let (qa, ka) = (&self.scores.a, &self.scores.b);
@@ -168,74 +124,39 @@ impl EvalOp for Attention {
         let (v_batch, [v_rows, v_cols], [o_rows, o_cols]) = self.v_and_output_axes();
         let width = MatrixAxes::size(v_cols, sv);
         let sizes: Vec<usize> = qa.batch.iter().map(|&i| sq[i]).collect();
-        let block = query_block(keys);
-        let blocks = queries.div_ceil(block);
-        let jobs = sizes.iter().product::<usize>() * blocks;
-        let softmax = RowSoftmax::new(keys)?;
-        // An address, not a pointer, so the jobs can go to tract's pool (Send).
+        let batches = sizes.iter().product::<usize>();
+        let offsets = |batch| {
+            batch_offsets(batch, &sizes, [&qa.batch, &ka.batch, v_batch, &self.values.c.batch], [tq, tk, tv, &to])
+                .map(|offset| offset as usize)
+        };
+        // A plain tensor's strides are never negative.
+        let strides =
+            |axes: [Option<usize>; 2], strides: &[isize]| axes.map(|a| MatrixAxes::stride(a, strides) as usize);
+        let mut heads = vec![man_simd::PackedHead::default(); batches];
+        for_each_task(heads.iter_mut().enumerate(), |(batch, head)| {
+            let [_, ok, ov, _] = offsets(batch);
+            head.pack(
+                man_simd::Strided { data: &k[ok..], strides: strides([ka.cols, ka.rows], tk), shape: [keys, depth] },
+                man_simd::Strided { data: &v[ov..], strides: strides([v_rows, v_cols], tv), shape: [keys, width] },
+            );
+        });
+        let (q_strides, o_strides) = (strides([qa.rows, qa.cols], tq), strides([o_rows, o_cols], &to));
+        // An address, not a pointer, so the tasks can go to tract's pool (Send).
         let o = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
-        // A block's scores in a tensor of tract's (aligned) rather than a Vec: tract's softmax
-        // kernels treat a row's unaligned head apart from its body, so the numbers would
-        // otherwise depend on where the allocator put the buffer.
-        let buffer = || Tensor::zero::<f32>(&[block.min(queries) * keys]);
-        let job = |job: usize, buffer: &mut TractResult<Tensor>| -> TractResult<()> {
-            let (batch, first) = (job / blocks, job % blocks * block);
-            let rows = block.min(queries - first);
-            let [oq, ok, ov, oo] =
-                batch_offsets(batch, &sizes, [&qa.batch, &ka.batch, v_batch, &self.values.c.batch], [tq, tk, tv, &to]);
-            let buffer = buffer.as_mut().map_err(|e| format_err!("allocating a block of scores: {e}"))?;
-            let mut plain = buffer.try_as_plain_ram_mut()?;
-            let scores = &mut plain.as_slice_mut::<f32>()?[..rows * keys];
-            // SAFETY: each view lies inside its buffer (offsets and strides are the tensors'
-            // own, the block's rows within the queries), and the output blocks of different
-            // jobs are disjoint.
+        let chunks = queries.div_ceil(QUERIES_PER_TASK);
+        try_for_each_task(0..batches * chunks, |task| {
+            let (batch, first) = (task / chunks, task % chunks * QUERIES_PER_TASK);
+            let rows = QUERIES_PER_TASK.min(queries - first);
+            let [oq, _, _, oo] = offsets(batch);
+            let q =
+                man_simd::Strided { data: &q[oq + first * q_strides[0]..], strides: q_strides, shape: [rows, depth] };
+            // SAFETY: the output rows of different tasks are disjoint, and each lies inside
+            // the output (offsets and strides are its own).
             unsafe {
-                let q = faer::MatRef::<f32>::from_raw_parts(
-                    q.as_ptr().offset(oq + first as isize * MatrixAxes::stride(qa.rows, tq)),
-                    rows,
-                    depth,
-                    MatrixAxes::stride(qa.rows, tq),
-                    MatrixAxes::stride(qa.cols, tq),
-                );
-                let k = faer::MatRef::<f32>::from_raw_parts(
-                    k.as_ptr().offset(ok),
-                    depth,
-                    keys,
-                    MatrixAxes::stride(ka.rows, tk),
-                    MatrixAxes::stride(ka.cols, tk),
-                );
-                let s = faer::MatMut::<f32>::from_raw_parts_mut(scores.as_mut_ptr(), rows, keys, keys as isize, 1);
-                faer::linalg::matmul::matmul(s, faer::Accum::Replace, q, k, 1.0, faer::Par::Seq);
-            }
-            softmax.run(scores, keys)?;
-            unsafe {
-                let p = faer::MatRef::<f32>::from_raw_parts(scores.as_ptr(), rows, keys, keys as isize, 1);
-                let v = faer::MatRef::<f32>::from_raw_parts(
-                    v.as_ptr().offset(ov),
-                    keys,
-                    width,
-                    MatrixAxes::stride(v_rows, tv),
-                    MatrixAxes::stride(v_cols, tv),
-                );
-                let dst = faer::MatMut::<f32>::from_raw_parts_mut(
-                    (o as *mut f32).offset(oo + first as isize * MatrixAxes::stride(o_rows, &to)),
-                    rows,
-                    width,
-                    MatrixAxes::stride(o_rows, &to),
-                    MatrixAxes::stride(o_cols, &to),
-                );
-                faer::linalg::matmul::matmul(dst, faer::Accum::Replace, p, v, 1.0, faer::Par::Seq);
+                let o = (o as *mut f32).add(oo + first * o_strides[0]);
+                man_simd::attend(&heads[batch], q, o, o_strides, &mut Vec::new());
             }
             Ok(())
-        };
-        on_tract_pool(|threads| {
-            use rayon::prelude::*;
-            if threads > 1 {
-                (0..jobs).into_par_iter().try_for_each_init(buffer, |scores, index| job(index, scores))
-            } else {
-                let mut scores = buffer();
-                (0..jobs).try_for_each(|index| job(index, &mut scores))
-            }
         })?;
         Ok(tvec!(out.into_tvalue()))
     }
@@ -255,14 +176,14 @@ mod tests {
     use super::*;
 
     /// The fused kernel against the three ops summed and normalised by their definitions, on
-    /// both forms of the second product and at row lengths on and off the softmax kernel's
-    /// width of 4, and with enough keys for several blocks of queries, the last one partial.
+    /// both forms of the second product, at key counts on and off the kernel's 8-lane vectors
+    /// and 16-key panels, and with enough queries for several tasks, the last one partial.
     #[test]
     fn attention_is_softmax_of_scores_times_values() {
         for (queries, keys, probabilities_first) in
             [(37, 53, true), (70, 64, false), (1, 7, false), (33, 1, true), (70, 4100, true)]
         {
-            assert!(keys < 4100 || query_block(keys) < queries, "the last case spans blocks");
+            assert!(keys < 4100 || QUERIES_PER_TASK < queries, "the last case spans tasks");
             let (heads, depth, width) = (3, 5, 4);
             let value = |seed: usize| move |i: usize| ((i * 7919 + seed * 104_729) % 1009) as f32 / 1009.0 - 0.5;
             // q [h, M, dk], k as [h, N, dk] read transposed (as the graph's are), v [h, N, dv].

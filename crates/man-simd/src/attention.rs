@@ -1,0 +1,376 @@
+//! softmax(q·kᵀ)·v for one attention head, by groups of six queries: a group's scores are
+//! computed, normalised and multiplied by v while they are in L1 (six rows of 2048 keys are
+//! 48 KB), and the normalisation's division is applied to the group's output rows (width d)
+//! rather than to its scores (width N).
+//!
+//! Why not a GEMM crate: at the GNN's head widths (K = 32 or 64) faer spends a third of the
+//! time packing and dispatching, and a softmax between two GEMM calls runs over scores that
+//! have left L1. Here k and v are packed once per head, and the queries are read where they
+//! lie.
+
+/// Columns of a packed panel: two AVX2 vectors.
+const PANEL: usize = 16;
+/// Queries per group: 6 rows × 2 vectors = 12 accumulators, with two loads and a broadcast
+/// in the other 4 of AVX2's 16 registers.
+const GROUP: usize = 6;
+
+/// A matrix read with strides: element (i, j) at `data[i * rows + j * cols]`.
+#[derive(Debug, Clone, Copy)]
+pub struct Strided<'a> {
+    pub data: &'a [f32],
+    pub strides: [usize; 2],
+    pub shape: [usize; 2],
+}
+
+impl Strided<'_> {
+    fn at(&self, i: usize, j: usize) -> f32 {
+        self.data[i * self.strides[0] + j * self.strides[1]]
+    }
+
+    /// Asserts that every element lies inside `data`.
+    fn check(&self, what: &str) {
+        if let Some(last) =
+            self.shape.iter().zip(&self.strides).map(|(&n, &s)| n.checked_sub(1).map(|n| n * s)).sum::<Option<usize>>()
+        {
+            assert!(last < self.data.len(), "{what}: the strides reach past the data");
+        }
+    }
+}
+
+/// One head's keys and values, packed for `attend`: kᵀ as panels [depth][16 keys], v as
+/// panels [keys][16 of its width], the last panel of each filled with zeros.
+#[derive(Debug, Clone, Default)]
+pub struct PackedHead {
+    keys_t: Vec<f32>,
+    values: Vec<f32>,
+    keys: usize,
+    depth: usize,
+    width: usize,
+}
+
+impl PackedHead {
+    /// Packs k ([keys, depth]) and v ([keys, width]) into `self`, reusing its memory.
+    pub fn pack(&mut self, k: Strided, v: Strided) {
+        assert_eq!(k.shape[0], v.shape[0], "as many values as keys");
+        k.check("k");
+        v.check("v");
+        let ([keys, depth], width) = (k.shape, v.shape[1]);
+        let key_panels = keys.div_ceil(PANEL);
+        self.keys_t.clear();
+        self.keys_t.resize(key_panels * depth * PANEL, 0.0);
+        for p in 0..key_panels {
+            let panel = &mut self.keys_t[p * depth * PANEL..][..depth * PANEL];
+            // Along the keys innermost: the graph's k has them side by side.
+            for c in 0..depth {
+                for n in p * PANEL..keys.min((p + 1) * PANEL) {
+                    panel[c * PANEL + n - p * PANEL] = k.at(n, c);
+                }
+            }
+        }
+        let value_panels = width.div_ceil(PANEL);
+        self.values.clear();
+        self.values.resize(value_panels * keys * PANEL, 0.0);
+        for p in 0..value_panels {
+            let panel = &mut self.values[p * keys * PANEL..][..keys * PANEL];
+            for j in p * PANEL..width.min((p + 1) * PANEL) {
+                for n in 0..keys {
+                    panel[n * PANEL + j - p * PANEL] = v.at(n, j);
+                }
+            }
+        }
+        (self.keys, self.depth, self.width) = (keys, depth, width);
+    }
+
+    /// Score columns of a group's rows: the keys, up to a whole panel.
+    fn padded_keys(&self) -> usize {
+        self.keys.div_ceil(PANEL) * PANEL
+    }
+}
+
+/// out = softmax(q·kᵀ)·v for the queries of `q` ([queries, depth]), the softmax along the
+/// keys; output (i, j) at `out + i * out_strides[0] + j * out_strides[1]` for j < width.
+/// `scores` is scratch, grown as needed. With no keys, the rows are NaN (0 / 0, as softmax
+/// over nothing).
+///
+/// # Safety
+/// Every output element must be valid for writes and neither read nor written by anyone
+/// else during the call.
+pub unsafe fn attend(head: &PackedHead, q: Strided, out: *mut f32, out_strides: [usize; 2], scores: &mut Vec<f32>) {
+    assert_eq!(q.shape[1], head.depth, "queries as deep as the keys");
+    q.check("q");
+    scores.resize(GROUP * head.padded_keys(), 0.0);
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        return avx2::attend(head, q, out, out_strides, scores);
+    }
+    attend_portable(head, q, out, out_strides, scores);
+}
+
+/// `attend` without SIMD intrinsics (other CPUs, and the reference the tests hold the
+/// intrinsics to).
+///
+/// # Safety
+/// As `attend`.
+pub unsafe fn attend_portable(
+    head: &PackedHead,
+    q: Strided,
+    out: *mut f32,
+    out_strides: [usize; 2],
+    scores: &mut Vec<f32>,
+) {
+    assert_eq!(q.shape[1], head.depth, "queries as deep as the keys");
+    q.check("q");
+    scores.resize(head.keys, 0.0);
+    for i in 0..q.shape[0] {
+        for (n, s) in scores.iter_mut().enumerate() {
+            let (p, lane) = (n / PANEL, n % PANEL);
+            *s = (0..head.depth).map(|c| q.at(i, c) * head.keys_t[(p * head.depth + c) * PANEL + lane]).sum();
+        }
+        let max = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0.0;
+        for s in scores.iter_mut() {
+            *s = (*s - max).exp();
+            sum += *s;
+        }
+        for j in 0..head.width {
+            let (p, lane) = (j / PANEL, j % PANEL);
+            let panel = &head.values[p * head.keys * PANEL..];
+            let dot: f32 = scores.iter().enumerate().map(|(n, s)| s * panel[n * PANEL + lane]).sum();
+            *out.add(i * out_strides[0] + j * out_strides[1]) = dot / sum;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{PackedHead, Strided, GROUP, PANEL};
+    use std::arch::x86_64::*;
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn attend(
+        head: &PackedHead,
+        q: Strided,
+        out: *mut f32,
+        out_strides: [usize; 2],
+        scores: &mut [f32],
+    ) {
+        let mut first = 0;
+        while first < q.shape[0] {
+            let rows = GROUP.min(q.shape[0] - first);
+            match rows {
+                6 => group::<6>(head, q, first, (out, out_strides), scores),
+                5 => group::<5>(head, q, first, (out, out_strides), scores),
+                4 => group::<4>(head, q, first, (out, out_strides), scores),
+                3 => group::<3>(head, q, first, (out, out_strides), scores),
+                2 => group::<2>(head, q, first, (out, out_strides), scores),
+                _ => group::<1>(head, q, first, (out, out_strides), scores),
+            }
+            first += rows;
+        }
+    }
+
+    /// R rows by one panel: Σ_k a[r·a_rows + k·a_cols] · panel[k·16 + j].
+    #[inline(always)]
+    unsafe fn tile<const R: usize>(
+        a: *const f32,
+        [a_rows, a_cols]: [usize; 2],
+        panel: *const f32,
+        k: usize,
+    ) -> [[__m256; 2]; R] {
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        for kk in 0..k {
+            let b0 = _mm256_loadu_ps(panel.add(kk * PANEL));
+            let b1 = _mm256_loadu_ps(panel.add(kk * PANEL + 8));
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let x = _mm256_broadcast_ss(&*a.add(r * a_rows + kk * a_cols));
+                acc[0] = _mm256_fmadd_ps(x, b0, acc[0]);
+                acc[1] = _mm256_fmadd_ps(x, b1, acc[1]);
+            }
+        }
+        acc
+    }
+
+    /// Queries `first..first + R`: their scores, the softmax, their output rows.
+    #[inline(always)]
+    unsafe fn group<const R: usize>(
+        head: &PackedHead,
+        q: Strided,
+        first: usize,
+        (out, [out_rows, out_cols]): (*mut f32, [usize; 2]),
+        scores: &mut [f32],
+    ) {
+        let padded = head.padded_keys();
+        let s = scores.as_mut_ptr();
+        // The group's queries side by side ([depth][R]): the graph's q has a query's depth
+        // strided by a whole tensor row, and tens of those lines share one L1 set.
+        let mut queries = [0.0; GROUP * 64];
+        let mut queries_vec;
+        let group = if head.depth <= 64 {
+            &mut queries[..R * head.depth]
+        } else {
+            queries_vec = vec![0.0; R * head.depth];
+            &mut queries_vec[..]
+        };
+        for c in 0..head.depth {
+            for r in 0..R {
+                group[c * R + r] = q.at(first + r, c);
+            }
+        }
+        for p in 0..padded / PANEL {
+            let acc = tile::<R>(group.as_ptr(), [1, R], head.keys_t.as_ptr().add(p * head.depth * PANEL), head.depth);
+            for (r, acc) in acc.iter().enumerate() {
+                _mm256_storeu_ps(s.add(r * padded + p * PANEL), acc[0]);
+                _mm256_storeu_ps(s.add(r * padded + p * PANEL + 8), acc[1]);
+            }
+        }
+        let mut inverse_sums = [0.0; R];
+        for (r, inverse) in inverse_sums.iter_mut().enumerate() {
+            *inverse = 1.0 / softmax_numerators(std::slice::from_raw_parts_mut(s.add(r * padded), head.keys));
+        }
+        for p in 0..head.width.div_ceil(PANEL) {
+            let acc = tile::<R>(s, [padded, 1], head.values.as_ptr().add(p * head.keys * PANEL), head.keys);
+            let columns = PANEL.min(head.width - p * PANEL);
+            for (r, acc) in acc.iter().enumerate() {
+                let scale = _mm256_set1_ps(inverse_sums[r]);
+                let row = out.add((first + r) * out_rows + p * PANEL * out_cols);
+                let (lo, hi) = (_mm256_mul_ps(acc[0], scale), _mm256_mul_ps(acc[1], scale));
+                if out_cols == 1 && columns == PANEL {
+                    _mm256_storeu_ps(row, lo);
+                    _mm256_storeu_ps(row.add(8), hi);
+                } else {
+                    let mut values = [0.0; PANEL];
+                    _mm256_storeu_ps(values.as_mut_ptr(), lo);
+                    _mm256_storeu_ps(values.as_mut_ptr().add(8), hi);
+                    for (j, &value) in values[..columns].iter().enumerate() {
+                        *row.add(j * out_cols) = value;
+                    }
+                }
+            }
+        }
+    }
+
+    /// exp(x − max x) in place; returns their sum.
+    #[inline(always)]
+    unsafe fn softmax_numerators(row: &mut [f32]) -> f32 {
+        let n = row.len();
+        let (body, p) = (n / 8 * 8, row.as_mut_ptr());
+        let mut max = _mm256_set1_ps(f32::NEG_INFINITY);
+        for i in (0..body).step_by(8) {
+            max = _mm256_max_ps(_mm256_loadu_ps(p.add(i)), max);
+        }
+        let mut max = horizontal_max(max);
+        for &x in &row[body..] {
+            max = if x > max { x } else { max };
+        }
+        let shift = _mm256_set1_ps(max);
+        let mut sum = _mm256_setzero_ps();
+        for i in (0..body).step_by(8) {
+            let e = exp(_mm256_sub_ps(_mm256_loadu_ps(p.add(i)), shift));
+            _mm256_storeu_ps(p.add(i), e);
+            sum = _mm256_add_ps(sum, e);
+        }
+        if body < n {
+            // The tail through the same exp, padded with −∞ (exp 0).
+            let mut tail = [f32::NEG_INFINITY; 8];
+            tail[..n - body].copy_from_slice(&row[body..]);
+            let e = exp(_mm256_sub_ps(_mm256_loadu_ps(tail.as_ptr()), shift));
+            _mm256_storeu_ps(tail.as_mut_ptr(), e);
+            row[body..].copy_from_slice(&tail[..n - body]);
+            sum = _mm256_add_ps(sum, e);
+        }
+        horizontal_sum(sum)
+    }
+
+    /// The maximum of the eight lanes (NaN lanes passed over, as in the body's folds).
+    #[inline(always)]
+    unsafe fn horizontal_max(v: __m256) -> f32 {
+        let v = _mm256_max_ps(v, _mm256_permute2f128_ps::<1>(v, v));
+        let v = _mm256_max_ps(v, _mm256_permute_ps::<0x4E>(v));
+        _mm_cvtss_f32(_mm256_castps256_ps128(_mm256_max_ps(v, _mm256_permute_ps::<0xB1>(v))))
+    }
+
+    /// The sum of the eight lanes.
+    #[inline(always)]
+    unsafe fn horizontal_sum(v: __m256) -> f32 {
+        let v = _mm256_add_ps(v, _mm256_permute2f128_ps::<1>(v, v));
+        let v = _mm256_add_ps(v, _mm256_permute_ps::<0x4E>(v));
+        _mm_cvtss_f32(_mm256_castps256_ps128(_mm256_add_ps(v, _mm256_permute_ps::<0xB1>(v))))
+    }
+
+    /// eˣ for x ≤ 0 (and NaN): x = k·ln 2 + r with |r| ≤ ln 2 / 2 (ln 2 in two parts, the
+    /// first exact in k's few bits), eʳ by its Taylor series to r⁶ (error below 2e-7 there),
+    /// times 2ᵏ built in the exponent field; below −87.3 (where k reaches −126) 0.
+    #[inline(always)]
+    unsafe fn exp(x: __m256) -> __m256 {
+        let x = _mm256_max_ps(_mm256_set1_ps(-88.0), x);
+        let k = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm256_mul_ps(
+            x,
+            _mm256_set1_ps(std::f32::consts::LOG2_E),
+        ));
+        let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(0.693_359_4), x);
+        let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(-2.121_944_4e-4), r);
+        let mut p = _mm256_set1_ps(1.0 / 720.0);
+        for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+        }
+        let biased = _mm256_add_epi32(_mm256_cvtps_epi32(k), _mm256_set1_epi32(127));
+        // k ≥ −127 after the clamp: the field is 0 (2ᵏ read as 0) at worst, never negative.
+        let scale = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_max_epi32(biased, _mm256_setzero_si256())));
+        _mm256_mul_ps(p, scale)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Both kernels against the definition in f64: query groups whole and partial, keys and
+    /// widths on and off the 16-column panels and the 8-lane vectors, depths of 1 to 64,
+    /// transposed inputs and outputs, and scores spread far enough that exp underflows.
+    #[test]
+    fn attend_is_softmax_of_scores_times_values() {
+        let value = |i: usize, seed: usize| ((i * 7919 + seed * 104_729) % 1009) as f32 / 1009.0 - 0.5;
+        for (queries, keys, depth, width, spread) in
+            [(1, 1, 1, 1, 1.0), (7, 13, 5, 4, 1.0), (12, 16, 32, 32, 3.0), (13, 100, 64, 17, 8.0), (6, 33, 3, 40, 60.0)]
+        {
+            // q transposed ([depth, queries] in memory), k and v row-major, out transposed
+            // when the width is odd.
+            let q: Vec<f32> = (0..queries * depth).map(|i| spread * value(i, 1)).collect();
+            let k: Vec<f32> = (0..keys * depth).map(|i| value(i, 2)).collect();
+            let v: Vec<f32> = (0..keys * width).map(|i| value(i, 3)).collect();
+            let mut head = PackedHead::default();
+            head.pack(
+                Strided { data: &k, strides: [depth, 1], shape: [keys, depth] },
+                Strided { data: &v, strides: [width, 1], shape: [keys, width] },
+            );
+            let q_view = Strided { data: &q, strides: [1, queries], shape: [queries, depth] };
+            let out_strides = if width % 2 == 1 { [1, queries] } else { [width, 1] };
+            for avx in [true, false] {
+                let mut out = vec![f32::NAN; queries * width];
+                let mut scratch = Vec::new();
+                unsafe {
+                    if avx {
+                        attend(&head, q_view, out.as_mut_ptr(), out_strides, &mut scratch);
+                    } else {
+                        attend_portable(&head, q_view, out.as_mut_ptr(), out_strides, &mut scratch);
+                    }
+                }
+                for i in 0..queries {
+                    let s: Vec<f64> = (0..keys)
+                        .map(|n| (0..depth).map(|c| q[c * queries + i] as f64 * k[n * depth + c] as f64).sum())
+                        .collect();
+                    let max = s.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                    let total: f64 = s.iter().map(|x| (x - max).exp()).sum();
+                    for j in 0..width {
+                        let want: f64 = (0..keys).map(|n| (s[n] - max).exp() / total * v[n * width + j] as f64).sum();
+                        let got = out[i * out_strides[0] + j * out_strides[1]] as f64;
+                        assert!(
+                            (got - want).abs() < 2e-6,
+                            "{queries}×{keys}×{depth}→{width} avx {avx}: ({i}, {j}) {got} against {want}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
