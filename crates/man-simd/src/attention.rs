@@ -3,87 +3,41 @@
 //! 48 KB), and the normalisation's division is applied to the group's output rows (width d)
 //! rather than to its scores (width N).
 //!
-//! Why not a GEMM crate: at the GNN's head widths (K = 32 or 64) faer spends a third of the
-//! time packing and dispatching, and a softmax between two GEMM calls runs over scores that
-//! have left L1. Here k and v are packed once per head, and the queries are read where they
-//! lie.
+//! Its products are `gemm`'s tiles: k and v are packed once per head, and the queries are
+//! read where they lie.
 
-/// Columns of a packed panel: two AVX2 vectors.
-const PANEL: usize = 16;
-/// Queries per group: 6 rows × 2 vectors = 12 accumulators, with two loads and a broadcast
-/// in the other 4 of AVX2's 16 registers.
-const GROUP: usize = 6;
+use crate::gemm::{Panels, Strided, GROUP, PANEL};
 
-/// A matrix read with strides: element (i, j) at `data[i * rows + j * cols]`.
-#[derive(Debug, Clone, Copy)]
-pub struct Strided<'a> {
-    pub data: &'a [f32],
-    pub strides: [usize; 2],
-    pub shape: [usize; 2],
-}
-
-impl Strided<'_> {
-    fn at(&self, i: usize, j: usize) -> f32 {
-        self.data[i * self.strides[0] + j * self.strides[1]]
-    }
-
-    /// Asserts that every element lies inside `data`.
-    fn check(&self, what: &str) {
-        if let Some(last) =
-            self.shape.iter().zip(&self.strides).map(|(&n, &s)| n.checked_sub(1).map(|n| n * s)).sum::<Option<usize>>()
-        {
-            assert!(last < self.data.len(), "{what}: the strides reach past the data");
-        }
-    }
-}
-
-/// One head's keys and values, packed for `attend`: kᵀ as panels [depth][16 keys], v as
-/// panels [keys][16 of its width], the last panel of each filled with zeros.
+/// One head's keys and values, packed for `attend`: kᵀ and v as panels of 16 columns.
 #[derive(Debug, Clone, Default)]
 pub struct PackedHead {
-    keys_t: Vec<f32>,
-    values: Vec<f32>,
-    keys: usize,
-    depth: usize,
-    width: usize,
+    keys_t: Panels,
+    values: Panels,
 }
 
 impl PackedHead {
     /// Packs k ([keys, depth]) and v ([keys, width]) into `self`, reusing its memory.
     pub fn pack(&mut self, k: Strided, v: Strided) {
         assert_eq!(k.shape[0], v.shape[0], "as many values as keys");
-        k.check("k");
-        v.check("v");
-        let ([keys, depth], width) = (k.shape, v.shape[1]);
-        let key_panels = keys.div_ceil(PANEL);
-        self.keys_t.clear();
-        self.keys_t.resize(key_panels * depth * PANEL, 0.0);
-        for p in 0..key_panels {
-            let panel = &mut self.keys_t[p * depth * PANEL..][..depth * PANEL];
-            // Along the keys innermost: the graph's k has them side by side.
-            for c in 0..depth {
-                for n in p * PANEL..keys.min((p + 1) * PANEL) {
-                    panel[c * PANEL + n - p * PANEL] = k.at(n, c);
-                }
-            }
-        }
-        let value_panels = width.div_ceil(PANEL);
-        self.values.clear();
-        self.values.resize(value_panels * keys * PANEL, 0.0);
-        for p in 0..value_panels {
-            let panel = &mut self.values[p * keys * PANEL..][..keys * PANEL];
-            for j in p * PANEL..width.min((p + 1) * PANEL) {
-                for n in 0..keys {
-                    panel[n * PANEL + j - p * PANEL] = v.at(n, j);
-                }
-            }
-        }
-        (self.keys, self.depth, self.width) = (keys, depth, width);
+        self.keys_t.pack(k.transposed());
+        self.values.pack(v);
+    }
+
+    fn keys(&self) -> usize {
+        self.values.depth()
+    }
+
+    fn depth(&self) -> usize {
+        self.keys_t.depth()
+    }
+
+    fn width(&self) -> usize {
+        self.values.columns()
     }
 
     /// Score columns of a group's rows: the keys, up to a whole panel.
     fn padded_keys(&self) -> usize {
-        self.keys.div_ceil(PANEL) * PANEL
+        self.keys().div_ceil(PANEL) * PANEL
     }
 }
 
@@ -96,7 +50,7 @@ impl PackedHead {
 /// Every output element must be valid for writes and neither read nor written by anyone
 /// else during the call.
 pub unsafe fn attend(head: &PackedHead, q: Strided, out: *mut f32, out_strides: [usize; 2], scores: &mut Vec<f32>) {
-    assert_eq!(q.shape[1], head.depth, "queries as deep as the keys");
+    assert_eq!(q.shape[1], head.depth(), "queries as deep as the keys");
     q.check("q");
     scores.resize(GROUP * head.padded_keys(), 0.0);
     #[cfg(target_arch = "x86_64")]
@@ -118,13 +72,13 @@ pub unsafe fn attend_portable(
     out_strides: [usize; 2],
     scores: &mut Vec<f32>,
 ) {
-    assert_eq!(q.shape[1], head.depth, "queries as deep as the keys");
+    assert_eq!(q.shape[1], head.depth(), "queries as deep as the keys");
     q.check("q");
-    scores.resize(head.keys, 0.0);
+    scores.resize(head.keys(), 0.0);
     for i in 0..q.shape[0] {
         for (n, s) in scores.iter_mut().enumerate() {
-            let (p, lane) = (n / PANEL, n % PANEL);
-            *s = (0..head.depth).map(|c| q.at(i, c) * head.keys_t[(p * head.depth + c) * PANEL + lane]).sum();
+            let panel = head.keys_t.panel(n / PANEL);
+            *s = (0..head.depth()).map(|c| q.at(i, c) * panel[c * PANEL + n % PANEL]).sum();
         }
         let max = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         let mut sum = 0.0;
@@ -132,10 +86,9 @@ pub unsafe fn attend_portable(
             *s = (*s - max).exp();
             sum += *s;
         }
-        for j in 0..head.width {
-            let (p, lane) = (j / PANEL, j % PANEL);
-            let panel = &head.values[p * head.keys * PANEL..];
-            let dot: f32 = scores.iter().enumerate().map(|(n, s)| s * panel[n * PANEL + lane]).sum();
+        for j in 0..head.width() {
+            let panel = head.values.panel(j / PANEL);
+            let dot: f32 = scores.iter().enumerate().map(|(n, s)| s * panel[n * PANEL + j % PANEL]).sum();
             *out.add(i * out_strides[0] + j * out_strides[1]) = dot / sum;
         }
     }
@@ -144,6 +97,7 @@ pub unsafe fn attend_portable(
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::{PackedHead, Strided, GROUP, PANEL};
+    use crate::gemm::avx2::{store, tile};
     use std::arch::x86_64::*;
 
     #[target_feature(enable = "avx2,fma")]
@@ -169,27 +123,6 @@ mod avx2 {
         }
     }
 
-    /// R rows by one panel: Σ_k a[r·a_rows + k·a_cols] · panel[k·16 + j].
-    #[inline(always)]
-    unsafe fn tile<const R: usize>(
-        a: *const f32,
-        [a_rows, a_cols]: [usize; 2],
-        panel: *const f32,
-        k: usize,
-    ) -> [[__m256; 2]; R] {
-        let mut acc = [[_mm256_setzero_ps(); 2]; R];
-        for kk in 0..k {
-            let b0 = _mm256_loadu_ps(panel.add(kk * PANEL));
-            let b1 = _mm256_loadu_ps(panel.add(kk * PANEL + 8));
-            for (r, acc) in acc.iter_mut().enumerate() {
-                let x = _mm256_broadcast_ss(&*a.add(r * a_rows + kk * a_cols));
-                acc[0] = _mm256_fmadd_ps(x, b0, acc[0]);
-                acc[1] = _mm256_fmadd_ps(x, b1, acc[1]);
-            }
-        }
-        acc
-    }
-
     /// Queries `first..first + R`: their scores, the softmax, their output rows.
     #[inline(always)]
     unsafe fn group<const R: usize>(
@@ -205,47 +138,34 @@ mod avx2 {
         // strided by a whole tensor row, and tens of those lines share one L1 set.
         let mut queries = [0.0; GROUP * 64];
         let mut queries_vec;
-        let group = if head.depth <= 64 {
-            &mut queries[..R * head.depth]
+        let group = if head.depth() <= 64 {
+            &mut queries[..R * head.depth()]
         } else {
-            queries_vec = vec![0.0; R * head.depth];
+            queries_vec = vec![0.0; R * head.depth()];
             &mut queries_vec[..]
         };
-        for c in 0..head.depth {
+        for c in 0..head.depth() {
             for r in 0..R {
                 group[c * R + r] = q.at(first + r, c);
             }
         }
         for p in 0..padded / PANEL {
-            let acc = tile::<R>(group.as_ptr(), [1, R], head.keys_t.as_ptr().add(p * head.depth * PANEL), head.depth);
-            for (r, acc) in acc.iter().enumerate() {
-                _mm256_storeu_ps(s.add(r * padded + p * PANEL), acc[0]);
-                _mm256_storeu_ps(s.add(r * padded + p * PANEL + 8), acc[1]);
-            }
+            let acc = tile::<R>(group.as_ptr(), [1, R], head.keys_t.panel(p).as_ptr(), head.depth());
+            store::<R>(&acc, s.add(p * PANEL), [padded, 1], PANEL);
         }
         let mut inverse_sums = [0.0; R];
         for (r, inverse) in inverse_sums.iter_mut().enumerate() {
-            *inverse = 1.0 / softmax_numerators(std::slice::from_raw_parts_mut(s.add(r * padded), head.keys));
+            *inverse = 1.0 / softmax_numerators(std::slice::from_raw_parts_mut(s.add(r * padded), head.keys()));
         }
-        for p in 0..head.width.div_ceil(PANEL) {
-            let acc = tile::<R>(s, [padded, 1], head.values.as_ptr().add(p * head.keys * PANEL), head.keys);
-            let columns = PANEL.min(head.width - p * PANEL);
-            for (r, acc) in acc.iter().enumerate() {
-                let scale = _mm256_set1_ps(inverse_sums[r]);
-                let row = out.add((first + r) * out_rows + p * PANEL * out_cols);
-                let (lo, hi) = (_mm256_mul_ps(acc[0], scale), _mm256_mul_ps(acc[1], scale));
-                if out_cols == 1 && columns == PANEL {
-                    _mm256_storeu_ps(row, lo);
-                    _mm256_storeu_ps(row.add(8), hi);
-                } else {
-                    let mut values = [0.0; PANEL];
-                    _mm256_storeu_ps(values.as_mut_ptr(), lo);
-                    _mm256_storeu_ps(values.as_mut_ptr().add(8), hi);
-                    for (j, &value) in values[..columns].iter().enumerate() {
-                        *row.add(j * out_cols) = value;
-                    }
-                }
+        for p in 0..head.width().div_ceil(PANEL) {
+            let mut acc = tile::<R>(s, [padded, 1], head.values.panel(p).as_ptr(), head.keys());
+            for (acc, &inverse) in acc.iter_mut().zip(&inverse_sums) {
+                let scale = _mm256_set1_ps(inverse);
+                acc[0] = _mm256_mul_ps(acc[0], scale);
+                acc[1] = _mm256_mul_ps(acc[1], scale);
             }
+            let columns = PANEL.min(head.width() - p * PANEL);
+            store::<R>(&acc, out.add(first * out_rows + p * PANEL * out_cols), [out_rows, out_cols], columns);
         }
     }
 

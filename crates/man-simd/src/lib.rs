@@ -5,8 +5,10 @@
 //! load carries a check, 5–8× slower.
 
 mod attention;
+mod gemm;
 
-pub use attention::{attend, attend_portable, PackedHead, Strided};
+pub use attention::{attend, attend_portable, PackedHead};
+pub use gemm::{multiply, multiply_portable, Bias, Panels, Strided};
 
 /// out = x + y, element by element (over the shortest of the three).
 pub fn add(out: &mut [f32], x: &[f32], y: &[f32]) {

@@ -3,8 +3,9 @@
 //! convolutions of the backbones (`p` the batch, `s` the pixels) and the matcher's linear
 //! layers (`p` the keypoints, no `s`). tract packs the run-time operand of such a product on
 //! every call (for a 1×1 convolution at full resolution that packing costs twice the
-//! product); faer's GEMM reads it where it lies, a channel-major image as the matrix
-//! [k, pixels], a point-major one as [points, k]. A constant bias added to the product (a
+//! product). Here a channel-major image is read plane by plane where it lies by the direct
+//! convolution's row kernel (`man_simd::conv_row`, a 1×1 window), and a point-major one by
+//! faer's GEMM as the matrix [points, k]. A constant bias added to the product (a
 //! convolution's, which tract's declutter leaves as an Add after the EinSum, and which it then
 //! adds plane by plane at about 4 ns an element) is taken in: the output starts as the bias
 //! and the product is accumulated into it. It runs on tract's own thread pool.
@@ -17,7 +18,7 @@ use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::math::Add;
 
 use super::conv::PlainConv;
-use super::{on_tract_pool, sole_consumer};
+use super::{for_each_task, on_tract_pool, sole_consumer};
 
 /// Per batch element b: `Y_b [s, o] = X_b [s, k] · Wᵀ`, the matrices read with their strides
 /// (`[s, k]` of the input and `[s, o]` of the output: (K, 1) for a point-major tensor, (1, S)
@@ -240,6 +241,9 @@ impl Pointwise {
             input.shape(),
             weights.shape()
         );
+        if self.input_strides[0] == 1 && self.output_strides[0] == 1 {
+            return self.multiply_planes(x, w, bias);
+        }
         // Wᵀ [k, o].
         let w = if self.transposed {
             faer::MatRef::from_row_major_slice(w, k, o)
@@ -291,6 +295,50 @@ impl Pointwise {
     }
 }
 
+impl Pointwise {
+    /// The channel-major product (a 1×1 convolution), Y [o, s] = W [o, k] · X [k, s] + bias,
+    /// by `man_simd::multiply` on strips of pixels, each packed once for all the output
+    /// channels. faer's GEMM ran these at 15 (16 → 32 channels) to 66 GFLOP/s (ALIKE's
+    /// dense head, 128 → 129) on 2 threads.
+    fn multiply_planes(&self, x: &[f32], w: &[f32], bias: Option<&Tensor>) -> TractResult<Tensor> {
+        let [s, k, o] = self.sizes;
+        let w = man_simd::Strided { data: w, strides: if self.transposed { [1, o] } else { [k, 1] }, shape: [o, k] };
+        let bias = bias.map(|b| b.try_as_plain_ram()).transpose()?;
+        let bias = match &bias {
+            Some(bias) => {
+                let values = bias.as_slice::<f32>()?;
+                ensure!(
+                    values.len() == o || values.len() == 1,
+                    "FaerPointwise: a bias of {} values for {o}",
+                    values.len()
+                );
+                man_simd::Bias::Rows(values)
+            }
+            None => man_simd::Bias::None,
+        };
+        // SAFETY: every element is written below, each pixel column by the task holding it.
+        let mut out = unsafe { Tensor::uninitialized::<f32>(&self.output_shape)? };
+        let batch = self.output_shape.iter().product::<usize>() / (s * o);
+        // Pixels per task: their k planes' columns, packed, fill at most about 128 KB, so that
+        // they stay in cache while every group of output channels reads them; and at least 8
+        // tasks (the matcher's layers have 1024 points of 128 channels).
+        let strip = (32 * 1024 / k.max(1)).min(s.div_ceil(8)).clamp(16, 2048).div_ceil(16) * 16;
+        let strips = s.div_ceil(strip);
+        // An address, not a pointer, so the tasks can go to tract's pool (Send).
+        let y = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
+        for_each_task(0..batch * strips, |task| {
+            let (b, first) = (task / strips, task % strips * strip);
+            let columns = strip.min(s - first);
+            let mut pixels = man_simd::Panels::default();
+            pixels.pack(man_simd::Strided { data: &x[b * s * k + first..], strides: [s, 1], shape: [k, columns] });
+            // SAFETY: columns first.. of this batch element's o output planes: inside the
+            // output, and written by this task only.
+            unsafe { man_simd::multiply(w, &pixels, bias, (y as *mut f32).add(b * s * o + first), [s, 1]) };
+        });
+        Ok(out)
+    }
+}
+
 impl TypedOp for Pointwise {
     as_op!();
 
@@ -335,13 +383,17 @@ mod tests {
     }
 
     /// The forms tract's declutter leaves of 1×1 convolutions and linear layers, against the
-    /// definition: channel-major in and out (two images, and a batch of one dropped), channel-
-    /// major in and point-major out (the transpose folded in), point-major (a size-1 axis in
-    /// and out, two free axes as one), and a batch before both; forms the kernel cannot do in one stride refused.
+    /// definition: channel-major in and out (two images, weights transposed, pixels for
+    /// several tasks with the last partial, and a batch of one dropped), channel-major in and
+    /// point-major out (the transpose folded in), point-major (a size-1 axis in and out, two
+    /// free axes as one), and a batch before both; forms the kernel cannot do in one stride
+    /// refused.
     #[test]
     fn pointwise_is_the_einsum() {
-        let cases: [(&str, &[usize], &[usize]); 7] = [
+        let cases: [(&str, &[usize], &[usize]); 9] = [
             ("NIHW,OI->NOHW", &[2, 3, 5, 7], &[4, 3]),
+            ("NIHW,IO->NOHW", &[2, 3, 5, 7], &[3, 4]),
+            ("NIHW,OI->NOHW", &[1, 130, 3, 700], &[5, 130]),
             ("IHW,OI->NOHW", &[3, 5, 7], &[4, 3]),
             ("NIHW,OI->HWO", &[1, 6, 5, 3], &[4, 6]),
             ("amk,nk->mn", &[1, 37, 6], &[5, 6]),

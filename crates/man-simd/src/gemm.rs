@@ -1,0 +1,337 @@
+//! c = a·b + bias with b packed in panels of 16 columns, by tiles of six rows by one panel in
+//! registers (12 AVX2 accumulators; two loads of b and six broadcasts of a per step of the
+//! sum). The 1×1 convolutions of the backbones and the attention's two products use it.
+//!
+//! Why not faer's GEMM: with a channel-major image as b (a 1×1 convolution's pixels), faer
+//! packs the pixels on every call and ran at 15 (16 → 32 channels) to 66 GFLOP/s (128 → 129)
+//! on 2 threads; at the attention's depths (32, 64) its per-call packing and dispatch are a
+//! third of the time. Here b is packed by the caller, once for as many rows as it has.
+
+/// Columns of a panel: two AVX2 vectors.
+pub(crate) const PANEL: usize = 16;
+/// Rows of a tile.
+pub(crate) const GROUP: usize = 6;
+
+/// A matrix read with strides: element (i, j) at `data[i * strides[0] + j * strides[1]]`.
+#[derive(Debug, Clone, Copy)]
+pub struct Strided<'a> {
+    pub data: &'a [f32],
+    pub strides: [usize; 2],
+    pub shape: [usize; 2],
+}
+
+impl Strided<'_> {
+    pub(crate) fn at(&self, i: usize, j: usize) -> f32 {
+        self.data[i * self.strides[0] + j * self.strides[1]]
+    }
+
+    /// The same elements as the transposed matrix.
+    pub fn transposed(self) -> Self {
+        let ([r, c], [sr, sc]) = (self.shape, self.strides);
+        Self { data: self.data, strides: [sc, sr], shape: [c, r] }
+    }
+
+    /// Asserts that every element lies inside `data`.
+    pub(crate) fn check(&self, what: &str) {
+        let last =
+            self.shape.iter().zip(&self.strides).map(|(&n, &s)| n.checked_sub(1).map(|n| n * s)).sum::<Option<usize>>();
+        if let Some(last) = last {
+            assert!(last < self.data.len(), "{what}: the strides reach past the data");
+        }
+    }
+}
+
+/// A matrix [depth, columns] as panels [depth][16 columns], the last filled with zeros.
+#[derive(Debug, Clone, Default)]
+pub struct Panels {
+    data: Vec<f32>,
+    depth: usize,
+    columns: usize,
+}
+
+impl Panels {
+    /// Packs `b` into `self`, reusing its memory.
+    pub fn pack(&mut self, b: Strided) {
+        b.check("b");
+        let [depth, columns] = b.shape;
+        let panels = columns.div_ceil(PANEL);
+        self.data.clear();
+        self.data.resize(panels * depth * PANEL, 0.0);
+        for p in 0..panels {
+            let panel = &mut self.data[p * depth * PANEL..][..depth * PANEL];
+            let lanes = p * PANEL..columns.min((p + 1) * PANEL);
+            // Along b's smaller stride innermost (and as slices where it is 1).
+            if b.strides[1] == 1 {
+                let n = lanes.len();
+                for r in 0..depth {
+                    let at = r * b.strides[0] + lanes.start;
+                    panel[r * PANEL..][..n].copy_from_slice(&b.data[at..at + n]);
+                }
+            } else if b.strides[1] <= b.strides[0] {
+                for r in 0..depth {
+                    for j in lanes.clone() {
+                        panel[r * PANEL + j - p * PANEL] = b.at(r, j);
+                    }
+                }
+            } else {
+                for j in lanes {
+                    for r in 0..depth {
+                        panel[r * PANEL + j - p * PANEL] = b.at(r, j);
+                    }
+                }
+            }
+        }
+        (self.depth, self.columns) = (depth, columns);
+    }
+
+    pub fn depth(&self) -> usize {
+        self.depth
+    }
+
+    pub fn columns(&self) -> usize {
+        self.columns
+    }
+
+    pub(crate) fn panels(&self) -> usize {
+        self.columns.div_ceil(PANEL)
+    }
+
+    /// Panel p's [depth][16] values.
+    pub(crate) fn panel(&self, p: usize) -> &[f32] {
+        &self.data[p * self.depth * PANEL..][..self.depth * PANEL]
+    }
+}
+
+/// What is added to the product: nothing, a value per row of c, or a value per column (one
+/// value, for either, is added everywhere).
+#[derive(Debug, Clone, Copy)]
+pub enum Bias<'a> {
+    None,
+    Rows(&'a [f32]),
+    Columns(&'a [f32]),
+}
+
+impl Bias<'_> {
+    fn at(&self, i: usize, j: usize) -> f32 {
+        let of = |values: &[f32], at: usize| values[if values.len() == 1 { 0 } else { at }];
+        match *self {
+            Bias::None => 0.0,
+            Bias::Rows(values) => of(values, i),
+            Bias::Columns(values) => of(values, j),
+        }
+    }
+
+    fn check(&self, rows: usize, columns: usize) {
+        let (values, n) = match *self {
+            Bias::None => return,
+            Bias::Rows(values) => (values, rows),
+            Bias::Columns(values) => (values, columns),
+        };
+        assert!(values.len() == 1 || values.len() == n, "a bias of {} values for {n}", values.len());
+    }
+}
+
+/// c = a·b + bias for a [rows, depth] and b [depth, columns]; element (i, j) of c at
+/// `c + i * c_strides[0] + j * c_strides[1]`.
+///
+/// # Safety
+/// Every element of c must be valid for writes and neither read nor written by anyone else
+/// during the call.
+pub unsafe fn multiply(a: Strided, b: &Panels, bias: Bias, c: *mut f32, c_strides: [usize; 2]) {
+    assert_eq!(a.shape[1], b.depth, "a as deep as b");
+    a.check("a");
+    bias.check(a.shape[0], b.columns);
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        return avx2::multiply(a, b, bias, c, c_strides);
+    }
+    multiply_portable(a, b, bias, c, c_strides);
+}
+
+/// `multiply` without SIMD intrinsics (other CPUs, and the reference the tests hold the
+/// intrinsics to).
+///
+/// # Safety
+/// As `multiply`.
+pub unsafe fn multiply_portable(a: Strided, b: &Panels, bias: Bias, c: *mut f32, c_strides: [usize; 2]) {
+    assert_eq!(a.shape[1], b.depth, "a as deep as b");
+    a.check("a");
+    bias.check(a.shape[0], b.columns);
+    for i in 0..a.shape[0] {
+        for j in 0..b.columns {
+            let panel = b.panel(j / PANEL);
+            let dot: f32 = (0..b.depth).map(|k| a.at(i, k) * panel[k * PANEL + j % PANEL]).sum();
+            *c.add(i * c_strides[0] + j * c_strides[1]) = dot + bias.at(i, j);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod avx2 {
+    use super::{Bias, Panels, Strided, GROUP, PANEL};
+    use std::arch::x86_64::*;
+
+    pub(crate) type Tile<const R: usize> = [[__m256; 2]; R];
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn multiply(a: Strided, b: &Panels, bias: Bias, c: *mut f32, c_strides: [usize; 2]) {
+        let rows = a.shape[0];
+        // Panel by panel, so that a panel stays in L1 while every group of rows reads it.
+        for p in 0..b.panels() {
+            let mut first = 0;
+            while first < rows {
+                let r = GROUP.min(rows - first);
+                match r {
+                    6 => group::<6>(a, b, p, first, bias, (c, c_strides)),
+                    5 => group::<5>(a, b, p, first, bias, (c, c_strides)),
+                    4 => group::<4>(a, b, p, first, bias, (c, c_strides)),
+                    3 => group::<3>(a, b, p, first, bias, (c, c_strides)),
+                    2 => group::<2>(a, b, p, first, bias, (c, c_strides)),
+                    _ => group::<1>(a, b, p, first, bias, (c, c_strides)),
+                }
+                first += r;
+            }
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn group<const R: usize>(
+        a: Strided,
+        b: &Panels,
+        p: usize,
+        first: usize,
+        bias: Bias,
+        (c, [c_rows, c_cols]): (*mut f32, [usize; 2]),
+    ) {
+        let mut acc = tile::<R>(a.data.as_ptr().add(first * a.strides[0]), a.strides, b.panel(p).as_ptr(), b.depth);
+        let columns = PANEL.min(b.columns - p * PANEL);
+        match bias {
+            Bias::None => {}
+            Bias::Rows(values) => {
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    let value = _mm256_set1_ps(values[if values.len() == 1 { 0 } else { first + r }]);
+                    acc[0] = _mm256_add_ps(acc[0], value);
+                    acc[1] = _mm256_add_ps(acc[1], value);
+                }
+            }
+            Bias::Columns(values) => {
+                let mut padded = [0.0; PANEL];
+                for (j, v) in padded[..columns].iter_mut().enumerate() {
+                    *v = values[if values.len() == 1 { 0 } else { p * PANEL + j }];
+                }
+                let (lo, hi) = (_mm256_loadu_ps(padded.as_ptr()), _mm256_loadu_ps(padded.as_ptr().add(8)));
+                for acc in acc.iter_mut() {
+                    acc[0] = _mm256_add_ps(acc[0], lo);
+                    acc[1] = _mm256_add_ps(acc[1], hi);
+                }
+            }
+        }
+        store::<R>(&acc, c.add(first * c_rows + p * PANEL * c_cols), [c_rows, c_cols], columns);
+    }
+
+    /// R rows by one panel: Σ_k a[r·a_rows + k·a_cols] · panel[k·16 + j].
+    #[inline(always)]
+    pub(crate) unsafe fn tile<const R: usize>(
+        a: *const f32,
+        [a_rows, a_cols]: [usize; 2],
+        panel: *const f32,
+        depth: usize,
+    ) -> Tile<R> {
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        for k in 0..depth {
+            let b0 = _mm256_loadu_ps(panel.add(k * PANEL));
+            let b1 = _mm256_loadu_ps(panel.add(k * PANEL + 8));
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let x = _mm256_broadcast_ss(&*a.add(r * a_rows + k * a_cols));
+                acc[0] = _mm256_fmadd_ps(x, b0, acc[0]);
+                acc[1] = _mm256_fmadd_ps(x, b1, acc[1]);
+            }
+        }
+        acc
+    }
+
+    /// The tile's first `columns` columns to c (rows c_rows apart, columns c_cols apart).
+    #[inline(always)]
+    pub(crate) unsafe fn store<const R: usize>(
+        acc: &Tile<R>,
+        c: *mut f32,
+        [c_rows, c_cols]: [usize; 2],
+        columns: usize,
+    ) {
+        for (r, acc) in acc.iter().enumerate() {
+            let row = c.add(r * c_rows);
+            if c_cols == 1 && columns == PANEL {
+                _mm256_storeu_ps(row, acc[0]);
+                _mm256_storeu_ps(row.add(8), acc[1]);
+            } else {
+                let mut values = [0.0; PANEL];
+                _mm256_storeu_ps(values.as_mut_ptr(), acc[0]);
+                _mm256_storeu_ps(values.as_mut_ptr().add(8), acc[1]);
+                for (j, &value) in values[..columns].iter().enumerate() {
+                    *row.add(j * c_cols) = value;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Both kernels against the definition in f64: rows on and off the groups of six,
+    /// columns on and off the panels and vectors, each bias, and a, b, c transposed.
+    #[test]
+    fn multiply_is_the_product_plus_the_bias() {
+        let value = |i: usize, seed: usize| ((i * 7919 + seed * 104_729) % 1009) as f32 / 1009.0 - 0.5;
+        for (rows, depth, columns) in [(1, 1, 1), (6, 3, 16), (13, 37, 33), (5, 128, 129), (20, 2, 7)] {
+            let a: Vec<f32> = (0..rows * depth).map(|i| value(i, 1)).collect();
+            let b: Vec<f32> = (0..depth * columns).map(|i| value(i, 2)).collect();
+            let row_bias: Vec<f32> = (0..rows).map(|i| value(i, 3)).collect();
+            let column_bias: Vec<f32> = (0..columns).map(|i| value(i, 4)).collect();
+            for transposed in [false, true] {
+                // a [rows, depth] and b [depth, columns], row-major or transposed in memory.
+                let (a_view, b_view, c_strides) = if transposed {
+                    (
+                        Strided { data: &a, strides: [1, rows], shape: [rows, depth] },
+                        Strided { data: &b, strides: [1, depth], shape: [depth, columns] },
+                        [1, rows],
+                    )
+                } else {
+                    (
+                        Strided { data: &a, strides: [depth, 1], shape: [rows, depth] },
+                        Strided { data: &b, strides: [columns, 1], shape: [depth, columns] },
+                        [columns, 1],
+                    )
+                };
+                let mut panels = Panels::default();
+                panels.pack(b_view);
+                let biases = [Bias::None, Bias::Rows(&row_bias), Bias::Columns(&column_bias), Bias::Rows(&[0.25])];
+                for (which, bias) in biases.into_iter().enumerate() {
+                    for avx in [true, false] {
+                        let mut c = vec![f32::NAN; rows * columns];
+                        unsafe {
+                            if avx {
+                                multiply(a_view, &panels, bias, c.as_mut_ptr(), c_strides);
+                            } else {
+                                multiply_portable(a_view, &panels, bias, c.as_mut_ptr(), c_strides);
+                            }
+                        }
+                        for i in 0..rows {
+                            for j in 0..columns {
+                                let dot: f64 =
+                                    (0..depth).map(|k| a_view.at(i, k) as f64 * b_view.at(k, j) as f64).sum();
+                                let want = dot + bias.at(i, j) as f64;
+                                let got = c[i * c_strides[0] + j * c_strides[1]] as f64;
+                                assert!(
+                                    (got - want).abs() < 1e-5,
+                                    "{rows}×{depth}×{columns} transposed {transposed} bias {which} avx {avx}: ({i}, {j})"
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
