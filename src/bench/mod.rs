@@ -96,18 +96,29 @@ pub fn parse_image_size(text: &str) -> Result<(usize, usize)> {
     }
 }
 
+impl Timing {
+    /// From a first run and the runs after it (at least one).
+    fn of_samples(samples: &[f64]) -> Self {
+        let mut times = samples[1..].to_vec();
+        times.sort_by(f64::total_cmp);
+        Timing {
+            first_ms: samples[0],
+            median_ms: times[times.len() / 2],
+            min_ms: times[0],
+            max_ms: times[times.len() - 1],
+        }
+    }
+}
+
+/// `run` once to warm up (plan building and caches), then `repeats` times (at least once).
 fn time(repeats: usize, mut run: impl FnMut() -> Result<()>) -> Result<Timing> {
-    let start = Instant::now();
-    run()?; // warm-up: plan building and caches
-    let first_ms = start.elapsed().as_secs_f64() * 1e3;
-    let mut times = Vec::with_capacity(repeats);
-    for _ in 0..repeats.max(1) {
+    let mut samples = Vec::with_capacity(repeats + 1);
+    for _ in 0..=repeats.max(1) {
         let start = Instant::now();
         run()?;
-        times.push(start.elapsed().as_secs_f64() * 1e3);
+        samples.push(start.elapsed().as_secs_f64() * 1e3);
     }
-    times.sort_by(f64::total_cmp);
-    Ok(Timing { first_ms, median_ms: times[times.len() / 2], min_ms: times[0], max_ms: times[times.len() - 1] })
+    Ok(Timing::of_samples(&samples))
 }
 
 /// faer's f32 matmul rate on 1024³ with `threads` threads, in GFLOP/s.

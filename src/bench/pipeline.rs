@@ -6,13 +6,18 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
+use std::time::Instant;
+
 use super::{time, Timing};
 use crate::error::{Error, Result};
 use crate::graph::GraphKind;
+use crate::image::Image;
 use crate::pipeline::{
     load_model, load_model_at, load_pair_graphs_at, match_files, prepare_image, KeypointSource, ModelSource,
 };
-use crate::runtime::{OrtOptimisation, PairGraphs, RuntimeKind};
+use crate::runtime::{
+    BackboneGraph, DescriptorGraph, FullGraph, MatcherGraph, OrtOptimisation, PairGraphs, RuntimeKind,
+};
 use crate::train::holdout::write_png;
 use crate::train::scene::{ScenePair, SceneParams, TexturePool};
 use crate::vision::detect::Detector;
@@ -122,52 +127,123 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
         ));
         let images = [&prepared[0].resized.image, &prepared[1].resized.image];
         let kp = [prepared[0].model_keypoints.as_slice(), prepared[1].model_keypoints.as_slice()];
+        let sizes = [0, 1].map(|i| (images[i].width as f32, images[i].height as f32));
+        let mut loaded = Vec::new();
         for &flavour in &flavours {
-            progress(&format!("pipeline {}x{} {flavour}", size[0], size[1]));
-            let row = |stage, time| StageRow { image: size, runtime: flavour.to_string(), stage, time };
-            let load = |graph| -> Result<crate::runtime::Model> {
-                let model = load_model_at(source, graph, flavour.runtime, options.threads, None, flavour.ort)?;
-                Ok(model.with_tract_kernels(flavour.kernels))
-            };
-            // What a `man match` process loads and plans: the descriptors and matcher graphs.
-            let load_pair = || -> Result<PairGraphs> {
-                let pair = load_pair_graphs_at(source, flavour.runtime, options.threads, None, flavour.ort)?;
-                Ok(pair.with_tract_kernels(flavour.kernels))
-            };
-            rows.push(row(PLAN, time(options.repeats, || load_pair().map(|_| ()))?));
-            let pair = load_pair()?;
-            let stage_time = time(options.repeats, || pair.match_images(images, kp).map(|_| ()))?;
-            let first = stage_time.first_ms - stage_time.median_ms;
-            rows.push(row(FIRST_RUN, Timing { first_ms: first, median_ms: first, min_ms: first, max_ms: first }));
-            let backbone = load(GraphKind::Backbone)?.into_backbone()?;
-            rows.push(row(
-                BACKBONE,
-                time(options.repeats, || images.iter().try_for_each(|i| backbone.dense(i).map(|_| ())))?,
-            ));
-            let describer = load(GraphKind::Descriptors)?.into_descriptors()?;
-            rows.push(row(
-                DESCRIBE,
-                time(options.repeats, || (0..2).try_for_each(|i| describer.describe(images[i], kp[i]).map(|_| ())))?,
-            ));
-            let [d0, d1] = [0, 1].map(|i| describer.describe(images[i], kp[i]));
-            let (d0, d1) = (d0?, d1?);
-            let matcher = load(GraphKind::Matcher)?.into_matcher()?;
-            let sizes = [0, 1].map(|i| (images[i].width as f32, images[i].height as f32));
-            rows.push(row(
-                MATCHER,
-                time(options.repeats, || matcher.match_descriptors(kp, [&d0, &d1], sizes).map(|_| ()))?,
-            ));
-            rows.push(row(MATCH_STAGE, stage_time));
-            let full = load(GraphKind::Full)?.into_full()?;
-            rows.push(row(FULL, time(options.repeats, || full.match_images(images, kp).map(|_| ()))?));
-            rows.push(row(
-                END_TO_END,
-                time(options.repeats, || match_files(&pair, paths, &keypoints, None).map(|_| ()))?,
-            ));
+            progress(&format!("pipeline {}x{} {flavour}: load", size[0], size[1]));
+            loaded.push(Loaded::new(source, flavour, options.threads, images, kp)?);
+        }
+        // Round by round, every runtime's stages one after another, so that a slow spell of
+        // this (shared, noisy) machine falls on all runtimes alike rather than on the one
+        // whose turn it is; round 0 is each stage's first run.
+        let mut samples = vec![vec![Vec::new(); STAGES.len()]; loaded.len()];
+        for round in 0..=options.repeats.max(1) {
+            progress(&format!("pipeline {}x{} round {round}", size[0], size[1]));
+            for (graphs, samples) in loaded.iter().zip(&mut samples) {
+                for (stage, samples) in samples.iter_mut().enumerate() {
+                    // A pause first: onnxruntime's threads spin after a run and rayon's
+                    // before they sleep, and either would take a core from the next stage of
+                    // another session (a process runs one of them at a time).
+                    std::thread::sleep(SETTLE);
+                    let start = Instant::now();
+                    graphs.run(stage, (paths, images, kp, sizes), &keypoints, source, options.threads)?;
+                    samples.push(start.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+        }
+        for (graphs, samples) in loaded.iter().zip(&samples) {
+            let row = |stage, time| StageRow { image: size, runtime: graphs.flavour.to_string(), stage, time };
+            let timings: Vec<Timing> = samples.iter().map(|s| Timing::of_samples(s)).collect();
+            for (stage, &name) in STAGES.iter().enumerate() {
+                if name == MATCH_STAGE {
+                    let first = timings[stage].first_ms - timings[stage].median_ms;
+                    rows.push(row(
+                        FIRST_RUN,
+                        Timing { first_ms: first, median_ms: first, min_ms: first, max_ms: first },
+                    ));
+                }
+                rows.push(row(name, timings[stage]));
+            }
         }
     }
     let ratios = ratios(&rows);
     Ok(PipelineReport { threads: options.threads, keypoints: options.keypoints, rows, ratios })
+}
+
+/// The stages timed in rounds, in the order of the table (the first run of the match stage
+/// follows from its own samples).
+const STAGES: [&str; 7] = [PLAN, MATCH_STAGE, BACKBONE, DESCRIBE, MATCHER, FULL, END_TO_END];
+
+/// The pause before each timed stage (see its use).
+const SETTLE: std::time::Duration = std::time::Duration::from_millis(30);
+
+/// One pair's images and keypoints, as the stages take them.
+type Inputs<'a> = ([&'a Path; 2], [&'a Image; 2], [&'a [[f32; 2]]; 2], [(f32, f32); 2]);
+
+/// One runtime's graphs, loaded once for every round.
+struct Loaded {
+    flavour: Flavour,
+    pair: PairGraphs,
+    backbone: BackboneGraph,
+    describer: DescriptorGraph,
+    matcher: MatcherGraph,
+    full: FullGraph,
+    descriptors: [Vec<f32>; 2],
+}
+
+impl Loaded {
+    fn new(
+        source: ModelSource,
+        flavour: Flavour,
+        threads: usize,
+        images: [&Image; 2],
+        kp: [&[[f32; 2]]; 2],
+    ) -> Result<Self> {
+        let load = |graph| -> Result<crate::runtime::Model> {
+            let model = load_model_at(source, graph, flavour.runtime, threads, None, flavour.ort)?;
+            Ok(model.with_tract_kernels(flavour.kernels))
+        };
+        let describer = load(GraphKind::Descriptors)?.into_descriptors()?;
+        let [d0, d1] = [0, 1].map(|i| describer.describe(images[i], kp[i]));
+        Ok(Self {
+            flavour,
+            pair: Self::load_pair(source, flavour, threads)?,
+            backbone: load(GraphKind::Backbone)?.into_backbone()?,
+            matcher: load(GraphKind::Matcher)?.into_matcher()?,
+            full: load(GraphKind::Full)?.into_full()?,
+            descriptors: [d0?, d1?],
+            describer,
+        })
+    }
+
+    /// What a `man match` process loads and plans: the descriptors and matcher graphs.
+    fn load_pair(source: ModelSource, flavour: Flavour, threads: usize) -> Result<PairGraphs> {
+        let pair = load_pair_graphs_at(source, flavour.runtime, threads, None, flavour.ort)?;
+        Ok(pair.with_tract_kernels(flavour.kernels))
+    }
+
+    /// Runs STAGES[stage] once.
+    fn run(
+        &self,
+        stage: usize,
+        (paths, images, kp, sizes): Inputs,
+        keypoints: &KeypointSource,
+        source: ModelSource,
+        threads: usize,
+    ) -> Result<()> {
+        match STAGES[stage] {
+            PLAN => Self::load_pair(source, self.flavour, threads).map(|_| ()),
+            MATCH_STAGE => self.pair.match_images(images, kp).map(|_| ()),
+            BACKBONE => images.iter().try_for_each(|i| self.backbone.dense(i).map(|_| ())),
+            DESCRIBE => (0..2).try_for_each(|i| self.describer.describe(images[i], kp[i]).map(|_| ())),
+            MATCHER => {
+                let [d0, d1] = &self.descriptors;
+                self.matcher.match_descriptors(kp, [d0, d1], sizes).map(|_| ())
+            }
+            FULL => self.full.match_images(images, kp).map(|_| ()),
+            _ => match_files(&self.pair, paths, keypoints, None).map(|_| ()),
+        }
+    }
 }
 
 /// A generated pair of this size (a 3D scene, two views) written as PNGs under `dir`.

@@ -241,8 +241,11 @@ impl Pointwise {
             input.shape(),
             weights.shape()
         );
-        if self.input_strides[0] == 1 && self.output_strides[0] == 1 {
-            return self.multiply_planes(x, w, bias);
+        let point_major = |strides: [isize; 2]| strides[1] == 1;
+        match (point_major(self.input_strides), point_major(self.output_strides)) {
+            (false, false) => return self.multiply_planes(x, w, bias),
+            (true, true) => return self.multiply_points(x, w, bias),
+            _ => {}
         }
         // Wᵀ [k, o].
         let w = if self.transposed {
@@ -304,24 +307,13 @@ impl Pointwise {
         let [s, k, o] = self.sizes;
         let w = man_simd::Strided { data: w, strides: if self.transposed { [1, o] } else { [k, 1] }, shape: [o, k] };
         let bias = bias.map(|b| b.try_as_plain_ram()).transpose()?;
-        let bias = match &bias {
-            Some(bias) => {
-                let values = bias.as_slice::<f32>()?;
-                ensure!(
-                    values.len() == o || values.len() == 1,
-                    "FaerPointwise: a bias of {} values for {o}",
-                    values.len()
-                );
-                man_simd::Bias::Rows(values)
-            }
-            None => man_simd::Bias::None,
-        };
+        let bias = bias_values(bias.as_ref(), o)?.map_or(man_simd::Bias::None, man_simd::Bias::Rows);
         // SAFETY: every element is written below, each pixel column by the task holding it.
         let mut out = unsafe { Tensor::uninitialized::<f32>(&self.output_shape)? };
         let batch = self.output_shape.iter().product::<usize>() / (s * o);
         // Pixels per task: their k planes' columns, packed, fill at most about 128 KB, so that
         // they stay in cache while every group of output channels reads them; and at least 8
-        // tasks (the matcher's layers have 1024 points of 128 channels).
+        // tasks.
         let strip = (32 * 1024 / k.max(1)).min(s.div_ceil(8)).clamp(16, 2048).div_ceil(16) * 16;
         let strips = s.div_ceil(strip);
         // An address, not a pointer, so the tasks can go to tract's pool (Send).
@@ -337,6 +329,45 @@ impl Pointwise {
         });
         Ok(out)
     }
+
+    /// The point-major product (a linear layer), Y [s, o] = X [s, k] · Wᵀ + bias, by
+    /// `man_simd::multiply` with Wᵀ packed once per call and the points split over the pool.
+    fn multiply_points(&self, x: &[f32], w: &[f32], bias: Option<&Tensor>) -> TractResult<Tensor> {
+        let [_, k, o] = self.sizes;
+        let mut weights = man_simd::Panels::default();
+        weights.pack(man_simd::Strided {
+            data: w,
+            strides: if self.transposed { [o, 1] } else { [1, k] },
+            shape: [k, o],
+        });
+        let bias = bias.map(|b| b.try_as_plain_ram()).transpose()?;
+        let bias = bias_values(bias.as_ref(), o)?.map_or(man_simd::Bias::None, man_simd::Bias::Columns);
+        // SAFETY: every element is written below, each point's row by the task holding it.
+        let mut out = unsafe { Tensor::uninitialized::<f32>(&self.output_shape)? };
+        let points = self.output_shape.iter().product::<usize>() / o;
+        // At least 8 tasks, each of whole groups of six points.
+        let rows = points.div_ceil(8).div_ceil(6) * 6;
+        let y = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
+        for_each_task(0..points.div_ceil(rows), |task| {
+            let (first, count) = (task * rows, rows.min(points - task * rows));
+            let x = man_simd::Strided { data: &x[first * k..], strides: [k, 1], shape: [count, k] };
+            // SAFETY: points first..first + count of the output: inside it, and written by
+            // this task only.
+            unsafe { man_simd::multiply(x, &weights, bias, (y as *mut f32).add(first * o), [o, 1]) };
+        });
+        Ok(out)
+    }
+}
+
+/// A bias's values, checked against the O outputs it is added to (O values, or one).
+fn bias_values<'b>(
+    bias: Option<&'b tract_onnx::tract_core::internal::PlainView<'_>>,
+    o: usize,
+) -> TractResult<Option<&'b [f32]>> {
+    let Some(bias) = bias else { return Ok(None) };
+    let values = bias.as_slice::<f32>()?;
+    ensure!(values.len() == o || values.len() == 1, "FaerPointwise: a bias of {} values for {o}", values.len());
+    Ok(Some(values))
 }
 
 impl TypedOp for Pointwise {
