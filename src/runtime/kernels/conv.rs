@@ -17,9 +17,9 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 
 use super::on_tract_pool;
 
-/// Padded input entries of one block of output rows: 64 K floats, a quarter of a megabyte, so
-/// the rows a block reads stay in a core's cache.
-const WINDOW_ENTRIES: usize = 64 * 1024;
+/// Padded input entries of one block of output: 32 K floats, 128 KB, so that the input a block
+/// reads stays in a core's L2 beside the packed filters (VGG's 64→64: 147 KB).
+const WINDOW_ENTRIES: usize = 32 * 1024;
 
 /// The convolution of an input [N, C_in, H, W] with filters [C_out, C_in, kh, kw] and a bias
 /// ([C_out], or one value for all) into [N, C_out, H + pad_top + pad_bottom − kh + 1, …],
@@ -102,8 +102,10 @@ impl EvalOp for Conv2d {
 }
 
 impl Conv2d {
-    /// The output in blocks of output rows whose padded input rows fill about
-    /// `window_entries` floats.
+    /// The output in blocks of output rows by output columns whose padded input fills about
+    /// `window_entries` floats: all the columns, unless a window of four output rows of them
+    /// would not fit (VGG's 64 channels at 640 columns: then one row, whose window of three
+    /// input rows left L2 and was read from memory).
     fn convolve(&self, inputs: &[TValue], window_entries: usize) -> TractResult<Tensor> {
         let (input, filters, bias) = (&inputs[0], &inputs[1], &inputs[2]);
         let &[n, c_in, h, w] = input.shape() else { bail!("DirectConv2d: input {:?} is not NCHW", input.shape()) };
@@ -114,21 +116,30 @@ impl Conv2d {
         let packed = man_simd::PackedFilters::new(filters, bias, c_out, c_in, self.kernel);
         let [kh, kw] = self.kernel;
         let [top, _, left, _] = self.padding;
-        let padded_w = out_w + kw - 1;
+        let few_rows = (4 + kh - 1).min(out_h + kh - 1);
+        let columns = if c_in * few_rows * (out_w + kw - 1) <= window_entries {
+            out_w
+        } else {
+            ((window_entries / (c_in * few_rows)).saturating_sub(kw - 1) / 16 * 16).clamp(16.min(out_w), out_w)
+        };
+        let padded_w = columns + kw - 1;
         let rows = (window_entries / (c_in * padded_w)).saturating_sub(kh - 1).clamp(1, out_h);
-        let blocks = out_h.div_ceil(rows);
+        let (row_blocks, column_blocks) = (out_h.div_ceil(rows), out_w.div_ceil(columns));
+        let blocks = row_blocks * column_blocks;
         let plane = out_h * out_w;
-        // SAFETY: every element is written below: each output row by the block holding it.
+        // SAFETY: every element is written below: each output row segment by the block
+        // holding it.
         let mut out = unsafe { Tensor::uninitialized::<f32>(&[n, c_out, out_h, out_w])? };
         // An address, not a pointer, so the blocks can go to tract's pool (Send); each writes
-        // only its own rows of the output.
+        // only its own part of the output.
         let output = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
         let run_block = |index: usize, window: &mut Vec<f32>| {
-            let (batch, first) = (index / blocks, index % blocks * rows);
-            let count = rows.min(out_h - first);
+            let (batch, block) = (index / blocks, index % blocks);
+            let (first, x0) = (block / column_blocks * rows, block % column_blocks * columns);
+            let (count, width) = (rows.min(out_h - first), columns.min(out_w - x0));
             let window_rows = count + kh - 1;
-            // The input rows the block reads, zero-padded: channel c's row first + r − top at
-            // window[(c * window_rows + r) * padded_w + left ..].
+            // The input the block reads, zero-padded: channel c's row first + r − top, from
+            // column x0 − left, at window[(c * window_rows + r) * padded_w ..].
             // Each entry written once (zeroing the whole buffer first cost as much as copying).
             window.resize(c_in * window_rows * padded_w, 0.0);
             let image = &image[batch * c_in * h * w..(batch + 1) * c_in * h * w];
@@ -137,11 +148,13 @@ impl Conv2d {
                     match (first + r).checked_sub(top).filter(|&y| y < h) {
                         None => row.fill(0.0),
                         Some(y) => {
-                            let (lead, rest) = row.split_at_mut(left);
-                            let (inside, trail) = rest.split_at_mut(w);
-                            lead.fill(0.0);
-                            inside.copy_from_slice(&channel[y * w..][..w]);
-                            trail.fill(0.0);
+                            // Window column j is input column x0 + j − left, where inside.
+                            let lead = left.saturating_sub(x0).min(padded_w);
+                            let from = (x0 + lead).saturating_sub(left);
+                            let inside = (w.saturating_sub(from)).min(padded_w - lead);
+                            row[..lead].fill(0.0);
+                            row[lead..lead + inside].copy_from_slice(&channel[y * w + from..][..inside]);
+                            row[lead + inside..].fill(0.0);
                         }
                     }
                 }
@@ -152,11 +165,11 @@ impl Conv2d {
                     channel_stride: window_rows * padded_w,
                     row_stride: padded_w,
                 };
-                // SAFETY: row first + r of each of this batch's output planes: inside the
-                // output, and written by this block only.
+                // SAFETY: columns x0..x0 + width of row first + r of each of this batch's
+                // output planes: inside the output, and written by this block only.
                 unsafe {
-                    let start = (output as *mut f32).add(batch * c_out * plane + (first + r) * out_w);
-                    man_simd::conv_row(&packed, window, start, plane, out_w);
+                    let start = (output as *mut f32).add(batch * c_out * plane + (first + r) * out_w + x0);
+                    man_simd::conv_row(&packed, window, start, plane, width);
                 }
             }
         };
@@ -190,45 +203,53 @@ mod tests {
     use super::*;
 
     /// Against the convolution's definition, summed here, with uneven padding and a
-    /// non-square kernel, in blocks of rows and in one.
+    /// non-square kernel and with a padded 3×3 one, in blocks of rows, of rows and columns
+    /// (the padding at a block's edge), and in one.
     #[test]
     fn conv2d_is_the_convolution() {
-        let (n, c_in, h, w, c_out) = (2, 3, 7, 9, 5);
-        let op = Conv2d { kernel: [3, 2], padding: [1, 1, 0, 1] };
+        let (n, c_in, h, w, c_out) = (2, 3, 7, 20, 5);
         let value = |i: usize, salt: usize| ((i * 7919 + salt * 104_729) % 1000) as f32 / 500.0 - 1.0;
         let image: Vec<f32> = (0..n * c_in * h * w).map(|i| value(i, 1)).collect();
-        let filters: Vec<f32> = (0..c_out * c_in * 6).map(|i| value(i, 2)).collect();
         let bias: Vec<f32> = (0..c_out).map(|i| value(i, 3)).collect();
-        let inputs = tvec!(
-            Tensor::from_shape(&[n, c_in, h, w], &image).unwrap().into_tvalue(),
-            Tensor::from_shape(&[c_out, c_in, 3, 2], &filters).unwrap().into_tvalue(),
-            Tensor::from_shape(&[c_out], &bias).unwrap().into_tvalue(),
-        );
-        // Windows of four padded input rows: blocks of two output rows, the last one short;
-        // and the whole image in one block.
-        let (out_h, out_w) = (h + 2 - 3 + 1, w + 1 - 2 + 1);
-        for window in [4 * c_in * (out_w + 1), 1 << 20] {
-            let out = op.convolve(&inputs, window).unwrap();
-            assert_eq!(out.shape(), &[n, c_out, out_h, out_w]);
-            let out = out.try_as_plain_ram().unwrap();
-            let out = out.as_slice::<f32>().unwrap();
-            for (b, o, y, x) in (0..n).flat_map(|b| {
-                (0..c_out).flat_map(move |o| (0..out_h).flat_map(move |y| (0..out_w).map(move |x| (b, o, y, x))))
-            }) {
-                let mut sum = bias[o];
-                for c in 0..c_in {
-                    for dy in 0..3 {
-                        for dx in 0..2 {
-                            let (iy, ix) = (y as i64 + dy as i64 - 1, x as i64 + dx as i64);
-                            if (0..h as i64).contains(&iy) && (0..w as i64).contains(&ix) {
-                                let pixel = image[((b * c_in + c) * h + iy as usize) * w + ix as usize];
-                                sum += filters[((o * c_in + c) * 3 + dy) * 2 + dx] * pixel;
+        for op in [Conv2d { kernel: [3, 2], padding: [1, 1, 0, 1] }, Conv2d { kernel: [3, 3], padding: [1, 1, 1, 1] }] {
+            let ([kh, kw], [top, _, left, _]) = (op.kernel, op.padding);
+            let filters: Vec<f32> = (0..c_out * c_in * kh * kw).map(|i| value(i, 2)).collect();
+            let inputs = tvec!(
+                Tensor::from_shape(&[n, c_in, h, w], &image).unwrap().into_tvalue(),
+                Tensor::from_shape(&[c_out, c_in, kh, kw], &filters).unwrap().into_tvalue(),
+                Tensor::from_shape(&[c_out], &bias).unwrap().into_tvalue(),
+            );
+            let (out_h, out_w) = op.output_size(h, w).unwrap();
+            // Windows of four padded input rows: blocks of two output rows, the last one
+            // short; windows too small for four rows of every column: blocks of 16 columns
+            // and of the last 4; and the whole image in one block.
+            for window in [4 * c_in * (out_w + kw - 1), 6 * c_in * (16 + kw - 1), 1 << 20] {
+                let out = op.convolve(&inputs, window).unwrap();
+                assert_eq!(out.shape(), &[n, c_out, out_h, out_w]);
+                let out = out.try_as_plain_ram().unwrap();
+                let out = out.as_slice::<f32>().unwrap();
+                for (b, o, y, x) in (0..n).flat_map(|b| {
+                    (0..c_out).flat_map(move |o| (0..out_h).flat_map(move |y| (0..out_w).map(move |x| (b, o, y, x))))
+                }) {
+                    let mut sum = bias[o];
+                    for c in 0..c_in {
+                        for dy in 0..kh {
+                            for dx in 0..kw {
+                                let (iy, ix) = ((y + dy) as i64 - top as i64, (x + dx) as i64 - left as i64);
+                                if (0..h as i64).contains(&iy) && (0..w as i64).contains(&ix) {
+                                    let pixel = image[((b * c_in + c) * h + iy as usize) * w + ix as usize];
+                                    sum += filters[((o * c_in + c) * kh + dy) * kw + dx] * pixel;
+                                }
                             }
                         }
                     }
+                    let got = out[((b * c_out + o) * out_h + y) * out_w + x];
+                    assert!(
+                        (got - sum).abs() < 1e-5,
+                        "{:?} window {window} ({b}, {o}, {y}, {x}): {got} against {sum}",
+                        op.kernel
+                    );
                 }
-                let got = out[((b * c_out + o) * out_h + y) * out_w + x];
-                assert!((got - sum).abs() < 1e-5, "({b}, {o}, {y}, {x}): {got} against {sum}");
             }
         }
     }
