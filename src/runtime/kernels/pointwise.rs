@@ -43,7 +43,7 @@ pub fn rule(
     op: &EinSum,
 ) -> TractResult<Option<TypedModelPatch>> {
     let Some(facts) = super::f32_product_facts(model, node, op)? else { return Ok(None) };
-    if facts[0].konst.is_some() || facts[1].konst.is_none() || facts[1].rank() != 2 {
+    if facts[0].konst.is_some() || facts[1].konst.is_none() {
         return Ok(None);
     }
     let (Some(input), Some(weights)) = (facts[0].shape.as_concrete(), facts[1].shape.as_concrete()) else {
@@ -145,17 +145,20 @@ impl Pointwise {
         let rank = op.axes.rank(InOut::Out(0));
         let (mut input_order, mut output_order) = (vec![None; input.len()], vec![None; rank]);
         let mut output_shape: TVec<usize> = tvec![1; rank];
-        let mut transposed = false;
+        // The summed axes (their places in the input and in the weights) and o's place in the
+        // weights.
+        let (mut summed, mut o_in_weights) = (Vec::new(), None);
         for axis in op.axes.iter_all_axes() {
             let (x, w, y) = (&axis.inputs[0], &axis.inputs[1], &axis.outputs[0]);
             match (x.len(), w.len(), y.len()) {
                 (1, 1, 0) => {
                     input_order[x[0]] = Some(Role::K);
-                    transposed = w[0] == 0;
+                    summed.push((x[0], w[0]));
                 }
                 (0, 1, 1) => {
                     output_order[y[0]] = Some(Role::O);
                     output_shape[y[0]] = weights[w[0]];
+                    o_in_weights = Some(w[0]);
                 }
                 (1, 0, 1) => {
                     input_order[x[0]] = Some(Role::Free(axis.repr));
@@ -167,9 +170,39 @@ impl Pointwise {
                 _ => return None,
             }
         }
-        // Size-1 axes count for nothing; what is left of either side, in order.
+        // Several summed axes are one k when they lie side by side, in the same order, in the
+        // input and in the weights, o before or after them all (tract folds the message's
+        // head split, [h, d, points], into the product that follows it).
+        if summed.is_empty() {
+            return None;
+        }
+        summed.sort();
+        let side_by_side = |places: &mut dyn Iterator<Item = usize>| {
+            let places: Vec<usize> = places.collect();
+            places.windows(2).all(|p| p[1] == p[0] + 1).then(|| places[0])
+        };
+        let (Some(_), Some(first_k)) =
+            (side_by_side(&mut summed.iter().map(|s| s.0)), side_by_side(&mut summed.iter().map(|s| s.1)))
+        else {
+            return None;
+        };
+        let o_in_weights = o_in_weights.unwrap_or(weights.len() - 1);
+        let transposed = o_in_weights != 0;
+        if weights.len() != summed.len() + 1 || first_k != usize::from(!transposed) {
+            return None;
+        }
+        // Size-1 axes count for nothing; what is left of either side, in order, the summed
+        // axes as one.
         let sized = |order: Vec<Option<Role>>, shape: &[usize]| -> Vec<(Role, usize)> {
-            order.into_iter().zip(shape).filter_map(|(role, &n)| role.map(|r| (r, n))).filter(|&(_, n)| n > 1).collect()
+            let mut side: Vec<(Role, usize)> = Vec::new();
+            for (role, n) in order.into_iter().zip(shape).filter_map(|(role, &n)| role.map(|r| (r, n))) {
+                match side.last_mut() {
+                    Some((Role::K, k)) if role == Role::K => *k *= n,
+                    _ => side.push((role, n)),
+                }
+            }
+            side.retain(|&(_, n)| n > 1);
+            side
         };
         let (x, y) = (sized(input_order, input), sized(output_order, &output_shape));
         let free = |side: &[(Role, usize)]| {
@@ -197,7 +230,7 @@ impl Pointwise {
             }
         };
         let ((s, point_major_in), (s_out, point_major_out)) = (rest(&x, at_k)?, rest(&y, at_o)?);
-        let (k, o) = (weights[usize::from(!transposed)], weights[usize::from(transposed)]);
+        let (k, o) = (summed.iter().map(|s| weights[s.1]).product::<usize>(), weights[o_in_weights]);
         if s != s_out || k != input.iter().product::<usize>() / (batch * s) {
             return None;
         }
@@ -417,11 +450,14 @@ mod tests {
     /// definition: channel-major in and out (two images, weights transposed, pixels for
     /// several tasks with the last partial, and a batch of one dropped), channel-major in and
     /// point-major out (the transpose folded in), point-major (a size-1 axis in and out, two
-    /// free axes as one), and a batch before both; forms the kernel cannot do in one stride
-    /// refused.
+    /// free axes as one), a batch before both, and two summed axes side by side (the message's
+    /// heads and depth); forms the kernel cannot do in one stride, and summed axes in another
+    /// order or around o, refused.
     #[test]
     fn pointwise_is_the_einsum() {
-        let cases: [(&str, &[usize], &[usize]); 9] = [
+        let cases: [(&str, &[usize], &[usize]); 11] = [
+            ("akm,nak->mn", &[4, 3, 7], &[5, 4, 3]),
+            ("akm,akn->nm", &[2, 3, 7], &[2, 3, 5]),
             ("NIHW,OI->NOHW", &[2, 3, 5, 7], &[4, 3]),
             ("NIHW,IO->NOHW", &[2, 3, 5, 7], &[3, 4]),
             ("NIHW,OI->NOHW", &[1, 130, 3, 700], &[5, 130]),
@@ -446,7 +482,12 @@ mod tests {
                 out.as_slice::<f32>().unwrap().iter().zip(&expected).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
             assert!(worst < 1e-5, "{expr}: off by {worst}");
         }
-        for (expr, xs, ws) in [("nkhw,ok->hnwo", &[2, 3, 4, 5][..], &[6, 3][..]), ("nk,ok->on", &[2, 3], &[3, 3])] {
+        for (expr, xs, ws) in [
+            ("nkhw,ok->hnwo", &[2, 3, 4, 5][..], &[6, 3][..]),
+            ("akm,nka->mn", &[4, 3, 7], &[5, 3, 4]),
+            ("akm,ank->mn", &[4, 3, 7], &[4, 5, 3]),
+            ("nk,ok->on", &[2, 3], &[3, 3]),
+        ] {
             let op = EinSum::new(expr.parse().unwrap(), f32::datum_type());
             let taken = Pointwise::from_axes(&op, xs, ws).is_some();
             assert_eq!(taken, expr == "nk,ok->on", "{expr}");
