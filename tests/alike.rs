@@ -108,11 +108,20 @@ fn alike_backbone_matches_an_independent_numpy_implementation() {
                 assert!(dd <= 1e-4, "alike-{variant} {w}x{h} {runtime} descriptors graph: {dd}");
                 if *runtime == RuntimeKind::Tract {
                     // Held above with our kernels in the plan (tract's default here).
-                    let ops: Vec<String> =
-                        describer.profile_at(&image, &keypoints).unwrap().into_iter().map(|t| t.op).collect();
+                    let nodes = describer.profile_at(&image, &keypoints).unwrap();
                     for op in ["DirectConv2d", "GatherPixels", "MaxPool2d", "FaerPointwise"] {
-                        assert!(ops.iter().any(|o| o == op), "alike-{variant} descriptors graph: {op} did not run");
+                        assert!(
+                            nodes.iter().any(|t| t.op == op),
+                            "alike-{variant} descriptors graph: {op} did not run"
+                        );
                     }
+                    // The ReLU after each block's first convolution taken into it.
+                    let rectified =
+                        nodes.iter().filter(|t| t.op == "DirectConv2d" && t.node.ends_with(".relu")).count();
+                    assert!(
+                        rectified >= 4,
+                        "alike-{variant} descriptors graph: {rectified} convolutions took their ReLU"
+                    );
                 }
             }
         }

@@ -205,6 +205,8 @@ pub struct PackedFilters {
     c_out: usize,
     c_in: usize,
     kernel: [usize; 2],
+    /// Outputs as max(x, 0) (a ReLU after the convolution; NaN becomes 0, as f32::max).
+    rectified: bool,
 }
 
 impl PackedFilters {
@@ -224,7 +226,12 @@ impl PackedFilters {
             }
             padded_bias[o] = bias[if bias.len() == 1 { 0 } else { o }];
         }
-        Self { taps, bias: padded_bias, c_out, c_in, kernel }
+        Self { taps, bias: padded_bias, c_out, c_in, kernel, rectified: false }
+    }
+
+    /// The same filters, with outputs rectified (max(x, 0)) when `rectified`.
+    pub fn rectified(self, rectified: bool) -> Self {
+        Self { rectified, ..self }
     }
 }
 
@@ -249,7 +256,8 @@ pub unsafe fn conv_row(filters: &PackedFilters, window: Window, out: *mut f32, o
     let [kh, kw] = filters.kernel;
     if filters.c_in == 0 || out_w == 0 {
         for o in 0..filters.c_out {
-            std::slice::from_raw_parts_mut(out.add(o * out_stride), out_w).fill(filters.bias[o]);
+            let bias = if filters.rectified { filters.bias[o].max(0.0) } else { filters.bias[o] };
+            std::slice::from_raw_parts_mut(out.add(o * out_stride), out_w).fill(bias);
         }
         return;
     }
@@ -289,7 +297,7 @@ pub unsafe fn conv_row_portable(
                     }
                 }
             }
-            *out.add(o * out_stride + x) = sum;
+            *out.add(o * out_stride + x) = if filters.rectified { sum.max(0.0) } else { sum };
         }
     }
 }
@@ -344,6 +352,8 @@ unsafe fn conv_row_avx2(filters: &PackedFilters, window: Window, out: *mut f32, 
             let o = group * CONV_CHANNELS + lane;
             if o < filters.c_out {
                 for (v, &sum) in acc.iter().enumerate() {
+                    // max(sum, 0) gives 0 for NaN, as f32::max in the portable form.
+                    let sum = if filters.rectified { _mm256_max_ps(sum, _mm256_setzero_ps()) } else { sum };
                     let at = out.add(o * out_stride + x + 8 * v);
                     if MASKED && v == V - 1 {
                         _mm256_maskstore_ps(at, mask, sum);
@@ -401,9 +411,9 @@ mod tests {
         }
     }
 
-    /// Both row kernels against the convolution's definition in f64: output channels on and
-    /// off the group of four, a non-square kernel, rows on and off the 8- and 24-column
-    /// blocks, and a window whose strides exceed its rows.
+    /// Both row kernels against the convolution's definition in f64, plain and rectified:
+    /// output channels on and off the group of four, a non-square kernel, rows on and off the
+    /// 8- and 24-column blocks, and a window whose strides exceed its rows.
     #[test]
     fn conv_row_is_the_convolution() {
         let value = |i: usize, seed: usize| ((i * 7919 + seed * 104_729) % 1009) as f32 / 504.5 - 1.0;
@@ -414,10 +424,10 @@ mod tests {
                 let data: Vec<f32> = (0..c_in * channel_stride).map(|i| value(i, 1)).collect();
                 let filters: Vec<f32> = (0..c_out * c_in * kh * kw).map(|i| value(i, 2)).collect();
                 let bias: Vec<f32> = (0..c_out).map(|i| value(i, 3)).collect();
-                let packed = PackedFilters::new(&filters, &bias, c_out, c_in, kernel);
                 let window = Window { data: &data, channel_stride, row_stride };
                 let out_stride = out_w + 2;
-                for avx in [true, false] {
+                for (avx, rectified) in [(true, false), (false, false), (true, true), (false, true)] {
+                    let packed = PackedFilters::new(&filters, &bias, c_out, c_in, kernel).rectified(rectified);
                     let mut out = vec![f32::NAN; c_out * out_stride];
                     unsafe {
                         if avx {
@@ -436,6 +446,9 @@ mod tests {
                                         want += w * data[c * channel_stride + dy * row_stride + x + dx] as f64;
                                     }
                                 }
+                            }
+                            if rectified {
+                                want = want.max(0.0);
                             }
                             let got = out[o * out_stride + x] as f64;
                             assert!(

@@ -12,10 +12,12 @@
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
+use tract_onnx::tract_core::ops::math::Max;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
-use super::on_tract_pool;
+use super::{on_tract_pool, sole_consumer};
 
 /// Padded input entries of one block of output: 32 K floats, 128 KB, so that the input a block
 /// reads stays in a core's L2 beside the packed filters (VGG's 64→64: 147 KB).
@@ -29,6 +31,9 @@ pub struct Conv2d {
     kernel: [usize; 2],
     /// Top, bottom, left, right.
     padding: [usize; 4],
+    /// With the ReLU that follows it (max(x, 0)) taken in: the convolutions of both backbones
+    /// are each followed by one, which tract ran as a pass of its own over the output.
+    rectified: bool,
 }
 
 pub fn rule(_: &(), model: &TypedModel, node: &TypedNode, _: &str, op: &Conv) -> TractResult<Option<TypedModelPatch>> {
@@ -37,14 +42,41 @@ pub fn rule(_: &(), model: &TypedModel, node: &TypedNode, _: &str, op: &Conv) ->
         return Ok(None);
     }
     let padding = op.pool_spec.computed_padding(&input[2..]);
-    let kernel = Conv2d {
+    let mut kernel = Conv2d {
         kernel: [filters[2], filters[3]],
         padding: [padding[0].pad_before, padding[0].pad_after, padding[1].pad_before, padding[1].pad_after],
+        rectified: false,
     };
     if kernel.output_size(input[2], input[3]).is_none() {
         return Ok(None);
     }
-    Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?))
+    let Some(relu) = relu_after(model, node)? else {
+        return Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?));
+    };
+    kernel.rectified = true;
+    let mut patch = TypedModelPatch::default();
+    let taps = node.inputs.iter().map(|&outlet| patch.tap_model(model, outlet)).collect::<TractResult<TVec<_>>>()?;
+    let fused = patch.wire_node(format!("{}.relu", node.name), kernel, &taps)?;
+    patch.shunt_outside(model, OutletId::new(relu.id, 0), fused[0])?;
+    Ok(Some(patch))
+}
+
+/// The node that alone reads the convolution and is max(x, 0) (ONNX's Relu as tract
+/// declutters it: a Max with a constant zero), with an output of the convolution's shape.
+fn relu_after<'m>(model: &'m TypedModel, node: &TypedNode) -> TractResult<Option<&'m TypedNode>> {
+    let Some(next) = sole_consumer(model, node) else { return Ok(None) };
+    if !next.op_as::<TypedBinOp>().is_some_and(|op| op.0.is::<Max>() && op.1.is_none()) {
+        return Ok(None);
+    }
+    let conv = OutletId::new(node.id, 0);
+    let Some(&other) = next.inputs.iter().find(|&&i| i != conv) else { return Ok(None) };
+    let zero = model.outlet_fact(other)?.konst.as_ref().is_some_and(|k| {
+        k.datum_type() == f32::datum_type()
+            && k.len() == 1
+            && k.try_as_plain_ram().ok().and_then(|k| k.as_slice::<f32>().ok().map(|v| v[0] == 0.0)) == Some(true)
+    });
+    let same_shape = model.outlet_fact(OutletId::new(next.id, 0))?.shape == model.outlet_fact(conv)?.shape;
+    Ok((zero && same_shape).then_some(next))
 }
 
 /// The concrete shapes of a convolution our kernels can take: f32, one group, NCHW input,
@@ -113,7 +145,7 @@ impl Conv2d {
         let (out_h, out_w) = self.output_size(h, w).context("DirectConv2d: the kernel is larger than the input")?;
         let (image, filters, bias) = (input.try_as_plain_ram()?, filters.try_as_plain_ram()?, bias.try_as_plain_ram()?);
         let (image, filters, bias) = (image.as_slice::<f32>()?, filters.as_slice::<f32>()?, bias.as_slice::<f32>()?);
-        let packed = man_simd::PackedFilters::new(filters, bias, c_out, c_in, self.kernel);
+        let packed = man_simd::PackedFilters::new(filters, bias, c_out, c_in, self.kernel).rectified(self.rectified);
         let [kh, kw] = self.kernel;
         let [top, _, left, _] = self.padding;
         let few_rows = (4 + kh - 1).min(out_h + kh - 1);
@@ -203,15 +235,18 @@ mod tests {
     use super::*;
 
     /// Against the convolution's definition, summed here, with uneven padding and a
-    /// non-square kernel and with a padded 3×3 one, in blocks of rows, of rows and columns
-    /// (the padding at a block's edge), and in one.
+    /// non-square kernel and with a padded 3×3 one and its ReLU, in blocks of rows, of rows
+    /// and columns (the padding at a block's edge), and in one.
     #[test]
     fn conv2d_is_the_convolution() {
         let (n, c_in, h, w, c_out) = (2, 3, 7, 20, 5);
         let value = |i: usize, salt: usize| ((i * 7919 + salt * 104_729) % 1000) as f32 / 500.0 - 1.0;
         let image: Vec<f32> = (0..n * c_in * h * w).map(|i| value(i, 1)).collect();
         let bias: Vec<f32> = (0..c_out).map(|i| value(i, 3)).collect();
-        for op in [Conv2d { kernel: [3, 2], padding: [1, 1, 0, 1] }, Conv2d { kernel: [3, 3], padding: [1, 1, 1, 1] }] {
+        for op in [
+            Conv2d { kernel: [3, 2], padding: [1, 1, 0, 1], rectified: false },
+            Conv2d { kernel: [3, 3], padding: [1, 1, 1, 1], rectified: true },
+        ] {
             let ([kh, kw], [top, _, left, _]) = (op.kernel, op.padding);
             let filters: Vec<f32> = (0..c_out * c_in * kh * kw).map(|i| value(i, 2)).collect();
             let inputs = tvec!(
@@ -242,6 +277,9 @@ mod tests {
                                 }
                             }
                         }
+                    }
+                    if op.rectified {
+                        sum = sum.max(0.0);
                     }
                     let got = out[((b * c_out + o) * out_h + y) * out_w + x];
                     assert!(
