@@ -1,11 +1,11 @@
-//! tract ops of our own (the products on faer), swapped into tract's typed model by rewrite rules
+//! tract ops of our own, swapped into tract's typed model by rewrite rules
 //! before tract optimises it: the exported `.onnx` stays portable, and only the pure-Rust
 //! runtime carries them. They are on unless `MAN_TRACT_KERNELS=off` (or
 //! `Model::with_tract_kernels(false)`); `man bench` times tract with and without them side
 //! by side (the README's Performance section has the figures: the convolutions halve the
 //! default model's descriptors graph).
 //!
-//! - `attention::Attention`: softmax(q·k)·v fused, by blocks of queries (the GNN's attention).
+//! - `attention::Attention`: softmax(q·k)·v fused, by groups of queries (the GNN's attention).
 //! - `matmul::BatchedMatMul`: the other matrix products of two run-time operands (the arms'
 //!   scores, the Sinkhorn's products that are not in a sweep).
 //! - `sinkhorn::SinkhornSweep`: an iteration of the scaling-form Sinkhorn (K·b, then aᵀ·K) in
@@ -16,13 +16,13 @@
 //!   Sinkhorn's z + v, ALIKE's normalisation).
 //! - `argmax::ColumnArgMax`: ArgMax over an axis that is not the last, rows read in order.
 //! - `conv::Conv2d`: the backbones' k×k convolutions, computed directly (four output channels
-//!   at a time in registers).
+//!   at a time in registers), with the ReLU after them.
 //! - `gather::GatherPixels`: a Gather over a map's pixels, read where the map lies (no copy
 //!   to reshape it first).
 //! - `resize::Resize2d`: Resize of a map's height and width, plane by plane over the pool.
 //! - `pool::MaxPool2d`: max pooling by windows that tile the image, planes over the pool.
 //! - `pointwise::Pointwise`: products with constant weights (1×1 convolutions, linear
-//!   layers), the run-time operand read in place.
+//!   layers) on `man_simd`'s GEMM.
 
 /// tract's `Op` for a kernel: its name in profiles, and the typed op it is.
 macro_rules! named_op {
