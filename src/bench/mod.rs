@@ -283,7 +283,7 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                     let k = 1024;
                     for &(w, h) in &options.images {
                         progress(&format!("full {arms_preset} {} {w}x{h}", case.label()));
-                        let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
+                        let image = random_image((w, h), &mut rng)?;
                         let kp = [keypoints(k, (w, h), &mut rng), keypoints(k, (w, h), &mut rng)];
                         let t = time(options.repeats, || {
                             model.match_images([&image, &image], [&kp[0], &kp[1]]).map(|_| ())
@@ -327,7 +327,7 @@ fn backbones(options: &BenchOptions, rng: &mut ChaCha8Rng, progress: &dyn Fn(&st
             let model = case.model(GraphKind::Backbone, options.threads)?.into_backbone()?;
             for &(w, h) in &options.images {
                 progress(&format!("backbone {name} {} {w}x{h}", case.label()));
-                let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
+                let image = random_image((w, h), rng)?;
                 let t = time(options.repeats, || model.dense(&image).map(|_| ()))?;
                 rows.push(case.row(GraphKind::Backbone, 0, Some([w, h]), t, flops::backbone(&weights.layout, h, w)));
             }
@@ -541,9 +541,8 @@ fn profile_matcher(
         progress(&format!("profile {} {k}", case.preset));
         let kp = [keypoints(k, (640, 480), rng), keypoints(k, (640, 480), rng)];
         let desc: Vec<f32> = (0..k * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let run = || model.profile_descriptors([&kp[0], &kp[1]], [&desc, &desc], [(640.0, 480.0); 2]);
-        run()?; // warm-up: the plan for this shape
-        profiles.push(Profile::new(format!("matcher, {k} kp"), case.preset, &run()?));
+        let times = warm_profile(|| model.profile_descriptors([&kp[0], &kp[1]], [&desc, &desc], [(640.0, 480.0); 2]))?;
+        profiles.push(Profile::new(format!("matcher, {k} kp"), case.preset, &times));
     }
     Ok(profiles)
 }
@@ -560,11 +559,11 @@ fn profile_descriptors(
     let mut profiles = Vec::new();
     for &(w, h) in &options.images {
         progress(&format!("profile {} descriptors {w}x{h}", case.preset));
-        let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
+        let image = random_image((w, h), rng)?;
         let kp = keypoints(PROFILED_DESCRIPTOR_KEYPOINTS, (w, h), rng);
-        describer.profile_at(&image, &kp)?; // warm-up: the plan for this size
+        let times = warm_profile(|| describer.profile_at(&image, &kp))?;
         let label = format!("descriptors, {w}x{h}, {PROFILED_DESCRIPTOR_KEYPOINTS} kp");
-        profiles.push(Profile::new(label, case.preset, &describer.profile_at(&image, &kp)?));
+        profiles.push(Profile::new(label, case.preset, &times));
     }
     Ok(profiles)
 }
@@ -583,11 +582,22 @@ fn profile_backbone(
     let mut profiles = Vec::new();
     for &(w, h) in &options.images {
         progress(&format!("profile {} backbone {w}x{h}", case.preset));
-        let image = Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())?;
-        backbone.profile_dense(&image)?; // warm-up: the plan for this size
-        profiles.push(Profile::new(format!("backbone, {w}x{h}"), case.preset, &backbone.profile_dense(&image)?));
+        let image = random_image((w, h), rng)?;
+        let times = warm_profile(|| backbone.profile_dense(&image))?;
+        profiles.push(Profile::new(format!("backbone, {w}x{h}"), case.preset, &times));
     }
     Ok(profiles)
+}
+
+/// The profile of `run`'s second call: the first builds the plan for its shape.
+fn warm_profile(mut run: impl FnMut() -> Result<Vec<NodeTime>>) -> Result<Vec<NodeTime>> {
+    run()?;
+    run()
+}
+
+/// A grey image of uniform noise.
+fn random_image((w, h): (usize, usize), rng: &mut ChaCha8Rng) -> Result<Image> {
+    Image::new(w, h, (0..w * h).map(|_| rng.random_range(0.0..1.0)).collect())
 }
 
 impl Profile {

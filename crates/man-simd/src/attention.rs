@@ -43,7 +43,7 @@ impl PackedHead {
 
 /// out = softmax(q·kᵀ)·v for the queries of `q` ([queries, depth]), the softmax along the
 /// keys; output (i, j) at `out + i * out_strides[0] + j * out_strides[1]` for j < width.
-/// `scores` is scratch, grown as needed. With no keys, the rows are NaN (0 / 0, as softmax
+/// `scores` is scratch (a group's scores and queries), grown as needed. With no keys, the rows are NaN (0 / 0, as softmax
 /// over nothing).
 ///
 /// # Safety
@@ -52,7 +52,7 @@ impl PackedHead {
 pub unsafe fn attend(head: &PackedHead, q: Strided, out: *mut f32, out_strides: [usize; 2], scores: &mut Vec<f32>) {
     assert_eq!(q.shape[1], head.depth(), "queries as deep as the keys");
     q.check("q");
-    scores.resize(GROUP * head.padded_keys(), 0.0);
+    scores.resize(GROUP * (head.padded_keys() + head.depth()), 0.0);
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         return avx2::attend(head, q, out, out_strides, scores);
@@ -133,17 +133,11 @@ mod avx2 {
         scores: &mut [f32],
     ) {
         let padded = head.padded_keys();
+        // The group's queries side by side ([depth][R]) after its scores: the graph's q has a
+        // query's depth strided by a whole tensor row, and tens of those lines share one L1
+        // set.
+        let (scores, group) = scores.split_at_mut(GROUP * padded);
         let s = scores.as_mut_ptr();
-        // The group's queries side by side ([depth][R]): the graph's q has a query's depth
-        // strided by a whole tensor row, and tens of those lines share one L1 set.
-        let mut queries = [0.0; GROUP * 64];
-        let mut queries_vec;
-        let group = if head.depth() <= 64 {
-            &mut queries[..R * head.depth()]
-        } else {
-            queries_vec = vec![0.0; R * head.depth()];
-            &mut queries_vec[..]
-        };
         for c in 0..head.depth() {
             for r in 0..R {
                 group[c * R + r] = q.at(first + r, c);

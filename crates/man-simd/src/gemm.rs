@@ -207,17 +207,17 @@ pub(crate) mod avx2 {
         let columns = PANEL.min(b.columns - p * PANEL);
         match bias {
             Bias::None => {}
-            Bias::Rows(values) => {
+            Bias::Rows(_) => {
                 for (r, acc) in acc.iter_mut().enumerate() {
-                    let value = _mm256_set1_ps(values[if values.len() == 1 { 0 } else { first + r }]);
+                    let value = _mm256_set1_ps(bias.at(first + r, 0));
                     acc[0] = _mm256_add_ps(acc[0], value);
                     acc[1] = _mm256_add_ps(acc[1], value);
                 }
             }
-            Bias::Columns(values) => {
+            Bias::Columns(_) => {
                 let mut padded = [0.0; PANEL];
                 for (j, v) in padded[..columns].iter_mut().enumerate() {
-                    *v = values[if values.len() == 1 { 0 } else { p * PANEL + j }];
+                    *v = bias.at(0, p * PANEL + j);
                 }
                 let (lo, hi) = (_mm256_loadu_ps(padded.as_ptr()), _mm256_loadu_ps(padded.as_ptr().add(8)));
                 for acc in acc.iter_mut() {

@@ -176,19 +176,12 @@ impl Pointwise {
         if summed.is_empty() {
             return None;
         }
+        // In the input's order, each next one right after the last in both tensors.
         summed.sort();
-        let side_by_side = |places: &mut dyn Iterator<Item = usize>| {
-            let places: Vec<usize> = places.collect();
-            places.windows(2).all(|p| p[1] == p[0] + 1).then(|| places[0])
-        };
-        let (Some(_), Some(first_k)) =
-            (side_by_side(&mut summed.iter().map(|s| s.0)), side_by_side(&mut summed.iter().map(|s| s.1)))
-        else {
-            return None;
-        };
+        let side_by_side = summed.windows(2).all(|p| p[1] == (p[0].0 + 1, p[0].1 + 1));
         let o_in_weights = o_in_weights.unwrap_or(weights.len() - 1);
         let transposed = o_in_weights != 0;
-        if weights.len() != summed.len() + 1 || first_k != usize::from(!transposed) {
+        if !side_by_side || weights.len() != summed.len() + 1 || summed[0].1 != usize::from(!transposed) {
             return None;
         }
         // Size-1 axes count for nothing; what is left of either side, in order, the summed
@@ -296,8 +289,7 @@ impl Pointwise {
             None => faer::Accum::Replace,
             Some(bias) => {
                 let bias = bias.try_as_plain_ram()?;
-                let bias = bias.as_slice::<f32>()?;
-                ensure!(bias.len() == o || bias.len() == 1, "FaerPointwise: a bias of {} values for {o}", bias.len());
+                let bias = bias_values(Some(&bias), o)?.expect("a bias");
                 let of = |j: usize| bias[if bias.len() == 1 { 0 } else { j }];
                 for y in y.chunks_exact_mut(s * o) {
                     if yo == 1 {
