@@ -241,7 +241,8 @@ impl Loaded {
                 self.matcher.match_descriptors(kp, [d0, d1], sizes).map(|_| ())
             }
             FULL => self.full.match_images(images, kp).map(|_| ()),
-            _ => match_files(&self.pair, paths, keypoints, None).map(|_| ()),
+            END_TO_END => match_files(&self.pair, paths, keypoints, None).map(|_| ()),
+            other => unreachable!("{other} is not one of STAGES"),
         }
     }
 }
