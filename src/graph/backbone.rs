@@ -328,7 +328,13 @@ mod tests {
                 vec![(descriptors_at(g, &x[0], &x[1]), 2), (sample_descriptors(g, &dense, &x[1]), 2)]
             });
             assert_eq!(out[0].0, vec![8, variant.dim]);
-            let worst = out[0].1.iter().zip(&out[1].1).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+            let worst = out[0].1.iter().zip(&out[1].1).map(|(a, b)| (a - b).abs()).fold(0.0, |m: f32, d| {
+                if m.is_nan() || d <= m {
+                    m
+                } else {
+                    d
+                }
+            });
             assert!(worst < 1e-5, "alike-{name}: off by {worst}");
         }
     }

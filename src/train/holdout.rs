@@ -140,7 +140,7 @@ mod tests {
                 .iter()
                 .zip(view.planes(3).iter())
                 .map(|(a, b)| (a - b.clamp(0.0, 1.0)).abs())
-                .fold(0.0, f32::max);
+                .fold(0.0, |m: f32, d| if m.is_nan() || d <= m { m } else { d });
             assert!(worst <= 0.5 / 255.0 + 1e-6, "{}: off by {worst}", path.display());
         }
     }

@@ -52,33 +52,31 @@ pub struct Panels {
 impl Panels {
     /// Packs `b` into `self`, reusing its memory.
     pub fn pack(&mut self, b: Strided) {
-        b.check("b");
-        let [depth, columns] = b.shape;
+        self.pack_stacked(&[b]);
+    }
+
+    /// Packs the matrix whose rows are those of `parts`, one after the other (a product with
+    /// a concatenation, without writing the concatenation), into `self`, reusing its memory.
+    ///
+    /// # Panics
+    /// If the parts differ in columns.
+    pub fn pack_stacked(&mut self, parts: &[Strided]) {
+        let columns = parts.first().map_or(0, |b| b.shape[1]);
+        for b in parts {
+            b.check("b");
+            assert_eq!(b.shape[1], columns, "stacked parts of as many columns");
+        }
+        let depth = parts.iter().map(|b| b.shape[0]).sum::<usize>();
         let panels = columns.div_ceil(PANEL);
         self.data.clear();
         self.data.resize(panels * depth * PANEL, 0.0);
         for p in 0..panels {
-            let panel = &mut self.data[p * depth * PANEL..][..depth * PANEL];
+            let mut panel = &mut self.data[p * depth * PANEL..][..depth * PANEL];
             let lanes = p * PANEL..columns.min((p + 1) * PANEL);
-            // Along b's smaller stride innermost (and as slices where it is 1).
-            if b.strides[1] == 1 {
-                let n = lanes.len();
-                for r in 0..depth {
-                    let at = r * b.strides[0] + lanes.start;
-                    panel[r * PANEL..][..n].copy_from_slice(&b.data[at..at + n]);
-                }
-            } else if b.strides[1] <= b.strides[0] {
-                for r in 0..depth {
-                    for j in lanes.clone() {
-                        panel[r * PANEL + j - p * PANEL] = b.at(r, j);
-                    }
-                }
-            } else {
-                for j in lanes {
-                    for r in 0..depth {
-                        panel[r * PANEL + j - p * PANEL] = b.at(r, j);
-                    }
-                }
+            for b in parts {
+                let (part, rest) = std::mem::take(&mut panel).split_at_mut(b.shape[0] * PANEL);
+                pack_panel(part, b, lanes.clone());
+                panel = rest;
             }
         }
         (self.depth, self.columns) = (depth, columns);
@@ -99,6 +97,31 @@ impl Panels {
     /// Panel p's [depth][16] values.
     pub(crate) fn panel(&self, p: usize) -> &[f32] {
         &self.data[p * self.depth * PANEL..][..self.depth * PANEL]
+    }
+}
+
+/// Columns `lanes` of `b` into `panel` ([b's rows][16]), along b's smaller stride innermost
+/// (and as slices where it is 1).
+fn pack_panel(panel: &mut [f32], b: &Strided, lanes: std::ops::Range<usize>) {
+    let (first, depth) = (lanes.start / PANEL * PANEL, b.shape[0]);
+    if b.strides[1] == 1 {
+        let n = lanes.len();
+        for r in 0..depth {
+            let at = r * b.strides[0] + lanes.start;
+            panel[r * PANEL..][..n].copy_from_slice(&b.data[at..at + n]);
+        }
+    } else if b.strides[1] <= b.strides[0] {
+        for r in 0..depth {
+            for j in lanes.clone() {
+                panel[r * PANEL + j - first] = b.at(r, j);
+            }
+        }
+    } else {
+        for j in lanes {
+            for r in 0..depth {
+                panel[r * PANEL + j - first] = b.at(r, j);
+            }
+        }
     }
 }
 
@@ -332,6 +355,39 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// Parts packed one after the other hold the panels of their concatenation, written out
+    /// and packed whole: parts of one, several and more than a panel's rows, one of them
+    /// transposed in memory, columns off the panels.
+    #[test]
+    fn stacked_parts_pack_as_their_concatenation() {
+        let columns = 37;
+        let depths = [1, 5, 20];
+        let value = |i: usize, part: usize| (i * 31 + part * 1000) as f32;
+        let parts: Vec<Vec<f32>> =
+            depths.iter().enumerate().map(|(p, &d)| (0..d * columns).map(|i| value(i, p)).collect()).collect();
+        let views: Vec<Strided> = parts
+            .iter()
+            .zip(depths)
+            .enumerate()
+            .map(|(p, (data, d))| {
+                let strides = if p == 1 { [1, d] } else { [columns, 1] };
+                Strided { data, strides, shape: [d, columns] }
+            })
+            .collect();
+        let whole: Vec<f32> = views
+            .iter()
+            .flat_map(|v| (0..v.shape[0]).flat_map(move |r| (0..columns).map(move |j| v.at(r, j))))
+            .collect();
+        let depth = depths.iter().sum::<usize>();
+        let (mut stacked, mut packed) = (Panels::default(), Panels::default());
+        stacked.pack_stacked(&views);
+        packed.pack(Strided { data: &whole, strides: [columns, 1], shape: [depth, columns] });
+        assert_eq!((stacked.depth(), stacked.columns()), (depth, columns));
+        for p in 0..packed.panels() {
+            assert_eq!(stacked.panel(p), packed.panel(p), "panel {p}");
         }
     }
 }

@@ -24,6 +24,14 @@ pub fn mul(out: &mut [f32], x: &[f32], y: &[f32]) {
     }
 }
 
+/// sums += x², element by element (over the shorter of the two): a multiply, then an add, as
+/// tract's Square and Sum.
+pub fn add_squares(sums: &mut [f32], x: &[f32]) {
+    for (s, v) in sums.iter_mut().zip(x) {
+        *s += v * v;
+    }
+}
+
 /// out += a · x, element by element (over the shorter of the two): a multiply, then an add, as
 /// tract's resampling adds each tap.
 pub fn axpy(out: &mut [f32], a: f32, x: &[f32]) {
@@ -516,12 +524,14 @@ mod tests {
     }
 
     #[test]
-    fn add_and_mul_go_element_by_element() {
+    fn add_mul_and_add_squares_go_element_by_element() {
         let (x, y) = ([1.0, 2.0, 3.5], [0.5, -2.0, 4.0]);
         let mut out = [0.0; 3];
         add(&mut out, &x, &y);
         assert_eq!(out, [1.5, 0.0, 7.5]);
         mul(&mut out, &x, &y);
         assert_eq!(out, [0.5, -4.0, 14.0]);
+        add_squares(&mut out, &y);
+        assert_eq!(out, [0.75, 0.0, 30.0]);
     }
 }

@@ -8,7 +8,7 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
 
-use super::for_each_task;
+use super::{for_each_task, ColumnStrips};
 
 /// Columns per task: a slice of every row long enough for a vectorised update.
 const COLUMNS_PER_TASK: usize = 512;
@@ -49,20 +49,18 @@ impl ColumnArgMax {
         }
         let plain = x.try_as_plain_ram()?;
         let x = plain.as_slice::<f32>()?;
+        let strips = ColumnStrips::new(shape, self.axis, COLUMNS_PER_TASK);
         {
             let mut out = argmax.try_as_plain_ram_mut()?;
             let out = out.as_slice_mut::<i64>()?;
-            let tasks_per_outer = columns.div_ceil(COLUMNS_PER_TASK);
-            let task = |(index, argmax): (usize, &mut [i64])| {
-                let (o, first) = (index / tasks_per_outer, index % tasks_per_outer * COLUMNS_PER_TASK);
+            // The output's chunks are the strips, in the same order.
+            let chunks = out.chunks_mut(columns).flat_map(|outer| outer.chunks_mut(COLUMNS_PER_TASK)).enumerate();
+            for_each_task(chunks, |(task, argmax): (usize, &mut [i64])| {
                 let mut best = vec![f32::MIN; argmax.len()];
                 for r in 0..rows {
-                    let row = &x[(o * rows + r) * columns + first..][..argmax.len()];
-                    man_simd::argmax_update(row, &mut best, argmax, r as i64);
+                    man_simd::argmax_update(strips.row(x, task, r), &mut best, argmax, r as i64);
                 }
-            };
-            let chunks = out.chunks_mut(columns).flat_map(|outer| outer.chunks_mut(COLUMNS_PER_TASK)).enumerate();
-            for_each_task(chunks, task);
+            });
         }
         Ok(argmax)
     }

@@ -12,12 +12,11 @@
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
-use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
 use tract_onnx::tract_core::ops::math::Max;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
-use super::{on_tract_pool, sole_consumer};
+use super::{is_binary, on_tract_pool, sole_consumer};
 
 /// Padded input entries of one block of output: 32 K floats, 128 KB, so that the input a block
 /// reads stays in a core's L2 beside the packed filters (VGG's 64→64: 147 KB).
@@ -65,7 +64,7 @@ pub fn rule(_: &(), model: &TypedModel, node: &TypedNode, _: &str, op: &Conv) ->
 /// declutters it: a Max with a constant zero), with an output of the convolution's shape.
 fn relu_after<'m>(model: &'m TypedModel, node: &TypedNode) -> TractResult<Option<&'m TypedNode>> {
     let Some(next) = sole_consumer(model, node) else { return Ok(None) };
-    if !next.op_as::<TypedBinOp>().is_some_and(|op| op.0.is::<Max>() && op.1.is_none()) {
+    if !is_binary::<Max>(next) {
         return Ok(None);
     }
     let conv = OutletId::new(node.id, 0);

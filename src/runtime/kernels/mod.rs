@@ -14,6 +14,8 @@
 //!   Sinkhorn's block start).
 //! - `broadcast::RowBroadcast`: sums and products with rows broadcast over leading axes (the
 //!   Sinkhorn's z + v, ALIKE's normalisation).
+//! - `normalize::L2Normalize`: x / max(‖x‖₂, ε) over an axis that is not the last, of x or
+//!   of a slice of it (ALIKE's dense map), in one read and one write.
 //! - `argmax::ColumnArgMax`: ArgMax over an axis that is not the last, rows read in order.
 //! - `conv::Conv2d`: the backbones' k×k convolutions, computed directly (four output channels
 //!   at a time in registers), with the ReLU after them.
@@ -22,7 +24,7 @@
 //! - `resize::Resize2d`: Resize of a map's height and width, plane by plane over the pool.
 //! - `pool::MaxPool2d`: max pooling by windows that tile the image, planes over the pool.
 //! - `pointwise::Pointwise`: products with constant weights (1×1 convolutions, linear
-//!   layers) on `man_simd`'s GEMM.
+//!   layers) on `man_simd`'s GEMM, of a Concat's parts where they lie.
 
 /// tract's `Op` for a kernel: its name in profiles, and the typed op it is.
 macro_rules! named_op {
@@ -43,6 +45,7 @@ mod broadcast;
 mod conv;
 mod gather;
 mod matmul;
+mod normalize;
 mod pointwise;
 mod pool;
 mod resize;
@@ -52,10 +55,10 @@ mod sinkhorn;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::model::Rewriter;
 use tract_onnx::tract_core::ops::array::Gather;
-use tract_onnx::tract_core::ops::binary::TypedBinOp;
+use tract_onnx::tract_core::ops::binary::{BinMiniOp, TypedBinOp};
 use tract_onnx::tract_core::ops::cnn::{Conv, MaxPool};
 use tract_onnx::tract_core::ops::einsum::EinSum;
-use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
+use tract_onnx::tract_core::ops::element_wise::{ElementWiseMiniOp, ElementWiseOp};
 use tract_onnx::tract_core::ops::nn::resize::Resize;
 use tract_onnx::tract_core::ops::nn::{Reduce, Softmax};
 
@@ -65,6 +68,7 @@ pub use broadcast::RowBroadcast;
 pub use conv::Conv2d;
 pub use gather::GatherPixels;
 pub use matmul::BatchedMatMul;
+pub use normalize::L2Normalize;
 pub use pointwise::Pointwise;
 pub use pool::MaxPool2d;
 pub use resize::Resize2d;
@@ -78,16 +82,18 @@ pub fn enabled() -> bool {
 
 /// Replaces every op our kernels do better in `model` (decluttered, concrete shapes).
 pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
-    // Attention, the Sinkhorn's sweeps and block starts first: their rules take several ops,
+    // Attention, the Sinkhorn's sweeps and block starts, the normalisation first: their rules take several ops,
     // which the others would otherwise take one by one.
     Rewriter::<()>::default()
         .with_rule_for::<Softmax>("faer-attention", attention::rule)
         .with_rule_for::<EinSum>("sinkhorn-sweep", sinkhorn::rule)
         .with_rule_for::<ElementWiseOp>("shifted-exp", shifted_exp::rule)
+        .with_rule_for::<ElementWiseOp>("l2-normalize", normalize::rule)
         .rewrite(&(), model)?;
     Rewriter::<()>::default()
         .with_rule_for::<EinSum>("faer-batched-matmul", matmul::rule)
         .with_rule_for::<EinSum>("faer-pointwise", pointwise::rule)
+        .with_rule_for::<Pointwise>("pointwise-of-concat", pointwise::concat_rule)
         .with_rule_for::<Conv>("faer-conv", conv::rule)
         .with_rule_for::<MaxPool>("max-pool", pool::rule)
         .with_rule_for::<TypedBinOp>("row-broadcast", broadcast::rule)
@@ -117,6 +123,16 @@ fn f32_product_facts<'m>(
     Ok(facts.iter().all(|f| f.datum_type == f32::datum_type()).then_some(facts))
 }
 
+/// Whether `node` is tract's unary `O`, with no output type of its own (not quantised).
+fn is_unary<O: ElementWiseMiniOp>(node: &TypedNode) -> bool {
+    node.op_as::<ElementWiseOp>().is_some_and(|e| e.0.is::<O>() && e.1.is_none())
+}
+
+/// Whether `node` is tract's binary `O`, with no output type of its own (not quantised).
+fn is_binary<O: BinMiniOp>(node: &TypedNode) -> bool {
+    node.op_as::<TypedBinOp>().is_some_and(|b| b.0.is::<O>() && b.1.is_none())
+}
+
 /// The node that alone reads `node`'s single output, which is not a model output.
 fn sole_consumer<'m>(model: &'m TypedModel, node: &TypedNode) -> Option<&'m TypedNode> {
     if node.outputs.len() != 1 || model.outputs.contains(&OutletId::new(node.id, 0)) {
@@ -125,6 +141,41 @@ fn sole_consumer<'m>(model: &'m TypedModel, node: &TypedNode) -> Option<&'m Type
     match node.outputs[0].successors.as_slice() {
         [only] => Some(model.node(only.node)),
         _ => None,
+    }
+}
+
+/// A tensor as [outer, rows, columns] (the axes before one axis, that axis, the axes after
+/// it) in tasks of a strip of up to `width` columns of one outer index, read row by row: the
+/// reductions over an axis that is not the last, each row of a strip one vectorisable loop.
+#[derive(Debug, Clone, Copy)]
+struct ColumnStrips {
+    outer: usize,
+    rows: usize,
+    columns: usize,
+    width: usize,
+}
+
+impl ColumnStrips {
+    fn new(shape: &[usize], axis: usize, width: usize) -> Self {
+        let (outer, columns) = (shape[..axis].iter().product(), shape[axis + 1..].iter().product());
+        Self { outer, rows: shape[axis], columns, width: width.max(1) }
+    }
+
+    fn tasks(&self) -> usize {
+        self.outer * self.columns.div_ceil(self.width)
+    }
+
+    /// Where `task`'s strip of row `r` starts in the tensor.
+    fn start(&self, task: usize, r: usize) -> usize {
+        let per_outer = self.columns.div_ceil(self.width);
+        let (o, first) = (task / per_outer, task % per_outer * self.width);
+        (o * self.rows + r) * self.columns + first
+    }
+
+    /// `task`'s strip of row `r` of `x`.
+    fn row<'x>(&self, x: &'x [f32], task: usize, r: usize) -> &'x [f32] {
+        let first = task % self.columns.div_ceil(self.width) * self.width;
+        &x[self.start(task, r)..][..self.width.min(self.columns - first)]
     }
 }
 

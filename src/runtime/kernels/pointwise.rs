@@ -3,22 +3,23 @@
 //! convolutions of the backbones (`p` the batch, `s` the pixels) and the matcher's linear
 //! layers (`p` the keypoints, no `s`). tract packs the run-time operand of such a product on
 //! every call (for a 1×1 convolution at full resolution that packing costs twice the
-//! product). Here a channel-major image is read plane by plane where it lies by the direct
-//! convolution's row kernel (`man_simd::conv_row`, a 1×1 window), and a point-major one by
-//! faer's GEMM as the matrix [points, k]. A constant bias added to the product (a
+//! product). Here both common layouts go to `man_simd::multiply`: a channel-major image by
+//! strips of pixels, each packed once for all the output channels (from the parts of a Concat
+//! that only the product reads, where they lie), and a point-major one with Wᵀ packed once
+//! per call; the mixed layouts go to faer's GEMM. A constant bias added to the product (a
 //! convolution's, which tract's declutter leaves as an Add after the EinSum, and which it then
-//! adds plane by plane at about 4 ns an element) is taken in: the output starts as the bias
-//! and the product is accumulated into it. It runs on tract's own thread pool.
+//! adds plane by plane at about 4 ns an element) is taken in. It runs on tract's own thread
+//! pool.
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
-use tract_onnx::tract_core::ops::binary::TypedBinOp;
+use tract_onnx::tract_core::ops::array::TypedConcat;
 use tract_onnx::tract_core::ops::cnn::Conv;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::math::Add;
 
 use super::conv::PlainConv;
-use super::{for_each_task, on_tract_pool, sole_consumer};
+use super::{for_each_task, is_binary, on_tract_pool, sole_consumer};
 
 /// Per batch element b: `Y_b [s, o] = X_b [s, k] · Wᵀ`, the matrices read with their strides
 /// (`[s, k]` of the input and `[s, o]` of the output: (K, 1) for a point-major tensor, (1, S)
@@ -31,8 +32,11 @@ pub struct Pointwise {
     output_strides: [isize; 2],
     transposed: bool,
     output_shape: TVec<usize>,
-    /// A third input: O values (or one) added to every position's output.
+    /// A last input: O values (or one) added to every position's output.
     biased: bool,
+    /// The channels of each input before the weights: x is their concatenation along k (a
+    /// Concat taken in, channel-major only), or the one input (`[K]`).
+    parts: TVec<usize>,
 }
 
 pub fn rule(
@@ -92,8 +96,49 @@ pub fn conv_rule(
         transposed: false,
         output_shape: output.into(),
         biased: true,
+        parts: tvec![c_in],
     };
     Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?))
+}
+
+/// A channel-major product whose input is a Concat along k read by it alone takes the
+/// Concat's inputs instead: each strip of pixels is packed from the parts where they lie, and
+/// the concatenation is never written (ALIKE's dense head: 128 channels at full resolution,
+/// four parts).
+pub fn concat_rule(
+    _: &(),
+    model: &TypedModel,
+    node: &TypedNode,
+    _: &str,
+    op: &Pointwise,
+) -> TractResult<Option<TypedModelPatch>> {
+    let channel_major = op.input_strides[1] != 1 && op.output_strides[1] != 1;
+    let concat = model.node(node.inputs[0].node);
+    let Some(axis) = concat.op_as::<TypedConcat>().map(|c| c.axis) else { return Ok(None) };
+    if !channel_major || op.parts.len() != 1 || sole_consumer(model, concat).map(|n| n.id) != Some(node.id) {
+        return Ok(None);
+    }
+    let [s, _, o] = op.sizes;
+    let batch = op.output_shape.iter().product::<usize>() / (s * o).max(1);
+    let facts = model.node_input_facts(concat.id)?;
+    let mut parts = tvec![];
+    for fact in &facts {
+        let Some(shape) = fact.shape.as_concrete().filter(|_| fact.datum_type == f32::datum_type()) else {
+            return Ok(None);
+        };
+        // Along k: the batch before the axis, the pixels after it.
+        if shape[..axis].iter().product::<usize>() != batch || shape[axis + 1..].iter().product::<usize>() != s {
+            return Ok(None);
+        }
+        parts.push(shape[axis]);
+    }
+    let kernel = Pointwise { parts, ..op.clone() };
+    let mut patch = TypedModelPatch::default();
+    let inputs = concat.inputs.iter().chain(&node.inputs[1..]);
+    let taps = inputs.map(|&outlet| patch.tap_model(model, outlet)).collect::<TractResult<TVec<_>>>()?;
+    let fused = patch.wire_node(format!("{}.of-concat", node.name), kernel, &taps)?;
+    patch.shunt_outside(model, OutletId::new(node.id, 0), fused[0])?;
+    Ok(Some(patch))
 }
 
 /// The Add that alone reads the product and adds a constant bias along o to it (of O values
@@ -105,7 +150,7 @@ fn bias_added<'m>(
     output: &[usize],
 ) -> TractResult<Option<(&'m TypedNode, OutletId)>> {
     let Some(add) = sole_consumer(model, node) else { return Ok(None) };
-    if !add.op_as::<TypedBinOp>().is_some_and(|op| op.0.is::<Add>() && op.1.is_none()) {
+    if !is_binary::<Add>(add) {
         return Ok(None);
     }
     let product = OutletId::new(node.id, 0);
@@ -241,6 +286,7 @@ impl Pointwise {
             transposed,
             output_shape,
             biased: false,
+            parts: tvec![k],
         })
     }
 }
@@ -251,28 +297,35 @@ impl EvalOp for Pointwise {
     not_out_of_plan!();
 
     fn eval(&self, _: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        Ok(tvec!(self.multiply(&inputs[0], &inputs[1], inputs.get(2).map(|b| &**b))?.into_tvalue()))
+        let n = self.parts.len();
+        let xs: TVec<&Tensor> = inputs[..n].iter().map(|x| &**x).collect();
+        Ok(tvec!(self.multiply(&xs, &inputs[n], inputs.get(n + 1).map(|b| &**b))?.into_tvalue()))
     }
 }
 
 impl Pointwise {
-    fn multiply(&self, input: &Tensor, weights: &Tensor, bias: Option<&Tensor>) -> TractResult<Tensor> {
+    fn multiply(&self, inputs: &[&Tensor], weights: &Tensor, bias: Option<&Tensor>) -> TractResult<Tensor> {
         let [s, k, o] = self.sizes;
-        let (x, w) = (input.try_as_plain_ram()?, weights.try_as_plain_ram()?);
-        let (x, w) = (x.as_slice::<f32>()?, w.as_slice::<f32>()?);
+        let plain = inputs.iter().map(|x| x.try_as_plain_ram()).collect::<TractResult<TVec<_>>>()?;
+        let xs = plain.iter().map(|x| x.as_slice::<f32>()).collect::<TractResult<TVec<_>>>()?;
+        let w = weights.try_as_plain_ram()?;
+        let w = w.as_slice::<f32>()?;
         let batch = self.output_shape.iter().product::<usize>() / (s * o);
+        let sized = xs.len() == self.parts.len() && xs.iter().zip(&self.parts).all(|(x, &c)| x.len() == batch * s * c);
         ensure!(
-            x.len() == batch * s * k && w.len() == k * o,
+            sized && w.len() == k * o,
             "FaerPointwise: inputs {:?} and {:?}",
-            input.shape(),
+            inputs.iter().map(|x| x.shape()).collect::<Vec<_>>(),
             weights.shape()
         );
         let point_major = |strides: [isize; 2]| strides[1] == 1;
-        match (point_major(self.input_strides), point_major(self.output_strides)) {
-            (false, false) => return self.multiply_planes(x, w, bias),
-            (true, true) => return self.multiply_points(x, w, bias),
-            _ => {}
+        match (point_major(self.input_strides), point_major(self.output_strides), &xs[..]) {
+            (false, false, _) => return self.multiply_planes(&xs, w, bias),
+            (true, true, &[x]) => return self.multiply_points(x, w, bias),
+            (_, _, &[_]) => {}
+            _ => bail!("FaerPointwise: a concatenation in for a product that is not channel-major"),
         }
+        let x = xs[0];
         // Wᵀ [k, o].
         let w = if self.transposed {
             faer::MatRef::from_row_major_slice(w, k, o)
@@ -328,7 +381,7 @@ impl Pointwise {
     /// by `man_simd::multiply` on strips of pixels, each packed once for all the output
     /// channels. faer's GEMM ran these at 15 (16 → 32 channels) to 66 GFLOP/s (ALIKE's
     /// dense head, 128 → 129) on 2 threads.
-    fn multiply_planes(&self, x: &[f32], w: &[f32], bias: Option<&Tensor>) -> TractResult<Tensor> {
+    fn multiply_planes(&self, xs: &[&[f32]], w: &[f32], bias: Option<&Tensor>) -> TractResult<Tensor> {
         let [s, k, o] = self.sizes;
         let w = man_simd::Strided { data: w, strides: if self.transposed { [1, o] } else { [k, 1] }, shape: [o, k] };
         let bias = bias.map(|b| b.try_as_plain_ram()).transpose()?;
@@ -347,7 +400,16 @@ impl Pointwise {
             let (b, first) = (task / strips, task % strips * strip);
             let columns = strip.min(s - first);
             let mut pixels = man_simd::Panels::default();
-            pixels.pack(man_simd::Strided { data: &x[b * s * k + first..], strides: [s, 1], shape: [k, columns] });
+            let parts: TVec<man_simd::Strided> = xs
+                .iter()
+                .zip(&self.parts)
+                .map(|(x, &c)| man_simd::Strided {
+                    data: &x[b * s * c + first..],
+                    strides: [s, 1],
+                    shape: [c, columns],
+                })
+                .collect();
+            pixels.pack_stacked(&parts);
             // SAFETY: columns first.. of this batch element's o output planes: inside the
             // output, and written by this task only.
             unsafe { man_simd::multiply(w, &pixels, bias, (y as *mut f32).add(b * s * o + first), [s, 1]) };
@@ -406,6 +468,7 @@ impl TypedOp for Pointwise {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use tract_onnx::tract_core::ops::binary::TypedBinOp;
 
     fn value(i: usize, salt: usize) -> f32 {
         ((i * 7919 + salt * 104_729) % 1000) as f32 / 500.0 - 1.0
@@ -466,12 +529,17 @@ mod tests {
             let x: Vec<f32> = (0..xs.iter().product()).map(|i| value(i, 1)).collect();
             let w: Vec<f32> = (0..ws.iter().product()).map(|i| value(i, 2)).collect();
             let out = kernel
-                .multiply(&Tensor::from_shape(xs, &x).unwrap(), &Tensor::from_shape(ws, &w).unwrap(), None)
+                .multiply(&[&Tensor::from_shape(xs, &x).unwrap()], &Tensor::from_shape(ws, &w).unwrap(), None)
                 .unwrap();
             let expected = einsum(&op, (&x, xs), (&w, ws), out.shape());
             let out = out.try_as_plain_ram().unwrap();
-            let worst =
-                out.as_slice::<f32>().unwrap().iter().zip(&expected).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+            let worst = out
+                .as_slice::<f32>()
+                .unwrap()
+                .iter()
+                .zip(&expected)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, |m: f32, d| if m.is_nan() || d <= m { m } else { d });
             assert!(worst < 1e-5, "{expr}: off by {worst}");
         }
         for (expr, xs, ws) in [
@@ -522,8 +590,63 @@ mod tests {
             assert_eq!(a.shape(), b.shape());
             let (a, b) = (a.try_as_plain_ram().unwrap(), b.try_as_plain_ram().unwrap());
             let (a, b) = (a.as_slice::<f32>().unwrap(), b.as_slice::<f32>().unwrap());
-            let worst = a.iter().zip(b).map(|(p, q)| (p - q).abs()).fold(0.0, f32::max);
+            let worst = a
+                .iter()
+                .zip(b)
+                .map(|(p, q)| (p - q).abs())
+                .fold(0.0, |m: f32, d| if m.is_nan() || d <= m { m } else { d });
             assert!(worst < 1e-5, "{expr} + {bs:?}: off by {worst}");
+        }
+    }
+
+    /// A 1×1 convolution's product (with its bias) of a Concat along the channels, the
+    /// Concat taken in, against tract's own Concat, EinSum and Add on the same values: two
+    /// images, parts of 3, 1 and 2 channels, pixels for several strips; a Concat that another
+    /// node also reads is left to tract.
+    #[test]
+    fn a_concatenation_in_is_taken_in() {
+        let (n, parts, (h, w), o) = (2, [3, 1, 2], (5, 300), 4);
+        for also_read in [false, true] {
+            let mut model = TypedModel::default();
+            let xs: Vec<OutletId> = parts
+                .iter()
+                .enumerate()
+                .map(|(i, &c)| model.add_source(format!("x{i}"), f32::fact([n, c, h, w])).unwrap())
+                .collect();
+            let concat = model.wire_node("concat", TypedConcat { axis: 1 }, &xs).unwrap()[0];
+            let k = parts.iter().sum::<usize>();
+            let weights: Vec<f32> = (0..o * k).map(|i| value(i, 2)).collect();
+            let weights = model.add_const("w", Tensor::from_shape(&[o, k], &weights).unwrap()).unwrap();
+            let bias: Vec<f32> = (0..o).map(|i| value(i, 3)).collect();
+            let bias = model.add_const("b", Tensor::from_shape(&[1, o, 1, 1], &bias).unwrap()).unwrap();
+            let op = EinSum::new("NIHW,OI->NOHW".parse().unwrap(), f32::datum_type());
+            let product = model.wire_node("product", op, &[concat, weights]).unwrap()[0];
+            let sum = model.wire_node("add", TypedBinOp(Box::new(Add), None), &[product, bias]).unwrap()[0];
+            let outputs = if also_read { vec![sum, concat] } else { vec![sum] };
+            model.select_output_outlets(&outputs).unwrap();
+            let mut ours = model.clone();
+            Rewriter::<()>::default()
+                .with_rule_for::<EinSum>("pointwise", rule)
+                .with_rule_for::<Pointwise>("pointwise-of-concat", concat_rule)
+                .rewrite(&(), &mut ours)
+                .unwrap();
+            let kernel = ours.nodes().iter().find_map(|n| n.op_as::<Pointwise>()).expect("a product taken");
+            let want: Vec<usize> = if also_read { vec![k] } else { parts.to_vec() };
+            assert_eq!(kernel.parts.to_vec(), want);
+            let inputs: TVec<TValue> = parts
+                .iter()
+                .enumerate()
+                .map(|(i, &c)| {
+                    let x: Vec<f32> = (0..n * c * h * w).map(|j| value(j, 10 + i)).collect();
+                    Tensor::from_shape(&[n, c, h, w], &x).unwrap().into_tvalue()
+                })
+                .collect();
+            let run = |m: TypedModel| m.into_runnable().unwrap().run(inputs.clone()).unwrap().remove(0);
+            let (a, b) = (run(ours), run(model));
+            assert_eq!(a.shape(), b.shape());
+            let (a, b) = (a.try_as_plain_ram().unwrap(), b.try_as_plain_ram().unwrap());
+            let (a, b) = (a.as_slice::<f32>().unwrap(), b.as_slice::<f32>().unwrap());
+            assert!(a.iter().zip(b).all(|(p, q)| (p - q).abs() < 1e-5), "read elsewhere {also_read}");
         }
     }
 }

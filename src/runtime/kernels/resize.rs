@@ -177,7 +177,11 @@ mod tests {
             assert_eq!(a.shape(), b.shape());
             let (a, b) = (a.try_as_plain_ram().unwrap(), b.try_as_plain_ram().unwrap());
             let (a, b) = (a.as_slice::<f32>().unwrap(), b.as_slice::<f32>().unwrap());
-            let worst = a.iter().zip(b).map(|(p, q)| (p - q).abs()).fold(0.0, f32::max);
+            let worst = a
+                .iter()
+                .zip(b)
+                .map(|(p, q)| (p - q).abs())
+                .fold(0.0, |m: f32, d| if m.is_nan() || d <= m { m } else { d });
             assert!(worst <= 1e-5, "{shape:?} -> {sizes:?}: off by {worst}");
         }
         let channels = resize_model(&[1, 2, 4, 4], &[1, 4, 4, 4], CoordTransformer::AlignCorners, Interpolator::Linear);

@@ -9,13 +9,12 @@
 use tract_linalg::Func;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
-use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
 use tract_onnx::tract_core::ops::math::{Add, Exp, Sub};
 use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
 
 use super::broadcast::RowOffsets;
-use super::{sole_consumer, try_for_each_task};
+use super::{is_binary, is_unary, sole_consumer, try_for_each_task};
 
 /// Rows per task: whole rows of a few thousand floats, several per task to outweigh handing
 /// it out.
@@ -32,15 +31,14 @@ pub fn rule(
     model: &TypedModel,
     node: &TypedNode,
     _: &str,
-    op: &ElementWiseOp,
+    _: &ElementWiseOp,
 ) -> TractResult<Option<TypedModelPatch>> {
-    if !op.0.is::<Exp>() || op.1.is_some() {
+    if !is_unary::<Exp>(node) {
         return Ok(None);
     }
     // exp(x − c): a Sub read by the Exp alone, of x and of c = max(x) over the last axis.
     let sub = model.node(node.inputs[0].node);
-    let is_sub = sub.op_as::<TypedBinOp>().is_some_and(|b| b.0.is::<Sub>() && b.1.is_none());
-    if !is_sub || sole_consumer(model, sub).map(|n| n.id) != Some(node.id) {
+    if !is_binary::<Sub>(sub) || sole_consumer(model, sub).map(|n| n.id) != Some(node.id) {
         return Ok(None);
     }
     let (x, c) = (sub.inputs[0], sub.inputs[1]);
@@ -61,7 +59,7 @@ pub fn rule(
     let x_node = model.node(x.node);
     let readers: Vec<usize> = x_node.outputs[x.slot].successors.iter().map(|s| s.node).collect();
     let only_ours = !model.outputs.contains(&x) && readers.iter().all(|&r| r == max.id || r == sub.id);
-    let is_add = x_node.op_as::<TypedBinOp>().is_some_and(|b| b.0.is::<Add>() && b.1.is_none());
+    let is_add = is_binary::<Add>(x_node);
     let mut inputs = tvec![x];
     if only_ours && is_add {
         let facts = model.node_input_facts(x_node.id)?;
@@ -170,6 +168,7 @@ impl TypedOp for ShiftedExp {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use tract_onnx::tract_core::ops::binary::TypedBinOp;
     use tract_onnx::tract_core::ops::math::{add, exp, sub};
 
     /// The block start as the decluttered graph has it: x = z (+ v), c = max(x), K = exp(x −

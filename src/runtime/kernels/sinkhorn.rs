@@ -9,13 +9,11 @@
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::array::Slice;
-use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::einsum::EinSum;
-use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
 use tract_onnx::tract_core::ops::math::{Mul, Recip};
 
 use super::matmul::{BatchedMatMul, MatrixAxes};
-use super::{for_each_task, sole_consumer};
+use super::{for_each_task, is_binary, is_unary, sole_consumer};
 
 /// Rows of K a task sums into its own part of aᵀ·K: a fixed number, not one per thread, so
 /// the order of the sums (and the result) does not depend on the pool.
@@ -71,15 +69,10 @@ pub fn rule(
     // a = μ · recip(K·b): a Mul of μ and a Recip of the first product, each read by the next
     // alone.
     let scale = model.node(node.inputs[0].node);
-    let Some(mul) = scale.op_as::<TypedBinOp>() else { return Ok(None) };
-    if !mul.0.is::<Mul>() || mul.1.is_some() || scale.inputs.len() != 2 {
+    if !is_binary::<Mul>(scale) || scale.inputs.len() != 2 {
         return Ok(None);
     }
-    let Some(recip_slot) = (0..2).find(|&slot| {
-        sole_producer(model, scale, slot)
-            .and_then(|n| n.op_as::<ElementWiseOp>())
-            .is_some_and(|e| e.0.is::<Recip>() && e.1.is_none())
-    }) else {
+    let Some(recip_slot) = (0..2).find(|&slot| sole_producer(model, scale, slot).is_some_and(is_unary::<Recip>)) else {
         return Ok(None);
     };
     let recip = model.node(scale.inputs[recip_slot].node);
