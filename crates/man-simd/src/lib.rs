@@ -32,6 +32,13 @@ pub fn add_squares(sums: &mut [f32], x: &[f32]) {
     }
 }
 
+/// out ·= by, element by element (over the shorter of the two).
+pub fn scale(out: &mut [f32], by: &[f32]) {
+    for (o, b) in out.iter_mut().zip(by) {
+        *o *= b;
+    }
+}
+
 /// out += a · x, element by element (over the shorter of the two): a multiply, then an add, as
 /// tract's resampling adds each tap.
 pub fn axpy(out: &mut [f32], a: f32, x: &[f32]) {
@@ -524,7 +531,7 @@ mod tests {
     }
 
     #[test]
-    fn add_mul_and_add_squares_go_element_by_element() {
+    fn elementwise_kernels_go_element_by_element() {
         let (x, y) = ([1.0, 2.0, 3.5], [0.5, -2.0, 4.0]);
         let mut out = [0.0; 3];
         add(&mut out, &x, &y);
@@ -533,5 +540,7 @@ mod tests {
         assert_eq!(out, [0.5, -4.0, 14.0]);
         add_squares(&mut out, &y);
         assert_eq!(out, [0.75, 0.0, 30.0]);
+        scale(&mut out, &x);
+        assert_eq!(out, [0.75, 0.0, 105.0]);
     }
 }

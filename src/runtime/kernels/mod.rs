@@ -24,7 +24,8 @@
 //! - `resize::Resize2d`: Resize of a map's height and width, plane by plane over the pool.
 //! - `pool::MaxPool2d`: max pooling by windows that tile the image, planes over the pool.
 //! - `pointwise::Pointwise`: products with constant weights (1×1 convolutions, linear
-//!   layers) on `man_simd`'s GEMM, of a Concat's parts where they lie.
+//!   layers) on `man_simd`'s GEMM, of a Concat's parts where they lie, with an `L2Normalize`
+//!   of its output taken in.
 
 /// tract's `Op` for a kernel: its name in profiles, and the typed op it is.
 macro_rules! named_op {
@@ -94,6 +95,7 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
         .with_rule_for::<EinSum>("faer-batched-matmul", matmul::rule)
         .with_rule_for::<EinSum>("faer-pointwise", pointwise::rule)
         .with_rule_for::<Pointwise>("pointwise-of-concat", pointwise::concat_rule)
+        .with_rule_for::<L2Normalize>("normalized-pointwise", pointwise::normalized_rule)
         .with_rule_for::<Conv>("faer-conv", conv::rule)
         .with_rule_for::<MaxPool>("max-pool", pool::rule)
         .with_rule_for::<TypedBinOp>("row-broadcast", broadcast::rule)

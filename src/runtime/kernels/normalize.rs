@@ -91,6 +91,11 @@ pub fn rule(
 }
 
 impl L2Normalize {
+    /// The axis, the rows along it that are normalised, and ε.
+    pub(super) fn rows(&self) -> (usize, (usize, usize), f32) {
+        (self.axis, self.rows, f32::from_bits(self.epsilon))
+    }
+
     fn output_shape(&self, input: &[usize]) -> TVec<usize> {
         let mut shape: TVec<usize> = input.into();
         shape[self.axis] = self.rows.1 - self.rows.0;
@@ -112,23 +117,41 @@ impl L2Normalize {
         // An address, not a pointer, so the tasks can go to tract's pool (Send).
         let y = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
         for_each_task(0..output.tasks(), |task| {
-            let mut scales = vec![0.0; input.row(x, task, 0).len()];
-            for r in first_row..first_row + rows {
-                man_simd::add_squares(&mut scales, input.row(x, task, r));
-            }
-            // As tract's Sqrt, Max and Recip, one after the other.
-            for s in &mut scales {
-                *s = 1.0 / s.sqrt().max(epsilon);
-            }
+            let columns = input.row(x, task, 0).len();
             for r in 0..rows {
                 // SAFETY: this strip's columns of output row r: inside the output, and
                 // written by this task only.
                 let out =
-                    unsafe { std::slice::from_raw_parts_mut((y as *mut f32).add(output.start(task, r)), scales.len()) };
-                man_simd::mul(out, input.row(x, task, first_row + r), &scales);
+                    unsafe { std::slice::from_raw_parts_mut((y as *mut f32).add(output.start(task, r)), columns) };
+                out.copy_from_slice(input.row(x, task, first_row + r));
             }
+            // SAFETY: as above, the strip's rows, one after the other.
+            unsafe {
+                normalize_columns((y as *mut f32).add(output.start(task, 0)), [rows, columns], output.columns, epsilon)
+            };
         });
         Ok(out)
+    }
+}
+
+/// Divides each of the `columns` columns of the `rows` rows at `y` (`stride` apart) by the
+/// larger of its norm and ε, in place: the squares summed row by row, then tract's Sqrt, Max
+/// and Recip, then the products (the numbers of tract's ops one after the other, with the
+/// sums over the rows in order).
+///
+/// # Safety
+/// Each row's `columns` values at `y + r * stride` must be valid for reads and writes and
+/// neither read nor written by anyone else during the call.
+pub(super) unsafe fn normalize_columns(y: *mut f32, [rows, columns]: [usize; 2], stride: usize, epsilon: f32) {
+    let mut scales = vec![0.0; columns];
+    for r in 0..rows {
+        man_simd::add_squares(&mut scales, std::slice::from_raw_parts(y.add(r * stride), columns));
+    }
+    for s in &mut scales {
+        *s = 1.0 / s.sqrt().max(epsilon);
+    }
+    for r in 0..rows {
+        man_simd::scale(std::slice::from_raw_parts_mut(y.add(r * stride), columns), &scales);
     }
 }
 
@@ -153,7 +176,7 @@ impl TypedOp for L2Normalize {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
     use tract_onnx::tract_core::ops::array::Slice;
 
@@ -167,28 +190,35 @@ mod tests {
         if sliced {
             x = model.wire_node("slice", Slice::new(1, 1, 6), &[x]).unwrap()[0];
         }
-        use tract_onnx::tract_core::ops::math;
-        let mut wire =
-            |name: &str, op: Box<dyn TypedOp>, inputs: &[OutletId]| model.wire_node(name, op, inputs).unwrap()[0];
-        let square = wire("square", Box::new(math::square()), &[x]);
-        let sum = wire("sum", Box::new(Reduce::new(tvec![1], Reducer::Sum)), &[square]);
-        let norm = wire("sqrt", Box::new(math::sqrt()), &[sum]);
         let epsilon = if epsilon_is_constant {
             model.add_const("epsilon", tensor4(&[[[[1e-12f32]]]])).unwrap()
         } else {
             model.add_source("epsilon", f32::fact([1, 1, 1, 1])).unwrap()
         };
-        let mut wire =
-            |name: &str, op: Box<dyn TypedOp>, inputs: &[OutletId]| model.wire_node(name, op, inputs).unwrap()[0];
-        let norm = wire("max", Box::new(math::max()), &[norm, epsilon]);
-        let recip = wire("recip", Box::new(math::recip()), &[norm]);
-        let product = wire("product", Box::new(math::mul()), &[x, recip]);
+        let product = wire_normalization(&mut model, x, epsilon);
         let mut outputs = vec![product];
         if extra_reader {
             outputs.push(x);
         }
         model.select_output_outlets(&outputs).unwrap();
         model
+    }
+
+    /// x / max(‖x‖₂, ε) over axis 1 as tract's ops: Square, Sum, Sqrt, Max, Recip, Mul.
+    pub(in crate::runtime::kernels) fn wire_normalization(
+        model: &mut TypedModel,
+        x: OutletId,
+        epsilon: OutletId,
+    ) -> OutletId {
+        use tract_onnx::tract_core::ops::math;
+        let mut wire =
+            |name: &str, op: Box<dyn TypedOp>, inputs: &[OutletId]| model.wire_node(name, op, inputs).unwrap()[0];
+        let square = wire("square", Box::new(math::square()), &[x]);
+        let sum = wire("sum", Box::new(Reduce::new(tvec![1], Reducer::Sum)), &[square]);
+        let norm = wire("sqrt", Box::new(math::sqrt()), &[sum]);
+        let norm = wire("max", Box::new(math::max()), &[norm, epsilon]);
+        let recip = wire("recip", Box::new(math::recip()), &[norm]);
+        wire("product", Box::new(math::mul()), &[x, recip])
     }
 
     fn run(model: TypedModel, inputs: usize) -> TVec<TValue> {

@@ -13,12 +13,13 @@
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
-use tract_onnx::tract_core::ops::array::TypedConcat;
+use tract_onnx::tract_core::ops::array::{Slice, TypedConcat};
 use tract_onnx::tract_core::ops::cnn::Conv;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::math::Add;
 
 use super::conv::PlainConv;
+use super::normalize::L2Normalize;
 use super::{for_each_task, is_binary, on_tract_pool, sole_consumer};
 
 /// Per batch element b: `Y_b [s, o] = X_b [s, k] · Wᵀ`, the matrices read with their strides
@@ -37,6 +38,18 @@ pub struct Pointwise {
     /// The channels of each input before the weights: x is their concatenation along k (a
     /// Concat taken in, channel-major only), or the one input (`[K]`).
     parts: TVec<usize>,
+    /// Channel-major only: the first output channels normalised over the channels (an
+    /// `L2Normalize` taken in) as an output of their own, the rest (if any) as a second.
+    normalized: Option<Normalized>,
+}
+
+/// The output channels 0..`channels` (along output axis `axis`), each pixel's divided by the
+/// larger of their norm and ε (`epsilon`'s bits).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+struct Normalized {
+    axis: usize,
+    channels: usize,
+    epsilon: u32,
 }
 
 pub fn rule(
@@ -97,6 +110,7 @@ pub fn conv_rule(
         output_shape: output.into(),
         biased: true,
         parts: tvec![c_in],
+        normalized: None,
     };
     Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?))
 }
@@ -138,6 +152,59 @@ pub fn concat_rule(
     let taps = inputs.map(|&outlet| patch.tap_model(model, outlet)).collect::<TractResult<TVec<_>>>()?;
     let fused = patch.wire_node(format!("{}.of-concat", node.name), kernel, &taps)?;
     patch.shunt_outside(model, OutletId::new(node.id, 0), fused[0])?;
+    Ok(Some(patch))
+}
+
+/// A channel-major product whose output channels 0..d are normalised over the channels by
+/// an `L2Normalize`, and whose other channels (if any) are one Slice, nothing else reading
+/// it, normalises them itself: each strip of pixels while it is still in cache, and writes
+/// the normalised channels and the rest as two outputs (ALIKE's head: the descriptors and the
+/// score; VGG's descriptor head) instead of the whole product, read again.
+pub fn normalized_rule(
+    _: &(),
+    model: &TypedModel,
+    node: &TypedNode,
+    _: &str,
+    op: &L2Normalize,
+) -> TractResult<Option<TypedModelPatch>> {
+    let producer = model.node(node.inputs[0].node);
+    let Some(product) = producer.op_as::<Pointwise>() else { return Ok(None) };
+    let (axis, (first, d), epsilon) = op.rows();
+    let [s, _, o] = product.sizes;
+    let shape = &product.output_shape;
+    let channel_major = product.input_strides[1] != 1 && product.output_strides[1] != 1;
+    let along_o = axis < shape.len() && shape[axis] == o && shape[axis + 1..].iter().product::<usize>() == s;
+    let product_out = OutletId::new(producer.id, 0);
+    if !channel_major || product.normalized.is_some() || !along_o || first != 0 || model.outputs.contains(&product_out)
+    {
+        return Ok(None);
+    }
+    // The readers: the normalisation, and the Slice of the rest.
+    let mut rest = None;
+    for reader in &producer.outputs[0].successors {
+        let reader = model.node(reader.node);
+        let is_rest = reader.op_as::<Slice>().is_some_and(|slice| {
+            slice.axis == axis && slice.start.to_usize().ok() == Some(d) && slice.end.to_usize().ok() == Some(o)
+        });
+        match (reader.id == node.id, is_rest && rest.is_none()) {
+            (true, _) => {}
+            (false, true) => rest = Some(reader),
+            (false, false) => return Ok(None),
+        }
+    }
+    if rest.is_none() != (d == o) {
+        return Ok(None);
+    }
+    let normalized = Some(Normalized { axis, channels: d, epsilon: epsilon.to_bits() });
+    let kernel = Pointwise { normalized, ..product.clone() };
+    let mut patch = TypedModelPatch::default();
+    let taps =
+        producer.inputs.iter().map(|&outlet| patch.tap_model(model, outlet)).collect::<TractResult<TVec<_>>>()?;
+    let fused = patch.wire_node(format!("{}.normalized", producer.name), kernel, &taps)?;
+    patch.shunt_outside(model, OutletId::new(node.id, 0), fused[0])?;
+    if let Some(rest) = rest {
+        patch.shunt_outside(model, OutletId::new(rest.id, 0), fused[1])?;
+    }
     Ok(Some(patch))
 }
 
@@ -287,6 +354,7 @@ impl Pointwise {
             output_shape,
             biased: false,
             parts: tvec![k],
+            normalized: None,
         })
     }
 }
@@ -299,12 +367,13 @@ impl EvalOp for Pointwise {
     fn eval(&self, _: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         let n = self.parts.len();
         let xs: TVec<&Tensor> = inputs[..n].iter().map(|x| &**x).collect();
-        Ok(tvec!(self.multiply(&xs, &inputs[n], inputs.get(n + 1).map(|b| &**b))?.into_tvalue()))
+        let outputs = self.multiply(&xs, &inputs[n], inputs.get(n + 1).map(|b| &**b))?;
+        Ok(outputs.into_iter().map(|t| t.into_tvalue()).collect())
     }
 }
 
 impl Pointwise {
-    fn multiply(&self, inputs: &[&Tensor], weights: &Tensor, bias: Option<&Tensor>) -> TractResult<Tensor> {
+    fn multiply(&self, inputs: &[&Tensor], weights: &Tensor, bias: Option<&Tensor>) -> TractResult<TVec<Tensor>> {
         let [s, k, o] = self.sizes;
         let plain = inputs.iter().map(|x| x.try_as_plain_ram()).collect::<TractResult<TVec<_>>>()?;
         let xs = plain.iter().map(|x| x.as_slice::<f32>()).collect::<TractResult<TVec<_>>>()?;
@@ -321,7 +390,7 @@ impl Pointwise {
         let point_major = |strides: [isize; 2]| strides[1] == 1;
         match (point_major(self.input_strides), point_major(self.output_strides), &xs[..]) {
             (false, false, _) => return self.multiply_planes(&xs, w, bias),
-            (true, true, &[x]) => return self.multiply_points(x, w, bias),
+            (true, true, &[x]) => return Ok(tvec![self.multiply_points(x, w, bias)?]),
             (_, _, &[_]) => {}
             _ => bail!("FaerPointwise: a concatenation in for a product that is not channel-major"),
         }
@@ -372,7 +441,7 @@ impl Pointwise {
                 faer::linalg::matmul::matmul(y, accumulate, x, w, 1.0, par);
             }
         });
-        Ok(out)
+        Ok(tvec![out])
     }
 }
 
@@ -381,21 +450,31 @@ impl Pointwise {
     /// by `man_simd::multiply` on strips of pixels, each packed once for all the output
     /// channels. faer's GEMM ran these at 15 (16 → 32 channels) to 66 GFLOP/s (ALIKE's
     /// dense head, 128 → 129) on 2 threads.
-    fn multiply_planes(&self, xs: &[&[f32]], w: &[f32], bias: Option<&Tensor>) -> TractResult<Tensor> {
+    fn multiply_planes(&self, xs: &[&[f32]], w: &[f32], bias: Option<&Tensor>) -> TractResult<TVec<Tensor>> {
         let [s, k, o] = self.sizes;
         let w = man_simd::Strided { data: w, strides: if self.transposed { [1, o] } else { [k, 1] }, shape: [o, k] };
         let bias = bias.map(|b| b.try_as_plain_ram()).transpose()?;
-        let bias = bias_values(bias.as_ref(), o)?.map_or(man_simd::Bias::None, man_simd::Bias::Rows);
-        // SAFETY: every element is written below, each pixel column by the task holding it.
-        let mut out = unsafe { Tensor::uninitialized::<f32>(&self.output_shape)? };
+        let bias = bias_values(bias.as_ref(), o)?;
         let batch = self.output_shape.iter().product::<usize>() / (s * o);
+        // The output channels of each output: all, or the normalised ones and the rest.
+        let d = self.normalized.map_or(o, |n| n.channels);
+        let channels: TVec<std::ops::Range<usize>> = [0..d, d..o].into_iter().filter(|r| !r.is_empty()).collect();
+        let shapes = self.output_shapes();
+        // SAFETY: every element is written below, each pixel column by the task holding it.
+        let mut outs = shapes
+            .iter()
+            .map(|shape| unsafe { Tensor::uninitialized::<f32>(shape) })
+            .collect::<TractResult<TVec<_>>>()?;
         // Pixels per task: their k planes' columns, packed, fill at most about 128 KB, so that
         // they stay in cache while every group of output channels reads them; and at least 8
         // tasks.
         let strip = (32 * 1024 / k.max(1)).min(s.div_ceil(8)).clamp(16, 2048).div_ceil(16) * 16;
         let strips = s.div_ceil(strip);
-        // An address, not a pointer, so the tasks can go to tract's pool (Send).
-        let y = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
+        // Addresses, not pointers, so the tasks can go to tract's pool (Send).
+        let ys = outs
+            .iter_mut()
+            .map(|out| Ok(out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize))
+            .collect::<TractResult<TVec<usize>>>()?;
         for_each_task(0..batch * strips, |task| {
             let (b, first) = (task / strips, task % strips * strip);
             let columns = strip.min(s - first);
@@ -410,11 +489,36 @@ impl Pointwise {
                 })
                 .collect();
             pixels.pack_stacked(&parts);
-            // SAFETY: columns first.. of this batch element's o output planes: inside the
-            // output, and written by this task only.
-            unsafe { man_simd::multiply(w, &pixels, bias, (y as *mut f32).add(b * s * o + first), [s, 1]) };
+            for (range, &y) in channels.iter().zip(&ys) {
+                let rows =
+                    man_simd::Strided { data: &w.data[range.start * w.strides[0]..], shape: [range.len(), k], ..w };
+                let bias = bias.map_or(man_simd::Bias::None, |values| {
+                    man_simd::Bias::Rows(if values.len() == 1 { values } else { &values[range.clone()] })
+                });
+                // SAFETY: columns first.. of this batch element's planes of this output:
+                // inside it, and written by this task only.
+                let y = unsafe { (y as *mut f32).add((b * range.len()) * s + first) };
+                unsafe { man_simd::multiply(rows, &pixels, bias, y, [s, 1]) };
+            }
+            if let Some(n) = self.normalized {
+                // SAFETY: as above, the normalised output's planes, still in cache.
+                let y = unsafe { (ys[0] as *mut f32).add(b * d * s + first) };
+                unsafe { super::normalize::normalize_columns(y, [d, columns], s, f32::from_bits(n.epsilon)) };
+            }
         });
-        Ok(out)
+        Ok(outs)
+    }
+
+    /// The output shapes: one, or the normalised channels' and the rest's.
+    fn output_shapes(&self) -> TVec<TVec<usize>> {
+        let Some(n) = self.normalized else { return tvec![self.output_shape.clone()] };
+        let o = self.sizes[2];
+        let with = |channels: usize| {
+            let mut shape = self.output_shape.clone();
+            shape[n.axis] = channels;
+            shape
+        };
+        [n.channels, o - n.channels].into_iter().filter(|&c| c > 0).map(with).collect()
     }
 
     /// The point-major product (a linear layer), Y [s, o] = X [s, k] · Wᵀ + bias, by
@@ -461,7 +565,7 @@ impl TypedOp for Pointwise {
     as_op!();
 
     fn output_facts(&self, _: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        Ok(tvec!(f32::fact(&*self.output_shape)))
+        Ok(self.output_shapes().iter().map(|shape| f32::fact(&**shape)).collect())
     }
 }
 
@@ -530,7 +634,8 @@ mod tests {
             let w: Vec<f32> = (0..ws.iter().product()).map(|i| value(i, 2)).collect();
             let out = kernel
                 .multiply(&[&Tensor::from_shape(xs, &x).unwrap()], &Tensor::from_shape(ws, &w).unwrap(), None)
-                .unwrap();
+                .unwrap()
+                .remove(0);
             let expected = einsum(&op, (&x, xs), (&w, ws), out.shape());
             let out = out.try_as_plain_ram().unwrap();
             let worst = out
@@ -647,6 +752,49 @@ mod tests {
             let (a, b) = (a.try_as_plain_ram().unwrap(), b.try_as_plain_ram().unwrap());
             let (a, b) = (a.as_slice::<f32>().unwrap(), b.as_slice::<f32>().unwrap());
             assert!(a.iter().zip(b).all(|(p, q)| (p - q).abs() < 1e-5), "read elsewhere {also_read}");
+        }
+    }
+
+    /// A 1×1 convolution's product whose first channels are normalised (the rest sliced
+    /// off, or none left), the normalisation taken in, against tract's own ops on the same
+    /// values; a product that something else also reads is left as it is.
+    #[test]
+    fn a_normalization_after_the_product_is_taken_in() {
+        let (n, k, (h, w), o) = (2, 5, (3, 40), 7);
+        // (normalised channels, whether the whole product is also an output)
+        for (d, also_read) in [(4, false), (7, false), (4, true)] {
+            let mut model = TypedModel::default();
+            let x = model.add_source("x", f32::fact([n, k, h, w])).unwrap();
+            let weights: Vec<f32> = (0..o * k).map(|i| value(i, 2)).collect();
+            let weights = model.add_const("w", Tensor::from_shape(&[o, k], &weights).unwrap()).unwrap();
+            let op = EinSum::new("NIHW,OI->NOHW".parse().unwrap(), f32::datum_type());
+            let product = model.wire_node("conv", op, &[x, weights]).unwrap()[0];
+            let epsilon = model.add_const("epsilon", tensor4(&[[[[1e-12f32]]]])).unwrap();
+            let head =
+                if d < o { model.wire_node("head", Slice::new(1, 0, d), &[product]).unwrap()[0] } else { product };
+            let normalized = super::super::normalize::tests::wire_normalization(&mut model, head, epsilon);
+            let mut outputs = vec![normalized];
+            if d < o {
+                outputs.push(model.wire_node("rest", Slice::new(1, d, o), &[product]).unwrap()[0]);
+            }
+            if also_read {
+                outputs.push(product);
+            }
+            model.select_output_outlets(&outputs).unwrap();
+            let mut ours = model.clone();
+            super::super::rewrite(&mut ours).unwrap();
+            let kernel = ours.nodes().iter().find_map(|n| n.op_as::<Pointwise>()).expect("a product taken");
+            let want = (!also_read).then_some(d);
+            assert_eq!(kernel.normalized.map(|n| n.channels), want, "{d} of {o}, read elsewhere {also_read}");
+            let input: Vec<f32> = (0..n * k * h * w).map(|i| if i % w == 3 { 0.0 } else { value(i, 1) }).collect();
+            let input = tvec![Tensor::from_shape(&[n, k, h, w], &input).unwrap().into_tvalue()];
+            let run = |m: TypedModel| m.into_runnable().unwrap().run(input.clone()).unwrap();
+            for (a, b) in run(ours).iter().zip(run(model)) {
+                assert_eq!(a.shape(), b.shape());
+                let (a, b) = (a.try_as_plain_ram().unwrap(), b.try_as_plain_ram().unwrap());
+                let (a, b) = (a.as_slice::<f32>().unwrap(), b.as_slice::<f32>().unwrap());
+                assert!(a.iter().zip(b).all(|(p, q)| (p - q).abs() < 1e-5), "{d} of {o}, read elsewhere {also_read}");
+            }
         }
     }
 }
