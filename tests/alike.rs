@@ -82,24 +82,12 @@ fn alike_backbone_matches_an_independent_numpy_implementation() {
                     let head: Vec<_> = times.iter().filter(|t| t.node.contains("convhead")).collect();
                     assert!(head.iter().all(|t| !t.node.contains("split")), "alike-{variant}: the head was split");
                     assert!(head.iter().any(|t| t.op == "FaerPointwise"), "alike-{variant}: the head is not ours");
-                    // It reads the four upsampled parts where they lie. When no padding is
-                    // cropped off its output, it normalises the map itself (the Slices,
-                    // Square, Sum, … taken in); otherwise L2Normalize does, after the crop.
+                    // It reads the four upsampled parts where they lie (cropped to the image)
+                    // and normalises the map itself (the Slices, Square, Sum, … taken in).
                     assert!(times.iter().all(|t| t.op != "Concat"), "alike-{variant}: the parts were concatenated");
-                    let ran = |op: &str| times.iter().any(|t| t.op == op);
-                    if w % 32 == 0 && h % 32 == 0 {
-                        let normalized = head.iter().any(|t| t.node.ends_with(".of-concat.normalized"));
-                        let apart = ran("Square") || ran("Slice") || ran("L2Normalize");
-                        assert!(
-                            normalized && !apart,
-                            "alike-{variant} {w}x{h}: the map is normalised apart from the head"
-                        );
-                    } else {
-                        assert!(
-                            ran("L2Normalize") && !ran("Square"),
-                            "alike-{variant} {w}x{h}: the map's norm is tract's"
-                        );
-                    }
+                    let normalized = head.iter().any(|t| t.node.ends_with(".of-concat.normalized"));
+                    let apart = times.iter().any(|t| ["Square", "L2Normalize"].contains(&t.op.as_str()));
+                    assert!(normalized && !apart, "alike-{variant} {w}x{h}: the map is normalised apart from the head");
                 }
                 let maps = model.dense(&image).unwrap();
                 assert_eq!(maps.shape, vec![1, weights.config.descriptor_dim, h, w]);

@@ -84,13 +84,13 @@ impl Alike {
             .aggregation
             .iter()
             .zip(&outputs)
-            .map(|(conv, x)| upsample_align_corners(&conv.forward(x)?, hp, wp))
+            // Cropped back to the image before the head, as the graph does (the same numbers).
+            .map(|(conv, x)| Ok(upsample_align_corners(&conv.forward(x)?, hp, wp)?.narrow(2, 0, h)?.narrow(3, 0, w)?))
             .collect::<Result<Vec<_>>>()?;
         let mut x = Tensor::cat(&parts, 1)?;
         for conv in &self.head {
             x = conv.forward(&x)?;
         }
-        let x = x.narrow(2, 0, h)?.narrow(3, 0, w)?;
         let dim = x.dim(1)? - 1;
         let dense = l2_normalize(&x.narrow(1, 0, dim)?, 1)?;
         let score = candle_nn::ops::sigmoid(&x.narrow(1, dim, 1)?)?;

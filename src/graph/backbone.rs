@@ -85,11 +85,12 @@ fn alike(g: &mut GraphBuilder, image: &Value, layout: &AlikeLayout) -> BackboneO
             .zip(&layout.aggregation)
             .map(|(x, agg)| {
                 let y = conv(g, x, &agg.conv);
-                if agg.upsample == 1 {
-                    y
-                } else {
-                    upsample_align_corners(g, &y, &padded_size)
-                }
+                let y = if agg.upsample == 1 { y } else { upsample_align_corners(g, &y, &padded_size) };
+                // Cropped back to the image here rather than after the head (SPEC §3a), which
+                // is per pixel: the same numbers, the head computed on the image's pixels
+                // only, and its normalisation right after it.
+                let (starts, axes) = (g.const_i64(&[0, 0]), g.const_i64(&[2, 3]));
+                g.op("Slice", &[&y, &starts, &size, &axes], vec![])
             })
             .collect()
     });
@@ -98,8 +99,6 @@ fn alike(g: &mut GraphBuilder, image: &Value, layout: &AlikeLayout) -> BackboneO
         for c in &layout.head {
             x = conv(g, &x, c);
         }
-        let (starts, axes) = (g.const_i64(&[0, 0]), g.const_i64(&[2, 3]));
-        let x = g.op("Slice", &[&x, &starts, &size, &axes], vec![]); // crop the padding
         let dim = layout.head.last().expect("a head").out as i64 - 1;
         let dense = g.slice(&x, &[0], &[dim], &[1]);
         let logit = g.slice(&x, &[dim], &[dim + 1], &[1]);
