@@ -21,7 +21,8 @@
 //!   at a time in registers), with the ReLU after them.
 //! - `gather::GatherPixels`: a Gather over a map's pixels, read where the map lies (no copy
 //!   to reshape it first).
-//! - `resize::Resize2d`: Resize of a map's height and width, plane by plane over the pool.
+//! - `resize::Resize2d`: Resize of a map's height and width, plane by plane over the pool,
+//!   with a crop of its first rows and columns taken in.
 //! - `pool::MaxPool2d`: max pooling by windows that tile the image, planes over the pool.
 //! - `pointwise::Pointwise`: products with constant weights (1×1 convolutions, linear
 //!   layers) on `man_simd`'s GEMM, of a Concat's parts where they lie, with an `L2Normalize`
@@ -55,7 +56,7 @@ mod sinkhorn;
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::model::Rewriter;
-use tract_onnx::tract_core::ops::array::Gather;
+use tract_onnx::tract_core::ops::array::{Gather, Slice};
 use tract_onnx::tract_core::ops::binary::{BinMiniOp, TypedBinOp};
 use tract_onnx::tract_core::ops::cnn::{Conv, MaxPool};
 use tract_onnx::tract_core::ops::einsum::EinSum;
@@ -102,6 +103,7 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
         .with_rule_for::<Reduce>("column-argmax", argmax::rule)
         .with_rule_for::<Gather>("gather-pixels", gather::rule)
         .with_rule_for::<Resize>("resize-2d", resize::rule)
+        .with_rule_for::<Slice>("cropped-resize", resize::crop_rule)
         .rewrite(&(), model)
 }
 
@@ -178,6 +180,22 @@ impl ColumnStrips {
     fn row<'x>(&self, x: &'x [f32], task: usize, r: usize) -> &'x [f32] {
         let first = task % self.columns.div_ceil(self.width) * self.width;
         &x[self.start(task, r)..][..self.width.min(self.columns - first)]
+    }
+}
+
+/// Asserts that a plan with our kernels and tract's own give the same outputs: the same shapes,
+/// every f32 value within `tolerance` (a NaN only where the other is NaN too).
+#[cfg(test)]
+fn assert_outputs_agree(ours: &[TValue], tracts: &[TValue], tolerance: f32, case: &str) {
+    assert_eq!(ours.len(), tracts.len(), "{case}: outputs");
+    for (a, b) in ours.iter().zip(tracts) {
+        assert_eq!(a.shape(), b.shape(), "{case}");
+        let (a, b) = (a.try_as_plain_ram().unwrap(), b.try_as_plain_ram().unwrap());
+        let (a, b) = (a.as_slice::<f32>().unwrap(), b.as_slice::<f32>().unwrap());
+        let far = |i: &usize| (a[*i] - b[*i]).abs() > tolerance || a[*i].is_nan() != b[*i].is_nan();
+        if let Some(i) = (0..a.len()).find(far) {
+            panic!("{case}: at {i}, {} against {}", a[i], b[i]);
+        }
     }
 }
 

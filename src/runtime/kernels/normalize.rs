@@ -177,6 +177,7 @@ impl TypedOp for L2Normalize {
 
 #[cfg(test)]
 pub(super) mod tests {
+    use super::super::assert_outputs_agree;
     use super::*;
     use tract_onnx::tract_core::ops::array::Slice;
 
@@ -245,13 +246,8 @@ pub(super) mod tests {
                 .unwrap();
             let kernel = ours.nodes().iter().find_map(|n| n.op_as::<L2Normalize>()).expect("taken");
             assert_eq!(kernel.rows, rows, "sliced {sliced}, read elsewhere {extra_reader}");
-            let (a, b) = (run(ours, 1), run(tracts, 1));
-            assert_eq!(a[0].shape(), b[0].shape());
-            let (a, b) = (a[0].try_as_plain_ram().unwrap(), b[0].try_as_plain_ram().unwrap());
-            let (a, b) = (a.as_slice::<f32>().unwrap(), b.as_slice::<f32>().unwrap());
-            // Written so that a NaN fails it.
-            let close = a.iter().zip(b).all(|(p, q)| (p - q).abs() <= 1e-6);
-            assert!(close, "sliced {sliced}, read elsewhere {extra_reader}: {a:?} against {b:?}");
+            let case = format!("sliced {sliced}, read elsewhere {extra_reader}");
+            assert_outputs_agree(&run(ours, 1), &run(tracts, 1), 1e-6, &case);
         }
         let mut model = normalization(false, false, false);
         Rewriter::<()>::default()

@@ -571,6 +571,7 @@ impl TypedOp for Pointwise {
 
 #[cfg(test)]
 mod tests {
+    use super::super::assert_outputs_agree;
     use super::*;
     use tract_onnx::tract_core::ops::binary::TypedBinOp;
 
@@ -689,18 +690,8 @@ mod tests {
             assert_eq!(biased, taken, "{expr} + {bs:?}");
             let input: Vec<f32> = (0..xs.iter().product()).map(|i| value(i, 1)).collect();
             let input = Tensor::from_shape(xs, &input).unwrap();
-            let run =
-                |m: TypedModel| m.into_runnable().unwrap().run(tvec![input.clone().into_tvalue()]).unwrap().remove(0);
-            let (a, b) = (run(ours), run(model));
-            assert_eq!(a.shape(), b.shape());
-            let (a, b) = (a.try_as_plain_ram().unwrap(), b.try_as_plain_ram().unwrap());
-            let (a, b) = (a.as_slice::<f32>().unwrap(), b.as_slice::<f32>().unwrap());
-            let worst = a
-                .iter()
-                .zip(b)
-                .map(|(p, q)| (p - q).abs())
-                .fold(0.0, |m: f32, d| if m.is_nan() || d <= m { m } else { d });
-            assert!(worst < 1e-5, "{expr} + {bs:?}: off by {worst}");
+            let run = |m: TypedModel| m.into_runnable().unwrap().run(tvec![input.clone().into_tvalue()]).unwrap();
+            assert_outputs_agree(&run(ours), &run(model), 1e-5, &format!("{expr} + {bs:?}"));
         }
     }
 
@@ -746,12 +737,8 @@ mod tests {
                     Tensor::from_shape(&[n, c, h, w], &x).unwrap().into_tvalue()
                 })
                 .collect();
-            let run = |m: TypedModel| m.into_runnable().unwrap().run(inputs.clone()).unwrap().remove(0);
-            let (a, b) = (run(ours), run(model));
-            assert_eq!(a.shape(), b.shape());
-            let (a, b) = (a.try_as_plain_ram().unwrap(), b.try_as_plain_ram().unwrap());
-            let (a, b) = (a.as_slice::<f32>().unwrap(), b.as_slice::<f32>().unwrap());
-            assert!(a.iter().zip(b).all(|(p, q)| (p - q).abs() < 1e-5), "read elsewhere {also_read}");
+            let run = |m: TypedModel| m.into_runnable().unwrap().run(inputs.clone()).unwrap();
+            assert_outputs_agree(&run(ours), &run(model), 1e-5, &format!("read elsewhere {also_read}"));
         }
     }
 
@@ -789,12 +776,7 @@ mod tests {
             let input: Vec<f32> = (0..n * k * h * w).map(|i| if i % w == 3 { 0.0 } else { value(i, 1) }).collect();
             let input = tvec![Tensor::from_shape(&[n, k, h, w], &input).unwrap().into_tvalue()];
             let run = |m: TypedModel| m.into_runnable().unwrap().run(input.clone()).unwrap();
-            for (a, b) in run(ours).iter().zip(run(model)) {
-                assert_eq!(a.shape(), b.shape());
-                let (a, b) = (a.try_as_plain_ram().unwrap(), b.try_as_plain_ram().unwrap());
-                let (a, b) = (a.as_slice::<f32>().unwrap(), b.as_slice::<f32>().unwrap());
-                assert!(a.iter().zip(b).all(|(p, q)| (p - q).abs() < 1e-5), "{d} of {o}, read elsewhere {also_read}");
-            }
+            assert_outputs_agree(&run(ours), &run(model), 1e-5, &format!("{d} of {o}, read elsewhere {also_read}"));
         }
     }
 }
