@@ -114,6 +114,9 @@ impl L2Normalize {
         let x = plain.as_slice::<f32>()?;
         // SAFETY: every element is written below, each column by the task holding it.
         let mut out = unsafe { Tensor::uninitialized::<f32>(&self.output_shape(shape))? };
+        if out.len() == 0 {
+            return Ok(out);
+        }
         // An address, not a pointer, so the tasks can go to tract's pool (Send).
         let y = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
         for_each_task(0..output.tasks(), |task| {
