@@ -25,6 +25,9 @@ pub mod sfm;
 pub mod train;
 pub mod vision;
 
+#[cfg(test)]
+mod testing;
+
 pub use config::ModelConfig;
 pub use error::{Error, Result};
 pub use weights::Weights;

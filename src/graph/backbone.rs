@@ -80,6 +80,7 @@ fn alike_features(g: &mut GraphBuilder, image: &Value, layout: &AlikeLayout) -> 
 fn alike(g: &mut GraphBuilder, image: &Value, layout: &AlikeLayout) -> BackboneOutputs {
     let AlikeFeatures { blocks, size, padded_size } = alike_features(g, image, layout);
     let parts: Vec<Value> = g.scoped("aggregation", |g| {
+        let (starts, axes) = (g.const_i64(&[0, 0]), g.const_i64(&[2, 3]));
         blocks
             .iter()
             .zip(&layout.aggregation)
@@ -89,7 +90,6 @@ fn alike(g: &mut GraphBuilder, image: &Value, layout: &AlikeLayout) -> BackboneO
                 // Cropped back to the image here rather than after the head (SPEC §3a), which
                 // is per pixel: the same numbers, the head computed on the image's pixels
                 // only, and its normalisation right after it.
-                let (starts, axes) = (g.const_i64(&[0, 0]), g.const_i64(&[2, 3]));
                 g.op("Slice", &[&y, &starts, &size, &axes], vec![])
             })
             .collect()
@@ -327,13 +327,7 @@ mod tests {
                 vec![(descriptors_at(g, &x[0], &x[1]), 2), (sample_descriptors(g, &dense, &x[1]), 2)]
             });
             assert_eq!(out[0].0, vec![8, variant.dim]);
-            let worst = out[0].1.iter().zip(&out[1].1).map(|(a, b)| (a - b).abs()).fold(0.0, |m: f32, d| {
-                if m.is_nan() || d <= m {
-                    m
-                } else {
-                    d
-                }
-            });
+            let worst = crate::testing::max_abs_diff(&out[0].1, &out[1].1);
             assert!(worst < 1e-5, "alike-{name}: off by {worst}");
         }
     }

@@ -135,12 +135,8 @@ mod tests {
         for (path, view) in [img1, img2].into_iter().zip(&expected.images) {
             let image = crate::vision::load::load_image(path, 3).unwrap();
             assert_eq!((image.width, image.height), (64, 48));
-            let worst = image
-                .data
-                .iter()
-                .zip(view.planes(3).iter())
-                .map(|(a, b)| (a - b.clamp(0.0, 1.0)).abs())
-                .fold(0.0, |m: f32, d| if m.is_nan() || d <= m { m } else { d });
+            let clamped: Vec<f32> = view.planes(3).iter().map(|b| b.clamp(0.0, 1.0)).collect();
+            let worst = crate::testing::max_abs_diff(&image.data, &clamped);
             assert!(worst <= 0.5 / 255.0 + 1e-6, "{}: off by {worst}", path.display());
         }
     }

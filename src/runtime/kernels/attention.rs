@@ -12,7 +12,7 @@ use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
 
 use super::matmul::{batch_offsets, BatchedMatMul, MatrixAxes};
-use super::{for_each_task, sole_consumer, try_for_each_task};
+use super::{for_each_task, fused_patch, sole_consumer, try_for_each_task};
 
 /// Queries per task: eight of the kernel's groups of six, so that a head's queries make
 /// enough tasks for the pool and each task enough work for its start.
@@ -70,15 +70,10 @@ pub fn rule(
             return Ok(None);
         }
     }
-    let mut patch = TypedModelPatch::default();
-    let taps = [scores_node.inputs[0], scores_node.inputs[1], v_input]
-        .iter()
-        .map(|&outlet| patch.tap_model(model, outlet))
-        .collect::<TractResult<TVec<_>>>()?;
     let kernel = Attention { scores, values, probabilities_first };
-    let fused = patch.wire_node(format!("{}.attention", values_node.name), kernel, &taps)?;
-    patch.shunt_outside(model, OutletId::new(values_node.id, 0), fused[0])?;
-    Ok(Some(patch))
+    let inputs = [scores_node.inputs[0], scores_node.inputs[1], v_input];
+    let name = format!("{}.attention", values_node.name);
+    Ok(Some(fused_patch(model, name, kernel, &inputs, &[OutletId::new(values_node.id, 0)])?.0))
 }
 
 impl Attention {

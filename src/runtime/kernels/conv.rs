@@ -16,7 +16,7 @@ use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
 use tract_onnx::tract_core::ops::math::Max;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
-use super::{is_binary, on_tract_pool, sole_consumer};
+use super::{fused_patch, is_binary, on_tract_pool, sole_consumer};
 
 /// Padded input entries of one block of output: 32 K floats, 128 KB, so that the input a block
 /// reads stays in a core's L2 beside the packed filters (VGG's 64→64: 147 KB).
@@ -53,11 +53,8 @@ pub fn rule(_: &(), model: &TypedModel, node: &TypedNode, _: &str, op: &Conv) ->
         return Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?));
     };
     kernel.rectified = true;
-    let mut patch = TypedModelPatch::default();
-    let taps = node.inputs.iter().map(|&outlet| patch.tap_model(model, outlet)).collect::<TractResult<TVec<_>>>()?;
-    let fused = patch.wire_node(format!("{}.relu", node.name), kernel, &taps)?;
-    patch.shunt_outside(model, OutletId::new(relu.id, 0), fused[0])?;
-    Ok(Some(patch))
+    let name = format!("{}.relu", node.name);
+    Ok(Some(fused_patch(model, name, kernel, &node.inputs, &[OutletId::new(relu.id, 0)])?.0))
 }
 
 /// The node that alone reads the convolution and is max(x, 0) (ONNX's Relu as tract

@@ -10,7 +10,7 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::array::Gather;
 use tract_onnx::tract_core::ops::change_axes::AxisOp;
 
-use super::{for_each_task, sole_consumer};
+use super::{for_each_task, fused_patch, sole_consumer};
 
 /// Gathers along the trailing `merged` axes of a contiguous f32 tensor, taken as one axis
 /// (of their product), by i64 indices (negative ones count from the end, as in Gather).
@@ -39,15 +39,9 @@ pub fn rule(
     if !trailing || !plain || data.konst.is_some() {
         return Ok(None);
     }
-    let mut patch = TypedModelPatch::default();
-    let taps = [reshape.inputs[0], node.inputs[1]]
-        .iter()
-        .map(|&outlet| patch.tap_model(model, outlet))
-        .collect::<TractResult<TVec<_>>>()?;
     let kernel = GatherPixels { merged: from.len() };
-    let gathered = patch.wire_node(format!("{}.pixels", node.name), kernel, &taps)?;
-    patch.shunt_outside(model, OutletId::new(node.id, 0), gathered[0])?;
-    Ok(Some(patch))
+    let (name, inputs) = (format!("{}.pixels", node.name), [reshape.inputs[0], node.inputs[1]]);
+    Ok(Some(fused_patch(model, name, kernel, &inputs, &[OutletId::new(node.id, 0)])?.0))
 }
 
 impl GatherPixels {

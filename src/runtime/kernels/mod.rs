@@ -13,7 +13,7 @@
 //! - `shifted_exp::ShiftedExp`: exp(z + v − rowmax) and its row sums in one pass (the
 //!   Sinkhorn's block start).
 //! - `broadcast::RowBroadcast`: sums and products with rows broadcast over leading axes (the
-//!   Sinkhorn's z + v, ALIKE's normalisation).
+//!   Sinkhorn's z + v).
 //! - `normalize::L2Normalize`: x / max(‖x‖₂, ε) over an axis that is not the last, of x or
 //!   of a slice of it (ALIKE's dense map), in one read and one write.
 //! - `argmax::ColumnArgMax`: ArgMax over an axis that is not the last, rows read in order.
@@ -84,8 +84,8 @@ pub fn enabled() -> bool {
 
 /// Replaces every op our kernels do better in `model` (decluttered, concrete shapes).
 pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
-    // Attention, the Sinkhorn's sweeps and block starts, the normalisation first: their rules take several ops,
-    // which the others would otherwise take one by one.
+    // Attention, the Sinkhorn's sweeps and block starts, the normalisation first: their rules
+    // take several ops, which the others would otherwise take one by one.
     Rewriter::<()>::default()
         .with_rule_for::<Softmax>("faer-attention", attention::rule)
         .with_rule_for::<EinSum>("sinkhorn-sweep", sinkhorn::rule)
@@ -148,6 +148,25 @@ fn sole_consumer<'m>(model: &'m TypedModel, node: &TypedNode) -> Option<&'m Type
     }
 }
 
+/// A patch that wires `kernel`, named `name`, to the outlets `inputs` of `model` and puts its
+/// outputs in place of `replaced`, one for one (a kernel that takes in several of tract's
+/// nodes); and the kernel's outputs, for a rule that wires more.
+fn fused_patch(
+    model: &TypedModel,
+    name: String,
+    kernel: impl Into<Box<dyn TypedOp>>,
+    inputs: &[OutletId],
+    replaced: &[OutletId],
+) -> TractResult<(TypedModelPatch, TVec<OutletId>)> {
+    let mut patch = TypedModelPatch::default();
+    let taps = inputs.iter().map(|&outlet| patch.tap_model(model, outlet)).collect::<TractResult<TVec<_>>>()?;
+    let outputs = patch.wire_node(name, kernel, &taps)?;
+    for (&old, &new) in replaced.iter().zip(&outputs) {
+        patch.shunt_outside(model, old, new)?;
+    }
+    Ok((patch, outputs))
+}
+
 /// A tensor as [outer, rows, columns] (the axes before one axis, that axis, the axes after
 /// it) in tasks of a strip of up to `width` columns of one outer index, read row by row: the
 /// reductions over an axis that is not the last, each row of a strip one vectorisable loop.
@@ -169,17 +188,26 @@ impl ColumnStrips {
         self.outer * self.columns.div_ceil(self.width)
     }
 
+    /// `task`'s outer index and first column.
+    fn place(&self, task: usize) -> (usize, usize) {
+        let per_outer = self.columns.div_ceil(self.width);
+        (task / per_outer, task % per_outer * self.width)
+    }
+
+    /// The columns of `task`'s strip.
+    fn strip_columns(&self, task: usize) -> usize {
+        self.width.min(self.columns - self.place(task).1)
+    }
+
     /// Where `task`'s strip of row `r` starts in the tensor.
     fn start(&self, task: usize, r: usize) -> usize {
-        let per_outer = self.columns.div_ceil(self.width);
-        let (o, first) = (task / per_outer, task % per_outer * self.width);
+        let (o, first) = self.place(task);
         (o * self.rows + r) * self.columns + first
     }
 
     /// `task`'s strip of row `r` of `x`.
     fn row<'x>(&self, x: &'x [f32], task: usize, r: usize) -> &'x [f32] {
-        let first = task % self.columns.div_ceil(self.width) * self.width;
-        &x[self.start(task, r)..][..self.width.min(self.columns - first)]
+        &x[self.start(task, r)..][..self.strip_columns(task)]
     }
 }
 

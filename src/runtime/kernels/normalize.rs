@@ -13,7 +13,7 @@ use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
 use tract_onnx::tract_core::ops::math::{Max, Mul, Recip, Sqrt, Square};
 use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
 
-use super::{for_each_task, is_binary, is_unary, sole_consumer, ColumnStrips};
+use super::{for_each_task, fused_patch, is_binary, is_unary, sole_consumer, ColumnStrips};
 
 /// Floats of a task's strip (rows × columns): 128 KB, in L2 between its two passes.
 const STRIP_FLOATS: usize = 32 * 1024;
@@ -83,11 +83,8 @@ pub fn rule(
         }
     }
     let kernel = L2Normalize { axis, rows, epsilon: epsilon.to_bits() };
-    let mut patch = TypedModelPatch::default();
-    let tap = patch.tap_model(model, input)?;
-    let normalized = patch.wire_node(format!("{}.l2-normalize", product.name), kernel, &[tap])?;
-    patch.shunt_outside(model, OutletId::new(product.id, 0), normalized[0])?;
-    Ok(Some(patch))
+    let name = format!("{}.l2-normalize", product.name);
+    Ok(Some(fused_patch(model, name, kernel, &[input], &[OutletId::new(product.id, 0)])?.0))
 }
 
 impl L2Normalize {
@@ -120,7 +117,7 @@ impl L2Normalize {
         // An address, not a pointer, so the tasks can go to tract's pool (Send).
         let y = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
         for_each_task(0..output.tasks(), |task| {
-            let columns = input.row(x, task, 0).len();
+            let columns = input.strip_columns(task);
             for r in 0..rows {
                 // SAFETY: this strip's columns of output row r: inside the output, and
                 // written by this task only.

@@ -20,7 +20,7 @@ use tract_onnx::tract_core::ops::math::Add;
 
 use super::conv::PlainConv;
 use super::normalize::L2Normalize;
-use super::{for_each_task, is_binary, on_tract_pool, sole_consumer};
+use super::{for_each_task, fused_patch, is_binary, on_tract_pool, sole_consumer};
 
 /// Per batch element b: `Y_b [s, o] = X_b [s, k] · Wᵀ`, the matrices read with their strides
 /// (`[s, k]` of the input and `[s, o]` of the output: (K, 1) for a point-major tensor, (1, S)
@@ -71,14 +71,8 @@ pub fn rule(
         return Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?));
     };
     kernel.biased = true;
-    let mut patch = TypedModelPatch::default();
-    let taps = [node.inputs[0], node.inputs[1], bias]
-        .iter()
-        .map(|&outlet| patch.tap_model(model, outlet))
-        .collect::<TractResult<TVec<_>>>()?;
-    let fused = patch.wire_node(format!("{}.biased", node.name), kernel, &taps)?;
-    patch.shunt_outside(model, OutletId::new(add.id, 0), fused[0])?;
-    Ok(Some(patch))
+    let (name, inputs) = (format!("{}.biased", node.name), [node.inputs[0], node.inputs[1], bias]);
+    Ok(Some(fused_patch(model, name, kernel, &inputs, &[OutletId::new(add.id, 0)])?.0))
 }
 
 /// A 1×1 convolution (stride 1, unpadded, one group, NCHW, f32, with its bias) as the
@@ -126,10 +120,9 @@ pub fn concat_rule(
     _: &str,
     op: &Pointwise,
 ) -> TractResult<Option<TypedModelPatch>> {
-    let channel_major = op.input_strides[1] != 1 && op.output_strides[1] != 1;
     let concat = model.node(node.inputs[0].node);
     let Some(axis) = concat.op_as::<TypedConcat>().map(|c| c.axis) else { return Ok(None) };
-    if !channel_major || op.parts.len() != 1 || sole_consumer(model, concat).map(|n| n.id) != Some(node.id) {
+    if !op.channel_major() || op.parts.len() != 1 || sole_consumer(model, concat).map(|n| n.id) != Some(node.id) {
         return Ok(None);
     }
     let [s, _, o] = op.sizes;
@@ -147,12 +140,9 @@ pub fn concat_rule(
         parts.push(shape[axis]);
     }
     let kernel = Pointwise { parts, ..op.clone() };
-    let mut patch = TypedModelPatch::default();
-    let inputs = concat.inputs.iter().chain(&node.inputs[1..]);
-    let taps = inputs.map(|&outlet| patch.tap_model(model, outlet)).collect::<TractResult<TVec<_>>>()?;
-    let fused = patch.wire_node(format!("{}.of-concat", node.name), kernel, &taps)?;
-    patch.shunt_outside(model, OutletId::new(node.id, 0), fused[0])?;
-    Ok(Some(patch))
+    let inputs: TVec<OutletId> = concat.inputs.iter().chain(&node.inputs[1..]).copied().collect();
+    let name = format!("{}.of-concat", node.name);
+    Ok(Some(fused_patch(model, name, kernel, &inputs, &[OutletId::new(node.id, 0)])?.0))
 }
 
 /// A channel-major product whose output channels 0..d are normalised over the channels by
@@ -172,10 +162,13 @@ pub fn normalized_rule(
     let (axis, (first, d), epsilon) = op.rows();
     let [s, _, o] = product.sizes;
     let shape = &product.output_shape;
-    let channel_major = product.input_strides[1] != 1 && product.output_strides[1] != 1;
     let along_o = axis < shape.len() && shape[axis] == o && shape[axis + 1..].iter().product::<usize>() == s;
     let product_out = OutletId::new(producer.id, 0);
-    if !channel_major || product.normalized.is_some() || !along_o || first != 0 || model.outputs.contains(&product_out)
+    if !product.channel_major()
+        || product.normalized.is_some()
+        || !along_o
+        || first != 0
+        || model.outputs.contains(&product_out)
     {
         return Ok(None);
     }
@@ -197,15 +190,9 @@ pub fn normalized_rule(
     }
     let normalized = Some(Normalized { axis, channels: d, epsilon: epsilon.to_bits() });
     let kernel = Pointwise { normalized, ..product.clone() };
-    let mut patch = TypedModelPatch::default();
-    let taps =
-        producer.inputs.iter().map(|&outlet| patch.tap_model(model, outlet)).collect::<TractResult<TVec<_>>>()?;
-    let fused = patch.wire_node(format!("{}.normalized", producer.name), kernel, &taps)?;
-    patch.shunt_outside(model, OutletId::new(node.id, 0), fused[0])?;
-    if let Some(rest) = rest {
-        patch.shunt_outside(model, OutletId::new(rest.id, 0), fused[1])?;
-    }
-    Ok(Some(patch))
+    let replaced: TVec<OutletId> = [node].into_iter().chain(rest).map(|n| OutletId::new(n.id, 0)).collect();
+    let name = format!("{}.normalized", producer.name);
+    Ok(Some(fused_patch(model, name, kernel, &producer.inputs, &replaced)?.0))
 }
 
 /// The Add that alone reads the product and adds a constant bias along o to it (of O values
@@ -247,6 +234,12 @@ enum Role {
 }
 
 impl Pointwise {
+    /// Whether the input and the output are both channel-major (the one layout that takes a
+    /// Concat or a normalisation in).
+    fn channel_major(&self) -> bool {
+        !point_major(self.input_strides) && !point_major(self.output_strides)
+    }
+
     /// The kernel for an EinSum of this form, if it is one: one axis k in the input and the
     /// weights only, one axis o in the weights and the output only, the other axes in the
     /// input and the output in the same order (or of size 1 and in one of them only). Unless
@@ -387,7 +380,6 @@ impl Pointwise {
             inputs.iter().map(|x| x.shape()).collect::<Vec<_>>(),
             weights.shape()
         );
-        let point_major = |strides: [isize; 2]| strides[1] == 1;
         match (point_major(self.input_strides), point_major(self.output_strides), &xs[..]) {
             (false, false, _) => return self.multiply_planes(&xs, w, bias),
             (true, true, &[x]) => return Ok(tvec![self.multiply_points(x, w, bias)?]),
@@ -550,6 +542,11 @@ impl Pointwise {
     }
 }
 
+/// Whether a product's `[s, k]` or `[s, o]` strides are point-major (k or o contiguous).
+fn point_major(strides: [isize; 2]) -> bool {
+    strides[1] == 1
+}
+
 /// A bias's values, checked against the O outputs it is added to (O values, or one).
 fn bias_values<'b>(
     bias: Option<&'b tract_onnx::tract_core::internal::PlainView<'_>>,
@@ -639,13 +636,7 @@ mod tests {
                 .remove(0);
             let expected = einsum(&op, (&x, xs), (&w, ws), out.shape());
             let out = out.try_as_plain_ram().unwrap();
-            let worst = out
-                .as_slice::<f32>()
-                .unwrap()
-                .iter()
-                .zip(&expected)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, |m: f32, d| if m.is_nan() || d <= m { m } else { d });
+            let worst = crate::testing::max_abs_diff(out.as_slice::<f32>().unwrap(), &expected);
             assert!(worst < 1e-5, "{expr}: off by {worst}");
         }
         for (expr, xs, ws) in [

@@ -12,7 +12,7 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::array::Slice;
 use tract_onnx::tract_core::ops::nn::resize::{AxisPlan, Resize};
 
-use super::{for_each_task, sole_consumer};
+use super::{for_each_task, fused_patch, sole_consumer};
 
 /// tract's `resize`, with the plane-by-plane path for f32 NCHW maps.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
@@ -58,12 +58,8 @@ pub fn crop_rule(
     let mut kept = resize.kept;
     kept[op.axis - 2] = Some(end);
     let kernel = Resize2d { kept, ..resize.clone() };
-    let mut patch = TypedModelPatch::default();
-    let taps =
-        producer.inputs.iter().map(|&outlet| patch.tap_model(model, outlet)).collect::<TractResult<TVec<_>>>()?;
-    let cropped = patch.wire_node(format!("{}.cropped", producer.name), kernel, &taps)?;
-    patch.shunt_outside(model, OutletId::new(node.id, 0), cropped[0])?;
-    Ok(Some(patch))
+    let name = format!("{}.cropped", producer.name);
+    Ok(Some(fused_patch(model, name, kernel, &producer.inputs, &[OutletId::new(node.id, 0)])?.0))
 }
 
 impl Resize2d {

@@ -14,7 +14,7 @@ use tract_onnx::tract_core::ops::math::{Add, Exp, Sub};
 use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
 
 use super::broadcast::RowOffsets;
-use super::{is_binary, is_unary, sole_consumer, try_for_each_task};
+use super::{fused_patch, is_binary, is_unary, sole_consumer, try_for_each_task};
 
 /// Rows per task: whole rows of a few thousand floats, several per task to outweigh handing
 /// it out.
@@ -73,11 +73,8 @@ pub fn rule(
             }
         }
     }
-    let mut patch = TypedModelPatch::default();
-    let taps = inputs.iter().map(|&outlet| patch.tap_model(model, outlet)).collect::<TractResult<TVec<_>>>()?;
-    let fused = patch.wire_node(format!("{}.shifted", node.name), ShiftedExp, &taps)?;
-    patch.shunt_outside(model, OutletId::new(node.id, 0), fused[0])?;
-    patch.shunt_outside(model, c, fused[1])?;
+    let name = format!("{}.shifted", node.name);
+    let (mut patch, fused) = fused_patch(model, name, ShiftedExp, &inputs, &[OutletId::new(node.id, 0), c])?;
     // K's row sums where the graph takes them (the block's first iteration).
     for reader in &node.outputs[0].successors {
         let sum = model.node(reader.node);

@@ -13,7 +13,7 @@ use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::math::{Mul, Recip};
 
 use super::matmul::{BatchedMatMul, MatrixAxes};
-use super::{for_each_task, is_binary, is_unary, sole_consumer};
+use super::{for_each_task, fused_patch, is_binary, is_unary, sole_consumer};
 
 /// Rows of K a task sums into its own part of aᵀ·K: a fixed number, not one per thread, so
 /// the order of the sums (and the result) does not depend on the pool.
@@ -95,11 +95,8 @@ pub fn rule(
     if !mu_fits || !facts_fit {
         return Ok(None);
     }
-    let mut patch = TypedModelPatch::default();
-    let taps =
-        [kernel, b, mu].iter().map(|&outlet| patch.tap_model(model, outlet)).collect::<TractResult<TVec<_>>>()?;
-    let fused = patch.wire_node(format!("{}.sweep", node.name), SinkhornSweep, &taps)?;
-    patch.shunt_outside(model, OutletId::new(scale.id, 0), fused[0])?;
+    let name = format!("{}.sweep", node.name);
+    let (mut patch, fused) = fused_patch(model, name, SinkhornSweep, &[kernel, b, mu], &[OutletId::new(scale.id, 0)])?;
     let result = match kept_cols {
         Some(end) => patch.wire_node(format!("{}.sweep.columns", node.name), Slice::new(2, 0, end), &[fused[1]])?[0],
         None => fused[1],
