@@ -121,9 +121,10 @@ fn alike_backbone_matches_an_independent_numpy_implementation() {
                             "alike-{variant} descriptors graph: {op} did not run"
                         );
                     }
-                    // The ReLU after each block's first convolution taken into it.
-                    let rectified =
-                        nodes.iter().filter(|t| t.op == "DirectConv2d" && t.node.ends_with(".relu")).count();
+                    // The ReLU after each block's first convolution taken into it, in either
+                    // form of the 3×3 convolution.
+                    let convolution = |t: &&man::runtime::NodeTime| t.op == "DirectConv2d" || t.op == "WinogradConv2d";
+                    let rectified = nodes.iter().filter(convolution).filter(|t| t.node.ends_with(".relu")).count();
                     assert!(
                         rectified >= 4,
                         "alike-{variant} descriptors graph: {rectified} convolutions took their ReLU"

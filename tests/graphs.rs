@@ -500,9 +500,19 @@ fn tract_kernels_on_and_off_agree() {
             };
             let man::layout::BackboneLayout::Vgg(layers) = &weights.layout.backbone else { panic!("a VGG preset") };
             let one_by_one = layers.iter().filter(|l| l.conv.kernel == 1).count();
-            for (op, count) in [("DirectConv2d", layers.len() - one_by_one), ("FaerPointwise", one_by_one)] {
+            // 3×3 convolutions of 32 channels or more in and out by Winograd's F(2×2, 3×3),
+            // the others directly.
+            let winograd = layers.iter().filter(|l| l.conv.kernel == 3 && l.conv.inp.min(l.conv.out) >= 32).count();
+            for (op, count) in [
+                ("DirectConv2d", layers.len() - one_by_one - winograd),
+                ("WinogradConv2d", winograd),
+                ("FaerPointwise", one_by_one),
+            ] {
                 assert_eq!(convs(&on, op), count, "{preset}: every convolution ours ({op})");
                 assert_eq!(convs(&off, op), 0, "{preset}: kernels ran though switched off");
+            }
+            if preset == "superglue-size" {
+                assert!(winograd > 0, "VGG's 64- and 128-channel convolutions by Winograd");
             }
             assert!(convs(&on, "MaxPool2d") > 0, "{preset}: the pools are ours");
             assert_eq!(convs(&off, "MaxPool2d"), 0, "{preset}: pools ran though switched off");

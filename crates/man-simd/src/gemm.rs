@@ -82,6 +82,21 @@ impl Panels {
         (self.depth, self.columns) = (depth, columns);
     }
 
+    /// A [depth, columns] of zeros in `self`, reusing its memory.
+    pub(crate) fn zeroed(&mut self, depth: usize, columns: usize) {
+        self.data.clear();
+        self.data.resize(columns.div_ceil(PANEL) * depth * PANEL, 0.0);
+        (self.depth, self.columns) = (depth, columns);
+    }
+
+    /// Row k's values, one per column.
+    pub(crate) fn set_row(&mut self, k: usize, values: &[f32]) {
+        assert!(k < self.depth && values.len() == self.columns, "a row of the matrix");
+        for (p, chunk) in values.chunks(PANEL).enumerate() {
+            self.data[(p * self.depth + k) * PANEL..][..chunk.len()].copy_from_slice(chunk);
+        }
+    }
+
     pub fn depth(&self) -> usize {
         self.depth
     }

@@ -6,9 +6,11 @@
 
 mod attention;
 mod gemm;
+mod winograd;
 
 pub use attention::{attend, attend_portable, PackedHead};
 pub use gemm::{multiply, multiply_portable, Bias, Panels, Strided};
+pub use winograd::{winograd_tiles, Output, PaddedImage, WinogradFilters, WinogradScratch};
 
 /// out = x + y, element by element (over the shortest of the three).
 pub fn add(out: &mut [f32], x: &[f32], y: &[f32]) {

@@ -18,6 +18,17 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 
 use super::{fused_patch, is_binary, on_tract_pool, sole_consumer};
 
+/// Values of the transformed inputs and products of one run of Winograd blocks (16 positions
+/// × (c_in + c_out) × tiles), 768 KB: each position's part in a core's L2 while its product
+/// runs (runs half this long were 4–30 % slower at 64 and 128 channels).
+const WINOGRAD_ENTRIES: usize = 192 * 1024;
+
+/// Channels (in and out) from which a 3×3 convolution goes through Winograd's F(2×2, 3×3)
+/// rather than the direct form. Timed side by side on 2 threads: 1.5–1.8× faster at 64 and
+/// 128 channels, 1.17× at 32, level at 16 → 32 and 0.85× at 16 → 16, where the products are
+/// too short for the transforms to pay.
+const WINOGRAD_CHANNELS: usize = 32;
+
 /// Padded input entries of one block of output: 32 K floats, 128 KB, so that the input a block
 /// reads stays in a core's L2 beside the packed filters (VGG's 64→64: 147 KB).
 const WINDOW_ENTRIES: usize = 32 * 1024;
@@ -33,6 +44,8 @@ pub struct Conv2d {
     /// With the ReLU that follows it (max(x, 0)) taken in: the convolutions of both backbones
     /// are each followed by one, which tract ran as a pass of its own over the output.
     rectified: bool,
+    /// By Winograd's F(2×2, 3×3) (`man_simd::winograd_tiles`) instead of directly.
+    winograd: bool,
 }
 
 pub fn rule(_: &(), model: &TypedModel, node: &TypedNode, _: &str, op: &Conv) -> TractResult<Option<TypedModelPatch>> {
@@ -45,6 +58,7 @@ pub fn rule(_: &(), model: &TypedModel, node: &TypedNode, _: &str, op: &Conv) ->
         kernel: [filters[2], filters[3]],
         padding: [padding[0].pad_before, padding[0].pad_after, padding[1].pad_before, padding[1].pad_after],
         rectified: false,
+        winograd: filters[2..] == [3, 3] && filters[0].min(filters[1]) >= WINOGRAD_CHANNELS,
     };
     if kernel.output_size(input[2], input[3]).is_none() {
         return Ok(None);
@@ -119,28 +133,62 @@ impl Conv2d {
     }
 }
 
-named_op!(Conv2d, "DirectConv2d");
+impl Op for Conv2d {
+    fn name(&self) -> StaticName {
+        if self.winograd { "WinogradConv2d" } else { "DirectConv2d" }.into()
+    }
+
+    op_as_typed_op!();
+}
 
 impl EvalOp for Conv2d {
     not_out_of_plan!();
 
     fn eval(&self, _: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        Ok(tvec!(self.convolve(&inputs, WINDOW_ENTRIES)?.into_tvalue()))
+        let out = if self.winograd {
+            self.convolve_winograd(&inputs, WINOGRAD_ENTRIES)?
+        } else {
+            self.convolve(&inputs, WINDOW_ENTRIES)?
+        };
+        Ok(tvec!(out.into_tvalue()))
     }
 }
 
+/// A convolution's input [N, C_in, H, W], filters and bias as values, and its output size.
+struct Operands<'a> {
+    shape: [usize; 4],
+    c_out: usize,
+    out: (usize, usize),
+    image: &'a [f32],
+    filters: &'a [f32],
+    bias: &'a [f32],
+}
+
 impl Conv2d {
+    fn operands<'a>(&self, inputs: &'a [TValue]) -> TractResult<Operands<'a>> {
+        let (input, filters, bias) = (&inputs[0], &inputs[1], &inputs[2]);
+        let &[n, c_in, h, w] = input.shape() else { bail!("{}: input {:?} is not NCHW", self.name(), input.shape()) };
+        let c_out = filters.shape()[0];
+        let out =
+            self.output_size(h, w).with_context(|| format!("{}: the kernel is larger than the input", self.name()))?;
+        let values = |t: &'a TValue| -> TractResult<&'a [f32]> { t.try_as_plain_ram()?.as_slice::<f32>() };
+        Ok(Operands {
+            shape: [n, c_in, h, w],
+            c_out,
+            out,
+            image: values(input)?,
+            filters: values(filters)?,
+            bias: values(bias)?,
+        })
+    }
+
     /// The output in blocks of output rows by output columns whose padded input fills about
     /// `window_entries` floats: all the columns, unless a window of four output rows of them
     /// would not fit (VGG's 64 channels at 640 columns: then one row, whose window of three
     /// input rows left L2 and was read from memory).
     fn convolve(&self, inputs: &[TValue], window_entries: usize) -> TractResult<Tensor> {
-        let (input, filters, bias) = (&inputs[0], &inputs[1], &inputs[2]);
-        let &[n, c_in, h, w] = input.shape() else { bail!("DirectConv2d: input {:?} is not NCHW", input.shape()) };
-        let c_out = filters.shape()[0];
-        let (out_h, out_w) = self.output_size(h, w).context("DirectConv2d: the kernel is larger than the input")?;
-        let (image, filters, bias) = (input.try_as_plain_ram()?, filters.try_as_plain_ram()?, bias.try_as_plain_ram()?);
-        let (image, filters, bias) = (image.as_slice::<f32>()?, filters.as_slice::<f32>()?, bias.as_slice::<f32>()?);
+        let Operands { shape: [n, c_in, h, w], c_out, out: (out_h, out_w), image, filters, bias } =
+            self.operands(inputs)?;
         let packed = man_simd::PackedFilters::new(filters, bias, c_out, c_in, self.kernel).rectified(self.rectified);
         let [kh, kw] = self.kernel;
         let [top, _, left, _] = self.padding;
@@ -213,6 +261,50 @@ impl Conv2d {
     }
 }
 
+impl Conv2d {
+    /// The output by Winograd's F(2×2, 3×3), in runs of 2×2 blocks along a pair of output
+    /// rows, as many as `entries` values of transformed inputs and products allow (a multiple
+    /// of the products' 16 columns).
+    fn convolve_winograd(&self, inputs: &[TValue], entries: usize) -> TractResult<Tensor> {
+        let Operands { shape: [n, c_in, h, w], c_out, out: (out_h, out_w), image, filters, bias } =
+            self.operands(inputs)?;
+        let packed = man_simd::WinogradFilters::new(filters, bias, c_out, c_in).rectified(self.rectified);
+        let tiles = out_w.div_ceil(2);
+        let run = (entries / (16 * (c_in + c_out)) / 16 * 16).clamp(16, tiles.next_multiple_of(16));
+        let (tile_rows, runs) = (out_h.div_ceil(2), tiles.div_ceil(run));
+        let [top, _, left, _] = self.padding;
+        let plane = out_h * out_w;
+        // SAFETY: every element is written below: each pair of output rows' columns by the
+        // run holding them.
+        let mut out = unsafe { Tensor::uninitialized::<f32>(&[n, c_out, out_h, out_w])? };
+        // An address, not a pointer, so the runs can go to tract's pool (Send); each writes
+        // only its own part of the output.
+        let output = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
+        let run_tiles = |index: usize, scratch: &mut man_simd::WinogradScratch| {
+            let (batch, block) = (index / (tile_rows * runs), index % (tile_rows * runs));
+            let (tile_row, first) = (block / runs, block % runs * run);
+            let image =
+                man_simd::PaddedImage { data: &image[batch * c_in * h * w..][..c_in * h * w], c_in, h, w, top, left };
+            let output =
+                man_simd::Output { out: (output as *mut f32).wrapping_add(batch * c_out * plane), plane, out_h, out_w };
+            // SAFETY: output rows 2·tile_row, 2·tile_row + 1 and the run's columns of this
+            // batch's planes: inside the output, and written by this run only.
+            unsafe {
+                man_simd::winograd_tiles(&packed, scratch, image, tile_row, first..(first + run).min(tiles), output)
+            };
+        };
+        on_tract_pool(|threads| {
+            use rayon::iter::{IndexedParallelIterator, IntoParallelIterator, ParallelIterator};
+            let count = n * tile_rows * runs;
+            (0..count)
+                .into_par_iter()
+                .with_min_len(count.div_ceil(4 * threads).max(1))
+                .for_each_init(man_simd::WinogradScratch::default, |scratch, index| run_tiles(index, scratch));
+        });
+        Ok(out)
+    }
+}
+
 impl TypedOp for Conv2d {
     as_op!();
 
@@ -232,16 +324,17 @@ mod tests {
 
     /// Against the convolution's definition, summed here, with uneven padding and a
     /// non-square kernel and with a padded 3×3 one and its ReLU, in blocks of rows, of rows
-    /// and columns (the padding at a block's edge), and in one.
+    /// and columns (the padding at a block's edge), and in one; the 3×3 one also by
+    /// Winograd's F(2×2, 3×3), in runs of tiles and in one per pair of rows.
     #[test]
     fn conv2d_is_the_convolution() {
-        let (n, c_in, h, w, c_out) = (2, 3, 7, 20, 5);
+        let (n, c_in, h, w, c_out) = (2, 3, 7, 37, 5);
         let value = |i: usize, salt: usize| ((i * 7919 + salt * 104_729) % 1000) as f32 / 500.0 - 1.0;
         let image: Vec<f32> = (0..n * c_in * h * w).map(|i| value(i, 1)).collect();
         let bias: Vec<f32> = (0..c_out).map(|i| value(i, 3)).collect();
         for op in [
-            Conv2d { kernel: [3, 2], padding: [1, 1, 0, 1], rectified: false },
-            Conv2d { kernel: [3, 3], padding: [1, 1, 1, 1], rectified: true },
+            Conv2d { kernel: [3, 2], padding: [1, 1, 0, 1], rectified: false, winograd: false },
+            Conv2d { kernel: [3, 3], padding: [1, 1, 1, 1], rectified: true, winograd: false },
         ] {
             let ([kh, kw], [top, _, left, _]) = (op.kernel, op.padding);
             let filters: Vec<f32> = (0..c_out * c_in * kh * kw).map(|i| value(i, 2)).collect();
@@ -254,8 +347,17 @@ mod tests {
             // Windows of four padded input rows: blocks of two output rows, the last one
             // short; windows too small for four rows of every column: blocks of 16 columns
             // and of the last 4; and the whole image in one block.
-            for window in [4 * c_in * (out_w + kw - 1), 6 * c_in * (16 + kw - 1), 1 << 20] {
-                let out = op.convolve(&inputs, window).unwrap();
+            // And for the 3×3 kernel by Winograd's F(2×2, 3×3): runs of one panel of tiles
+            // (16 of them, and the rest), and each pair of rows in one run.
+            let winograd = [16 * 16 * (c_in + c_out), 1 << 20].map(|entries| (true, entries));
+            let direct = [4 * c_in * (out_w + kw - 1), 6 * c_in * (16 + kw - 1), 1 << 20].map(|window| (false, window));
+            let forms = direct.iter().chain(if op.kernel == [3, 3] { &winograd[..] } else { &[] });
+            for &(by_winograd, window) in forms {
+                let out = if by_winograd {
+                    op.convolve_winograd(&inputs, window).unwrap()
+                } else {
+                    op.convolve(&inputs, window).unwrap()
+                };
                 assert_eq!(out.shape(), &[n, c_out, out_h, out_w]);
                 let out = out.try_as_plain_ram().unwrap();
                 let out = out.as_slice::<f32>().unwrap();
@@ -280,7 +382,7 @@ mod tests {
                     let got = out[((b * c_out + o) * out_h + y) * out_w + x];
                     assert!(
                         (got - sum).abs() < 1e-5,
-                        "{:?} window {window} ({b}, {o}, {y}, {x}): {got} against {sum}",
+                        "{:?} winograd {by_winograd} window {window} ({b}, {o}, {y}, {x}): {got} against {sum}",
                         op.kernel
                     );
                 }
