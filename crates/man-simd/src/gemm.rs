@@ -82,19 +82,24 @@ impl Panels {
         (self.depth, self.columns) = (depth, columns);
     }
 
-    /// A [depth, columns] of zeros in `self`, reusing its memory.
-    pub(crate) fn zeroed(&mut self, depth: usize, columns: usize) {
-        self.data.clear();
+    /// `self` as a [depth, columns] matrix, reusing its memory, with whatever values it held
+    /// (for a caller that writes every row, `row_chunks_mut`): the padding columns of the last
+    /// panel are never stored by `multiply`, and each column of its products depends on that
+    /// column alone.
+    pub(crate) fn reshape(&mut self, depth: usize, columns: usize) {
         self.data.resize(columns.div_ceil(PANEL) * depth * PANEL, 0.0);
         (self.depth, self.columns) = (depth, columns);
     }
 
-    /// Row k's values, one per column.
-    pub(crate) fn set_row(&mut self, k: usize, values: &[f32]) {
-        assert!(k < self.depth && values.len() == self.columns, "a row of the matrix");
-        for (p, chunk) in values.chunks(PANEL).enumerate() {
-            self.data[(p * self.depth + k) * PANEL..][..chunk.len()].copy_from_slice(chunk);
-        }
+    /// Row k's values, panel by panel: columns 16p .. 16p + 16 of it (the last panel's to the
+    /// last column only).
+    pub(crate) fn row_chunks_mut(&mut self, k: usize) -> impl Iterator<Item = &mut [f32]> {
+        assert!(k < self.depth, "a row of the matrix");
+        let (depth, columns) = (self.depth, self.columns);
+        self.data
+            .chunks_exact_mut(depth * PANEL)
+            .enumerate()
+            .map(move |(p, panel)| &mut panel[k * PANEL..][..PANEL.min(columns - p * PANEL)])
     }
 
     pub fn depth(&self) -> usize {

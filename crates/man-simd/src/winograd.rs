@@ -109,8 +109,6 @@ pub struct WinogradScratch {
     even: Vec<f32>,
     odd: Vec<f32>,
     rows: Vec<f32>,
-    /// One row of transformed blocks [tiles].
-    combined: Vec<f32>,
 }
 
 /// Output rows 2·`tile_row` and 2·`tile_row` + 1, columns 2·`tiles.start` .. 2·`tiles.end`,
@@ -136,7 +134,7 @@ pub unsafe fn winograd_tiles(
     }
     scratch.inputs.resize_with(POSITIONS, Panels::default);
     for panels in &mut scratch.inputs {
-        panels.zeroed(filters.c_in, n);
+        panels.reshape(filters.c_in, n);
     }
     for c in 0..filters.c_in {
         transform_input(image, c, tile_row, tiles.clone(), scratch);
@@ -193,23 +191,32 @@ fn transform_input_portable(
     let n = tiles.len();
     let channel = &image.data[c * image.h * image.w..][..image.h * image.w];
     scratch.rows.resize(16 * n, 0.0);
+    scratch.even.resize(n + 1, 0.0);
+    scratch.odd.resize(n + 1, 0.0);
     for r in 0..4 {
-        // Input columns 2·tiles.start − left .. + 2n + 2, zero outside the image.
-        let row = &mut scratch.row;
-        row.clear();
-        row.resize(2 * n + 2, 0.0);
-        if let Some(y) = (2 * tile_row + r).checked_sub(image.top).filter(|&y| y < image.h) {
-            let first = 2 * tiles.start;
-            let lead = image.left.saturating_sub(first).min(row.len());
-            let from = (first + lead).saturating_sub(image.left);
-            let inside = image.w.saturating_sub(from).min(row.len() - lead);
-            row[lead..lead + inside].copy_from_slice(&channel[y * image.w + from..][..inside]);
-        }
-        scratch.even.resize(n + 1, 0.0);
-        scratch.odd.resize(n + 1, 0.0);
-        let (row, even, odd) = (&row[..2 * n + 2], &mut scratch.even[..n + 1], &mut scratch.odd[..n + 1]);
-        for (j, (e, o)) in even.iter_mut().zip(odd.iter_mut()).enumerate() {
-            (*e, *o) = (row[2 * j], row[2 * j + 1]);
+        // Input columns 2·tiles.start − left .. + 2n + 2 as their even and odd columns, zero
+        // outside the image: straight from the image where all of them lie inside, through a
+        // zero-padded copy at the edges.
+        let (even, odd) = (&mut scratch.even[..n + 1], &mut scratch.odd[..n + 1]);
+        let y = (2 * tile_row + r).checked_sub(image.top).filter(|&y| y < image.h);
+        let first = (2 * tiles.start).checked_sub(image.left).filter(|&x| x + 2 * n + 2 <= image.w);
+        match (y, first) {
+            (Some(y), Some(x)) => split_columns(&channel[y * image.w + x..][..2 * n + 2], even, odd),
+            (None, _) => {
+                even.fill(0.0);
+                odd.fill(0.0);
+            }
+            (Some(y), None) => {
+                let row = &mut scratch.row;
+                row.clear();
+                row.resize(2 * n + 2, 0.0);
+                let first = 2 * tiles.start;
+                let lead = image.left.saturating_sub(first).min(row.len());
+                let from = (first + lead).saturating_sub(image.left);
+                let inside = image.w.saturating_sub(from).min(row.len() - lead);
+                row[lead..lead + inside].copy_from_slice(&channel[y * image.w + from..][..inside]);
+                split_columns(row, even, odd);
+            }
         }
         // d B for each tile t: columns 2t .. 2t + 4 are even[t], odd[t], even[t+1], odd[t+1].
         let (e, o) = (&scratch.even[..n + 1], &scratch.odd[..n + 1]);
@@ -224,22 +231,32 @@ fn transform_input_portable(
             k3[t] = o[t] - o[t + 1];
         }
     }
-    // Bᵀ (d B): the same combinations of the four rows, for each column k.
-    scratch.combined.resize(n, 0.0);
+    // Bᵀ (d B): the same combinations of the four rows, for each column k, written into the
+    // panels where the products read them.
     for k in 0..4 {
         let rows = &scratch.rows;
         let at = |r: usize| &rows[(r * 4 + k) * n..][..n];
         let (r0, r1, r2, r3) = (at(0), at(1), at(2), at(3));
         for i in 0..4 {
-            let combined = &mut scratch.combined[..n];
-            match i {
-                0 => combined.iter_mut().zip(r0.iter().zip(r2)).for_each(|(v, (a, b))| *v = a - b),
-                1 => combined.iter_mut().zip(r1.iter().zip(r2)).for_each(|(v, (a, b))| *v = a + b),
-                2 => combined.iter_mut().zip(r2.iter().zip(r1)).for_each(|(v, (a, b))| *v = a - b),
-                _ => combined.iter_mut().zip(r1.iter().zip(r3)).for_each(|(v, (a, b))| *v = a - b),
+            for (p, lanes) in scratch.inputs[i * 4 + k].row_chunks_mut(c).enumerate() {
+                let t = p * 16..p * 16 + lanes.len();
+                let (r0, r1, r2, r3) = (&r0[t.clone()], &r1[t.clone()], &r2[t.clone()], &r3[t]);
+                match i {
+                    0 => lanes.iter_mut().zip(r0.iter().zip(r2)).for_each(|(v, (a, b))| *v = a - b),
+                    1 => lanes.iter_mut().zip(r1.iter().zip(r2)).for_each(|(v, (a, b))| *v = a + b),
+                    2 => lanes.iter_mut().zip(r2.iter().zip(r1)).for_each(|(v, (a, b))| *v = a - b),
+                    _ => lanes.iter_mut().zip(r1.iter().zip(r3)).for_each(|(v, (a, b))| *v = a - b),
+                }
             }
-            scratch.inputs[i * 4 + k].set_row(c, combined);
         }
+    }
+}
+
+/// A row's even and odd columns.
+#[inline(always)]
+fn split_columns(row: &[f32], even: &mut [f32], odd: &mut [f32]) {
+    for ((e, o), pair) in even.iter_mut().zip(odd.iter_mut()).zip(row.chunks_exact(2)) {
+        (*e, *o) = (pair[0], pair[1]);
     }
 }
 
