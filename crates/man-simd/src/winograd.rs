@@ -103,11 +103,8 @@ pub struct WinogradScratch {
     inputs: Vec<Panels>,
     /// Per position, the products [c_out, tiles].
     products: Vec<f32>,
-    /// A padded input row, its even and odd columns, and the row-transformed values
-    /// [4 rows][4 columns][tiles].
-    row: Vec<f32>,
-    even: Vec<f32>,
-    odd: Vec<f32>,
+    /// An input row's transform, and the four rows' transformed values [4 rows][4][tiles].
+    row: RowTransform,
     rows: Vec<f32>,
 }
 
@@ -189,47 +186,10 @@ fn transform_input_portable(
     scratch: &mut WinogradScratch,
 ) {
     let n = tiles.len();
-    let channel = &image.data[c * image.h * image.w..][..image.h * image.w];
     scratch.rows.resize(16 * n, 0.0);
-    scratch.even.resize(n + 1, 0.0);
-    scratch.odd.resize(n + 1, 0.0);
     for r in 0..4 {
-        // Input columns 2·tiles.start − left .. + 2n + 2 as their even and odd columns, zero
-        // outside the image: straight from the image where all of them lie inside, through a
-        // zero-padded copy at the edges.
-        let (even, odd) = (&mut scratch.even[..n + 1], &mut scratch.odd[..n + 1]);
-        let y = (2 * tile_row + r).checked_sub(image.top).filter(|&y| y < image.h);
-        let first = (2 * tiles.start).checked_sub(image.left).filter(|&x| x + 2 * n + 2 <= image.w);
-        match (y, first) {
-            (Some(y), Some(x)) => split_columns(&channel[y * image.w + x..][..2 * n + 2], even, odd),
-            (None, _) => {
-                even.fill(0.0);
-                odd.fill(0.0);
-            }
-            (Some(y), None) => {
-                let row = &mut scratch.row;
-                row.clear();
-                row.resize(2 * n + 2, 0.0);
-                let first = 2 * tiles.start;
-                let lead = image.left.saturating_sub(first).min(row.len());
-                let from = (first + lead).saturating_sub(image.left);
-                let inside = image.w.saturating_sub(from).min(row.len() - lead);
-                row[lead..lead + inside].copy_from_slice(&channel[y * image.w + from..][..inside]);
-                split_columns(row, even, odd);
-            }
-        }
-        // d B for each tile t: columns 2t .. 2t + 4 are even[t], odd[t], even[t+1], odd[t+1].
-        let (e, o) = (&scratch.even[..n + 1], &scratch.odd[..n + 1]);
         let out = &mut scratch.rows[r * 4 * n..][..4 * n];
-        let (k0, rest) = out.split_at_mut(n);
-        let (k1, rest) = rest.split_at_mut(n);
-        let (k2, k3) = rest.split_at_mut(n);
-        for t in 0..n {
-            k0[t] = e[t] - e[t + 1];
-            k1[t] = o[t] + e[t + 1];
-            k2[t] = e[t + 1] - o[t];
-            k3[t] = o[t] - o[t + 1];
-        }
+        scratch.row.transform(image, c, 2 * tile_row + r, tiles.clone(), out);
     }
     // Bᵀ (d B): the same combinations of the four rows, for each column k, written into the
     // panels where the products read them.
@@ -248,6 +208,68 @@ fn transform_input_portable(
                     _ => lanes.iter_mut().zip(r1.iter().zip(r3)).for_each(|(v, (a, b))| *v = a - b),
                 }
             }
+        }
+    }
+}
+
+/// One input row transformed along its columns (d B): its buffers, kept between rows.
+#[derive(Debug, Default)]
+struct RowTransform {
+    padded: Vec<f32>,
+    even: Vec<f32>,
+    odd: Vec<f32>,
+}
+
+impl RowTransform {
+    /// Channel c's input row `padded_row` (counted from the top padding's first row), columns
+    /// 2·tiles.start − left .. + 2n + 2 (zero outside the image), as the four values of each
+    /// tile t's d B: `out` [4][n].
+    #[inline(always)]
+    fn transform(
+        &mut self,
+        image: PaddedImage,
+        c: usize,
+        padded_row: usize,
+        tiles: std::ops::Range<usize>,
+        out: &mut [f32],
+    ) {
+        let n = tiles.len();
+        let channel = &image.data[c * image.h * image.w..][..image.h * image.w];
+        self.even.resize(n + 1, 0.0);
+        self.odd.resize(n + 1, 0.0);
+        // The even and odd columns: straight from the image where all of them lie inside it,
+        // through a zero-padded copy at the edges.
+        let (even, odd) = (&mut self.even[..n + 1], &mut self.odd[..n + 1]);
+        let y = padded_row.checked_sub(image.top).filter(|&y| y < image.h);
+        let first = (2 * tiles.start).checked_sub(image.left).filter(|&x| x + 2 * n + 2 <= image.w);
+        match (y, first) {
+            (Some(y), Some(x)) => split_columns(&channel[y * image.w + x..][..2 * n + 2], even, odd),
+            (None, _) => {
+                even.fill(0.0);
+                odd.fill(0.0);
+            }
+            (Some(y), None) => {
+                let row = &mut self.padded;
+                row.clear();
+                row.resize(2 * n + 2, 0.0);
+                let first = 2 * tiles.start;
+                let lead = image.left.saturating_sub(first).min(row.len());
+                let from = (first + lead).saturating_sub(image.left);
+                let inside = image.w.saturating_sub(from).min(row.len() - lead);
+                row[lead..lead + inside].copy_from_slice(&channel[y * image.w + from..][..inside]);
+                split_columns(row, even, odd);
+            }
+        }
+        // Columns 2t .. 2t + 4 are even[t], odd[t], even[t+1], odd[t+1].
+        let (e, o) = (&self.even[..n + 1], &self.odd[..n + 1]);
+        let (k0, rest) = out[..4 * n].split_at_mut(n);
+        let (k1, rest) = rest.split_at_mut(n);
+        let (k2, k3) = rest.split_at_mut(n);
+        for t in 0..n {
+            k0[t] = e[t] - e[t + 1];
+            k1[t] = o[t] + e[t + 1];
+            k2[t] = e[t + 1] - o[t];
+            k3[t] = o[t] - o[t + 1];
         }
     }
 }
@@ -338,14 +360,19 @@ unsafe fn transform_output_avx2(
         ];
         for (row, (left, right)) in rows.iter().zip(pairs) {
             let Some(row) = row else { continue };
-            let (left, right) = (finish(left), finish(right));
-            // Interleaved: left[0], right[0], left[1], right[1], …
-            let (low, high) = (_mm256_unpacklo_ps(left, right), _mm256_unpackhi_ps(left, right));
-            let at = row.add(x0 + 2 * t);
-            _mm256_storeu_ps(at, _mm256_permute2f128_ps(low, high, 0x20));
-            _mm256_storeu_ps(at.add(8), _mm256_permute2f128_ps(low, high, 0x31));
+            store_interleaved(row.add(x0 + 2 * t), finish(left), finish(right));
         }
     }
+}
+
+/// left[0], right[0], left[1], right[1], … at `at` (16 values).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn store_interleaved(at: *mut f32, left: std::arch::x86_64::__m256, right: std::arch::x86_64::__m256) {
+    use std::arch::x86_64::*;
+    let (low, high) = (_mm256_unpacklo_ps(left, right), _mm256_unpackhi_ps(left, right));
+    _mm256_storeu_ps(at, _mm256_permute2f128_ps(low, high, 0x20));
+    _mm256_storeu_ps(at.add(8), _mm256_permute2f128_ps(low, high, 0x31));
 }
 
 #[cfg(test)]
