@@ -25,8 +25,8 @@ const WINOGRAD_ENTRIES: usize = 192 * 1024;
 
 /// Channels (in and out) from which a 3×3 convolution goes through Winograd's F(2×2, 3×3)
 /// rather than the direct form. Timed side by side on 2 threads: 1.5–1.8× faster at 64 and
-/// 128 channels, 1.17× at 32, level at 16 → 32 and 0.85× at 16 → 16, where the products are
-/// too short for the transforms to pay.
+/// 128 channels, 1.0–1.17× at 32, level at 16 → 32 and 0.76–0.85× at 16 → 16, where the
+/// products are too short for the transforms to pay.
 const WINOGRAD_CHANNELS: usize = 32;
 
 /// Padded input entries of one block of output: 32 K floats, 128 KB, so that the input a block
