@@ -1,11 +1,12 @@
 //! 3×3 stride-1 convolutions by Winograd's minimal filtering F(2×2, 3×3) (Lavin and Gray,
 //! 2016): each 2×2 block of outputs from a 4×4 block of inputs with 16 products per input and
 //! output channel instead of 36. The products become 16 matrix products, one per position of
-//! the 4×4 transformed block, [c_out, c_in] · [c_in, tiles], which run on `multiply`. For
-//! the backbones' convolutions of 16 to 256 channels that is 2.25× fewer multiply-adds than the
-//! direct form, at the price of the transforms (a few additions per input and output value)
-//! and of rounding in a different order (the transforms' sums are exact up to f32's rounding:
-//! the tests hold the result to the definition within 1e-5 relative).
+//! the 4×4 transformed block, [c_out, c_in] · [c_in, tiles], which run on `multiply`. That
+//! is 2.25× fewer multiply-adds than the direct form, at the price of the transforms (a few
+//! additions per input and output value, as costly as the products at 16 channels: `man`
+//! uses this form from 32) and of rounding in a different order (the transforms' sums are
+//! exact up to f32's rounding: the tests hold the result to the definition within 1e-5
+//! relative).
 //!
 //! With d a 4×4 input block and g a 3×3 filter, the output block is Aᵀ [(G g Gᵀ) ⊙ (Bᵀ d B)] A,
 //! the correlation that convolution layers compute, with
