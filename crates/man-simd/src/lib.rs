@@ -26,6 +26,19 @@ pub fn mul(out: &mut [f32], x: &[f32], y: &[f32]) {
     }
 }
 
+/// out[j] = row[first + j − left] where that column lies in `row`, zero elsewhere (and
+/// everywhere without a row): a window of a zero-padded input row, the padding `left` columns
+/// wide, from padded column `first` on.
+pub fn pad_row(out: &mut [f32], row: Option<&[f32]>, first: usize, left: usize) {
+    let Some(row) = row else { return out.fill(0.0) };
+    let lead = left.saturating_sub(first).min(out.len());
+    let from = (first + lead).saturating_sub(left).min(row.len());
+    let inside = (row.len() - from).min(out.len() - lead);
+    out[..lead].fill(0.0);
+    out[lead..lead + inside].copy_from_slice(&row[from..][..inside]);
+    out[lead + inside..].fill(0.0);
+}
+
 /// sums += x², element by element (over the shorter of the two): a multiply, then an add, as
 /// tract's Square and Sum.
 pub fn add_squares(sums: &mut [f32], x: &[f32]) {
@@ -530,6 +543,22 @@ mod tests {
         let mut out = [0.0; 3];
         gather(&mut out, &[1.0, 2.0, 3.0, 4.0], &[3, 0, 3]);
         assert_eq!(out, [4.0, 1.0, 4.0]);
+    }
+
+    /// Windows inside the row, over its left and right padding, past it, and without a row.
+    #[test]
+    fn pad_row_is_the_zero_padded_window() {
+        let row = [1.0, 2.0, 3.0, 4.0];
+        let window = |first: usize, len: usize, row: Option<&[f32]>| {
+            let mut out = vec![f32::NAN; len];
+            pad_row(&mut out, row, first, 2);
+            out
+        };
+        assert_eq!(window(3, 2, Some(&row)), [2.0, 3.0]);
+        assert_eq!(window(0, 8, Some(&row)), [0.0, 0.0, 1.0, 2.0, 3.0, 4.0, 0.0, 0.0]);
+        assert_eq!(window(1, 3, Some(&row)), [0.0, 1.0, 2.0]);
+        assert_eq!(window(7, 3, Some(&row)), [0.0, 0.0, 0.0]);
+        assert_eq!(window(2, 2, None), [0.0, 0.0]);
     }
 
     #[test]

@@ -243,22 +243,13 @@ impl RowTransform {
         let (even, odd) = (&mut self.even[..n + 1], &mut self.odd[..n + 1]);
         let y = padded_row.checked_sub(image.top).filter(|&y| y < image.h);
         let first = (2 * tiles.start).checked_sub(image.left).filter(|&x| x + 2 * n + 2 <= image.w);
-        match (y, first) {
-            (Some(y), Some(x)) => split_columns(&channel[y * image.w + x..][..2 * n + 2], even, odd),
-            (None, _) => {
-                even.fill(0.0);
-                odd.fill(0.0);
-            }
-            (Some(y), None) => {
-                let row = &mut self.padded;
-                row.clear();
-                row.resize(2 * n + 2, 0.0);
-                let first = 2 * tiles.start;
-                let lead = image.left.saturating_sub(first).min(row.len());
-                let from = (first + lead).saturating_sub(image.left);
-                let inside = image.w.saturating_sub(from).min(row.len() - lead);
-                row[lead..lead + inside].copy_from_slice(&channel[y * image.w + from..][..inside]);
-                split_columns(row, even, odd);
+        let row = y.map(|y| &channel[y * image.w..][..image.w]);
+        match (row, first) {
+            (Some(row), Some(x)) => split_columns(&row[x..][..2 * n + 2], even, odd),
+            _ => {
+                self.padded.resize(2 * n + 2, 0.0);
+                crate::pad_row(&mut self.padded[..2 * n + 2], row, 2 * tiles.start, image.left);
+                split_columns(&self.padded[..2 * n + 2], even, odd);
             }
         }
         // Columns 2t .. 2t + 4 are even[t], odd[t], even[t+1], odd[t+1].

@@ -221,18 +221,9 @@ impl Conv2d {
             let image = &image[batch * c_in * h * w..(batch + 1) * c_in * h * w];
             for (channel, rows) in image.chunks_exact(h * w).zip(window.chunks_exact_mut(window_rows * padded_w)) {
                 for (r, row) in rows.chunks_exact_mut(padded_w).enumerate() {
-                    match (first + r).checked_sub(top).filter(|&y| y < h) {
-                        None => row.fill(0.0),
-                        Some(y) => {
-                            // Window column j is input column x0 + j − left, where inside.
-                            let lead = left.saturating_sub(x0).min(padded_w);
-                            let from = (x0 + lead).saturating_sub(left);
-                            let inside = (w.saturating_sub(from)).min(padded_w - lead);
-                            row[..lead].fill(0.0);
-                            row[lead..lead + inside].copy_from_slice(&channel[y * w + from..][..inside]);
-                            row[lead + inside..].fill(0.0);
-                        }
-                    }
+                    // Window column j is input column x0 + j − left, where inside.
+                    let input_row = (first + r).checked_sub(top).filter(|&y| y < h).map(|y| &channel[y * w..][..w]);
+                    man_simd::pad_row(row, input_row, x0, left);
                 }
             }
             for r in 0..count {
@@ -249,19 +240,10 @@ impl Conv2d {
                 }
             }
         };
-        on_tract_pool(|threads| {
-            use rayon::iter::{IndexedParallelIterator, IntoParallelIterator, ParallelIterator};
-            let per_task = (n * blocks).div_ceil(4 * threads).max(1);
-            (0..n * blocks)
-                .into_par_iter()
-                .with_min_len(per_task)
-                .for_each_init(Vec::new, |window, index| run_block(index, window));
-        });
+        for_each_with_scratch(n * blocks, run_block);
         Ok(out)
     }
-}
 
-impl Conv2d {
     /// The output by Winograd's F(2×2, 3×3), in runs of 2×2 blocks along a pair of output
     /// rows, as many as `entries` values of transformed inputs and products allow (a multiple
     /// of the products' 16 columns).
@@ -293,16 +275,21 @@ impl Conv2d {
                 man_simd::winograd_tiles(&packed, scratch, image, tile_row, first..(first + run).min(tiles), output)
             };
         };
-        on_tract_pool(|threads| {
-            use rayon::iter::{IndexedParallelIterator, IntoParallelIterator, ParallelIterator};
-            let count = n * tile_rows * runs;
-            (0..count)
-                .into_par_iter()
-                .with_min_len(count.div_ceil(4 * threads).max(1))
-                .for_each_init(man_simd::WinogradScratch::default, |scratch, index| run_tiles(index, scratch));
-        });
+        for_each_with_scratch(n * tile_rows * runs, run_tiles);
         Ok(out)
     }
+}
+
+/// Runs `task` for the indices 0..count on tract's pool in about four tasks per thread, each
+/// thread with buffers of its own that its tasks reuse.
+fn for_each_with_scratch<S: Default>(count: usize, task: impl Fn(usize, &mut S) + Sync + Send) {
+    on_tract_pool(|threads| {
+        use rayon::iter::{IndexedParallelIterator, IntoParallelIterator, ParallelIterator};
+        (0..count)
+            .into_par_iter()
+            .with_min_len(count.div_ceil(4 * threads).max(1))
+            .for_each_init(S::default, |scratch, index| task(index, scratch));
+    });
 }
 
 impl TypedOp for Conv2d {
