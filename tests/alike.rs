@@ -121,14 +121,32 @@ fn alike_backbone_matches_an_independent_numpy_implementation() {
                             "alike-{variant} descriptors graph: {op} did not run"
                         );
                     }
-                    // The ReLU after each block's first convolution taken into it, in either
-                    // form of the 3×3 convolution.
-                    let convolution = |t: &&man::runtime::NodeTime| t.op == "DirectConv2d" || t.op == "WinogradConv2d";
-                    let rectified = nodes.iter().filter(convolution).filter(|t| t.node.ends_with(".relu")).count();
+                    // The ReLU after each of block1's convolutions and after each residual
+                    // block's first taken into it (at least five), in every form of the 3×3
+                    // convolution (a pair's node is named after both of its convolutions).
+                    let convolutions = ["DirectConv2d", "WinogradConv2d", "DirectConv2dPair"];
+                    let rectified: usize = nodes
+                        .iter()
+                        .filter(|t| convolutions.contains(&t.op.as_str()))
+                        .map(|t| t.node.split('+').filter(|conv| conv.ends_with(".relu")).count())
+                        .sum();
                     assert!(
-                        rectified >= 4,
+                        rectified >= 5,
                         "alike-{variant} descriptors graph: {rectified} convolutions took their ReLU"
                     );
+                    // Each block whose two 3×3 convolutions are both direct (under 32
+                    // channels in or out) as one pair: ALIKE-n's block1, ALIKE-t's block1
+                    // and block2.
+                    let man::layout::BackboneLayout::Alike(layout) = &weights.layout.backbone else {
+                        panic!("an ALIKE layout")
+                    };
+                    let direct = |c: &man::layout::Conv| c.inp.min(c.out) < 32;
+                    let blocks = std::iter::once([&layout.block1[0], &layout.block1[1]])
+                        .chain(layout.blocks.iter().map(|b| [&b.conv1, &b.conv2]));
+                    let want = blocks.filter(|[a, b]| direct(a) && direct(b)).count();
+                    let pairs = nodes.iter().filter(|t| t.op == "DirectConv2dPair").count();
+                    assert_eq!(pairs, want, "alike-{variant}: blocks as pairs");
+                    assert!(pairs > 0, "alike-{variant}: block1 as a pair");
                 }
             }
         }

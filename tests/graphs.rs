@@ -502,9 +502,19 @@ fn tract_kernels_on_and_off_agree() {
             let one_by_one = layers.iter().filter(|l| l.conv.kernel == 1).count();
             // 3×3 convolutions of 32 channels or more in and out by Winograd's F(2×2, 3×3),
             // the others directly.
-            let winograd = layers.iter().filter(|l| l.conv.kernel == 3 && l.conv.inp.min(l.conv.out) >= 32).count();
+            let by_winograd = |l: &man::layout::VggLayer| l.conv.kernel == 3 && l.conv.inp.min(l.conv.out) >= 32;
+            let winograd = layers.iter().filter(|l| by_winograd(l)).count();
+            // Two direct ones in a row (no pool between) as one pair, taken from the first on.
+            let direct = |l: &man::layout::VggLayer| l.conv.kernel > 1 && !by_winograd(l);
+            let (mut pairs, mut i) = (0, 0);
+            while i + 1 < layers.len() {
+                let pair = direct(&layers[i]) && !layers[i].pool_after && direct(&layers[i + 1]);
+                pairs += pair as usize;
+                i += if pair { 2 } else { 1 };
+            }
             for (op, count) in [
-                ("DirectConv2d", layers.len() - one_by_one - winograd),
+                ("DirectConv2d", layers.len() - one_by_one - winograd - 2 * pairs),
+                ("DirectConv2dPair", pairs),
                 ("WinogradConv2d", winograd),
                 ("FaerPointwise", one_by_one),
             ] {
@@ -513,6 +523,8 @@ fn tract_kernels_on_and_off_agree() {
             }
             if preset == "superglue-size" {
                 assert!(winograd > 0, "VGG's 64- and 128-channel convolutions by Winograd");
+            } else {
+                assert!(pairs > 0, "tiny's conv1a and conv1b (16 channels) as a pair");
             }
             assert!(convs(&on, "MaxPool2d") > 0, "{preset}: the pools are ours");
             assert_eq!(convs(&off, "MaxPool2d"), 0, "{preset}: pools ran though switched off");

@@ -7,6 +7,9 @@
 //! its full-resolution 16→16 convolution ran at a quarter of sgemm's rate) and was level with
 //! the direct form at VGG's 64. Blocks of output rows are independent and run on tract's
 //! pool, each with its input rows zero-padded into a buffer small enough to stay in cache.
+//! `Conv2dPair` is two such convolutions one after the other (ALIKE's block1), the first's
+//! output computed block by block straight into the second's padded window: it never goes
+//! to memory, and the second packs nothing.
 //! 1×1 convolutions are matrix products as they lie: tract turns them into EinSums, which
 //! `pointwise::Pointwise` takes.
 
@@ -89,6 +92,30 @@ fn relu_after<'m>(model: &'m TypedModel, node: &TypedNode) -> TractResult<Option
     Ok((zero && same_shape).then_some(next))
 }
 
+/// Two direct convolutions one after the other, the second alone reading the first (its ReLU
+/// taken in already), as one `Conv2dPair`.
+pub fn pair_rule(
+    _: &(),
+    model: &TypedModel,
+    node: &TypedNode,
+    _: &str,
+    first: &Conv2d,
+) -> TractResult<Option<TypedModelPatch>> {
+    let Some(next) = sole_consumer(model, node) else { return Ok(None) };
+    let Some(second) = next.op_as::<Conv2d>() else { return Ok(None) };
+    let channels = model.outlet_fact(next.inputs[1])?.shape.as_concrete().map_or(usize::MAX, |s| s[1]);
+    let [kh, kw] = second.kernel;
+    // The second's window of PAIR_ROWS rows of 16 columns has to fit.
+    let fits = channels * (PAIR_ROWS + kh - 1) * (16 + kw - 1) <= WINDOW_ENTRIES;
+    if first.winograd || second.winograd || next.inputs[0] != OutletId::new(node.id, 0) || !fits {
+        return Ok(None);
+    }
+    let pair = Conv2dPair { first: first.clone(), second: second.clone() };
+    let inputs = [node.inputs[0], node.inputs[1], node.inputs[2], next.inputs[1], next.inputs[2]];
+    let name = format!("{}+{}", node.name, next.name);
+    Ok(Some(fused_patch(model, name, pair, &inputs, &[OutletId::new(next.id, 0)])?.0))
+}
+
 /// The concrete shapes of a convolution our kernels can take: f32, one group, NCHW input,
 /// OIHW filters, stride 1, no dilation, and a bias of C_out values or one (this kernel's k×k
 /// ones, and `pointwise::conv_rule`'s 1×1 ones).
@@ -154,6 +181,11 @@ impl EvalOp for Conv2d {
     }
 }
 
+/// A tensor's f32 values.
+fn values(t: &TValue) -> TractResult<&[f32]> {
+    t.try_as_plain_ram()?.as_slice::<f32>()
+}
+
 /// A convolution's input [N, C_in, H, W], filters and bias as values, and its output size.
 struct Operands<'a> {
     shape: [usize; 4],
@@ -171,7 +203,6 @@ impl Conv2d {
         let c_out = filters.shape()[0];
         let out =
             self.output_size(h, w).with_context(|| format!("{}: the kernel is larger than the input", self.name()))?;
-        let values = |t: &'a TValue| -> TractResult<&'a [f32]> { t.try_as_plain_ram()?.as_slice::<f32>() };
         Ok(Operands {
             shape: [n, c_in, h, w],
             c_out,
@@ -183,64 +214,31 @@ impl Conv2d {
     }
 
     /// The output in blocks of output rows by output columns whose padded input fills about
-    /// `window_entries` floats: all the columns, unless a window of four output rows of them
-    /// would not fit (VGG's 64 channels at 640 columns: then one row, whose window of three
-    /// input rows left L2 and was read from memory).
+    /// `window_entries` floats (`BlockGrid`).
     fn convolve(&self, inputs: &[TValue], window_entries: usize) -> TractResult<Tensor> {
         let Operands { shape: [n, c_in, h, w], c_out, out: (out_h, out_w), image, filters, bias } =
             self.operands(inputs)?;
         let packed = man_simd::PackedFilters::new(filters, bias, c_out, c_in, self.kernel).rectified(self.rectified);
         let [kh, kw] = self.kernel;
         let [top, _, left, _] = self.padding;
-        let few_rows = (4 + kh - 1).min(out_h + kh - 1);
-        let columns = if c_in * few_rows * (out_w + kw - 1) <= window_entries {
-            out_w
-        } else {
-            ((window_entries / (c_in * few_rows)).saturating_sub(kw - 1) / 16 * 16).clamp(16.min(out_w), out_w)
-        };
-        let padded_w = columns + kw - 1;
-        let rows = (window_entries / (c_in * padded_w)).saturating_sub(kh - 1).clamp(1, out_h);
-        let (row_blocks, column_blocks) = (out_h.div_ceil(rows), out_w.div_ceil(columns));
-        let blocks = row_blocks * column_blocks;
-        let plane = out_h * out_w;
+        let grid = BlockGrid::new(c_in, self.kernel, (out_h, out_w), 4, window_entries);
+        let padded_w = grid.columns + kw - 1;
         // SAFETY: every element is written below: each output row segment by the block
         // holding it.
         let mut out = unsafe { Tensor::uninitialized::<f32>(&[n, c_out, out_h, out_w])? };
-        // An address, not a pointer, so the blocks can go to tract's pool (Send); each writes
-        // only its own part of the output.
-        let output = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
+        let output = OutputPlanes::of(&mut out)?;
         let run_block = |index: usize, window: &mut Vec<f32>| {
-            let (batch, block) = (index / blocks, index % blocks);
-            let (first, x0) = (block / column_blocks * rows, block % column_blocks * columns);
-            let (count, width) = (rows.min(out_h - first), columns.min(out_w - x0));
-            let window_rows = count + kh - 1;
-            // The input the block reads, zero-padded: channel c's row first + r − top, from
-            // column x0 − left, at window[(c * window_rows + r) * padded_w ..].
-            // Each entry written once (zeroing the whole buffer first cost as much as copying).
-            window.resize(c_in * window_rows * padded_w, 0.0);
-            let image = &image[batch * c_in * h * w..(batch + 1) * c_in * h * w];
-            for (channel, rows) in image.chunks_exact(h * w).zip(window.chunks_exact_mut(window_rows * padded_w)) {
-                for (r, row) in rows.chunks_exact_mut(padded_w).enumerate() {
-                    // Window column j is input column x0 + j − left, where inside.
-                    let input_row = (first + r).checked_sub(top).filter(|&y| y < h).map(|y| &channel[y * w..][..w]);
-                    man_simd::pad_row(row, input_row, x0, left);
-                }
-            }
-            for r in 0..count {
-                let window = man_simd::Window {
-                    data: &window[r * padded_w..],
-                    channel_stride: window_rows * padded_w,
-                    row_stride: padded_w,
-                };
-                // SAFETY: columns x0..x0 + width of row first + r of each of this batch's
-                // output planes: inside the output, and written by this block only.
-                unsafe {
-                    let start = (output as *mut f32).add(batch * c_out * plane + (first + r) * out_w + x0);
-                    man_simd::conv_row(&packed, window, start, plane, width);
-                }
-            }
+            let block = grid.block(index);
+            let window_rows = block.count + kh - 1;
+            let image = &image[block.batch * c_in * h * w..][..c_in * h * w];
+            pack_window(window, image, [h, w], (block.first, block.x0), [window_rows, padded_w], [top, left]);
+            let window =
+                man_simd::Window { data: window, channel_stride: window_rows * padded_w, row_stride: padded_w };
+            // SAFETY: the block's rows and columns of this batch's output planes: inside the
+            // output, and written by this block only.
+            unsafe { convolve_rows(&packed, window, block.count, output.at(&block), output.strides(), block.width) };
         };
-        for_each_with_scratch(n * blocks, run_block);
+        for_each_with_scratch(grid.len(n), run_block);
         Ok(out)
     }
 
@@ -290,6 +288,236 @@ fn for_each_with_scratch<S: Default>(count: usize, task: impl Fn(usize, &mut S) 
             .with_min_len(count.div_ceil(4 * threads).max(1))
             .for_each_init(S::default, |scratch, index| task(index, scratch));
     });
+}
+
+/// Output rows the pair's blocks aim at: the first convolution's output is computed for a
+/// block's rows and the second's padding rows above and below them, so the taller the block
+/// the less of it is computed twice (8 rows at 3×3: 1.25×).
+const PAIR_ROWS: usize = 8;
+
+/// A convolution's output in blocks of `rows` output rows by `columns` output columns (the
+/// last ones shorter), whose padded input (`channels` of it) fills about `entries` floats: all
+/// the columns, unless a window of `aim` output rows of them would not fit (VGG's 64 channels
+/// at 640 columns: then one row, whose window of three input rows left L2 and was read from
+/// memory); then columns in multiples of the row kernel's 16 for `aim` rows.
+#[derive(Debug, Clone, Copy)]
+struct BlockGrid {
+    rows: usize,
+    columns: usize,
+    out: (usize, usize),
+}
+
+/// One block of a `BlockGrid`: output rows first..first + count and columns x0..x0 + width
+/// of batch `batch`.
+struct Block {
+    batch: usize,
+    first: usize,
+    count: usize,
+    x0: usize,
+    width: usize,
+}
+
+impl BlockGrid {
+    fn new(channels: usize, [kh, kw]: [usize; 2], (out_h, out_w): (usize, usize), aim: usize, entries: usize) -> Self {
+        let few_rows = (aim + kh - 1).min(out_h + kh - 1);
+        let columns = if channels * few_rows * (out_w + kw - 1) <= entries {
+            out_w
+        } else {
+            ((entries / (channels * few_rows)).saturating_sub(kw - 1) / 16 * 16).clamp(16.min(out_w), out_w)
+        };
+        let rows = (entries / (channels * (columns + kw - 1))).saturating_sub(kh - 1).clamp(1, out_h);
+        Self { rows, columns, out: (out_h, out_w) }
+    }
+
+    fn per_batch(&self) -> (usize, usize) {
+        (self.out.0.div_ceil(self.rows), self.out.1.div_ceil(self.columns))
+    }
+
+    /// Blocks of `batches` images.
+    fn len(&self, batches: usize) -> usize {
+        let (row_blocks, column_blocks) = self.per_batch();
+        batches * row_blocks * column_blocks
+    }
+
+    fn block(&self, index: usize) -> Block {
+        let (row_blocks, column_blocks) = self.per_batch();
+        let (batch, block) = (index / (row_blocks * column_blocks), index % (row_blocks * column_blocks));
+        let (first, x0) = (block / column_blocks * self.rows, block % column_blocks * self.columns);
+        Block { batch, first, count: self.rows.min(self.out.0 - first), x0, width: self.columns.min(self.out.1 - x0) }
+    }
+}
+
+/// A convolution's output [N, C, out_h, out_w] as an address (so that blocks can go to
+/// tract's pool, Send; each writes only its own part of it).
+struct OutputPlanes {
+    address: usize,
+    channels: usize,
+    out: (usize, usize),
+}
+
+impl OutputPlanes {
+    fn of(out: &mut Tensor) -> TractResult<Self> {
+        let &[_, channels, out_h, out_w] = out.shape() else { bail!("an output of NCHW") };
+        let address = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
+        Ok(Self { address, channels, out: (out_h, out_w) })
+    }
+
+    /// Where `block`'s first row and column lie in its batch's first plane.
+    fn at(&self, block: &Block) -> *mut f32 {
+        let (out_h, out_w) = self.out;
+        let offset = block.batch * self.channels * out_h * out_w + block.first * out_w + block.x0;
+        (self.address as *mut f32).wrapping_add(offset)
+    }
+
+    /// Channel and row strides.
+    fn strides(&self) -> [usize; 2] {
+        [self.out.0 * self.out.1, self.out.1]
+    }
+}
+
+/// `window` := the rows and columns of `image` ([C, h, w], zero-padded by `top` rows above
+/// and `left` columns to the left) that a block reads: for each channel, `rows` rows of
+/// `columns` entries from padded row `first` and padded column `x0` on, channel after
+/// channel. Each entry is written once (zeroing the whole buffer first cost as much as
+/// copying).
+fn pack_window(
+    window: &mut Vec<f32>,
+    image: &[f32],
+    [h, w]: [usize; 2],
+    (first, x0): (usize, usize),
+    [rows, columns]: [usize; 2],
+    [top, left]: [usize; 2],
+) {
+    window.resize(image.len() / (h * w) * rows * columns, 0.0);
+    for (channel, window) in image.chunks_exact(h * w).zip(window.chunks_exact_mut(rows * columns)) {
+        for (r, row) in window.chunks_exact_mut(columns).enumerate() {
+            let input_row = (first + r).checked_sub(top).filter(|&y| y < h).map(|y| &channel[y * w..][..w]);
+            man_simd::pad_row(row, input_row, x0, left);
+        }
+    }
+}
+
+/// `count` rows of `width` outputs by `man_simd::conv_row`: row r from the window's rows r
+/// on, written at `out + r * row_stride`, channels `channel_stride` apart.
+///
+/// # Safety
+/// As `conv_row`, for each of the rows.
+unsafe fn convolve_rows(
+    packed: &man_simd::PackedFilters,
+    window: man_simd::Window,
+    count: usize,
+    out: *mut f32,
+    [channel_stride, row_stride]: [usize; 2],
+    width: usize,
+) {
+    for r in 0..count {
+        let row = man_simd::Window { data: &window.data[r * window.row_stride..], ..window };
+        man_simd::conv_row(packed, row, out.wrapping_add(r * row_stride), channel_stride, width);
+    }
+}
+
+/// Two direct convolutions, the second reading the first's output (ALIKE's block1: 3 → 16 →
+/// 16 at full resolution), in blocks of the second's output: the first's output rows and
+/// columns a block reads, padding included, are computed into the second's window (zeros
+/// where the padding is), so they stay in cache, and the first's output is never written
+/// to memory nor packed from it. Inputs: image, filters and bias of each.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct Conv2dPair {
+    first: Conv2d,
+    second: Conv2d,
+}
+
+named_op!(Conv2dPair, "DirectConv2dPair");
+
+impl EvalOp for Conv2dPair {
+    not_out_of_plan!();
+
+    fn eval(&self, _: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        Ok(tvec!(self.convolve(&inputs, WINDOW_ENTRIES)?.into_tvalue()))
+    }
+}
+
+impl Conv2dPair {
+    fn convolve(&self, inputs: &[TValue], window_entries: usize) -> TractResult<Tensor> {
+        let Operands { shape: [n, c_in, h, w], c_out: c_mid, out: (mid_h, mid_w), image, filters, bias } =
+            self.first.operands(&inputs[..3])?;
+        let (filters2, bias2) = (values(&inputs[3])?, values(&inputs[4])?);
+        let &[c_out, in2, ..] = inputs[3].shape() else { bail!("DirectConv2dPair: filters of OIHW") };
+        ensure!(in2 == c_mid, "DirectConv2dPair: the second convolution reads {in2} channels, not {c_mid}");
+        let (out_h, out_w) = self
+            .second
+            .output_size(mid_h, mid_w)
+            .context("DirectConv2dPair: the second kernel is larger than its input")?;
+        let ([kh, kw], [kh2, kw2]) = (self.first.kernel, self.second.kernel);
+        let first = man_simd::PackedFilters::new(filters, bias, c_mid, c_in, [kh, kw]).rectified(self.first.rectified);
+        let second =
+            man_simd::PackedFilters::new(filters2, bias2, c_out, c_mid, [kh2, kw2]).rectified(self.second.rectified);
+        let ([top, _, left, _], [top2, _, left2, _]) = (self.first.padding, self.second.padding);
+        let grid = BlockGrid::new(c_mid, [kh2, kw2], (out_h, out_w), PAIR_ROWS, window_entries);
+        let mid_w_padded = grid.columns + kw2 - 1;
+        let in_w_padded = mid_w_padded + kw - 1;
+        // SAFETY: every element is written below: each output row segment by the block
+        // holding it.
+        let mut out = unsafe { Tensor::uninitialized::<f32>(&[n, c_out, out_h, out_w])? };
+        let output = OutputPlanes::of(&mut out)?;
+        let run_block = |index: usize, (mid, input): &mut (Vec<f32>, Vec<f32>)| {
+            let block = grid.block(index);
+            let mid_rows = block.count + kh2 - 1;
+            let in_rows = mid_rows + kh - 1;
+            // The input as padded by both convolutions' padding: window row i, column j is
+            // input row first + i − (top + top2), column x0 + j − (left + left2).
+            let image = &image[block.batch * c_in * h * w..][..c_in * h * w];
+            let (corner, padding) = ((block.first, block.x0), [top + top2, left + left2]);
+            pack_window(input, image, [h, w], corner, [in_rows, in_w_padded], padding);
+            // The second's window: row r, column j the first's output row first + r − top2,
+            // column x0 + j − left2, zero outside it.
+            mid.resize(c_mid * mid_rows * mid_w_padded, 0.0);
+            let inside_rows = top2.saturating_sub(block.first).min(mid_rows)
+                ..(mid_h + top2).saturating_sub(block.first).min(mid_rows);
+            let lead = left2.saturating_sub(block.x0).min(mid_w_padded);
+            let inside_columns = lead..(mid_w + left2).saturating_sub(block.x0).clamp(lead, mid_w_padded);
+            for channel in mid.chunks_exact_mut(mid_rows * mid_w_padded) {
+                for (r, row) in channel.chunks_exact_mut(mid_w_padded).enumerate() {
+                    if inside_rows.contains(&r) {
+                        row[..lead].fill(0.0);
+                        row[inside_columns.end..].fill(0.0);
+                    } else {
+                        row.fill(0.0);
+                    }
+                }
+            }
+            if !inside_rows.is_empty() && !inside_columns.is_empty() {
+                let window = man_simd::Window {
+                    data: &input[inside_rows.start * in_w_padded + lead..],
+                    channel_stride: in_rows * in_w_padded,
+                    row_stride: in_w_padded,
+                };
+                let start = mid.as_mut_ptr().wrapping_add(inside_rows.start * mid_w_padded + lead);
+                // SAFETY: the inside rows and columns of the second's window, in `mid`, which
+                // nothing else reads or writes meanwhile.
+                unsafe {
+                    let strides = [mid_rows * mid_w_padded, mid_w_padded];
+                    convolve_rows(&first, window, inside_rows.len(), start, strides, inside_columns.len())
+                };
+            }
+            let window =
+                man_simd::Window { data: mid, channel_stride: mid_rows * mid_w_padded, row_stride: mid_w_padded };
+            // SAFETY: the block's rows and columns of this batch's output planes: inside the
+            // output, and written by this block only.
+            unsafe { convolve_rows(&second, window, block.count, output.at(&block), output.strides(), block.width) };
+        };
+        for_each_with_scratch(grid.len(n), run_block);
+        Ok(out)
+    }
+}
+
+impl TypedOp for Conv2dPair {
+    as_op!();
+
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let mid = self.first.output_facts(&inputs[..2])?;
+        self.second.output_facts(&[&mid[0], inputs[3]])
+    }
 }
 
 impl TypedOp for Conv2d {
@@ -371,6 +599,86 @@ mod tests {
                         (got - sum).abs() < 1e-5,
                         "{:?} winograd {by_winograd} window {window} ({b}, {o}, {y}, {x}): {got} against {sum}",
                         op.kernel
+                    );
+                }
+            }
+        }
+    }
+
+    /// Two convolutions composed, against their definitions summed here one after the
+    /// other: the first rectified or not, uneven paddings, non-square kernels, and blocks of
+    /// rows (the second's padding rows at a block's edge, inside and outside the image), of
+    /// rows and columns, and in one.
+    #[test]
+    fn conv2d_pair_is_the_two_convolutions() {
+        let (n, c_in, h, w, c_mid, c_out) = (2, 3, 13, 41, 6, 5);
+        let value = |i: usize, salt: usize| ((i * 7919 + salt * 104_729) % 1000) as f32 / 500.0 - 1.0;
+        let image: Vec<f32> = (0..n * c_in * h * w).map(|i| value(i, 1)).collect();
+        for (first, second) in [
+            (
+                Conv2d { kernel: [3, 3], padding: [1, 1, 1, 1], rectified: true, winograd: false },
+                Conv2d { kernel: [3, 3], padding: [1, 1, 1, 1], rectified: true, winograd: false },
+            ),
+            (
+                Conv2d { kernel: [3, 2], padding: [0, 2, 1, 0], rectified: false, winograd: false },
+                Conv2d { kernel: [2, 3], padding: [2, 0, 0, 2], rectified: false, winograd: false },
+            ),
+        ] {
+            let ([kh, kw], [kh2, kw2]) = (first.kernel, second.kernel);
+            let filters: Vec<f32> = (0..c_mid * c_in * kh * kw).map(|i| value(i, 2)).collect();
+            let filters2: Vec<f32> = (0..c_out * c_mid * kh2 * kw2).map(|i| value(i, 4)).collect();
+            let bias: Vec<f32> = (0..c_mid).map(|i| value(i, 3)).collect();
+            let bias2: Vec<f32> = (0..c_out).map(|i| value(i, 5)).collect();
+            let tensor = |shape: &[usize], v: &[f32]| Tensor::from_shape(shape, v).unwrap().into_tvalue();
+            let inputs = tvec!(
+                tensor(&[n, c_in, h, w], &image),
+                tensor(&[c_mid, c_in, kh, kw], &filters),
+                tensor(&[c_mid], &bias),
+                tensor(&[c_out, c_mid, kh2, kw2], &filters2),
+                tensor(&[c_out], &bias2),
+            );
+            let reference = |op: &Conv2d, x: &[f32], (c_in, h, w), f: &[f32], b: &[f32], c_out| {
+                let ([kh, kw], [top, _, left, _]) = (op.kernel, op.padding);
+                let (out_h, out_w) = op.output_size(h, w).unwrap();
+                let mut out = vec![0.0; n * c_out * out_h * out_w];
+                for (b_, o, y, x_) in (0..n).flat_map(|b_| {
+                    (0..c_out).flat_map(move |o| (0..out_h).flat_map(move |y| (0..out_w).map(move |x_| (b_, o, y, x_))))
+                }) {
+                    let mut sum = b[o] as f64;
+                    for c in 0..c_in {
+                        for dy in 0..kh {
+                            for dx in 0..kw {
+                                let (iy, ix) = ((y + dy) as i64 - top as i64, (x_ + dx) as i64 - left as i64);
+                                if (0..h as i64).contains(&iy) && (0..w as i64).contains(&ix) {
+                                    let pixel = x[((b_ * c_in + c) * h + iy as usize) * w + ix as usize] as f64;
+                                    sum += f[((o * c_in + c) * kh + dy) * kw + dx] as f64 * pixel;
+                                }
+                            }
+                        }
+                    }
+                    out[((b_ * c_out + o) * out_h + y) * out_w + x_] =
+                        if op.rectified { sum.max(0.0) as f32 } else { sum as f32 };
+                }
+                (out, (out_h, out_w))
+            };
+            let (mid, (mid_h, mid_w)) = reference(&first, &image, (c_in, h, w), &filters, &bias, c_mid);
+            let (want, (out_h, out_w)) = reference(&second, &mid, (c_mid, mid_h, mid_w), &filters2, &bias2, c_out);
+            let pair = Conv2dPair { first: first.clone(), second: second.clone() };
+            // Blocks of 3 rows of every column (three and more per image, the last short), of
+            // 16 columns and the rest, and the whole image in one.
+            let rows_of_all = c_mid * (3 + kh2 - 1) * (out_w + kw2 - 1);
+            let sixteen_columns = c_mid * (PAIR_ROWS + kh2 - 1) * (16 + kw2 - 1);
+            for entries in [rows_of_all, sixteen_columns, 1 << 20] {
+                let out = pair.convolve(&inputs, entries).unwrap();
+                assert_eq!(out.shape(), &[n, c_out, out_h, out_w]);
+                let out = out.try_as_plain_ram().unwrap();
+                let out = out.as_slice::<f32>().unwrap();
+                for (i, (&got, &want)) in out.iter().zip(&want).enumerate() {
+                    assert!(
+                        (got - want).abs() < 1e-4,
+                        "{:?}/{:?} entries {entries} at {i}: {got} against {want}",
+                        first.kernel,
+                        second.kernel
                     );
                 }
             }

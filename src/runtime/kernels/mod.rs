@@ -18,7 +18,8 @@
 //!   of a slice of it (ALIKE's dense map), in one read and one write.
 //! - `argmax::ColumnArgMax`: ArgMax over an axis that is not the last, rows read in order.
 //! - `conv::Conv2d`: the backbones' k×k convolutions, computed directly (four output channels
-//!   at a time in registers), with the ReLU after them.
+//!   at a time in registers), with the ReLU after them; `conv::Conv2dPair` two of them one
+//!   after the other, the first's output kept in cache (ALIKE's block1).
 //! - `gather::GatherPixels`: a Gather over a map's pixels, read where the map lies (no copy
 //!   to reshape it first).
 //! - `resize::Resize2d`: Resize of a map's height and width, plane by plane over the pool,
@@ -67,7 +68,7 @@ use tract_onnx::tract_core::ops::nn::{Reduce, Softmax};
 pub use argmax::ColumnArgMax;
 pub use attention::Attention;
 pub use broadcast::RowBroadcast;
-pub use conv::Conv2d;
+pub use conv::{Conv2d, Conv2dPair};
 pub use gather::GatherPixels;
 pub use matmul::BatchedMatMul;
 pub use normalize::L2Normalize;
@@ -104,7 +105,9 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
         .with_rule_for::<Gather>("gather-pixels", gather::rule)
         .with_rule_for::<Resize>("resize-2d", resize::rule)
         .with_rule_for::<Slice>("cropped-resize", resize::crop_rule)
-        .rewrite(&(), model)
+        .rewrite(&(), model)?;
+    // Pairs of the convolutions the pass above made (with their ReLUs taken in).
+    Rewriter::<()>::default().with_rule_for::<Conv2d>("conv-pair", conv::pair_rule).rewrite(&(), model)
 }
 
 /// What our kernels take before tract's declutter, in plans built per input shape: 1×1
