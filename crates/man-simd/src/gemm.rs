@@ -41,6 +41,24 @@ impl Strided<'_> {
     }
 }
 
+/// One row of `Panels`, written in place: column t at panel t / 16, lane t % 16.
+pub(crate) struct PanelRow {
+    start: *mut f32,
+    panel_stride: usize,
+    columns: usize,
+}
+
+impl PanelRow {
+    /// Column t, and the 15 after it in its panel.
+    ///
+    /// # Safety
+    /// t must be below the matrix's columns; nothing else may write the row meanwhile.
+    pub(crate) unsafe fn at(&self, t: usize) -> *mut f32 {
+        debug_assert!(t < self.columns, "a column of the matrix");
+        self.start.add(t / PANEL * self.panel_stride + t % PANEL)
+    }
+}
+
 /// A matrix [depth, columns] as panels [depth][16 columns], the last filled with zeros.
 #[derive(Debug, Clone, Default)]
 pub struct Panels {
@@ -91,15 +109,11 @@ impl Panels {
         (self.depth, self.columns) = (depth, columns);
     }
 
-    /// Row k's values, panel by panel: columns 16p .. 16p + 16 of it (the last panel's to the
-    /// last column only).
-    pub(crate) fn row_chunks_mut(&mut self, k: usize) -> impl Iterator<Item = &mut [f32]> {
+    /// Row k, for a caller that writes its columns where they lie in the panels.
+    pub(crate) fn row_mut(&mut self, k: usize) -> PanelRow {
         assert!(k < self.depth, "a row of the matrix");
-        let (depth, columns) = (self.depth, self.columns);
-        self.data
-            .chunks_exact_mut(depth * PANEL)
-            .enumerate()
-            .map(move |(p, panel)| &mut panel[k * PANEL..][..PANEL.min(columns - p * PANEL)])
+        let start = self.data[k * PANEL..].as_mut_ptr();
+        PanelRow { start, panel_stride: self.depth * PANEL, columns: self.columns }
     }
 
     pub fn depth(&self) -> usize {

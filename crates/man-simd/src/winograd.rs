@@ -13,7 +13,7 @@
 //! Bᵀ = [1 0 −1 0; 0 1 1 0; 0 −1 1 0; 0 1 0 −1], G = [1 0 0; ½ ½ ½; ½ −½ ½; 0 0 1] and
 //! Aᵀ = [1 1 1 0; 0 1 −1 −1].
 
-use crate::gemm::{multiply, Bias, Panels, Strided};
+use crate::gemm::{multiply, Bias, PanelRow, Panels, Strided};
 
 /// Positions of a transformed block.
 const POSITIONS: usize = 16;
@@ -104,9 +104,8 @@ pub struct WinogradScratch {
     inputs: Vec<Panels>,
     /// Per position, the products [c_out, tiles].
     products: Vec<f32>,
-    /// An input row's transform, and the four rows' transformed values [4 rows][4][tiles].
-    row: RowTransform,
-    rows: Vec<f32>,
+    /// Zero-padded copies of the run's four input rows where they are not inside the image.
+    padded: [Vec<f32>; 4],
 }
 
 /// Output rows 2·`tile_row` and 2·`tile_row` + 1, columns 2·`tiles.start` .. 2·`tiles.end`,
@@ -148,7 +147,9 @@ pub unsafe fn winograd_tiles(
     }
 }
 
-/// Channel c's input blocks of the run, transformed (Bᵀ d B), into `scratch.inputs`.
+/// Channel c's input blocks of the run, transformed (Bᵀ d B), into `scratch.inputs`: tile t
+/// reads columns 2t .. 2t + 4 of the four input rows 2·tile_row .. + 4 (counted from the
+/// padding's first row and column).
 fn transform_input(
     image: PaddedImage,
     c: usize,
@@ -156,121 +157,77 @@ fn transform_input(
     tiles: std::ops::Range<usize>,
     scratch: &mut WinogradScratch,
 ) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU has AVX2 and FMA.
-        return unsafe { transform_input_avx2(image, c, tile_row, tiles, scratch) };
-    }
-    transform_input_portable(image, c, tile_row, tiles, scratch)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn transform_input_avx2(
-    image: PaddedImage,
-    c: usize,
-    tile_row: usize,
-    tiles: std::ops::Range<usize>,
-    scratch: &mut WinogradScratch,
-) {
-    transform_input_portable(image, c, tile_row, tiles, scratch)
-}
-
-/// `transform_input` in plain loops over the tiles, which the compiler vectorises (with AVX2
-/// inside `transform_input_avx2`).
-#[inline(always)]
-fn transform_input_portable(
-    image: PaddedImage,
-    c: usize,
-    tile_row: usize,
-    tiles: std::ops::Range<usize>,
-    scratch: &mut WinogradScratch,
-) {
     let n = tiles.len();
-    scratch.rows.resize(16 * n, 0.0);
-    for r in 0..4 {
-        let out = &mut scratch.rows[r * 4 * n..][..4 * n];
-        scratch.row.transform(image, c, 2 * tile_row + r, tiles.clone(), out);
-    }
-    // Bᵀ (d B): the same combinations of the four rows, for each column k, written into the
-    // panels where the products read them.
-    for k in 0..4 {
-        let rows = &scratch.rows;
-        let at = |r: usize| &rows[(r * 4 + k) * n..][..n];
-        let (r0, r1, r2, r3) = (at(0), at(1), at(2), at(3));
-        for i in 0..4 {
-            for (p, lanes) in scratch.inputs[i * 4 + k].row_chunks_mut(c).enumerate() {
-                let t = p * 16..p * 16 + lanes.len();
-                let (r0, r1, r2, r3) = (&r0[t.clone()], &r1[t.clone()], &r2[t.clone()], &r3[t]);
-                match i {
-                    0 => lanes.iter_mut().zip(r0.iter().zip(r2)).for_each(|(v, (a, b))| *v = a - b),
-                    1 => lanes.iter_mut().zip(r1.iter().zip(r2)).for_each(|(v, (a, b))| *v = a + b),
-                    2 => lanes.iter_mut().zip(r2.iter().zip(r1)).for_each(|(v, (a, b))| *v = a - b),
-                    _ => lanes.iter_mut().zip(r1.iter().zip(r3)).for_each(|(v, (a, b))| *v = a - b),
-                }
-            }
-        }
-    }
-}
-
-/// One input row transformed along its columns (d B): its buffers, kept between rows.
-#[derive(Debug, Default)]
-struct RowTransform {
-    padded: Vec<f32>,
-    even: Vec<f32>,
-    odd: Vec<f32>,
-}
-
-impl RowTransform {
-    /// Channel c's input row `padded_row` (counted from the top padding's first row), columns
-    /// 2·tiles.start − left .. + 2n + 2 (zero outside the image), as the four values of each
-    /// tile t's d B: `out` [4][n].
-    #[inline(always)]
-    fn transform(
-        &mut self,
-        image: PaddedImage,
-        c: usize,
-        padded_row: usize,
-        tiles: std::ops::Range<usize>,
-        out: &mut [f32],
-    ) {
-        let n = tiles.len();
-        let channel = &image.data[c * image.h * image.w..][..image.h * image.w];
-        self.even.resize(n + 1, 0.0);
-        self.odd.resize(n + 1, 0.0);
-        // The even and odd columns: straight from the image where all of them lie inside it,
-        // through a zero-padded copy at the edges.
-        let (even, odd) = (&mut self.even[..n + 1], &mut self.odd[..n + 1]);
-        let y = padded_row.checked_sub(image.top).filter(|&y| y < image.h);
-        let first = (2 * tiles.start).checked_sub(image.left).filter(|&x| x + 2 * n + 2 <= image.w);
+    let channel = &image.data[c * image.h * image.w..][..image.h * image.w];
+    let first = (2 * tiles.start).checked_sub(image.left).filter(|&x| x + 2 * n + 2 <= image.w);
+    // The rows' 2n + 2 columns: straight from the image where all of them lie inside it, a
+    // zero-padded copy at the edges.
+    let WinogradScratch { inputs, padded, .. } = scratch;
+    let mut padded = padded.iter_mut();
+    let rows: [&[f32]; 4] = std::array::from_fn(|r| {
+        let padded = padded.next().expect("four rows");
+        let y = (2 * tile_row + r).checked_sub(image.top).filter(|&y| y < image.h);
         let row = y.map(|y| &channel[y * image.w..][..image.w]);
         match (row, first) {
-            (Some(row), Some(x)) => split_columns(&row[x..][..2 * n + 2], even, odd),
+            (Some(row), Some(x)) => &row[x..][..2 * n + 2],
             _ => {
-                self.padded.resize(2 * n + 2, 0.0);
-                crate::pad_row(&mut self.padded[..2 * n + 2], row, 2 * tiles.start, image.left);
-                split_columns(&self.padded[..2 * n + 2], even, odd);
+                padded.resize(2 * n + 2, 0.0);
+                crate::pad_row(padded, row, 2 * tiles.start, image.left);
+                &padded[..]
             }
         }
-        // Columns 2t .. 2t + 4 are even[t], odd[t], even[t+1], odd[t+1].
-        let (e, o) = (&self.even[..n + 1], &self.odd[..n + 1]);
-        let (k0, rest) = out[..4 * n].split_at_mut(n);
-        let (k1, rest) = rest.split_at_mut(n);
-        let (k2, k3) = rest.split_at_mut(n);
-        for t in 0..n {
-            k0[t] = e[t] - e[t + 1];
-            k1[t] = o[t] + e[t + 1];
-            k2[t] = e[t + 1] - o[t];
-            k3[t] = o[t] - o[t + 1];
+    });
+    let outputs: [PanelRow; POSITIONS] = std::array::from_fn(|p| inputs[p].row_mut(c));
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        done = n / 8 * 8;
+        // SAFETY: the CPU has AVX2; the rows hold 2n + 2 columns and the panels n.
+        unsafe { transform_input_avx2(rows, done, &outputs) };
+    }
+    for t in done..n {
+        let d: [&[f32]; 4] = rows.map(|row| &row[2 * t..][..4]);
+        // d B along each row, then Bᵀ (d B) down the columns, in the AVX2 form's order.
+        let k: [[f32; 4]; 4] = d.map(|d| [d[0] - d[2], d[1] + d[2], d[2] - d[1], d[1] - d[3]]);
+        for j in 0..4 {
+            let (r0, r1, r2, r3) = (k[0][j], k[1][j], k[2][j], k[3][j]);
+            for (i, v) in [r0 - r2, r1 + r2, r2 - r1, r1 - r3].into_iter().enumerate() {
+                // SAFETY: tile t < n of the panels' row.
+                unsafe { *outputs[i * 4 + j].at(t) = v };
+            }
         }
     }
 }
 
-/// A row's even and odd columns.
-#[inline(always)]
-fn split_columns(row: &[f32], even: &mut [f32], odd: &mut [f32]) {
-    for ((e, o), pair) in even.iter_mut().zip(odd.iter_mut()).zip(row.chunks_exact(2)) {
-        (*e, *o) = (pair[0], pair[1]);
+/// `transform_input`'s blocks for the first `tiles` tiles (a multiple of 8), 8 at a time: each
+/// row's even and odd columns split in registers.
+///
+/// # Safety
+/// The rows must hold 2·tiles + 2 columns and the panels' rows `tiles` columns.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn transform_input_avx2(rows: [&[f32]; 4], tiles: usize, outputs: &[PanelRow; POSITIONS]) {
+    use std::arch::x86_64::*;
+    assert!(rows.iter().all(|row| row.len() >= 2 * tiles + 2), "rows of the run's columns");
+    // Columns 0, 2, … 14 and 1, 3, … 15 of the 16 from `at`.
+    let split = |at: *const f32| {
+        let (a, b) = (_mm256_loadu_ps(at), _mm256_loadu_ps(at.add(8)));
+        let order = |v: __m256| _mm256_castpd_ps(_mm256_permute4x64_pd(_mm256_castps_pd(v), 0b11_01_10_00));
+        (order(_mm256_shuffle_ps(a, b, 0b10_00_10_00)), order(_mm256_shuffle_ps(a, b, 0b11_01_11_01)))
+    };
+    for t in (0..tiles).step_by(8) {
+        // Tiles t .. t + 8: columns 2t .. 2t + 18 of each row, as d B's four values per tile.
+        let k: [[__m256; 4]; 4] = rows.map(|row| {
+            let ((e, o), (e1, o1)) = (split(row.as_ptr().add(2 * t)), split(row.as_ptr().add(2 * t + 2)));
+            [_mm256_sub_ps(e, e1), _mm256_add_ps(o, e1), _mm256_sub_ps(e1, o), _mm256_sub_ps(o, o1)]
+        });
+        for j in 0..4 {
+            let (r0, r1, r2, r3) = (k[0][j], k[1][j], k[2][j], k[3][j]);
+            let values = [_mm256_sub_ps(r0, r2), _mm256_add_ps(r1, r2), _mm256_sub_ps(r2, r1), _mm256_sub_ps(r1, r3)];
+            for (i, v) in values.into_iter().enumerate() {
+                _mm256_storeu_ps(outputs[i * 4 + j].at(t), v);
+            }
+        }
     }
 }
 
