@@ -115,7 +115,7 @@ fn alike_backbone_matches_an_independent_numpy_implementation() {
                 if *runtime == RuntimeKind::Tract {
                     // Held above with our kernels in the plan (tract's default here).
                     let nodes = describer.profile_at(&image, &keypoints).unwrap();
-                    for op in ["DirectConv2d", "GatherPixels", "MaxPool2d", "FaerPointwise"] {
+                    for op in ["DirectConv2dPair", "WinogradConv2d", "GatherPixels", "MaxPool2d", "FaerPointwise"] {
                         assert!(
                             nodes.iter().any(|t| t.op == op),
                             "alike-{variant} descriptors graph: {op} did not run"
@@ -134,13 +134,13 @@ fn alike_backbone_matches_an_independent_numpy_implementation() {
                         rectified >= 5,
                         "alike-{variant} descriptors graph: {rectified} convolutions took their ReLU"
                     );
-                    // Each block whose two 3×3 convolutions are both direct (under 32
-                    // channels in or out) as one pair: ALIKE-n's block1, ALIKE-t's block1
-                    // and block2.
+                    // Each block whose two 3×3 convolutions are both direct (c_in · c_out /
+                    // (c_in + c_out) under 10, as for 16 → 16) as one pair: block1 of both
+                    // variants, ALIKE-t's block2 (8 → 16 → 16).
                     let man::layout::BackboneLayout::Alike(layout) = &weights.layout.backbone else {
                         panic!("an ALIKE layout")
                     };
-                    let direct = |c: &man::layout::Conv| c.inp.min(c.out) < 32;
+                    let direct = |c: &man::layout::Conv| c.inp * c.out < 10 * (c.inp + c.out);
                     let blocks = std::iter::once([&layout.block1[0], &layout.block1[1]])
                         .chain(layout.blocks.iter().map(|b| [&b.conv1, &b.conv2]));
                     let want = blocks.filter(|[a, b]| direct(a) && direct(b)).count();

@@ -500,9 +500,12 @@ fn tract_kernels_on_and_off_agree() {
             };
             let man::layout::BackboneLayout::Vgg(layers) = &weights.layout.backbone else { panic!("a VGG preset") };
             let one_by_one = layers.iter().filter(|l| l.conv.kernel == 1).count();
-            // 3×3 convolutions of 32 channels or more in and out by Winograd's F(2×2, 3×3),
-            // the others directly.
-            let by_winograd = |l: &man::layout::VggLayer| l.conv.kernel == 3 && l.conv.inp.min(l.conv.out) >= 32;
+            // 3×3 convolutions by Winograd's F(2×2, 3×3) where c_in · c_out / (c_in + c_out)
+            // ≥ 10 (16 → 32 and up), the others directly.
+            let by_winograd = |l: &man::layout::VggLayer| {
+                let (i, o) = (l.conv.inp, l.conv.out);
+                l.conv.kernel == 3 && i * o >= 10 * (i + o)
+            };
             let winograd = layers.iter().filter(|l| by_winograd(l)).count();
             // Two direct ones in a row (no pool between) as one pair, taken from the first on.
             let direct = |l: &man::layout::VggLayer| l.conv.kernel > 1 && !by_winograd(l);

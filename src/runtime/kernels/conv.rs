@@ -26,11 +26,14 @@ use super::{fused_patch, is_binary, on_tract_pool, sole_consumer};
 /// runs (runs half this long were 4–30 % slower at 64 and 128 channels).
 const WINOGRAD_ENTRIES: usize = 192 * 1024;
 
-/// Channels (in and out) from which a 3×3 convolution goes through Winograd's F(2×2, 3×3)
-/// rather than the direct form. Timed side by side on 2 threads: 1.5–1.8× faster at 64 and
-/// 128 channels, 1.0–1.17× at 32, level at 16 → 32 and 0.76–0.85× at 16 → 16, where the
-/// products are too short for the transforms to pay.
-const WINOGRAD_CHANNELS: usize = 32;
+/// Whether a 3×3 convolution of `c_in` → `c_out` channels goes through Winograd's F(2×2, 3×3)
+/// rather than the direct form: the products it saves grow as c_in · c_out, its transforms as
+/// c_in + c_out (one per input and per output value), and it pays from c_in · c_out / (c_in +
+/// c_out) = 10 on. Timed side by side on 2 threads: 16 → 32 1.08–1.11× faster, 32 → 32
+/// 1.12–1.25×, 64 → 64 1.5–1.7×; 16 → 16 0.84–1.01× and 8 → 16 0.8×.
+fn by_winograd(c_in: usize, c_out: usize) -> bool {
+    c_in * c_out >= 10 * (c_in + c_out)
+}
 
 /// Padded input entries of one block of output: 32 K floats, 128 KB, so that the input a block
 /// reads stays in a core's L2 beside the packed filters (VGG's 64→64: 147 KB).
@@ -61,7 +64,7 @@ pub fn rule(_: &(), model: &TypedModel, node: &TypedNode, _: &str, op: &Conv) ->
         kernel: [filters[2], filters[3]],
         padding: [padding[0].pad_before, padding[0].pad_after, padding[1].pad_before, padding[1].pad_after],
         rectified: false,
-        winograd: filters[2..] == [3, 3] && filters[0].min(filters[1]) >= WINOGRAD_CHANNELS,
+        winograd: filters[2..] == [3, 3] && by_winograd(filters[1], filters[0]),
     };
     if kernel.output_size(input[2], input[3]).is_none() {
         return Ok(None);
