@@ -18,8 +18,9 @@
 //!   of a slice of it (ALIKE's dense map), in one read and one write.
 //! - `argmax::ColumnArgMax`: ArgMax over an axis that is not the last, rows read in order.
 //! - `conv::Conv2d`: the backbones' k×k convolutions, computed directly (four output channels
-//!   at a time in registers), with the ReLU after them; `conv::Conv2dPair` two of them one
-//!   after the other, the first's output kept in cache (ALIKE's block1).
+//!   at a time in registers) or, the wider 3×3 ones, by Winograd's F(2×2, 3×3), with the ReLU
+//!   after them; `conv::Conv2dPair` two direct ones one after the other, the first's output
+//!   kept in cache (ALIKE's block1).
 //! - `gather::GatherPixels`: a Gather over a map's pixels, read where the map lies (no copy
 //!   to reshape it first).
 //! - `resize::Resize2d`: Resize of a map's height and width, plane by plane over the pool,
