@@ -473,9 +473,15 @@ fn tract_kernels_on_and_off_agree() {
                 let times = g.profile_descriptors([&kp[0], &kp[1]], [&desc[0], &desc[1]], sizes).unwrap();
                 times.iter().filter(|t| t.op == op).count()
             };
-            for op in
-                ["FaerBatchedMatMul", "FaerPointwise", "RowBroadcast", "SinkhornSweep", "ShiftedExp", "ColumnArgMax"]
-            {
+            for op in [
+                "FaerBatchedMatMul",
+                "FaerPointwise",
+                "RowBroadcast",
+                "SinkhornSweep",
+                "ShiftedExp",
+                "ColumnArgMax",
+                "Dustbins",
+            ] {
                 assert!(ops(&on, op) > 0, "{preset}: {op} did not run");
                 assert_eq!(ops(&off, op), 0, "{preset}: {op} ran though switched off");
             }

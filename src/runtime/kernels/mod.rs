@@ -21,6 +21,8 @@
 //!   at a time in registers) or, the wider 3×3 ones, by Winograd's F(2×2, 3×3), with the ReLU
 //!   after them; `conv::Conv2dPair` two direct ones one after the other, the first's output
 //!   kept in cache (ALIKE's block1).
+//! - `dustbins::Dustbins`: the scores with the dustbins' column and row (two Concats) in one
+//!   pass.
 //! - `gather::GatherPixels`: a Gather over a map's pixels, read where the map lies (no copy
 //!   to reshape it first).
 //! - `resize::Resize2d`: Resize of a map's height and width, plane by plane over the pool,
@@ -47,6 +49,7 @@ mod argmax;
 mod attention;
 mod broadcast;
 mod conv;
+mod dustbins;
 mod gather;
 mod matmul;
 mod normalize;
@@ -58,7 +61,7 @@ mod sinkhorn;
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::model::Rewriter;
-use tract_onnx::tract_core::ops::array::{Gather, Slice};
+use tract_onnx::tract_core::ops::array::{Gather, Slice, TypedConcat};
 use tract_onnx::tract_core::ops::binary::{BinMiniOp, TypedBinOp};
 use tract_onnx::tract_core::ops::cnn::{Conv, MaxPool};
 use tract_onnx::tract_core::ops::einsum::EinSum;
@@ -70,6 +73,7 @@ pub use argmax::ColumnArgMax;
 pub use attention::Attention;
 pub use broadcast::RowBroadcast;
 pub use conv::{Conv2d, Conv2dPair};
+pub use dustbins::Dustbins;
 pub use gather::GatherPixels;
 pub use matmul::BatchedMatMul;
 pub use normalize::L2Normalize;
@@ -106,6 +110,7 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
         .with_rule_for::<Gather>("gather-pixels", gather::rule)
         .with_rule_for::<Resize>("resize-2d", resize::rule)
         .with_rule_for::<Slice>("cropped-resize", resize::crop_rule)
+        .with_rule_for::<TypedConcat>("dustbins", dustbins::rule)
         .rewrite(&(), model)?;
     // Pairs of the convolutions the pass above made (with their ReLUs taken in).
     Rewriter::<()>::default().with_rule_for::<Conv2d>("conv-pair", conv::pair_rule).rewrite(&(), model)
