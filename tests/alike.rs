@@ -197,3 +197,21 @@ fn batch_norm_folding_is_exact() {
     }
     assert_eq!(checked, 8, "block1..4 × conv1, conv2 (block1's first conv included)");
 }
+
+/// The full graph on ALIKE is planned per image size (its padding depends on it), so tract
+/// declutters it with concrete shapes, which squeezes the Sinkhorn's vectors to [A, C]: every
+/// iteration after the block start still goes to a sweep, as in the matcher graph.
+#[test]
+fn the_full_graph_sweeps_its_sinkhorn() {
+    let Some(weights) = import("t") else { return };
+    let mut options = ExportOptions::new(GraphKind::Full);
+    options.sinkhorn_iterations = Some(20);
+    let bytes = encode(&build_graph(&weights, &options).unwrap());
+    let full = Model::from_bytes(&bytes, "alike full", RuntimeKind::Tract, 2).unwrap().into_full().unwrap();
+    let images = [rgb(70, 50, 1), rgb(64, 48, 2)];
+    let kp = [common::keypoints(30, 70, 50, 3), common::keypoints(21, 64, 48, 4)];
+    let times = full.profile_images([&images[0], &images[1]], [&kp[0], &kp[1]]).unwrap();
+    let count = |op: &str| times.iter().filter(|t| t.op == op).count();
+    assert_eq!(count("SinkhornSweep"), 19, "every iteration but the block start's swept");
+    assert_eq!(count("OptMatMul"), 0, "no product left to tract's matmul");
+}

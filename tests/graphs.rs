@@ -546,4 +546,17 @@ fn tract_kernels_on_and_off_agree() {
     let kp = [common::keypoints(33, 67, 45, 3), common::keypoints(17, 45, 67, 4)];
     let run = |g: &man::runtime::FullGraph| g.match_images([&images[0], &images[1]], [&kp[0], &kp[1]]).unwrap();
     close(&run(&on), &run(&off), "tiny full (33, 17)");
+    // Planned per image size, the full graph is decluttered with concrete shapes, which
+    // squeezes the Sinkhorn's vectors to [A, C]: its products still go to the sweeps.
+    let ops = |g: &man::runtime::FullGraph, op: &str| {
+        let times = g.profile_images([&images[0], &images[1]], [&kp[0], &kp[1]]).unwrap();
+        times.iter().filter(|t| t.op == op).count()
+    };
+    let iterations = 20;
+    assert_eq!(
+        ops(&on, "SinkhornSweep"),
+        iterations - 1,
+        "tiny full graph: every iteration but the block starts' swept"
+    );
+    assert_eq!(ops(&off, "SinkhornSweep"), 0, "tiny full graph: swept though switched off");
 }

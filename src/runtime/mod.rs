@@ -248,6 +248,26 @@ impl Model {
 impl FullGraph {
     /// Images and keypoints → matches.
     pub fn match_images(&self, images: [&Image; 2], keypoints: [&[[f32; 2]]; 2]) -> Result<GraphOutputs> {
+        match self.inputs(images, keypoints)? {
+            Ok(inputs) => self.collect(self.engine.run(inputs)?),
+            Err(empty) => Ok(empty),
+        }
+    }
+
+    /// One run of `match_images`, timing every node (tract only).
+    pub fn profile_images(&self, images: [&Image; 2], keypoints: [&[[f32; 2]]; 2]) -> Result<Vec<NodeTime>> {
+        match self.inputs(images, keypoints)? {
+            Ok(inputs) => self.engine.profile(inputs),
+            Err(_) => Ok(Vec::new()),
+        }
+    }
+
+    /// The checked inputs, or, when a side has no keypoints, the result without running.
+    fn inputs(
+        &self,
+        images: [&Image; 2],
+        keypoints: [&[[f32; 2]]; 2],
+    ) -> Result<std::result::Result<Vec<Input>, GraphOutputs>> {
         for i in 0..2 {
             images[i].validate(io::IMAGES[i])?;
             self.limits.check_image(io::IMAGES[i], images[i].width, images[i].height)?;
@@ -256,15 +276,14 @@ impl FullGraph {
         let sizes = images.map(|im| (im.width, im.height));
         self.check_run(&sizes, keypoints[0].len(), keypoints[1].len())?;
         if let Some(empty) = self.empty_result(keypoints) {
-            return Ok(empty);
+            return Ok(Err(empty));
         }
-        let inputs = vec![
+        Ok(Ok(vec![
             self.image_input(io::IMAGES[0], images[0]),
             self.image_input(io::IMAGES[1], images[1]),
             keypoint_input(io::KEYPOINTS[0], keypoints[0]),
             keypoint_input(io::KEYPOINTS[1], keypoints[1]),
-        ];
-        self.collect(self.engine.run(inputs)?)
+        ]))
     }
 }
 

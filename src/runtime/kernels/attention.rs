@@ -58,7 +58,7 @@ pub fn rule(
     } else {
         (&values.b, values.b.cols, values.b.rows)
     };
-    let along_keys = op.axes.as_slice() == [scores.c.cols.expect("C has its columns")];
+    let along_keys = scores.c.cols.is_some_and(|keys| op.axes.as_slice() == [keys]);
     if !along_keys || p_rows != scores.c.rows || p_cols != scores.c.cols || p.batch != scores.c.batch {
         return Ok(None);
     }

@@ -93,16 +93,20 @@ impl BatchedMatMul {
                 _ => return None,
             }
         }
-        // An output axis of size 1 in neither operand stands for a missing m or n.
+        // An output axis of size 1 in neither operand stands for a missing m or n; with none
+        // left, the output has no such axis at all (a vector product whose axis of one tract
+        // squeezed away once the shapes were concrete: the full graph's Sinkhorn aᵀ·K as
+        // `akb,akn->an`).
         let mut output_only = output_only.into_iter();
-        let m = m.or_else(|| output_only.next().map(|o| (None, o)));
-        let n = n.or_else(|| output_only.next().map(|o| (None, o)));
-        let ((ma, mc), (nb, nc), (ka, kb)) = (m?, n?, k?);
+        let mut missing = || output_only.next().map_or((None, None), |o| (None, Some(o)));
+        let (ma, mc) = m.map_or_else(&mut missing, |(a, c)| (a, Some(c)));
+        let (nb, nc) = n.map_or_else(&mut missing, |(b, c)| (b, Some(c)));
+        let (ka, kb) = k?;
         batch.sort_by_key(|&(_, _, o)| o);
         let kernel = Self {
             a: MatrixAxes { batch: batch.iter().map(|t| t.0).collect(), rows: ma, cols: Some(ka) },
             b: MatrixAxes { batch: batch.iter().map(|t| t.1).collect(), rows: Some(kb), cols: nb },
-            c: MatrixAxes { batch: batch.iter().map(|t| t.2).collect(), rows: Some(mc), cols: Some(nc) },
+            c: MatrixAxes { batch: batch.iter().map(|t| t.2).collect(), rows: mc, cols: nc },
             rank,
         };
         Some((kernel, single))
@@ -113,9 +117,12 @@ impl BatchedMatMul {
         for (&o, &i) in self.c.batch.iter().zip(&self.a.batch) {
             shape[o] = a[i].clone();
         }
-        let (rows, cols) = (self.c.rows.expect("C has its rows"), self.c.cols.expect("C has its columns"));
-        shape[rows] = self.a.rows.map_or(D::from(1), |r| a[r].clone());
-        shape[cols] = self.b.cols.map_or(D::from(1), |c| b[c].clone());
+        if let Some(rows) = self.c.rows {
+            shape[rows] = self.a.rows.map_or(D::from(1), |r| a[r].clone());
+        }
+        if let Some(cols) = self.c.cols {
+            shape[cols] = self.b.cols.map_or(D::from(1), |c| b[c].clone());
+        }
         shape
     }
 }

@@ -35,6 +35,13 @@ fn is_batch_rows_cols(axes: &MatrixAxes) -> bool {
     axes.batch == [0] && axes.rows == Some(1) && axes.cols == Some(2)
 }
 
+/// `axes` are those of a row per batch, [batch, 1, cols] or, its axis of one squeezed away
+/// (as tract declutters a graph of concrete shapes), [batch, cols].
+fn is_batch_row(axes: &MatrixAxes) -> bool {
+    axes.batch == [0]
+        && ((axes.rows == Some(1) && axes.cols == Some(2)) || (axes.rows.is_none() && axes.cols == Some(1)))
+}
+
 /// The rule, on the iteration's second product aᵀ·K.
 pub fn rule(
     _: &(),
@@ -43,7 +50,7 @@ pub fn rule(
     _: &str,
     op: &EinSum,
 ) -> TractResult<Option<TypedModelPatch>> {
-    // aᵀ·K: a [A, R, 1] read as rows of one, K [A, R, C], the result [A, 1, C].
+    // aᵀ·K: a [A, R, 1] read as rows of one, K [A, R, C], the result [A, 1, C] (or [A, C]).
     let Some(transposed) = BatchedMatMul::for_node(model, node, op)? else { return Ok(None) };
     // The last iteration's product may read only K's first columns (tract slices K when the
     // rest of the result goes unused): the sweep then takes all of K and slices its result,
@@ -57,12 +64,13 @@ pub fn rule(
     let Some(k_shape) = model.outlet_fact(kernel)?.shape.as_concrete().map(|s| s.to_vec()) else { return Ok(None) };
     let &[arms, rows, cols] = k_shape.as_slice() else { return Ok(None) };
     let a_reads = transposed.a.batch == [0] && transposed.a.rows.is_none() && transposed.a.cols == Some(1);
-    if !a_reads || !is_batch_rows_cols(&transposed.b) || !is_batch_rows_cols(&transposed.c) {
+    if !a_reads || !is_batch_rows_cols(&transposed.b) || !is_batch_row(&transposed.c) {
         return Ok(None);
     }
     let result_cols = kept_cols.unwrap_or(cols);
-    let result_fits =
-        model.outlet_fact(OutletId::new(node.id, 0))?.shape.as_concrete() == Some(&[arms, 1, result_cols]);
+    let squeezed = transposed.c.rows.is_none();
+    let result_shape: &[usize] = if squeezed { &[arms, result_cols] } else { &[arms, 1, result_cols] };
+    let result_fits = model.outlet_fact(OutletId::new(node.id, 0))?.shape.as_concrete() == Some(result_shape);
     if rows == 0 || cols == 0 || result_cols > cols || !result_fits {
         return Ok(None);
     }
@@ -80,16 +88,18 @@ pub fn rule(
     let Some(product) = sole_producer(model, recip, 0) else { return Ok(None) };
     let Some(product_op) = product.op_as::<EinSum>() else { return Ok(None) };
     let Some(forward) = BatchedMatMul::for_node(model, product, product_op)? else { return Ok(None) };
-    // K·b: K as is, b [A, 1, C] read as columns of one, the result [A, R, 1].
+    // K·b: K as is, b [A, 1, C] (or [A, C]) read as columns of one, the result [A, R, 1].
     let b = product.inputs[1];
-    let b_reads = forward.b.batch == [0] && forward.b.rows == Some(2) && forward.b.cols.is_none();
+    let b_rank = model.outlet_fact(b)?.rank();
+    let b_reads = forward.b.batch == [0] && forward.b.rows == Some(b_rank - 1) && forward.b.cols.is_none();
     if product.inputs[0] != kernel || !is_batch_rows_cols(&forward.a) || !b_reads || !is_batch_rows_cols(&forward.c) {
         return Ok(None);
     }
     let shape = |outlet: OutletId| model.outlet_fact(outlet).map(|f| f.shape.as_concrete().map(|s| s.to_vec()));
     let mu_shape = shape(mu)?;
     let mu_fits = mu_shape == Some(vec![1, rows, 1]) || mu_shape == Some(vec![arms, rows, 1]);
-    let facts_fit = shape(b)? == Some(vec![arms, 1, cols])
+    let b_fits = [vec![arms, 1, cols], vec![arms, cols]].map(Some).contains(&shape(b)?);
+    let facts_fit = b_fits
         && shape(OutletId::new(scale.id, 0))? == Some(vec![arms, rows, 1])
         && model.outlet_fact(mu)?.datum_type == f32::datum_type();
     if !mu_fits || !facts_fit {
@@ -100,6 +110,10 @@ pub fn rule(
     let result = match kept_cols {
         Some(end) => patch.wire_node(format!("{}.sweep.columns", node.name), Slice::new(2, 0, end), &[fused[1]])?[0],
         None => fused[1],
+    };
+    let result = match squeezed {
+        true => patch.wire_node(format!("{}.sweep.row", node.name), AxisOp::Rm(1), &[result])?[0],
+        false => result,
     };
     patch.shunt_outside(model, OutletId::new(node.id, 0), result)?;
     Ok(Some(patch))
@@ -176,17 +190,28 @@ mod tests {
     use tract_onnx::tract_core::ops::math::{mul, recip};
 
     /// K·b, Recip, Mul by μ and aᵀ·K as the decluttered graph has them; aᵀ·K of K's first
-    /// `kept` columns only if given (a slice of K, as in the last iteration).
-    fn iteration(arms: usize, rows: usize, cols: usize, mu_per_arm: bool, kept: Option<usize>) -> TypedModel {
+    /// `kept` columns only if given (a slice of K, as in the last iteration); with `squeezed`,
+    /// b and aᵀ·K as [A, C], as tract declutters a graph of concrete shapes (the full graph).
+    fn iteration(
+        arms: usize,
+        rows: usize,
+        cols: usize,
+        mu_per_arm: bool,
+        kept: Option<usize>,
+        squeezed: bool,
+    ) -> TypedModel {
         let mut model = TypedModel::default();
         let k = model.add_source("k", f32::fact([arms, rows, cols])).unwrap();
-        let b = model.add_source("b", f32::fact([arms, 1, cols])).unwrap();
+        let b = if squeezed { f32::fact([arms, cols]) } else { f32::fact([arms, 1, cols]) };
+        let b = model.add_source("b", b).unwrap();
         let mu = model.add_source("mu", f32::fact([if mu_per_arm { arms } else { 1 }, rows, 1])).unwrap();
-        let forward = EinSum::new("amk,abk->amn".parse().unwrap(), f32::datum_type());
+        let [forward, transposed] =
+            if squeezed { ["amk,ak->amn", "akb,akn->an"] } else { ["amk,abk->amn", "akb,akn->amn"] };
+        let forward = EinSum::new(forward.parse().unwrap(), f32::datum_type());
         let kb = model.wire_node("kb", forward, &[k, b]).unwrap();
         let inverse = model.wire_node("recip", recip(), &kb).unwrap();
         let a = model.wire_node("a", mul(), &[mu, inverse[0]]).unwrap();
-        let transposed = EinSum::new("akb,akn->amn".parse().unwrap(), f32::datum_type());
+        let transposed = EinSum::new(transposed.parse().unwrap(), f32::datum_type());
         let k_read = match kept {
             Some(end) => model.wire_node("k.columns", Slice::new(2, 0, end), &[k]).unwrap()[0],
             None => k,
@@ -198,21 +223,24 @@ mod tests {
 
     /// The fused sweep against the two products by their definitions: one and several
     /// tasks per arm (the last partial), blocks of one row (C above the block size), μ
-    /// shared by the arms or per arm, and the last iteration's product of a slice of K.
+    /// shared by the arms or per arm, the last iteration's product of a slice of K, and b and
+    /// aᵀ·K squeezed to [A, C].
     #[test]
     fn sweep_is_both_products_of_one_iteration() {
-        for (arms, rows, cols, mu_per_arm, kept) in [
-            (3, 38, 54, false, None),
-            (2, 600, 7, true, None),
-            (1, 5, 70_000, false, None),
-            (3, 1, 1, true, None),
-            (3, 38, 54, false, Some(53)),
+        for (arms, rows, cols, mu_per_arm, kept, squeezed) in [
+            (3, 38, 54, false, None, false),
+            (2, 600, 7, true, None, false),
+            (1, 5, 70_000, false, None, false),
+            (3, 1, 1, true, None, false),
+            (3, 38, 54, false, Some(53), false),
+            (3, 38, 54, false, None, true),
+            (2, 300, 9, true, Some(8), true),
         ] {
             let value = |seed: usize| move |i: usize| ((i * 7919 + seed * 104_729) % 1009) as f32 / 1009.0 + 0.1;
             let data = |len: usize, seed: usize| (0..len).map(value(seed)).collect::<Vec<f32>>();
             let mu_len = if mu_per_arm { arms * rows } else { rows };
             let (k, b, mu) = (data(arms * rows * cols, 1), data(arms * cols, 2), data(mu_len, 3));
-            let mut model = iteration(arms, rows, cols, mu_per_arm, kept);
+            let mut model = iteration(arms, rows, cols, mu_per_arm, kept, squeezed);
             let anchor = model.nodes().iter().find(|n| n.name == "kta").unwrap().clone();
             let patch = rule(&(), &model, &anchor, "kta", anchor.op_as::<EinSum>().unwrap()).unwrap().expect("fuses");
             patch.apply(&mut model).unwrap();
@@ -222,12 +250,14 @@ mod tests {
             let slices = model.nodes().iter().filter(|n| n.op_is::<Slice>()).count();
             assert_eq!(slices, kept.is_some() as usize, "the result sliced, K not");
             let kept = kept.unwrap_or(cols);
-            let inputs = [(&k, vec![arms, rows, cols]), (&b, vec![arms, 1, cols]), (&mu, vec![mu_len / rows, rows, 1])]
+            let b_shape = if squeezed { vec![arms, cols] } else { vec![arms, 1, cols] };
+            let inputs = [(&k, vec![arms, rows, cols]), (&b, b_shape), (&mu, vec![mu_len / rows, rows, 1])]
                 .map(|(data, shape)| Tensor::from_shape(&shape, data).unwrap().into_tvalue());
             let got = model.into_runnable().unwrap().run(inputs.into_iter().collect()).unwrap();
             let plain = [0, 1].map(|i| got[i].try_as_plain_ram().unwrap());
             let (got_a, got_kta) = (plain[0].as_slice::<f32>().unwrap(), plain[1].as_slice::<f32>().unwrap());
-            assert_eq!((got[0].shape(), got[1].shape()), (&[arms, rows, 1][..], &[arms, 1, kept][..]));
+            let kta_shape: &[usize] = if squeezed { &[arms, kept] } else { &[arms, 1, kept] };
+            assert_eq!((got[0].shape(), got[1].shape()), (&[arms, rows, 1][..], kta_shape));
             for arm in 0..arms {
                 let kernel = |r: usize, c: usize| k[(arm * rows + r) * cols + c] as f64;
                 let a: Vec<f64> = (0..rows)
