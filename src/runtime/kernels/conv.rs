@@ -106,7 +106,9 @@ pub fn pair_rule(
 ) -> TractResult<Option<TypedModelPatch>> {
     let Some(next) = sole_consumer(model, node) else { return Ok(None) };
     let Some(second) = next.op_as::<Conv2d>() else { return Ok(None) };
-    let channels = model.outlet_fact(next.inputs[1])?.shape.as_concrete().map_or(usize::MAX, |s| s[1]);
+    let Some(channels) = model.outlet_fact(next.inputs[1])?.shape.as_concrete().map(|s| s[1]) else {
+        return Ok(None);
+    };
     let [kh, kw] = second.kernel;
     // The second's window of PAIR_ROWS rows of 16 columns has to fit.
     let fits = channels * (PAIR_ROWS + kh - 1) * (16 + kw - 1) <= WINDOW_ENTRIES;
