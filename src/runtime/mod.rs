@@ -249,25 +249,21 @@ impl FullGraph {
     /// Images and keypoints → matches.
     pub fn match_images(&self, images: [&Image; 2], keypoints: [&[[f32; 2]]; 2]) -> Result<GraphOutputs> {
         match self.inputs(images, keypoints)? {
-            Ok(inputs) => self.collect(self.engine.run(inputs)?),
-            Err(empty) => Ok(empty),
+            Some(inputs) => self.collect(self.engine.run(inputs)?),
+            None => Ok(self.empty_result(keypoints).expect("empty keypoints")),
         }
     }
 
     /// One run of `match_images`, timing every node (tract only).
     pub fn profile_images(&self, images: [&Image; 2], keypoints: [&[[f32; 2]]; 2]) -> Result<Vec<NodeTime>> {
         match self.inputs(images, keypoints)? {
-            Ok(inputs) => self.engine.profile(inputs),
-            Err(_) => Ok(Vec::new()),
+            Some(inputs) => self.engine.profile(inputs),
+            None => Ok(Vec::new()),
         }
     }
 
-    /// The checked inputs, or, when a side has no keypoints, the result without running.
-    fn inputs(
-        &self,
-        images: [&Image; 2],
-        keypoints: [&[[f32; 2]]; 2],
-    ) -> Result<std::result::Result<Vec<Input>, GraphOutputs>> {
+    /// The checked inputs, or None when a side has no keypoints (as the matcher graph's).
+    fn inputs(&self, images: [&Image; 2], keypoints: [&[[f32; 2]]; 2]) -> Result<Option<Vec<Input>>> {
         for i in 0..2 {
             images[i].validate(io::IMAGES[i])?;
             self.limits.check_image(io::IMAGES[i], images[i].width, images[i].height)?;
@@ -275,10 +271,10 @@ impl FullGraph {
         }
         let sizes = images.map(|im| (im.width, im.height));
         self.check_run(&sizes, keypoints[0].len(), keypoints[1].len())?;
-        if let Some(empty) = self.empty_result(keypoints) {
-            return Ok(Err(empty));
+        if keypoints[0].is_empty() || keypoints[1].is_empty() {
+            return Ok(None);
         }
-        Ok(Ok(vec![
+        Ok(Some(vec![
             self.image_input(io::IMAGES[0], images[0]),
             self.image_input(io::IMAGES[1], images[1]),
             keypoint_input(io::KEYPOINTS[0], keypoints[0]),

@@ -202,6 +202,11 @@ struct Operands<'a> {
 }
 
 impl Conv2d {
+    /// Filters [c_out, c_in, kh, kw] and bias packed for the direct form, with this op's ReLU.
+    fn packed(&self, filters: &[f32], bias: &[f32], c_out: usize, c_in: usize) -> man_simd::PackedFilters {
+        man_simd::PackedFilters::new(filters, bias, c_out, c_in, self.kernel).rectified(self.rectified)
+    }
+
     fn operands<'a>(&self, inputs: &'a [TValue]) -> TractResult<Operands<'a>> {
         let (input, filters, bias) = (&inputs[0], &inputs[1], &inputs[2]);
         let &[n, c_in, h, w] = input.shape() else { bail!("{}: input {:?} is not NCHW", self.name(), input.shape()) };
@@ -223,7 +228,7 @@ impl Conv2d {
     fn convolve(&self, inputs: &[TValue], window_entries: usize) -> TractResult<Tensor> {
         let Operands { shape: [n, c_in, h, w], c_out, out: (out_h, out_w), image, filters, bias } =
             self.operands(inputs)?;
-        let packed = man_simd::PackedFilters::new(filters, bias, c_out, c_in, self.kernel).rectified(self.rectified);
+        let packed = self.packed(filters, bias, c_out, c_in);
         let [kh, kw] = self.kernel;
         let [top, _, left, _] = self.padding;
         let grid = BlockGrid::new(c_in, self.kernel, (out_h, out_w), 4, window_entries);
@@ -261,20 +266,16 @@ impl Conv2d {
         let run = tiles.div_ceil(tiles.div_ceil(longest)).next_multiple_of(16);
         let (tile_rows, runs) = (out_h.div_ceil(2), tiles.div_ceil(run));
         let [top, _, left, _] = self.padding;
-        let plane = out_h * out_w;
         // SAFETY: every element is written below: each pair of output rows' columns by the
         // run holding them.
         let mut out = unsafe { Tensor::uninitialized::<f32>(&[n, c_out, out_h, out_w])? };
-        // An address, not a pointer, so the runs can go to tract's pool (Send); each writes
-        // only its own part of the output.
-        let output = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
+        let planes = OutputPlanes::of(&mut out)?;
         let run_tiles = |index: usize, scratch: &mut man_simd::WinogradScratch| {
             let (batch, block) = (index / (tile_rows * runs), index % (tile_rows * runs));
             let (tile_row, first) = (block / runs, block % runs * run);
             let image =
                 man_simd::PaddedImage { data: &image[batch * c_in * h * w..][..c_in * h * w], c_in, h, w, top, left };
-            let output =
-                man_simd::Output { out: (output as *mut f32).wrapping_add(batch * c_out * plane), plane, out_h, out_w };
+            let output = man_simd::Output { out: planes.batch(batch), plane: planes.strides()[0], out_h, out_w };
             // SAFETY: output rows 2·tile_row, 2·tile_row + 1 and the run's columns of this
             // batch's planes: inside the output, and written by this run only.
             unsafe {
@@ -370,11 +371,14 @@ impl OutputPlanes {
         Ok(Self { address, channels, out: (out_h, out_w) })
     }
 
+    /// Where batch `batch`'s first plane starts.
+    fn batch(&self, batch: usize) -> *mut f32 {
+        (self.address as *mut f32).wrapping_add(batch * self.channels * self.out.0 * self.out.1)
+    }
+
     /// Where `block`'s first row and column lie in its batch's first plane.
     fn at(&self, block: &Block) -> *mut f32 {
-        let (out_h, out_w) = self.out;
-        let offset = block.batch * self.channels * out_h * out_w + block.first * out_w + block.x0;
-        (self.address as *mut f32).wrapping_add(offset)
+        self.batch(block.batch).wrapping_add(block.first * self.out.1 + block.x0)
     }
 
     /// Channel and row strides.
@@ -457,9 +461,8 @@ impl Conv2dPair {
             .output_size(mid_h, mid_w)
             .context("DirectConv2dPair: the second kernel is larger than its input")?;
         let ([kh, kw], [kh2, kw2]) = (self.first.kernel, self.second.kernel);
-        let first = man_simd::PackedFilters::new(filters, bias, c_mid, c_in, [kh, kw]).rectified(self.first.rectified);
-        let second =
-            man_simd::PackedFilters::new(filters2, bias2, c_out, c_mid, [kh2, kw2]).rectified(self.second.rectified);
+        let (first, second) =
+            (self.first.packed(filters, bias, c_mid, c_in), self.second.packed(filters2, bias2, c_out, c_mid));
         let ([top, _, left, _], [top2, _, left2, _]) = (self.first.padding, self.second.padding);
         let grid = BlockGrid::new(c_mid, [kh2, kw2], (out_h, out_w), PAIR_ROWS, window_entries);
         let mid_w_padded = grid.columns + kw2 - 1;
@@ -545,7 +548,40 @@ impl TypedOp for Conv2d {
 mod tests {
     use super::*;
 
-    /// Against the convolution's definition, summed here, with uneven padding and a
+    /// `op` on x [n, c_in, h, w] by the convolution's definition, summed in f64: the output
+    /// and its height and width.
+    fn reference(
+        op: &Conv2d,
+        x: &[f32],
+        [n, c_in, h, w]: [usize; 4],
+        filters: &[f32],
+        bias: &[f32],
+        c_out: usize,
+    ) -> (Vec<f32>, (usize, usize)) {
+        let ([kh, kw], [top, _, left, _]) = (op.kernel, op.padding);
+        let (out_h, out_w) = op.output_size(h, w).unwrap();
+        let mut out = vec![0.0; n * c_out * out_h * out_w];
+        for (b, o, y, x_) in (0..n).flat_map(|b| {
+            (0..c_out).flat_map(move |o| (0..out_h).flat_map(move |y| (0..out_w).map(move |x_| (b, o, y, x_))))
+        }) {
+            let mut sum = bias[o] as f64;
+            for c in 0..c_in {
+                for dy in 0..kh {
+                    for dx in 0..kw {
+                        let (iy, ix) = ((y + dy) as i64 - top as i64, (x_ + dx) as i64 - left as i64);
+                        if (0..h as i64).contains(&iy) && (0..w as i64).contains(&ix) {
+                            let pixel = x[((b * c_in + c) * h + iy as usize) * w + ix as usize] as f64;
+                            sum += filters[((o * c_in + c) * kh + dy) * kw + dx] as f64 * pixel;
+                        }
+                    }
+                }
+            }
+            out[((b * c_out + o) * out_h + y) * out_w + x_] = if op.rectified { sum.max(0.0) } else { sum } as f32;
+        }
+        (out, (out_h, out_w))
+    }
+
+    /// Against the convolution's definition (`reference`), with uneven padding and a
     /// non-square kernel and with a padded 3×3 one and its ReLU, in blocks of rows, of rows
     /// and columns (the padding at a block's edge), and in one; the 3×3 one also by
     /// Winograd's F(2×2, 3×3), in runs of tiles and in one per pair of rows.
@@ -559,8 +595,9 @@ mod tests {
             Conv2d { kernel: [3, 2], padding: [1, 1, 0, 1], rectified: false, winograd: false },
             Conv2d { kernel: [3, 3], padding: [1, 1, 1, 1], rectified: true, winograd: false },
         ] {
-            let ([kh, kw], [top, _, left, _]) = (op.kernel, op.padding);
+            let [kh, kw] = op.kernel;
             let filters: Vec<f32> = (0..c_out * c_in * kh * kw).map(|i| value(i, 2)).collect();
+            let (want, _) = reference(&op, &image, [n, c_in, h, w], &filters, &bias, c_out);
             let inputs = tvec!(
                 Tensor::from_shape(&[n, c_in, h, w], &image).unwrap().into_tvalue(),
                 Tensor::from_shape(&[c_out, c_in, kh, kw], &filters).unwrap().into_tvalue(),
@@ -584,28 +621,10 @@ mod tests {
                 assert_eq!(out.shape(), &[n, c_out, out_h, out_w]);
                 let out = out.try_as_plain_ram().unwrap();
                 let out = out.as_slice::<f32>().unwrap();
-                for (b, o, y, x) in (0..n).flat_map(|b| {
-                    (0..c_out).flat_map(move |o| (0..out_h).flat_map(move |y| (0..out_w).map(move |x| (b, o, y, x))))
-                }) {
-                    let mut sum = bias[o];
-                    for c in 0..c_in {
-                        for dy in 0..kh {
-                            for dx in 0..kw {
-                                let (iy, ix) = ((y + dy) as i64 - top as i64, (x + dx) as i64 - left as i64);
-                                if (0..h as i64).contains(&iy) && (0..w as i64).contains(&ix) {
-                                    let pixel = image[((b * c_in + c) * h + iy as usize) * w + ix as usize];
-                                    sum += filters[((o * c_in + c) * kh + dy) * kw + dx] * pixel;
-                                }
-                            }
-                        }
-                    }
-                    if op.rectified {
-                        sum = sum.max(0.0);
-                    }
-                    let got = out[((b * c_out + o) * out_h + y) * out_w + x];
+                for (i, (&got, &sum)) in out.iter().zip(&want).enumerate() {
                     assert!(
                         (got - sum).abs() < 1e-5,
-                        "{:?} winograd {by_winograd} window {window} ({b}, {o}, {y}, {x}): {got} against {sum}",
+                        "{:?} winograd {by_winograd} window {window} at {i}: {got} against {sum}",
                         op.kernel
                     );
                 }
@@ -613,7 +632,7 @@ mod tests {
         }
     }
 
-    /// Two convolutions composed, against their definitions summed here one after the
+    /// Two convolutions composed, against their definitions (`reference`) one after the
     /// other: the first rectified or not, uneven paddings, non-square kernels, and blocks of
     /// rows (the second's padding rows at a block's edge, inside and outside the image), of
     /// rows and columns, and in one.
@@ -645,32 +664,8 @@ mod tests {
                 tensor(&[c_out, c_mid, kh2, kw2], &filters2),
                 tensor(&[c_out], &bias2),
             );
-            let reference = |op: &Conv2d, x: &[f32], (c_in, h, w), f: &[f32], b: &[f32], c_out| {
-                let ([kh, kw], [top, _, left, _]) = (op.kernel, op.padding);
-                let (out_h, out_w) = op.output_size(h, w).unwrap();
-                let mut out = vec![0.0; n * c_out * out_h * out_w];
-                for (b_, o, y, x_) in (0..n).flat_map(|b_| {
-                    (0..c_out).flat_map(move |o| (0..out_h).flat_map(move |y| (0..out_w).map(move |x_| (b_, o, y, x_))))
-                }) {
-                    let mut sum = b[o] as f64;
-                    for c in 0..c_in {
-                        for dy in 0..kh {
-                            for dx in 0..kw {
-                                let (iy, ix) = ((y + dy) as i64 - top as i64, (x_ + dx) as i64 - left as i64);
-                                if (0..h as i64).contains(&iy) && (0..w as i64).contains(&ix) {
-                                    let pixel = x[((b_ * c_in + c) * h + iy as usize) * w + ix as usize] as f64;
-                                    sum += f[((o * c_in + c) * kh + dy) * kw + dx] as f64 * pixel;
-                                }
-                            }
-                        }
-                    }
-                    out[((b_ * c_out + o) * out_h + y) * out_w + x_] =
-                        if op.rectified { sum.max(0.0) as f32 } else { sum as f32 };
-                }
-                (out, (out_h, out_w))
-            };
-            let (mid, (mid_h, mid_w)) = reference(&first, &image, (c_in, h, w), &filters, &bias, c_mid);
-            let (want, (out_h, out_w)) = reference(&second, &mid, (c_mid, mid_h, mid_w), &filters2, &bias2, c_out);
+            let (mid, (mid_h, mid_w)) = reference(&first, &image, [n, c_in, h, w], &filters, &bias, c_mid);
+            let (want, (out_h, out_w)) = reference(&second, &mid, [n, c_mid, mid_h, mid_w], &filters2, &bias2, c_out);
             let pair = Conv2dPair { first: first.clone(), second: second.clone() };
             // Blocks of 3 rows of every column (three and more per image, the last short), of
             // 16 columns and the rest, and the whole image in one.

@@ -38,8 +38,7 @@ fn is_batch_rows_cols(axes: &MatrixAxes) -> bool {
 /// `axes` are those of a row per batch, [batch, 1, cols] or, its axis of one squeezed away
 /// (as tract declutters a graph of concrete shapes), [batch, cols].
 fn is_batch_row(axes: &MatrixAxes) -> bool {
-    axes.batch == [0]
-        && ((axes.rows == Some(1) && axes.cols == Some(2)) || (axes.rows.is_none() && axes.cols == Some(1)))
+    is_batch_rows_cols(axes) || (axes.batch == [0] && axes.rows.is_none() && axes.cols == Some(1))
 }
 
 /// The rule, on the iteration's second product aᵀ·K.
@@ -111,9 +110,10 @@ pub fn rule(
         Some(end) => patch.wire_node(format!("{}.sweep.columns", node.name), Slice::new(2, 0, end), &[fused[1]])?[0],
         None => fused[1],
     };
-    let result = match squeezed {
-        true => patch.wire_node(format!("{}.sweep.row", node.name), AxisOp::Rm(1), &[result])?[0],
-        false => result,
+    let result = if squeezed {
+        patch.wire_node(format!("{}.sweep.row", node.name), AxisOp::Rm(1), &[result])?[0]
+    } else {
+        result
     };
     patch.shunt_outside(model, OutletId::new(node.id, 0), result)?;
     Ok(Some(patch))
