@@ -489,6 +489,13 @@ fn tract_kernels_on_and_off_agree() {
             let attentions = 2 * weights.layout.gnn.len();
             assert_eq!(ops(&on, "FaerAttention"), attentions, "{preset} ({m}, {n}): attentions fused");
             assert_eq!(ops(&off, "FaerAttention"), 0, "{preset}: fused though switched off");
+            // Each attention reads its q, k and v in the stacked projection, where tract copies
+            // them out with a Slice apiece.
+            let gnn_slices = |g: &man::runtime::MatcherGraph| -> usize {
+                let times = g.profile_descriptors([&kp[0], &kp[1]], [&desc[0], &desc[1]], sizes).unwrap();
+                times.iter().filter(|t| t.op == "Slice" && t.node.starts_with("gnn")).count()
+            };
+            assert_eq!((gnn_slices(&on), gnn_slices(&off)), (0, 3 * attentions), "{preset} ({m}, {n}): q, k, v");
         }
     }
     for preset in ["tiny", "superglue-size"] {

@@ -31,7 +31,8 @@ pub struct TractEngine {
     /// Output names, and whether each is declared i64 (tract may hand back another integer
     /// type, e.g. TDim, for values it derived from shapes).
     outputs: Vec<(String, bool)>,
-    threads: usize,
+    /// The pool every plan of this graph runs on, shared with the process's other graphs.
+    pool: Arc<rayon::ThreadPool>,
     /// Whether plans get the faer kernels (`super::kernels`).
     kernels: bool,
     plans: Mutex<HashMap<Vec<usize>, Plan>>,
@@ -71,7 +72,7 @@ impl TractEngine {
             loaded,
             input_names,
             outputs,
-            threads: threads.max(1),
+            pool: shared_pool(threads.max(1))?,
             kernels: super::kernels::enabled(),
             plans: Mutex::new(HashMap::new()),
         })
@@ -117,7 +118,7 @@ impl TractEngine {
             }
         };
         let options = RunOptions {
-            executor: Some(tract_linalg::multithread::Executor::multithread(self.threads)),
+            executor: Some(tract_linalg::multithread::Executor::MultiThread(self.pool.clone())),
             ..Default::default()
         };
         let plan = concrete
@@ -169,7 +170,7 @@ impl TractEngine {
         let inputs = self.bind(inputs)?;
         let plan = self.plan(&inputs)?;
         let values = input_values(inputs)?;
-        let outputs = plan.run(values).map_err(tract_err("running the graph"))?;
+        let outputs = self.pool.install(|| plan.run(values)).map_err(tract_err("running the graph"))?;
         self.outputs.iter().zip(outputs).map(|((name, is_i64), t)| Ok((name.clone(), output(&t, *is_i64)?))).collect()
     }
 
@@ -180,20 +181,41 @@ impl TractEngine {
         let values = input_values(inputs)?;
         let mut state = plan.spawn().map_err(tract_err("starting a run"))?;
         let mut times = Vec::new();
-        state
-            .run_plan_with_eval(values, |context, op_state, node, inputs| {
-                let start = Instant::now();
-                let outputs = tract_onnx::tract_core::plan::eval(context, op_state, node, inputs);
-                times.push(NodeTime {
-                    op: node.op().name().to_string(),
-                    node: node.name.clone(),
-                    ms: start.elapsed().as_secs_f64() * 1e3,
-                });
-                outputs
+        self.pool
+            .install(|| {
+                state.run_plan_with_eval(values, |context, op_state, node, inputs| {
+                    let start = Instant::now();
+                    let outputs = tract_onnx::tract_core::plan::eval(context, op_state, node, inputs);
+                    times.push(NodeTime {
+                        op: node.op().name().to_string(),
+                        node: node.name.clone(),
+                        ms: start.elapsed().as_secs_f64() * 1e3,
+                    });
+                    outputs
+                })
             })
             .map_err(tract_err("running the graph"))?;
         Ok(times)
     }
+}
+
+/// The process's pool of `threads` threads, built on first use. A plan runs inside it, not
+/// beside it: each multithreaded op then starts on the thread already running the plan,
+/// instead of handing its work to sleeping pool threads and waiting for them (that hand-off
+/// took 0.2–0.25 ms per op here, a [256 × 256] · [256 × 256] product's worth). One pool for
+/// every graph, so that a process's graphs do not keep pools of their own on the same cores.
+fn shared_pool(threads: usize) -> Result<Arc<rayon::ThreadPool>> {
+    static POOLS: Mutex<BTreeMap<usize, Arc<rayon::ThreadPool>>> = Mutex::new(BTreeMap::new());
+    let mut pools = POOLS.lock().expect("thread pools");
+    if let Some(pool) = pools.get(&threads) {
+        return Ok(pool.clone());
+    }
+    let pool = rayon::ThreadPoolBuilder::new()
+        .thread_name(|i| format!("man-tract-{i}"))
+        .num_threads(threads)
+        .build()
+        .map_err(|e| Error::runtime("tract", format!("starting {threads} threads: {e}")))?;
+    Ok(pools.entry(threads).or_insert(Arc::new(pool)).clone())
 }
 
 fn input_values(inputs: Vec<Input>) -> Result<TVec<TValue>> {

@@ -120,6 +120,11 @@ impl Panels {
         self.depth
     }
 
+    /// The packed values, panel after panel (for comparing and hashing packed matrices).
+    pub fn values(&self) -> &[f32] {
+        &self.data
+    }
+
     pub fn columns(&self) -> usize {
         self.columns
     }

@@ -8,6 +8,7 @@
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::array::Slice;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
 
@@ -28,6 +29,10 @@ pub struct Attention {
     /// `b` (then v is its `a`, and the product is the transposed (probabilities·v)ᵀ = vᵀ·pᵀ).
     values: BatchedMatMul,
     probabilities_first: bool,
+    /// Per input (q, k, v): read as index i of axis a of the tensor given, `Some((a, i))`
+    /// (one of the three parts of the GNN's stacked projection, taken in place of a Slice
+    /// that copied it out).
+    parts_of: [Option<(usize, usize)>; 3],
 }
 
 pub fn rule(
@@ -70,13 +75,56 @@ pub fn rule(
             return Ok(None);
         }
     }
-    let kernel = Attention { scores, values, probabilities_first };
+    let kernel = Attention { scores, values, probabilities_first, parts_of: [None; 3] };
     let inputs = [scores_node.inputs[0], scores_node.inputs[1], v_input];
     let name = format!("{}.attention", values_node.name);
     Ok(Some(fused_patch(model, name, kernel, &inputs, &[OutletId::new(values_node.id, 0)])?.0))
 }
 
+/// Inputs that are one index of an axis of another tensor (q, k and v sliced out of the
+/// GNN's stacked projection [K, 3, h, dh]) are read where they lie in it: the Slice copied
+/// each out (0.05 ms each, three per layer and image at 512 keypoints).
+pub fn slice_rule(
+    _: &(),
+    model: &TypedModel,
+    node: &TypedNode,
+    _: &str,
+    op: &Attention,
+) -> TractResult<Option<TypedModelPatch>> {
+    let (mut inputs, mut parts_of) = (node.inputs.clone(), op.parts_of);
+    for (input, part_of) in inputs.iter_mut().zip(&mut parts_of) {
+        let producer = model.node(input.node);
+        let Some(slice) = producer.op_as::<Slice>() else { continue };
+        let (Ok(start), Ok(end)) = (slice.start.to_usize(), slice.end.to_usize()) else { continue };
+        let whole = model.outlet_fact(producer.inputs[0])?;
+        if part_of.is_some() || end != start + 1 || whole.datum_type != f32::datum_type() {
+            continue;
+        }
+        (*input, *part_of) = (producer.inputs[0], Some((slice.axis, start)));
+    }
+    if parts_of == op.parts_of {
+        return Ok(None);
+    }
+    let kernel = Attention { parts_of, ..op.clone() };
+    let name = format!("{}.of-parts", node.name);
+    Ok(Some(fused_patch(model, name, kernel, &inputs, &[OutletId::new(node.id, 0)])?.0))
+}
+
 impl Attention {
+    /// Input i's shape as the products read it: its part's, where it is part of the tensor.
+    fn read_shape<D: Clone + From<usize>>(&self, i: usize, shape: &[D]) -> TVec<D> {
+        let mut shape: TVec<D> = shape.into();
+        if let Some((axis, _)) = self.parts_of[i] {
+            shape[axis] = D::from(1);
+        }
+        shape
+    }
+
+    /// Where input i's part starts in the tensor given (strides in elements).
+    fn read_offset(&self, i: usize, strides: &[isize]) -> usize {
+        self.parts_of[i].map_or(0, |(axis, index)| index * strides[axis] as usize)
+    }
+
     fn output_shape<D: Clone + From<usize>>(&self, q: &[D], k: &[D], v: &[D]) -> Vec<D> {
         let p = self.scores.output_shape(q, k);
         if self.probabilities_first {
@@ -105,10 +153,23 @@ impl EvalOp for Attention {
 
     fn eval(&self, _: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         let plain = inputs.iter().map(|t| t.try_as_plain_ram()).collect::<TractResult<TVec<_>>>()?;
-        let [q, k, v] = [0, 1, 2].map(|i| plain[i].as_slice::<f32>());
-        let (q, k, v) = (q?, k?, v?);
-        let [sq, sk, sv] = [0, 1, 2].map(|i| inputs[i].shape());
+        for (input, part_of) in inputs.iter().zip(&self.parts_of) {
+            if let Some((axis, index)) = *part_of {
+                let shape = input.shape();
+                ensure!(
+                    axis < shape.len() && index < shape[axis],
+                    "FaerAttention: no part {index} of axis {axis} in {shape:?}"
+                );
+            }
+        }
         let [tq, tk, tv] = [0, 1, 2].map(|i| inputs[i].strides());
+        let [q, k, v] = [0, 1, 2].map(|i| {
+            let offset = self.read_offset(i, inputs[i].strides());
+            plain[i].as_slice::<f32>().map(|data| &data[offset.min(data.len())..])
+        });
+        let (q, k, v) = (q?, k?, v?);
+        let [sq, sk, sv] = [0, 1, 2].map(|i| self.read_shape(i, inputs[i].shape()));
+        let (sq, sk, sv) = (&sq[..], &sk[..], &sv[..]);
         // SAFETY: every element is written below: each (batch, query, d) by its task, the
         // rule having refused empty tensors.
         let mut out = unsafe { Tensor::uninitialized::<f32>(&self.output_shape(sq, sk, sv))? };
@@ -161,14 +222,16 @@ impl TypedOp for Attention {
     as_op!();
 
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        let [q, k, v] = [0, 1, 2].map(|i| inputs[i].shape.to_tvec());
+        let [q, k, v] = [0, 1, 2].map(|i| self.read_shape(i, &inputs[i].shape));
         Ok(tvec!(f32::fact(self.output_shape(&q, &k, &v))))
     }
 }
 
 #[cfg(test)]
 mod tests {
+    use super::super::assert_outputs_agree;
     use super::*;
+    use tract_onnx::tract_core::model::Rewriter;
 
     /// The fused kernel against the three ops summed and normalised by their definitions, on
     /// both forms of the second product, at key counts on and off the kernel's 8-lane vectors
@@ -237,6 +300,58 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// q, k and v sliced out of one stacked tensor, along its first axis and along a middle
+    /// one (as the GNN's [K, 3, h, dh]), read in place, against tract's own Slices and ops on
+    /// the same values; a slice of several indices (v, the first keys of another tensor) is
+    /// left to tract.
+    #[test]
+    fn parts_of_a_stacked_tensor_are_read_in_place() {
+        let (heads, n, depth) = (2, 37, 5);
+        let value = |i: usize| ((i * 7919) % 1009) as f32 / 1009.0 - 0.5;
+        for (axis, stacked, [scores, values], v_of_another) in [
+            (0, [3, heads, n, depth], ["ahmk,ahnk->ahmn", "ahmn,ahnd->ahmd"], false),
+            (1, [heads, 3, n, depth], ["hamk,hank->hamn", "hamn,hand->hamd"], false),
+            (1, [heads, 2, n, depth], ["hamk,hank->hamn", "hamn,hand->hamd"], true),
+        ] {
+            let mut model = TypedModel::default();
+            let source = model.add_source("stacked", f32::fact(stacked)).unwrap();
+            let other_shape = [heads, 1, n + 3, depth];
+            let other = model.add_source("other", f32::fact(other_shape)).unwrap();
+            let [q, k, v] = [0, 1, 2].map(|i| {
+                let (part, of) = if i == 2 && v_of_another {
+                    (Slice::new(2, 0, n), other)
+                } else {
+                    (Slice::new(axis, i, i + 1), source)
+                };
+                model.wire_node(format!("part{i}"), part, &[of]).unwrap()[0]
+            });
+            let scores = EinSum::new(scores.parse().unwrap(), f32::datum_type());
+            let s = model.wire_node("scores", scores, &[q, k]).unwrap();
+            let p = model.wire_node("softmax", Softmax::new(tvec!(3), None, SoftmaxKind::Softmax), &s).unwrap();
+            let values = EinSum::new(values.parse().unwrap(), f32::datum_type());
+            let o = model.wire_node("values", values, &[p[0], v]).unwrap();
+            model.select_output_outlets(&o).unwrap();
+            let mut ours = model.clone();
+            Rewriter::<()>::default()
+                .with_rule_for::<Softmax>("attention", rule)
+                .with_rule_for::<Attention>("attention-of-parts", slice_rule)
+                .rewrite(&(), &mut ours)
+                .unwrap();
+            let case = format!("axis {axis}, v of another {v_of_another}");
+            let attention = ours.nodes().iter().find_map(|n| n.op_as::<Attention>()).expect(&case);
+            let slices = ours.nodes().iter().filter(|n| n.op_is::<Slice>()).count();
+            let expected = [Some((axis, 0)), Some((axis, 1)), (!v_of_another).then_some((axis, 2))];
+            assert_eq!((attention.parts_of, slices), (expected, v_of_another as usize), "{case}");
+            let data = |shape: &[usize], salt: usize| {
+                let values: Vec<f32> = (0..shape.iter().product()).map(|i| value(i + salt)).collect();
+                Tensor::from_shape(shape, &values).unwrap().into_tvalue()
+            };
+            let inputs = tvec![data(&stacked, 0), data(&other_shape, 17)];
+            let run = |m: TypedModel| m.into_runnable().unwrap().run(inputs.clone()).unwrap();
+            assert_outputs_agree(&run(ours), &run(model), 1e-5, &case);
         }
     }
 

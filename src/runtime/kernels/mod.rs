@@ -102,6 +102,7 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
         .with_rule_for::<EinSum>("faer-batched-matmul", matmul::rule)
         .with_rule_for::<EinSum>("faer-pointwise", pointwise::rule)
         .with_rule_for::<Pointwise>("pointwise-of-concat", pointwise::concat_rule)
+        .with_rule_for::<Attention>("attention-of-parts", attention::slice_rule)
         .with_rule_for::<L2Normalize>("normalized-pointwise", pointwise::normalized_rule)
         .with_rule_for::<Conv>("faer-conv", conv::rule)
         .with_rule_for::<MaxPool>("max-pool", pool::rule)

@@ -6,7 +6,7 @@
 //! product). Here both common layouts go to `man_simd::multiply`: a channel-major image by
 //! strips of pixels, each packed once for all the output channels (from the parts of a Concat
 //! that only the product reads, where they lie), and a point-major one with Wᵀ packed once
-//! per call; the mixed layouts go to faer's GEMM. A constant bias added to the product (a
+//! when the plan is built; the mixed layouts go to faer's GEMM. A constant bias added to the product (a
 //! convolution's, which tract's declutter leaves as an Add after the EinSum, and which it then
 //! adds plane by plane at about 4 ns an element) is taken in. It runs on tract's own thread
 //! pool.
@@ -41,6 +41,45 @@ pub struct Pointwise {
     /// Channel-major only: the first output channels normalised over the channels (an
     /// `L2Normalize` taken in) as an output of their own, the rest (if any) as a second.
     normalized: Option<Normalized>,
+    /// Point-major only: Wᵀ packed when the plan is built, the weights then no input.
+    packed: Option<PackedWeights>,
+}
+
+/// Wᵀ [k, o] as `man_simd::multiply` reads it. Packing it on every call cost 6–8 % of the
+/// superglue-size GNN's products at 512 keypoints, on one thread while the other waited.
+#[derive(Clone)]
+struct PackedWeights(Arc<man_simd::Panels>);
+
+impl PackedWeights {
+    fn new(weights: &[f32], [_, k, o]: [usize; 3], transposed: bool) -> Self {
+        let mut panels = man_simd::Panels::default();
+        let strides = if transposed { [o, 1] } else { [1, k] };
+        panels.pack(man_simd::Strided { data: weights, strides, shape: [k, o] });
+        Self(Arc::new(panels))
+    }
+}
+
+impl std::fmt::Debug for PackedWeights {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        write!(f, "Wᵀ [{}, {}] packed", self.0.depth(), self.0.columns())
+    }
+}
+
+impl PartialEq for PackedWeights {
+    fn eq(&self, other: &Self) -> bool {
+        let bits = |p: &Self| p.0.values().iter().map(|v| v.to_bits()).collect::<Vec<u32>>();
+        Arc::ptr_eq(&self.0, &other.0)
+            || ((self.0.depth(), self.0.columns()) == (other.0.depth(), other.0.columns()) && bits(self) == bits(other))
+    }
+}
+
+impl Eq for PackedWeights {}
+
+impl std::hash::Hash for PackedWeights {
+    fn hash<H: std::hash::Hasher>(&self, state: &mut H) {
+        (self.0.depth(), self.0.columns()).hash(state);
+        self.0.values().iter().for_each(|v| v.to_bits().hash(state));
+    }
 }
 
 /// The output channels 0..`channels` (along output axis `axis`), each pixel's divided by the
@@ -66,12 +105,17 @@ pub fn rule(
     let (Some(input), Some(weights)) = (facts[0].shape.as_concrete(), facts[1].shape.as_concrete()) else {
         return Ok(None);
     };
-    let Some(mut kernel) = Pointwise::from_axes(op, input, weights) else { return Ok(None) };
+    let Some(kernel) = Pointwise::from_axes(op, input, weights) else { return Ok(None) };
+    let konst = facts[1].konst.as_ref().expect("constant weights");
+    let mut kernel = kernel.packing(konst.try_as_plain_ram()?.as_slice::<f32>()?);
+    let mut inputs: TVec<OutletId> = node.inputs[..1 + kernel.takes_weights() as usize].into();
     let Some((add, bias)) = bias_added(model, node, op, &kernel.output_shape)? else {
-        return Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?));
+        let name = node.name.clone();
+        return Ok(Some(fused_patch(model, name, kernel, &inputs, &[OutletId::new(node.id, 0)])?.0));
     };
     kernel.biased = true;
-    let (name, inputs) = (format!("{}.biased", node.name), [node.inputs[0], node.inputs[1], bias]);
+    inputs.push(bias);
+    let name = format!("{}.biased", node.name);
     Ok(Some(fused_patch(model, name, kernel, &inputs, &[OutletId::new(add.id, 0)])?.0))
 }
 
@@ -105,6 +149,7 @@ pub fn conv_rule(
         biased: true,
         parts: tvec![c_in],
         normalized: None,
+        packed: None,
     };
     Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?))
 }
@@ -348,7 +393,22 @@ impl Pointwise {
             biased: false,
             parts: tvec![k],
             normalized: None,
+            packed: None,
         })
+    }
+
+    /// A point-major product packs Wᵀ now, once for every run (the weights are then no longer
+    /// an input); the other forms are left as they are.
+    fn packing(self, weights: &[f32]) -> Self {
+        if !(point_major(self.input_strides) && point_major(self.output_strides)) {
+            return self;
+        }
+        Self { packed: Some(PackedWeights::new(weights, self.sizes, self.transposed)), ..self }
+    }
+
+    /// Whether the weights are an input (not packed into the op).
+    fn takes_weights(&self) -> bool {
+        self.packed.is_none()
     }
 }
 
@@ -360,29 +420,44 @@ impl EvalOp for Pointwise {
     fn eval(&self, _: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         let n = self.parts.len();
         let xs: TVec<&Tensor> = inputs[..n].iter().map(|x| &**x).collect();
-        let outputs = self.multiply(&xs, &inputs[n], inputs.get(n + 1).map(|b| &**b))?;
+        let weights = self.takes_weights().then(|| &*inputs[n]);
+        let bias = inputs.get(n + self.takes_weights() as usize).map(|b| &**b);
+        let outputs = self.multiply(&xs, weights, bias)?;
         Ok(outputs.into_iter().map(|t| t.into_tvalue()).collect())
     }
 }
 
 impl Pointwise {
-    fn multiply(&self, inputs: &[&Tensor], weights: &Tensor, bias: Option<&Tensor>) -> TractResult<TVec<Tensor>> {
+    /// The product of `inputs` (the parts of x) and the weights: an input unless packed into
+    /// the op.
+    fn multiply(
+        &self,
+        inputs: &[&Tensor],
+        weights: Option<&Tensor>,
+        bias: Option<&Tensor>,
+    ) -> TractResult<TVec<Tensor>> {
         let [s, k, o] = self.sizes;
         let plain = inputs.iter().map(|x| x.try_as_plain_ram()).collect::<TractResult<TVec<_>>>()?;
         let xs = plain.iter().map(|x| x.as_slice::<f32>()).collect::<TractResult<TVec<_>>>()?;
-        let w = weights.try_as_plain_ram()?;
-        let w = w.as_slice::<f32>()?;
         let batch = self.output_shape.iter().product::<usize>() / (s * o);
         let sized = xs.len() == self.parts.len() && xs.iter().zip(&self.parts).all(|(x, &c)| x.len() == batch * s * c);
-        ensure!(
-            sized && w.len() == k * o,
-            "FaerPointwise: inputs {:?} and {:?}",
-            inputs.iter().map(|x| x.shape()).collect::<Vec<_>>(),
-            weights.shape()
-        );
+        let shapes = || inputs.iter().map(|x| x.shape()).collect::<Vec<_>>();
+        ensure!(sized, "FaerPointwise: inputs {:?} for {:?}", shapes(), self.sizes);
+        let (weights, packed) = match (weights, &self.packed) {
+            (None, Some(packed)) => return Ok(tvec![self.multiply_points(xs[0], &packed.0, bias)?]),
+            (Some(weights), None) => (weights, weights.try_as_plain_ram()?),
+            _ => bail!("FaerPointwise: weights both packed and given, or neither"),
+        };
+        let w = packed.as_slice::<f32>()?;
+        ensure!(w.len() == k * o, "FaerPointwise: inputs {:?} and weights {:?}", shapes(), weights.shape());
         match (point_major(self.input_strides), point_major(self.output_strides), &xs[..]) {
             (false, false, _) => return self.multiply_planes(&xs, w, bias),
-            (true, true, &[x]) => return Ok(tvec![self.multiply_points(x, w, bias)?]),
+            // A product that was not packed when the plan was built (a 1×1 convolution of one
+            // pixel, taken as channel-major before declutter): packed now.
+            (true, true, &[x]) => {
+                let packed = PackedWeights::new(w, self.sizes, self.transposed);
+                return Ok(tvec![self.multiply_points(x, &packed.0, bias)?]);
+            }
             (_, _, &[_]) => {}
             _ => bail!("FaerPointwise: a concatenation in for a product that is not channel-major"),
         }
@@ -514,15 +589,9 @@ impl Pointwise {
     }
 
     /// The point-major product (a linear layer), Y [s, o] = X [s, k] · Wᵀ + bias, by
-    /// `man_simd::multiply` with Wᵀ packed once per call and the points split over the pool.
-    fn multiply_points(&self, x: &[f32], w: &[f32], bias: Option<&Tensor>) -> TractResult<Tensor> {
+    /// `man_simd::multiply` with Wᵀ packed and the points split over the pool.
+    fn multiply_points(&self, x: &[f32], weights: &man_simd::Panels, bias: Option<&Tensor>) -> TractResult<Tensor> {
         let [_, k, o] = self.sizes;
-        let mut weights = man_simd::Panels::default();
-        weights.pack(man_simd::Strided {
-            data: w,
-            strides: if self.transposed { [o, 1] } else { [1, k] },
-            shape: [k, o],
-        });
         let bias = bias.map(|b| b.try_as_plain_ram()).transpose()?;
         let bias = bias_values(bias.as_ref(), o)?.map_or(man_simd::Bias::None, man_simd::Bias::Columns);
         // SAFETY: every element is written below, each point's row by the task holding it.
@@ -536,7 +605,7 @@ impl Pointwise {
             let x = man_simd::Strided { data: &x[first * k..], strides: [k, 1], shape: [count, k] };
             // SAFETY: points first..first + count of the output: inside it, and written by
             // this task only.
-            unsafe { man_simd::multiply(x, &weights, bias, (y as *mut f32).add(first * o), [o, 1]) };
+            unsafe { man_simd::multiply(x, weights, bias, (y as *mut f32).add(first * o), [o, 1]) };
         });
         Ok(out)
     }
@@ -627,17 +696,19 @@ mod tests {
         ];
         for (expr, xs, ws) in cases {
             let op = EinSum::new(expr.parse().unwrap(), f32::datum_type());
-            let kernel = Pointwise::from_axes(&op, xs, ws).unwrap_or_else(|| panic!("{expr}: not taken"));
             let x: Vec<f32> = (0..xs.iter().product()).map(|i| value(i, 1)).collect();
             let w: Vec<f32> = (0..ws.iter().product()).map(|i| value(i, 2)).collect();
-            let out = kernel
-                .multiply(&[&Tensor::from_shape(xs, &x).unwrap()], &Tensor::from_shape(ws, &w).unwrap(), None)
-                .unwrap()
-                .remove(0);
-            let expected = einsum(&op, (&x, xs), (&w, ws), out.shape());
-            let out = out.try_as_plain_ram().unwrap();
-            let worst = crate::testing::max_abs_diff(out.as_slice::<f32>().unwrap(), &expected);
-            assert!(worst < 1e-5, "{expr}: off by {worst}");
+            let kernel = Pointwise::from_axes(&op, xs, ws).unwrap_or_else(|| panic!("{expr}: not taken"));
+            // The weights packed when the plan is built (point-major), and given as an input.
+            for kernel in [kernel.clone().packing(&w), kernel] {
+                let weights = Tensor::from_shape(ws, &w).unwrap();
+                let weights = kernel.takes_weights().then_some(&weights);
+                let out = kernel.multiply(&[&Tensor::from_shape(xs, &x).unwrap()], weights, None).unwrap().remove(0);
+                let expected = einsum(&op, (&x, xs), (&w, ws), out.shape());
+                let out = out.try_as_plain_ram().unwrap();
+                let worst = crate::testing::max_abs_diff(out.as_slice::<f32>().unwrap(), &expected);
+                assert!(worst < 1e-5, "{expr}, weights packed {}: off by {worst}", !kernel.takes_weights());
+            }
         }
         for (expr, xs, ws) in [
             ("nkhw,ok->hnwo", &[2, 3, 4, 5][..], &[6, 3][..]),
