@@ -100,6 +100,22 @@ impl Panels {
         (self.depth, self.columns) = (depth, columns);
     }
 
+    /// The packed matrix whose rows are those of `parts` one after the other, from their
+    /// packed forms.
+    ///
+    /// # Panics
+    /// If the parts differ in columns.
+    pub fn stacked(parts: &[&Panels]) -> Panels {
+        let columns = parts.first().map_or(0, |b| b.columns);
+        assert!(parts.iter().all(|b| b.columns == columns), "stacked parts of as many columns");
+        let depth = parts.iter().map(|b| b.depth).sum::<usize>();
+        let mut data = Vec::with_capacity(columns.div_ceil(PANEL) * depth * PANEL);
+        for p in 0..columns.div_ceil(PANEL) {
+            parts.iter().for_each(|b| data.extend_from_slice(b.panel(p)));
+        }
+        Panels { data, depth, columns }
+    }
+
     /// `self` as a [depth, columns] matrix, reusing its memory, with whatever values it held
     /// (for a caller that writes every row, `row_chunks_mut`): the padding columns of the last
     /// panel are never stored by `multiply`, and each column of its products depends on that
@@ -200,29 +216,51 @@ impl Bias<'_> {
 /// Every element of c must be valid for writes and neither read nor written by anyone else
 /// during the call.
 pub unsafe fn multiply(a: Strided, b: &Panels, bias: Bias, c: *mut f32, c_strides: [usize; 2]) {
-    assert_eq!(a.shape[1], b.depth, "a as deep as b");
-    a.check("a");
-    bias.check(a.shape[0], b.columns);
+    multiply_parts(&[a], b, bias, c, c_strides)
+}
+
+/// `multiply` for an a given as parts side by side along the depth (a product with a
+/// concatenation, without writing the concatenation): a = [a₀ a₁ …], each [rows, depthᵢ].
+///
+/// # Safety
+/// As `multiply`.
+pub unsafe fn multiply_parts(a: &[Strided], b: &Panels, bias: Bias, c: *mut f32, c_strides: [usize; 2]) {
+    let rows = check_parts(a, b, bias);
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-        return avx2::multiply(a, b, bias, c, c_strides);
+        return avx2::multiply(a, rows, b, bias, c, c_strides);
     }
     multiply_portable(a, b, bias, c, c_strides);
 }
 
-/// `multiply` without SIMD intrinsics (other CPUs, and the reference the tests hold the
-/// intrinsics to).
+/// The rows of the parts, checked against each other, b and the bias.
+fn check_parts(a: &[Strided], b: &Panels, bias: Bias) -> usize {
+    let rows = a.first().map_or(0, |part| part.shape[0]);
+    assert!(a.iter().all(|part| part.shape[0] == rows), "parts of as many rows");
+    assert_eq!(a.iter().map(|part| part.shape[1]).sum::<usize>(), b.depth, "a as deep as b");
+    a.iter().for_each(|part| part.check("a"));
+    bias.check(rows, b.columns);
+    rows
+}
+
+/// `multiply_parts` without SIMD intrinsics (other CPUs, and the reference the tests hold
+/// the intrinsics to).
 ///
 /// # Safety
 /// As `multiply`.
-pub unsafe fn multiply_portable(a: Strided, b: &Panels, bias: Bias, c: *mut f32, c_strides: [usize; 2]) {
-    assert_eq!(a.shape[1], b.depth, "a as deep as b");
-    a.check("a");
-    bias.check(a.shape[0], b.columns);
-    for i in 0..a.shape[0] {
+pub unsafe fn multiply_portable(a: &[Strided], b: &Panels, bias: Bias, c: *mut f32, c_strides: [usize; 2]) {
+    let rows = check_parts(a, b, bias);
+    for i in 0..rows {
         for j in 0..b.columns {
             let panel = b.panel(j / PANEL);
-            let dot: f32 = (0..b.depth).map(|k| a.at(i, k) * panel[k * PANEL + j % PANEL]).sum();
+            let mut dot = 0.0;
+            let mut k = 0;
+            for part in a {
+                for kk in 0..part.shape[1] {
+                    dot += part.at(i, kk) * panel[k * PANEL + j % PANEL];
+                    k += 1;
+                }
+            }
             *c.add(i * c_strides[0] + j * c_strides[1]) = dot + bias.at(i, j);
         }
     }
@@ -236,8 +274,14 @@ pub(crate) mod avx2 {
     pub(crate) type Tile<const R: usize> = [[__m256; 2]; R];
 
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn multiply(a: Strided, b: &Panels, bias: Bias, c: *mut f32, c_strides: [usize; 2]) {
-        let rows = a.shape[0];
+    pub(super) unsafe fn multiply(
+        a: &[Strided],
+        rows: usize,
+        b: &Panels,
+        bias: Bias,
+        c: *mut f32,
+        c_strides: [usize; 2],
+    ) {
         // Panel by panel, so that a panel stays in L1 while every group of rows reads it.
         for p in 0..b.panels() {
             let mut first = 0;
@@ -258,14 +302,20 @@ pub(crate) mod avx2 {
 
     #[inline(always)]
     unsafe fn group<const R: usize>(
-        a: Strided,
+        a: &[Strided],
         b: &Panels,
         p: usize,
         first: usize,
         bias: Bias,
         (c, [c_rows, c_cols]): (*mut f32, [usize; 2]),
     ) {
-        let mut acc = tile::<R>(a.data.as_ptr().add(first * a.strides[0]), a.strides, b.panel(p).as_ptr(), b.depth);
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        let (panel, mut k) = (b.panel(p).as_ptr(), 0);
+        for part in a {
+            let rows = part.data.as_ptr().add(first * part.strides[0]);
+            accumulate::<R>(&mut acc, rows, part.strides, panel.add(k * PANEL), part.shape[1]);
+            k += part.shape[1];
+        }
         let columns = PANEL.min(b.columns - p * PANEL);
         match bias {
             Bias::None => {}
@@ -295,11 +345,24 @@ pub(crate) mod avx2 {
     #[inline(always)]
     pub(crate) unsafe fn tile<const R: usize>(
         a: *const f32,
-        [a_rows, a_cols]: [usize; 2],
+        a_strides: [usize; 2],
         panel: *const f32,
         depth: usize,
     ) -> Tile<R> {
         let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        accumulate::<R>(&mut acc, a, a_strides, panel, depth);
+        acc
+    }
+
+    /// `tile`'s sum added to `acc`.
+    #[inline(always)]
+    unsafe fn accumulate<const R: usize>(
+        acc: &mut Tile<R>,
+        a: *const f32,
+        [a_rows, a_cols]: [usize; 2],
+        panel: *const f32,
+        depth: usize,
+    ) {
         for k in 0..depth {
             let b0 = _mm256_loadu_ps(panel.add(k * PANEL));
             let b1 = _mm256_loadu_ps(panel.add(k * PANEL + 8));
@@ -309,7 +372,6 @@ pub(crate) mod avx2 {
                 acc[1] = _mm256_fmadd_ps(x, b1, acc[1]);
             }
         }
-        acc
     }
 
     /// The tile's first `columns` columns to c (rows c_rows apart, columns c_cols apart).
@@ -342,7 +404,8 @@ mod tests {
     use super::*;
 
     /// Both kernels against the definition in f64: rows on and off the groups of six,
-    /// columns on and off the panels and vectors, each bias, and a, b, c transposed.
+    /// columns on and off the panels and vectors, each bias, a, b, c transposed, and a whole
+    /// and in two parts along the depth.
     #[test]
     fn multiply_is_the_product_plus_the_bias() {
         let value = |i: usize, seed: usize| ((i * 7919 + seed * 104_729) % 1009) as f32 / 1009.0 - 0.5;
@@ -369,14 +432,22 @@ mod tests {
                 let mut panels = Panels::default();
                 panels.pack(b_view);
                 let biases = [Bias::None, Bias::Rows(&row_bias), Bias::Columns(&column_bias), Bias::Rows(&[0.25])];
+                // a whole, and as two parts along the depth (the first a third of it).
+                let split = depth / 3;
+                let parts = [
+                    Strided { shape: [rows, split], ..a_view },
+                    Strided { data: &a[split * a_view.strides[1]..], shape: [rows, depth - split], ..a_view },
+                ];
+                let forms: &[&[Strided]] = if split > 0 { &[&[a_view], &parts] } else { &[&[a_view]] };
                 for (which, bias) in biases.into_iter().enumerate() {
-                    for avx in [true, false] {
+                    for (avx, a_parts) in [true, false].into_iter().flat_map(|avx| forms.iter().map(move |f| (avx, *f)))
+                    {
                         let mut c = vec![f32::NAN; rows * columns];
                         unsafe {
                             if avx {
-                                multiply(a_view, &panels, bias, c.as_mut_ptr(), c_strides);
+                                multiply_parts(a_parts, &panels, bias, c.as_mut_ptr(), c_strides);
                             } else {
-                                multiply_portable(a_view, &panels, bias, c.as_mut_ptr(), c_strides);
+                                multiply_portable(a_parts, &panels, bias, c.as_mut_ptr(), c_strides);
                             }
                         }
                         for i in 0..rows {
@@ -387,7 +458,8 @@ mod tests {
                                 let got = c[i * c_strides[0] + j * c_strides[1]] as f64;
                                 assert!(
                                     (got - want).abs() < 1e-5,
-                                    "{rows}×{depth}×{columns} transposed {transposed} bias {which} avx {avx}: ({i}, {j})"
+                                    "{rows}×{depth}×{columns} transposed {transposed} bias {which} avx {avx} parts {}: ({i}, {j})",
+                                    a_parts.len()
                                 );
                             }
                         }
@@ -397,8 +469,8 @@ mod tests {
         }
     }
 
-    /// Parts packed one after the other hold the panels of their concatenation, written out
-    /// and packed whole: parts of one, several and more than a panel's rows, one of them
+    /// Parts packed one after the other, or packed apart and then stacked, hold the panels of
+    /// their concatenation, written out and packed whole: parts of one, several and more than a panel's rows, one of them
     /// transposed in memory, columns off the panels.
     #[test]
     fn stacked_parts_pack_as_their_concatenation() {
@@ -428,5 +500,17 @@ mod tests {
         for p in 0..packed.panels() {
             assert_eq!(stacked.panel(p), packed.panel(p), "panel {p}");
         }
+        // The same from the parts packed apart.
+        let apart: Vec<Panels> = views
+            .iter()
+            .map(|&v| {
+                let mut panels = Panels::default();
+                panels.pack(v);
+                panels
+            })
+            .collect();
+        let restacked = Panels::stacked(&apart.iter().collect::<Vec<_>>());
+        assert_eq!((restacked.depth(), restacked.columns()), (depth, columns));
+        assert_eq!(restacked.values(), packed.values(), "stacked from the packed parts");
     }
 }

@@ -9,7 +9,7 @@ mod gemm;
 mod winograd;
 
 pub use attention::{attend, attend_portable, PackedHead};
-pub use gemm::{multiply, multiply_portable, Bias, Panels, Strided};
+pub use gemm::{multiply, multiply_parts, multiply_portable, Bias, Panels, Strided};
 pub use winograd::{winograd_tiles, Output, PaddedImage, WinogradFilters, WinogradScratch};
 
 /// out = x + y, element by element (over the shortest of the three).

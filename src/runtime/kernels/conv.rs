@@ -16,10 +16,9 @@
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
-use tract_onnx::tract_core::ops::math::Max;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
-use super::{fused_patch, is_binary, on_tract_pool, sole_consumer};
+use super::{fused_patch, on_tract_pool, relu_after, sole_consumer};
 
 /// Values of the transformed inputs and products of one run of Winograd blocks (16 positions
 /// × (c_in + c_out) × tiles), 768 KB: each position's part in a core's L2 while its product
@@ -75,24 +74,6 @@ pub fn rule(_: &(), model: &TypedModel, node: &TypedNode, _: &str, op: &Conv) ->
     kernel.rectified = true;
     let name = format!("{}.relu", node.name);
     Ok(Some(fused_patch(model, name, kernel, &node.inputs, &[OutletId::new(relu.id, 0)])?.0))
-}
-
-/// The node that alone reads the convolution and is max(x, 0) (ONNX's Relu as tract
-/// declutters it: a Max with a constant zero), with an output of the convolution's shape.
-fn relu_after<'m>(model: &'m TypedModel, node: &TypedNode) -> TractResult<Option<&'m TypedNode>> {
-    let Some(next) = sole_consumer(model, node) else { return Ok(None) };
-    if !is_binary::<Max>(next) {
-        return Ok(None);
-    }
-    let conv = OutletId::new(node.id, 0);
-    let Some(&other) = next.inputs.iter().find(|&&i| i != conv) else { return Ok(None) };
-    let zero = model.outlet_fact(other)?.konst.as_ref().is_some_and(|k| {
-        k.datum_type() == f32::datum_type()
-            && k.len() == 1
-            && k.try_as_plain_ram().ok().and_then(|k| k.as_slice::<f32>().ok().map(|v| v[0] == 0.0)) == Some(true)
-    });
-    let same_shape = model.outlet_fact(OutletId::new(next.id, 0))?.shape == model.outlet_fact(conv)?.shape;
-    Ok((zero && same_shape).then_some(next))
 }
 
 /// Two direct convolutions one after the other, the second alone reading the first (its ReLU

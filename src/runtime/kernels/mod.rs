@@ -66,6 +66,7 @@ use tract_onnx::tract_core::ops::binary::{BinMiniOp, TypedBinOp};
 use tract_onnx::tract_core::ops::cnn::{Conv, MaxPool};
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::element_wise::{ElementWiseMiniOp, ElementWiseOp};
+use tract_onnx::tract_core::ops::math::Max;
 use tract_onnx::tract_core::ops::nn::resize::Resize;
 use tract_onnx::tract_core::ops::nn::{Reduce, Softmax};
 
@@ -102,19 +103,23 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
         .with_rule_for::<EinSum>("faer-batched-matmul", matmul::rule)
         .with_rule_for::<EinSum>("faer-pointwise", pointwise::rule)
         .with_rule_for::<Pointwise>("pointwise-of-concat", pointwise::concat_rule)
+        .with_rule_for::<Pointwise>("pointwise-epilogue", pointwise::epilogue_rule)
         .with_rule_for::<Attention>("attention-of-parts", attention::slice_rule)
         .with_rule_for::<L2Normalize>("normalized-pointwise", pointwise::normalized_rule)
         .with_rule_for::<Conv>("faer-conv", conv::rule)
         .with_rule_for::<MaxPool>("max-pool", pool::rule)
-        .with_rule_for::<TypedBinOp>("row-broadcast", broadcast::rule)
         .with_rule_for::<Reduce>("column-argmax", argmax::rule)
         .with_rule_for::<Gather>("gather-pixels", gather::rule)
         .with_rule_for::<Resize>("resize-2d", resize::rule)
         .with_rule_for::<Slice>("cropped-resize", resize::crop_rule)
         .with_rule_for::<TypedConcat>("dustbins", dustbins::rule)
         .rewrite(&(), model)?;
-    // Pairs of the convolutions the pass above made (with their ReLUs taken in).
-    Rewriter::<()>::default().with_rule_for::<Conv2d>("conv-pair", conv::pair_rule).rewrite(&(), model)
+    // Pairs of the convolutions the pass above made (with their ReLUs taken in), and the
+    // broadcasting Adds that no product took in as its bias.
+    Rewriter::<()>::default()
+        .with_rule_for::<Conv2d>("conv-pair", conv::pair_rule)
+        .with_rule_for::<TypedBinOp>("row-broadcast", broadcast::rule)
+        .rewrite(&(), model)
 }
 
 /// What our kernels take before tract's declutter, in plans built per input shape: 1×1
@@ -145,6 +150,24 @@ fn is_unary<O: ElementWiseMiniOp>(node: &TypedNode) -> bool {
 /// Whether `node` is tract's binary `O`, with no output type of its own (not quantised).
 fn is_binary<O: BinMiniOp>(node: &TypedNode) -> bool {
     node.op_as::<TypedBinOp>().is_some_and(|b| b.0.is::<O>() && b.1.is_none())
+}
+
+/// The node that alone reads `node` and is max(x, 0) (ONNX's Relu as tract declutters it: a
+/// Max with a constant zero), with an output of `node`'s shape.
+fn relu_after<'m>(model: &'m TypedModel, node: &TypedNode) -> TractResult<Option<&'m TypedNode>> {
+    let Some(next) = sole_consumer(model, node) else { return Ok(None) };
+    if !is_binary::<Max>(next) {
+        return Ok(None);
+    }
+    let x = OutletId::new(node.id, 0);
+    let Some(&other) = next.inputs.iter().find(|&&i| i != x) else { return Ok(None) };
+    let zero = model.outlet_fact(other)?.konst.as_ref().is_some_and(|k| {
+        k.datum_type() == f32::datum_type()
+            && k.len() == 1
+            && k.try_as_plain_ram().ok().and_then(|k| k.as_slice::<f32>().ok().map(|v| v[0] == 0.0)) == Some(true)
+    });
+    let same_shape = model.outlet_fact(OutletId::new(next.id, 0))?.shape == model.outlet_fact(x)?.shape;
+    Ok((zero && same_shape).then_some(next))
 }
 
 /// The node that alone reads `node`'s single output, which is not a model output.

@@ -20,7 +20,7 @@ use tract_onnx::tract_core::ops::math::Add;
 
 use super::conv::PlainConv;
 use super::normalize::L2Normalize;
-use super::{for_each_task, fused_patch, is_binary, on_tract_pool, sole_consumer};
+use super::{for_each_task, fused_patch, is_binary, on_tract_pool, relu_after, sole_consumer};
 
 /// Per batch element b: `Y_b [s, o] = X_b [s, k] · Wᵀ`, the matrices read with their strides
 /// (`[s, k]` of the input and `[s, o]` of the output: (K, 1) for a point-major tensor, (1, S)
@@ -43,6 +43,10 @@ pub struct Pointwise {
     normalized: Option<Normalized>,
     /// Point-major only: Wᵀ packed when the plan is built, the weights then no input.
     packed: Option<PackedWeights>,
+    /// Point-major only, what follows the product and its bias, in this order: a ReLU, and a
+    /// residual added (a last input, of the output's shape).
+    rectified: bool,
+    residual: bool,
 }
 
 /// Wᵀ [k, o] as `man_simd::multiply` reads it. Packing it on every call cost 6–8 % of the
@@ -150,6 +154,8 @@ pub fn conv_rule(
         parts: tvec![c_in],
         normalized: None,
         packed: None,
+        rectified: false,
+        residual: false,
     };
     Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?))
 }
@@ -238,6 +244,92 @@ pub fn normalized_rule(
     let replaced: TVec<OutletId> = [node].into_iter().chain(rest).map(|n| OutletId::new(n.id, 0)).collect();
     let name = format!("{}.normalized", producer.name);
     Ok(Some(fused_patch(model, name, kernel, &producer.inputs, &replaced)?.0))
+}
+
+/// What follows a point-major product, taken in one at a time (each a pass over the output
+/// of its own, in the GNN's MLPs): the product of the other part of a concatenation (tract's
+/// declutter splits `W · [x; message]` into two products and their sum), a constant bias
+/// along o, a ReLU, and a residual added.
+pub fn epilogue_rule(
+    _: &(),
+    model: &TypedModel,
+    node: &TypedNode,
+    _: &str,
+    op: &Pointwise,
+) -> TractResult<Option<TypedModelPatch>> {
+    let Some(next) = sole_consumer(model, node) else { return Ok(None) };
+    let product = OutletId::new(node.id, 0);
+    let same_output = model.outlet_fact(OutletId::new(next.id, 0))?.shape.as_concrete() == Some(&op.output_shape[..]);
+    let Some(packed) = op.packed.as_ref().filter(|_| !op.residual && same_output) else { return Ok(None) };
+    let inputs = op.roles(&node.inputs);
+    if relu_after(model, node)?.is_some() {
+        let kernel = Pointwise { rectified: true, ..op.clone() };
+        let name = format!("{}.relu", node.name);
+        return Ok(Some(fused_patch(model, name, kernel, &node.inputs, &[OutletId::new(next.id, 0)])?.0));
+    }
+    let Some(&other) = next.inputs.iter().find(|&&i| i != product).filter(|_| is_binary::<Add>(next)) else {
+        return Ok(None);
+    };
+    let name = format!("{}.{}", node.name, next.name.rsplit('/').next().unwrap_or_default());
+    let fact = model.outlet_fact(other)?;
+    let (kernel, inputs): (Pointwise, TVec<OutletId>) =
+        if let Some((theirs, their_node)) = summed_product(model, next, other, op) {
+            // W_a · x_a + W_b · x_b = [W_a W_b] · [x_a; x_b].
+            let their_inputs = theirs.roles(&their_node.inputs);
+            let their_packed = &theirs.packed.as_ref().expect("a packed product").0;
+            let k = op.sizes[1] + theirs.sizes[1];
+            let kernel = Pointwise {
+                sizes: [op.sizes[0], k, op.sizes[2]],
+                input_strides: [k as isize, 1],
+                parts: op.parts.iter().chain(&theirs.parts).copied().collect(),
+                packed: Some(PackedWeights(Arc::new(man_simd::Panels::stacked(&[&packed.0, their_packed])))),
+                biased: op.biased || theirs.biased,
+                ..op.clone()
+            };
+            let xs = inputs.xs.iter().chain(their_inputs.xs);
+            (kernel, xs.chain(inputs.bias.or(their_inputs.bias)).copied().collect())
+        } else if fact.konst.is_some() {
+            if op.biased || op.rectified || !bias_along_last(fact, &op.output_shape) {
+                return Ok(None);
+            }
+            (Pointwise { biased: true, ..op.clone() }, inputs.xs.iter().chain([&other]).copied().collect())
+        } else {
+            let fits = fact.datum_type == f32::datum_type() && fact.shape.as_concrete() == Some(&op.output_shape[..]);
+            if !fits {
+                return Ok(None);
+            }
+            (Pointwise { residual: true, ..op.clone() }, node.inputs.iter().chain([&other]).copied().collect())
+        };
+    Ok(Some(fused_patch(model, name, kernel, &inputs, &[OutletId::new(next.id, 0)])?.0))
+}
+
+/// The other product of a sum `next` of two point-major products that `next` alone reads,
+/// if `other` is one that can be summed with `op` in one product: of the same points and
+/// outputs, neither followed by anything yet, at most one biased.
+fn summed_product<'m>(
+    model: &'m TypedModel,
+    next: &TypedNode,
+    other: OutletId,
+    op: &Pointwise,
+) -> Option<(&'m Pointwise, &'m TypedNode)> {
+    let their_node = model.node(other.node);
+    let theirs = their_node.op_as::<Pointwise>()?;
+    let alone = sole_consumer(model, their_node).map(|n| n.id) == Some(next.id);
+    let fits = theirs.packed.is_some()
+        && [theirs.sizes[0], theirs.sizes[2]] == [op.sizes[0], op.sizes[2]]
+        && theirs.output_shape == op.output_shape
+        && !(theirs.rectified || theirs.residual || op.rectified || (theirs.biased && op.biased));
+    (alone && fits).then_some((theirs, their_node))
+}
+
+/// Whether a fact is a constant f32 bias along the last axis of `output`: O values or one,
+/// its other axes 1.
+fn bias_along_last(fact: &TypedFact, output: &[usize]) -> bool {
+    let Some(shape) = fact.shape.as_concrete() else { return false };
+    let o = output.last().copied().unwrap_or(1);
+    let along =
+        shape.len() <= output.len() && shape.iter().rev().enumerate().all(|(i, &n)| n == 1 || (i == 0 && n == o));
+    fact.datum_type == f32::datum_type() && along
 }
 
 /// The Add that alone reads the product and adds a constant bias along o to it (of O values
@@ -394,6 +486,8 @@ impl Pointwise {
             parts: tvec![k],
             normalized: None,
             packed: None,
+            rectified: false,
+            residual: false,
         })
     }
 
@@ -410,6 +504,25 @@ impl Pointwise {
     fn takes_weights(&self) -> bool {
         self.packed.is_none()
     }
+
+    /// The op's inputs (or its node's input outlets) by role.
+    fn roles<'i, T>(&self, inputs: &'i [T]) -> Roles<'i, T> {
+        let (xs, mut rest) = inputs.split_at(self.parts.len().min(inputs.len()));
+        let mut next = |present: bool| {
+            let (first, tail) = rest.split_first().filter(|_| present)?;
+            rest = tail;
+            Some(first)
+        };
+        Roles { xs, weights: next(self.takes_weights()), bias: next(self.biased), residual: next(self.residual) }
+    }
+}
+
+/// A Pointwise's inputs: x's parts, the weights (unless packed), the bias, the residual.
+struct Roles<'i, T> {
+    xs: &'i [T],
+    weights: Option<&'i T>,
+    bias: Option<&'i T>,
+    residual: Option<&'i T>,
 }
 
 named_op!(Pointwise, "FaerPointwise");
@@ -418,11 +531,10 @@ impl EvalOp for Pointwise {
     not_out_of_plan!();
 
     fn eval(&self, _: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let n = self.parts.len();
-        let xs: TVec<&Tensor> = inputs[..n].iter().map(|x| &**x).collect();
-        let weights = self.takes_weights().then(|| &*inputs[n]);
-        let bias = inputs.get(n + self.takes_weights() as usize).map(|b| &**b);
-        let outputs = self.multiply(&xs, weights, bias)?;
+        let roles = self.roles(&inputs);
+        let xs: TVec<&Tensor> = roles.xs.iter().map(|x| &**x).collect();
+        let [weights, bias, residual] = [roles.weights, roles.bias, roles.residual].map(|t| t.map(|t| &**t));
+        let outputs = self.multiply(&xs, weights, bias, residual)?;
         Ok(outputs.into_iter().map(|t| t.into_tvalue()).collect())
     }
 }
@@ -435,6 +547,7 @@ impl Pointwise {
         inputs: &[&Tensor],
         weights: Option<&Tensor>,
         bias: Option<&Tensor>,
+        residual: Option<&Tensor>,
     ) -> TractResult<TVec<Tensor>> {
         let [s, k, o] = self.sizes;
         let plain = inputs.iter().map(|x| x.try_as_plain_ram()).collect::<TractResult<TVec<_>>>()?;
@@ -444,7 +557,7 @@ impl Pointwise {
         let shapes = || inputs.iter().map(|x| x.shape()).collect::<Vec<_>>();
         ensure!(sized, "FaerPointwise: inputs {:?} for {:?}", shapes(), self.sizes);
         let (weights, packed) = match (weights, &self.packed) {
-            (None, Some(packed)) => return Ok(tvec![self.multiply_points(xs[0], &packed.0, bias)?]),
+            (None, Some(packed)) => return Ok(tvec![self.multiply_points(&xs, &packed.0, bias, residual)?]),
             (Some(weights), None) => (weights, weights.try_as_plain_ram()?),
             _ => bail!("FaerPointwise: weights both packed and given, or neither"),
         };
@@ -454,9 +567,9 @@ impl Pointwise {
             (false, false, _) => return self.multiply_planes(&xs, w, bias),
             // A product that was not packed when the plan was built (a 1×1 convolution of one
             // pixel, taken as channel-major before declutter): packed now.
-            (true, true, &[x]) => {
+            (true, true, &[_]) => {
                 let packed = PackedWeights::new(w, self.sizes, self.transposed);
-                return Ok(tvec![self.multiply_points(x, &packed.0, bias)?]);
+                return Ok(tvec![self.multiply_points(&xs, &packed.0, bias, residual)?]);
             }
             (_, _, &[_]) => {}
             _ => bail!("FaerPointwise: a concatenation in for a product that is not channel-major"),
@@ -588,24 +701,53 @@ impl Pointwise {
         [n.channels, o - n.channels].into_iter().filter(|&c| c > 0).map(with).collect()
     }
 
-    /// The point-major product (a linear layer), Y [s, o] = X [s, k] · Wᵀ + bias, by
-    /// `man_simd::multiply` with Wᵀ packed and the points split over the pool.
-    fn multiply_points(&self, x: &[f32], weights: &man_simd::Panels, bias: Option<&Tensor>) -> TractResult<Tensor> {
-        let [_, k, o] = self.sizes;
+    /// The point-major product (a linear layer), Y [s, o] = X [s, k] · Wᵀ + bias, X given as
+    /// its parts along k, by `man_simd::multiply_parts` with Wᵀ packed and the points split
+    /// over the pool; then the ReLU and the residual, each task's rows while they are in
+    /// cache.
+    fn multiply_points(
+        &self,
+        xs: &[&[f32]],
+        weights: &man_simd::Panels,
+        bias: Option<&Tensor>,
+        residual: Option<&Tensor>,
+    ) -> TractResult<Tensor> {
+        let o = self.sizes[2];
         let bias = bias.map(|b| b.try_as_plain_ram()).transpose()?;
         let bias = bias_values(bias.as_ref(), o)?.map_or(man_simd::Bias::None, man_simd::Bias::Columns);
+        let points = self.output_shape.iter().product::<usize>() / o;
+        let residual = residual.map(|r| r.try_as_plain_ram()).transpose()?;
+        let residual = residual.as_ref().map(|r| r.as_slice::<f32>()).transpose()?;
+        ensure!(
+            residual.is_none_or(|r| r.len() == points * o) && residual.is_some() == self.residual,
+            "FaerPointwise: a residual of {:?} values for {points} × {o}",
+            residual.map(|r| r.len())
+        );
         // SAFETY: every element is written below, each point's row by the task holding it.
         let mut out = unsafe { Tensor::uninitialized::<f32>(&self.output_shape)? };
-        let points = self.output_shape.iter().product::<usize>() / o;
         // At least 8 tasks, each of whole groups of six points.
         let rows = points.div_ceil(8).div_ceil(6) * 6;
         let y = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
         for_each_task(0..points.div_ceil(rows), |task| {
             let (first, count) = (task * rows, rows.min(points - task * rows));
-            let x = man_simd::Strided { data: &x[first * k..], strides: [k, 1], shape: [count, k] };
-            // SAFETY: points first..first + count of the output: inside it, and written by
-            // this task only.
-            unsafe { man_simd::multiply(x, weights, bias, (y as *mut f32).add(first * o), [o, 1]) };
+            let parts: TVec<man_simd::Strided> = xs
+                .iter()
+                .zip(&self.parts)
+                .map(|(x, &k)| man_simd::Strided { data: &x[first * k..], strides: [k, 1], shape: [count, k] })
+                .collect();
+            // SAFETY: points first..first + count of the output: inside it, and written (and
+            // then read) by this task only.
+            let y = unsafe {
+                let y = (y as *mut f32).add(first * o);
+                man_simd::multiply_parts(&parts, weights, bias, y, [o, 1]);
+                std::slice::from_raw_parts_mut(y, count * o)
+            };
+            if self.rectified {
+                y.iter_mut().for_each(|v| *v = v.max(0.0));
+            }
+            if let Some(residual) = residual {
+                y.iter_mut().zip(&residual[first * o..][..count * o]).for_each(|(v, r)| *v += r);
+            }
         });
         Ok(out)
     }
@@ -639,7 +781,7 @@ impl TypedOp for Pointwise {
 mod tests {
     use super::super::assert_outputs_agree;
     use super::*;
-    use tract_onnx::tract_core::ops::binary::TypedBinOp;
+    use tract_onnx::tract_core::ops::binary::{BinMiniOp, TypedBinOp};
 
     fn value(i: usize, salt: usize) -> f32 {
         ((i * 7919 + salt * 104_729) % 1000) as f32 / 500.0 - 1.0
@@ -703,7 +845,8 @@ mod tests {
             for kernel in [kernel.clone().packing(&w), kernel] {
                 let weights = Tensor::from_shape(ws, &w).unwrap();
                 let weights = kernel.takes_weights().then_some(&weights);
-                let out = kernel.multiply(&[&Tensor::from_shape(xs, &x).unwrap()], weights, None).unwrap().remove(0);
+                let out =
+                    kernel.multiply(&[&Tensor::from_shape(xs, &x).unwrap()], weights, None, None).unwrap().remove(0);
                 let expected = einsum(&op, (&x, xs), (&w, ws), out.shape());
                 let out = out.try_as_plain_ram().unwrap();
                 let worst = crate::testing::max_abs_diff(out.as_slice::<f32>().unwrap(), &expected);
@@ -754,6 +897,67 @@ mod tests {
             let input = Tensor::from_shape(xs, &input).unwrap();
             let run = |m: TypedModel| m.into_runnable().unwrap().run(tvec![input.clone().into_tvalue()]).unwrap();
             assert_outputs_agree(&run(ours), &run(model), 1e-5, &format!("{expr} + {bs:?}"));
+        }
+    }
+
+    /// The GNN's MLP as tract's declutter leaves it, x ← x + W₂ · ReLU(W₁ · [x; m] + b₁) + b₂
+    /// (the first product split over the concatenation's two parts and summed), in two
+    /// products with all the rest taken in, against tract's own ops on the same values; with
+    /// a product also read elsewhere, the sum stays tract's, and the values the same.
+    #[test]
+    fn the_mlp_is_two_products() {
+        let (points, [kx, km, hidden, o]) = (37, [5, 3, 6, 5]);
+        for read_elsewhere in [false, true] {
+            let mut model = TypedModel::default();
+            let x = model.add_source("x", f32::fact([points, kx])).unwrap();
+            let m = model.add_source("m", f32::fact([points, km])).unwrap();
+            let mut konst = |name: &str, shape: &[usize], salt: usize| {
+                let values: Vec<f32> = (0..shape.iter().product()).map(|i| value(i, salt)).collect();
+                model.add_const(name, Tensor::from_shape(shape, &values).unwrap()).unwrap()
+            };
+            let (wx, wm, b1) =
+                (konst("wx", &[hidden, kx], 1), konst("wm", &[hidden, km], 2), konst("b1", &[1, hidden], 3));
+            let (w2, b2) = (konst("w2", &[o, hidden], 4), konst("b2", &[1, o], 5));
+            let zero = model.add_const("zero", Tensor::from_shape(&[1, 1], &[0f32]).unwrap()).unwrap();
+            let product = |model: &mut TypedModel, name: &str, inputs: [OutletId; 2]| {
+                let op = EinSum::new("mk,nk->mn".parse().unwrap(), f32::datum_type());
+                model.wire_node(name, op, &inputs).unwrap()[0]
+            };
+            let binary = |model: &mut TypedModel, name: &str, op: Box<dyn BinMiniOp>, inputs: [OutletId; 2]| {
+                model.wire_node(name, TypedBinOp(op, None), &inputs).unwrap()[0]
+            };
+            let px = product(&mut model, "px", [x, wx]);
+            let pm = product(&mut model, "pm", [m, wm]);
+            let sum = binary(&mut model, "sum", Box::new(Add), [px, pm]);
+            let biased = binary(&mut model, "add-b1", Box::new(Add), [sum, b1]);
+            let hidden_out =
+                binary(&mut model, "relu", Box::new(tract_onnx::tract_core::ops::math::Max), [biased, zero]);
+            let p2 = product(&mut model, "p2", [hidden_out, w2]);
+            let out = binary(&mut model, "add-b2", Box::new(Add), [p2, b2]);
+            let residual_in = model.add_source("r", f32::fact([points, o])).unwrap();
+            let out = binary(&mut model, "residual", Box::new(Add), [residual_in, out]);
+            let outputs = if read_elsewhere { vec![out, pm] } else { vec![out] };
+            model.select_output_outlets(&outputs).unwrap();
+            let mut ours = model.clone();
+            super::super::rewrite(&mut ours).unwrap();
+            let ours = ours.into_compact().unwrap();
+            let products: Vec<&Pointwise> = ours.nodes().iter().filter_map(|n| n.op_as::<Pointwise>()).collect();
+            let sums = ours.nodes().iter().filter(|n| n.op_is::<TypedBinOp>()).count();
+            if read_elsewhere {
+                assert_eq!((products.len(), sums), (3, 1), "the sum left to tract, the rest taken in");
+            } else {
+                assert_eq!((products.len(), sums), (2, 0), "two products, nothing else");
+                assert_eq!(products[0].parts, tvec![kx, km]);
+                assert!(products[0].biased && products[0].rectified && !products[0].residual);
+                assert!(products[1].biased && !products[1].rectified && products[1].residual);
+            }
+            let data = |shape: [usize; 2], salt: usize| {
+                let values: Vec<f32> = (0..shape[0] * shape[1]).map(|i| value(i, salt)).collect();
+                Tensor::from_shape(&shape, &values).unwrap().into_tvalue()
+            };
+            let inputs = tvec![data([points, kx], 6), data([points, km], 7), data([points, o], 8)];
+            let run = |m: TypedModel| m.into_runnable().unwrap().run(inputs.clone()).unwrap();
+            assert_outputs_agree(&run(ours), &run(model), 1e-5, &format!("read elsewhere {read_elsewhere}"));
         }
     }
 
