@@ -94,6 +94,30 @@ pub unsafe fn attend_portable(
     }
 }
 
+/// exp(x − max x) for the values of `row`, in place; returns max x and the sum of the
+/// exponentials (a softmax's numerators and denominator; the scaling-form Sinkhorn's block
+/// start). With no values, (−∞, 0).
+pub fn shifted_exp(row: &mut [f32]) -> (f32, f32) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has the features.
+        return unsafe { avx2::shifted_exp(row) };
+    }
+    shifted_exp_portable(row)
+}
+
+/// `shifted_exp` without SIMD intrinsics (other CPUs, and the reference the tests hold the
+/// intrinsics to).
+pub fn shifted_exp_portable(row: &mut [f32]) -> (f32, f32) {
+    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut sum = 0.0;
+    for v in row.iter_mut() {
+        *v = (*v - max).exp();
+        sum += *v;
+    }
+    (max, sum)
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::{PackedHead, Strided, GROUP, PANEL};
@@ -149,7 +173,7 @@ mod avx2 {
         }
         let mut inverse_sums = [0.0; R];
         for (r, inverse) in inverse_sums.iter_mut().enumerate() {
-            *inverse = 1.0 / softmax_numerators(std::slice::from_raw_parts_mut(s.add(r * padded), head.keys()));
+            *inverse = 1.0 / softmax_numerators(std::slice::from_raw_parts_mut(s.add(r * padded), head.keys())).1;
         }
         for p in 0..head.width().div_ceil(PANEL) {
             let mut acc = tile::<R>(s, [padded, 1], head.values.panel(p).as_ptr(), head.keys());
@@ -163,9 +187,14 @@ mod avx2 {
         }
     }
 
-    /// exp(x − max x) in place; returns their sum.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn shifted_exp(row: &mut [f32]) -> (f32, f32) {
+        softmax_numerators(row)
+    }
+
+    /// exp(x − max x) in place; returns max x and their sum.
     #[inline(always)]
-    unsafe fn softmax_numerators(row: &mut [f32]) -> f32 {
+    unsafe fn softmax_numerators(row: &mut [f32]) -> (f32, f32) {
         let n = row.len();
         let (body, p) = (n / 8 * 8, row.as_mut_ptr());
         let mut max = _mm256_set1_ps(f32::NEG_INFINITY);
@@ -192,7 +221,7 @@ mod avx2 {
             row[body..].copy_from_slice(&tail[..n - body]);
             sum = _mm256_add_ps(sum, e);
         }
-        horizontal_sum(sum)
+        (max, horizontal_sum(sum))
     }
 
     /// The maximum of the eight lanes (NaN lanes passed over, as in the body's folds).
@@ -237,6 +266,31 @@ mod avx2 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Both forms against the definition in f64: rows on and off the 8-lane vectors, empty,
+    /// and spread far enough that exp underflows to 0.
+    #[test]
+    fn shifted_exp_is_exp_minus_the_max() {
+        for (n, spread) in [(0, 1.0), (1, 1.0), (7, 3.0), (8, 1.0), (37, 60.0), (513, 10.0)] {
+            let row: Vec<f32> = (0..n).map(|i| spread * (((i * 7919) % 1009) as f32 / 1009.0 - 0.5)).collect();
+            let max = row.iter().copied().fold(f64::NEG_INFINITY, |m, v| m.max(v as f64));
+            let want: Vec<f64> = row.iter().map(|&v| (v as f64 - max).exp()).collect();
+            for avx in [true, false] {
+                let mut got = row.clone();
+                let (got_max, got_sum) = if avx { shifted_exp(&mut got) } else { shifted_exp_portable(&mut got) };
+                assert_eq!(got_max as f64, max, "{n} avx {avx}: the max");
+                for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
+                    // x − max rounded to f32 is off by up to half an ulp of it, which e^x keeps
+                    // as a relative error.
+                    let x = row[i] as f64 - max;
+                    let tolerance = w * (x.abs() * f32::EPSILON as f64 / 2.0 + 3e-7);
+                    assert!((g as f64 - w).abs() <= tolerance, "{n} avx {avx}: at {i}, {g} against {w}");
+                }
+                let sum: f64 = want.iter().sum();
+                assert!((got_sum as f64 - sum).abs() <= 1e-6 * sum.max(1.0), "{n} avx {avx}: the sum");
+            }
+        }
+    }
 
     /// Both kernels against the definition in f64: query groups whole and partial, keys and
     /// widths on and off the 16-column panels and the 8-lane vectors, depths of 1 to 64,

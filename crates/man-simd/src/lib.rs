@@ -8,7 +8,7 @@ mod attention;
 mod gemm;
 mod winograd;
 
-pub use attention::{attend, attend_portable, PackedHead};
+pub use attention::{attend, attend_portable, shifted_exp, shifted_exp_portable, PackedHead};
 pub use gemm::{multiply, multiply_parts, multiply_portable, Bias, Panels, Strided};
 pub use winograd::{winograd_tiles, Output, PaddedImage, WinogradFilters, WinogradScratch};
 

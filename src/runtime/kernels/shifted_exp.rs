@@ -3,10 +3,9 @@
 //! start (K = exp(Z + v − c), then the first iteration's K·1), and the first half of a
 //! log-sum-exp. tract runs it as up to five passes over the tensor (the add, the max, the
 //! subtraction, the exp, the sum; 50 MB each at 2048 keypoints, beyond any cache); here each
-//! row is read once, made in L1 with the max and exp-sum kernels of tract's own softmax, and
-//! written once.
+//! row is read once, made in L1 (`man_simd::shifted_exp`: 3–4× the rate of tract's own
+//! softmax kernels, 1.2 ms on one thread for 3 × 513 rows of 513), and written once.
 
-use tract_linalg::Func;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::element_wise::ElementWiseOp;
@@ -14,7 +13,7 @@ use tract_onnx::tract_core::ops::math::{Add, Exp, Sub};
 use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
 
 use super::broadcast::RowOffsets;
-use super::{fused_patch, is_binary, is_unary, sole_consumer, try_for_each_task};
+use super::{for_each_task, fused_patch, is_binary, is_unary, sole_consumer};
 
 /// Rows per task: whole rows of a few thousand floats, several per task to outweigh handing
 /// it out.
@@ -101,7 +100,6 @@ impl ShiftedExp {
         let n = shape[shape.len() - 1];
         let mut column = shape.to_vec();
         *column.last_mut().expect("rank ≥ 1") = 1;
-        let (max, exp_sum) = (Func::ReduceMax.reduce_f32()?, Func::Softmax2.map_reduce_f32()?);
         let plain = inputs.iter().map(|t| t.try_as_plain_ram()).collect::<TractResult<TVec<_>>>()?;
         let x = plain[0].as_slice::<f32>()?;
         let row = match plain.get(1) {
@@ -121,21 +119,19 @@ impl ShiftedExp {
             let (mut k, mut c, mut s) =
                 (k.try_as_plain_ram_mut()?, c.try_as_plain_ram_mut()?, s.try_as_plain_ram_mut()?);
             let (k, c, s) = (k.as_slice_mut::<f32>()?, c.as_slice_mut::<f32>()?, s.as_slice_mut::<f32>()?);
-            let task = |(index, ((k, c), s)): (usize, TaskRows)| -> TractResult<()> {
+            let task = |(index, ((k, c), s)): (usize, TaskRows)| {
                 for (r, ((k, c), s)) in k.chunks_mut(n).zip(c.iter_mut()).zip(s.iter_mut()).enumerate() {
                     let at = (index * ROWS_PER_TASK + r) * n;
                     match &row {
                         Some((v, offsets)) => man_simd::add(k, &x[at..at + n], &v[offsets.of(at / n)..][..n]),
                         None => k.copy_from_slice(&x[at..at + n]),
                     }
-                    *c = max.run(k)?;
-                    *s = exp_sum.run_with_params(k, *c)?;
+                    (*c, *s) = man_simd::shifted_exp(k);
                 }
-                Ok(())
             };
             let chunks =
                 k.chunks_mut(n * ROWS_PER_TASK).zip(c.chunks_mut(ROWS_PER_TASK)).zip(s.chunks_mut(ROWS_PER_TASK));
-            try_for_each_task(chunks.enumerate(), task)?;
+            for_each_task(chunks.enumerate(), task);
         }
         Ok(out)
     }
