@@ -136,11 +136,6 @@ impl Panels {
         self.depth
     }
 
-    /// The packed values, panel after panel (for comparing and hashing packed matrices).
-    pub fn values(&self) -> &[f32] {
-        &self.data
-    }
-
     pub fn columns(&self) -> usize {
         self.columns
     }
@@ -511,6 +506,8 @@ mod tests {
             .collect();
         let restacked = Panels::stacked(&apart.iter().collect::<Vec<_>>());
         assert_eq!((restacked.depth(), restacked.columns()), (depth, columns));
-        assert_eq!(restacked.values(), packed.values(), "stacked from the packed parts");
+        for p in 0..packed.panels() {
+            assert_eq!(restacked.panel(p), packed.panel(p), "panel {p} stacked from the packed parts");
+        }
     }
 }

@@ -69,11 +69,12 @@ impl std::fmt::Debug for PackedWeights {
     }
 }
 
+/// The same packing, not equal values: tract compares and hashes ops while it optimises a
+/// plan, and comparing every value of every product's weights took most of a second at the
+/// superglue size.
 impl PartialEq for PackedWeights {
     fn eq(&self, other: &Self) -> bool {
-        let bits = |p: &Self| p.0.values().iter().map(|v| v.to_bits()).collect::<Vec<u32>>();
         Arc::ptr_eq(&self.0, &other.0)
-            || ((self.0.depth(), self.0.columns()) == (other.0.depth(), other.0.columns()) && bits(self) == bits(other))
     }
 }
 
@@ -82,7 +83,6 @@ impl Eq for PackedWeights {}
 impl std::hash::Hash for PackedWeights {
     fn hash<H: std::hash::Hasher>(&self, state: &mut H) {
         (self.0.depth(), self.0.columns()).hash(state);
-        self.0.values().iter().for_each(|v| v.to_bits().hash(state));
     }
 }
 
