@@ -231,9 +231,9 @@ enum Command {
         #[arg(long)]
         json: bool,
         /// Instead of timing, profile one tract run of each preset's multi-arm matcher graph
-        /// (per keypoint count) and backbone graph (per image size), and of each ALIKE
-        /// variant's backbone and descriptors graph (1024 keypoints): node times by spec
-        /// component, by operator, and the slowest nodes.
+        /// (per keypoint count), backbone graph and full graph (per image size, 1024
+        /// keypoints), and of each ALIKE variant's backbone and descriptors graph (1024
+        /// keypoints): node times by spec component, by operator, and the slowest nodes.
         #[arg(long)]
         profile: bool,
         /// Instead, time the main job as `man match` runs it, stage by stage (decode, detect,

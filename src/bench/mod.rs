@@ -509,6 +509,7 @@ pub fn profile(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<Vec<Pr
         if weights.config.backbone.kind == crate::config::BackboneKind::Alike {
             profiles.extend(profile_descriptors(&case, options, &mut rng, progress)?);
         }
+        profiles.extend(profile_full(&case, options, &mut rng, progress)?);
         return Ok(profiles);
     }
     for preset in &options.presets {
@@ -516,6 +517,7 @@ pub fn profile(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<Vec<Pr
         let case = Case::profiled(&weights, preset, options.iterations);
         profiles.extend(profile_matcher(&case, options, &mut rng, progress)?);
         profiles.extend(profile_backbone(&case, options, &mut rng, progress)?);
+        profiles.extend(profile_full(&case, options, &mut rng, progress)?);
     }
     for name in &options.alike {
         let weights = alike_weights(name)?;
@@ -560,16 +562,36 @@ fn profile_descriptors(
     for &(w, h) in &options.images {
         progress(&format!("profile {} descriptors {w}x{h}", case.preset));
         let image = random_image((w, h), rng)?;
-        let kp = keypoints(PROFILED_DESCRIPTOR_KEYPOINTS, (w, h), rng);
+        let kp = keypoints(PROFILED_KEYPOINTS, (w, h), rng);
         let times = warm_profile(|| describer.profile_at(&image, &kp))?;
-        let label = format!("descriptors, {w}x{h}, {PROFILED_DESCRIPTOR_KEYPOINTS} kp");
+        let label = format!("descriptors, {w}x{h}, {PROFILED_KEYPOINTS} kp");
         profiles.push(Profile::new(label, case.preset, &times));
     }
     Ok(profiles)
 }
 
-/// Keypoints of the profiled ALIKE descriptors graphs: `man match`'s default.
-const PROFILED_DESCRIPTOR_KEYPOINTS: usize = 1024;
+/// Keypoints of the profiled ALIKE descriptors graphs and full graphs: `man match`'s default.
+const PROFILED_KEYPOINTS: usize = 1024;
+
+/// Profiles of the full graph of `case` (the one ONNX graph, as exported) at each image size.
+fn profile_full(
+    case: &Case,
+    options: &BenchOptions,
+    rng: &mut ChaCha8Rng,
+    progress: &dyn Fn(&str),
+) -> Result<Vec<Profile>> {
+    let full = case.model(GraphKind::Full, options.threads)?.into_full()?;
+    let mut profiles = Vec::new();
+    for &(w, h) in &options.images {
+        progress(&format!("profile {} full graph {w}x{h}", case.preset));
+        let image = random_image((w, h), rng)?;
+        let k = PROFILED_KEYPOINTS;
+        let kp = [keypoints(k, (w, h), rng), keypoints(k, (w, h), rng)];
+        let times = warm_profile(|| full.profile_images([&image, &image], [&kp[0], &kp[1]]))?;
+        profiles.push(Profile::new(format!("full graph, {w}x{h}, {k} kp"), case.preset, &times));
+    }
+    Ok(profiles)
+}
 
 /// Profiles of the backbone graph of `case` at each image size.
 fn profile_backbone(
