@@ -281,23 +281,28 @@ fn tract_profiles_account_for_every_component() {
         model: None,
     };
     let profiles = man::bench::profile(&options, &|_| {}).unwrap();
-    assert_eq!(profiles.len(), 2, "one matcher and one backbone profile");
+    assert_eq!(profiles.len(), 3, "one matcher, one backbone and one full-graph profile");
     let components = |i: usize| profiles[i].by_component.iter().map(|(c, _)| c.as_str()).collect::<Vec<_>>();
     for component in ["kenc", "gnn", "arm.own", "arm.cross", "arm.match", "dustbins", "sinkhorn", "intersection"] {
         assert!(components(0).contains(&component), "matcher profile lacks {component}: {:?}", components(0));
     }
     assert!(components(1).contains(&"backbone"), "{:?}", components(1));
+    // The full graph is both, in one plan.
+    for component in ["backbone", "gnn", "sinkhorn", "intersection"] {
+        assert!(components(2).contains(&component), "full-graph profile lacks {component}: {:?}", components(2));
+    }
     // The GNN's matmuls and the Sinkhorn's iterations take measurable time; a profile that
     // lost their nodes (or timed nothing) would not.
     let ms = |component: &str| profiles[0].by_component.iter().find(|(c, _)| c == component).map_or(0.0, |c| c.1);
     assert!(ms("gnn") > 0.0 && ms("sinkhorn") > 0.0, "{:?}", profiles[0].by_component);
 
-    // A model directory's graphs instead: the shipped default's matcher, its ALIKE backbone and
-    // the descriptors graph `man match` runs.
+    // A model directory's graphs instead: the shipped default's matcher, its ALIKE backbone,
+    // the descriptors graph `man match` runs and the full graph.
     let options = man::bench::BenchOptions { model: Some("model/man-default".into()), ..options };
     let profiles = man::bench::profile(&options, &|_| {}).unwrap();
     let cases: Vec<_> = profiles.iter().map(|p| p.case.as_str()).collect();
-    assert_eq!(cases, ["matcher, 24 kp", "backbone, 40x32", "descriptors, 40x32, 1024 kp"]);
+    let expected = ["matcher, 24 kp", "backbone, 40x32", "descriptors, 40x32, 1024 kp", "full graph, 40x32, 1024 kp"];
+    assert_eq!(cases, expected);
     assert!(profiles.iter().all(|p| p.total_ms > 0.0 && p.preset == "model/man-default"));
 }
 
