@@ -558,16 +558,9 @@ fn profile_descriptors(
     progress: &dyn Fn(&str),
 ) -> Result<Vec<Profile>> {
     let describer = case.model(GraphKind::Descriptors, options.threads)?.into_descriptors()?;
-    let mut profiles = Vec::new();
-    for &(w, h) in &options.images {
-        progress(&format!("profile {} descriptors {w}x{h}", case.preset));
-        let image = random_image((w, h), rng)?;
-        let kp = keypoints(PROFILED_KEYPOINTS, (w, h), rng);
-        let times = warm_profile(|| describer.profile_at(&image, &kp))?;
-        let label = format!("descriptors, {w}x{h}, {PROFILED_KEYPOINTS} kp");
-        profiles.push(Profile::new(label, case.preset, &times));
-    }
-    Ok(profiles)
+    let draw = |(w, h), rng: &mut ChaCha8Rng| keypoints(PROFILED_KEYPOINTS, (w, h), rng);
+    let profile = |image: &Image, kp: &Vec<[f32; 2]>| describer.profile_at(image, kp);
+    per_image_size(case, options, rng, progress, ("descriptors", true), draw, profile)
 }
 
 /// Keypoints of the profiled ALIKE descriptors graphs and full graphs: `man match`'s default.
@@ -581,16 +574,10 @@ fn profile_full(
     progress: &dyn Fn(&str),
 ) -> Result<Vec<Profile>> {
     let full = case.model(GraphKind::Full, options.threads)?.into_full()?;
-    let mut profiles = Vec::new();
-    for &(w, h) in &options.images {
-        progress(&format!("profile {} full graph {w}x{h}", case.preset));
-        let image = random_image((w, h), rng)?;
-        let k = PROFILED_KEYPOINTS;
-        let kp = [keypoints(k, (w, h), rng), keypoints(k, (w, h), rng)];
-        let times = warm_profile(|| full.profile_images([&image, &image], [&kp[0], &kp[1]]))?;
-        profiles.push(Profile::new(format!("full graph, {w}x{h}, {k} kp"), case.preset, &times));
-    }
-    Ok(profiles)
+    let k = PROFILED_KEYPOINTS;
+    let draw = |(w, h), rng: &mut ChaCha8Rng| [keypoints(k, (w, h), rng), keypoints(k, (w, h), rng)];
+    let profile = |image: &Image, kp: &[Vec<[f32; 2]>; 2]| full.profile_images([image, image], [&kp[0], &kp[1]]);
+    per_image_size(case, options, rng, progress, ("full graph", true), draw, profile)
 }
 
 /// Profiles of the backbone graph of `case` at each image size.
@@ -601,12 +588,33 @@ fn profile_backbone(
     progress: &dyn Fn(&str),
 ) -> Result<Vec<Profile>> {
     let backbone = case.model(GraphKind::Backbone, options.threads)?.into_backbone()?;
+    let profile = |image: &Image, _: &()| backbone.profile_dense(image);
+    per_image_size(case, options, rng, progress, ("backbone", false), |_, _| (), profile)
+}
+
+/// A graph's profile at each image size of `options`: a random image of the size, and what
+/// `draw` draws for it (keypoints), profiled by `profile`; labelled by the graph's name (and
+/// `PROFILED_KEYPOINTS` where it takes keypoints).
+fn per_image_size<K>(
+    case: &Case,
+    options: &BenchOptions,
+    rng: &mut ChaCha8Rng,
+    progress: &dyn Fn(&str),
+    (graph, with_keypoints): (&str, bool),
+    mut draw: impl FnMut((usize, usize), &mut ChaCha8Rng) -> K,
+    mut profile: impl FnMut(&Image, &K) -> Result<Vec<NodeTime>>,
+) -> Result<Vec<Profile>> {
     let mut profiles = Vec::new();
     for &(w, h) in &options.images {
-        progress(&format!("profile {} backbone {w}x{h}", case.preset));
+        progress(&format!("profile {} {graph} {w}x{h}", case.preset));
         let image = random_image((w, h), rng)?;
-        let times = warm_profile(|| backbone.profile_dense(&image))?;
-        profiles.push(Profile::new(format!("backbone, {w}x{h}"), case.preset, &times));
+        let kp = draw((w, h), rng);
+        let times = warm_profile(|| profile(&image, &kp))?;
+        let label = match with_keypoints {
+            true => format!("{graph}, {w}x{h}, {PROFILED_KEYPOINTS} kp"),
+            false => format!("{graph}, {w}x{h}"),
+        };
+        profiles.push(Profile::new(label, case.preset, &times));
     }
     Ok(profiles)
 }

@@ -273,10 +273,9 @@ pub fn epilogue_rule(
     let name = format!("{}.{}", node.name, next.name.rsplit('/').next().unwrap_or_default());
     let fact = model.outlet_fact(other)?;
     let (kernel, inputs): (Pointwise, TVec<OutletId>) =
-        if let Some((theirs, their_node)) = summed_product(model, next, other, op) {
+        if let Some((theirs, their_node, their_packed)) = summed_product(model, next, other, op) {
             // W_a · x_a + W_b · x_b = [W_a W_b] · [x_a; x_b].
             let their_inputs = theirs.roles(&their_node.inputs);
-            let their_packed = &theirs.packed.as_ref().expect("a packed product").0;
             let k = op.sizes[1] + theirs.sizes[1];
             let kernel = Pointwise {
                 sizes: [op.sizes[0], k, op.sizes[2]],
@@ -305,21 +304,21 @@ pub fn epilogue_rule(
 
 /// The other product of a sum `next` of two point-major products that `next` alone reads,
 /// if `other` is one that can be summed with `op` in one product: of the same points and
-/// outputs, neither followed by anything yet, at most one biased.
+/// outputs, neither followed by anything yet, at most one biased; with its packed weights.
 fn summed_product<'m>(
     model: &'m TypedModel,
     next: &TypedNode,
     other: OutletId,
     op: &Pointwise,
-) -> Option<(&'m Pointwise, &'m TypedNode)> {
+) -> Option<(&'m Pointwise, &'m TypedNode, &'m man_simd::Panels)> {
     let their_node = model.node(other.node);
     let theirs = their_node.op_as::<Pointwise>()?;
     let alone = sole_consumer(model, their_node).map(|n| n.id) == Some(next.id);
-    let fits = theirs.packed.is_some()
-        && [theirs.sizes[0], theirs.sizes[2]] == [op.sizes[0], op.sizes[2]]
+    let fits = [theirs.sizes[0], theirs.sizes[2]] == [op.sizes[0], op.sizes[2]]
         && theirs.output_shape == op.output_shape
         && !(theirs.rectified || theirs.residual || op.rectified || (theirs.biased && op.biased));
-    (alone && fits).then_some((theirs, their_node))
+    let packed = theirs.packed.as_ref().filter(|_| alone && fits)?;
+    Some((theirs, their_node, &packed.0))
 }
 
 /// Whether a fact is a constant f32 bias along the last axis of `output`: O values or one,
