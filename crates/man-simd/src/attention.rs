@@ -54,6 +54,10 @@ pub unsafe fn attend(head: &PackedHead, q: Strided, out: *mut f32, out_strides: 
     q.check("q");
     scores.resize(GROUP * (head.padded_keys() + head.depth()), 0.0);
     #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("fma") {
+        return avx512::attend(head, q, out, out_strides, scores);
+    }
+    #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         return avx2::attend(head, q, out, out_strides, scores);
     }
@@ -98,6 +102,11 @@ pub unsafe fn attend_portable(
 /// exponentials (a softmax's numerators and denominator; the scaling-form Sinkhorn's block
 /// start). With no values, (−∞, 0).
 pub fn shifted_exp(row: &mut [f32]) -> (f32, f32) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has the features.
+        return unsafe { avx512::shifted_exp(row) };
+    }
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         // SAFETY: the CPU has the features.
@@ -263,44 +272,241 @@ mod avx2 {
     }
 }
 
+/// The same with AVX-512: `gemm`'s wide tiles, two panels of keys or values at a time, and
+/// the exp sixteen lanes at a time.
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{PackedHead, Strided, GROUP, PANEL};
+    use crate::gemm::avx512::{store, tile, WIDE};
+    use std::arch::x86_64::*;
+
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    pub(super) unsafe fn attend(
+        head: &PackedHead,
+        q: Strided,
+        out: *mut f32,
+        out_strides: [usize; 2],
+        scores: &mut [f32],
+    ) {
+        let mut first = 0;
+        while first < q.shape[0] {
+            let rows = GROUP.min(q.shape[0] - first);
+            match rows {
+                6 => group::<6>(head, q, first, (out, out_strides), scores),
+                5 => group::<5>(head, q, first, (out, out_strides), scores),
+                4 => group::<4>(head, q, first, (out, out_strides), scores),
+                3 => group::<3>(head, q, first, (out, out_strides), scores),
+                2 => group::<2>(head, q, first, (out, out_strides), scores),
+                _ => group::<1>(head, q, first, (out, out_strides), scores),
+            }
+            first += rows;
+        }
+    }
+
+    /// Queries `first..first + R`, as in the AVX2 group.
+    #[inline(always)]
+    unsafe fn group<const R: usize>(
+        head: &PackedHead,
+        q: Strided,
+        first: usize,
+        (out, [out_rows, out_cols]): (*mut f32, [usize; 2]),
+        scores: &mut [f32],
+    ) {
+        let padded = head.padded_keys();
+        let (scores, group) = scores.split_at_mut(GROUP * padded);
+        let s = scores.as_mut_ptr();
+        for c in 0..head.depth() {
+            for r in 0..R {
+                group[c * R + r] = q.at(first + r, c);
+            }
+        }
+        for_panels(padded / PANEL, |p, wide| {
+            let panels = |w: usize| head.keys_t.panel((p + w).min(padded / PANEL - 1)).as_ptr();
+            if wide == WIDE {
+                let acc = tile::<R, WIDE>(group.as_ptr(), [1, R], std::array::from_fn(panels), head.depth());
+                store::<R, WIDE>(&acc, s.add(p * PANEL), [padded, 1], WIDE * PANEL);
+            } else {
+                let acc = tile::<R, 1>(group.as_ptr(), [1, R], [panels(0)], head.depth());
+                store::<R, 1>(&acc, s.add(p * PANEL), [padded, 1], PANEL);
+            }
+        });
+        let mut inverse_sums = [0.0; R];
+        for (r, inverse) in inverse_sums.iter_mut().enumerate() {
+            let row = std::slice::from_raw_parts_mut(s.add(r * padded), head.keys());
+            *inverse = 1.0 / softmax_numerators(row).1;
+        }
+        let out = |p: usize| out.add(first * out_rows + p * PANEL * out_cols);
+        let width_panels = head.width().div_ceil(PANEL);
+        for_panels(width_panels, |p, wide| {
+            let panels = |w: usize| head.values.panel((p + w).min(width_panels - 1)).as_ptr();
+            let columns = head.width() - p * PANEL;
+            if wide == WIDE {
+                let mut acc = tile::<R, WIDE>(s, [padded, 1], std::array::from_fn(panels), head.keys());
+                scaled(&mut acc, &inverse_sums);
+                store::<R, WIDE>(&acc, out(p), [out_rows, out_cols], columns);
+            } else {
+                let mut acc = tile::<R, 1>(s, [padded, 1], [panels(0)], head.keys());
+                scaled(&mut acc, &inverse_sums);
+                store::<R, 1>(&acc, out(p), [out_rows, out_cols], columns);
+            }
+        });
+    }
+
+    /// `each(p, wide)` for panels p.. p + wide of `panels`, WIDE at a time, the last alone.
+    #[inline(always)]
+    unsafe fn for_panels(panels: usize, mut each: impl FnMut(usize, usize)) {
+        let mut p = 0;
+        while p < panels {
+            let wide = WIDE.min(panels - p);
+            each(p, wide);
+            p += wide;
+        }
+    }
+
+    #[target_feature(enable = "avx512f,fma")]
+    pub(super) unsafe fn shifted_exp(row: &mut [f32]) -> (f32, f32) {
+        softmax_numerators(row)
+    }
+
+    /// exp(x − max x) in place; returns max x and their sum. The tail goes through the body's
+    /// loops under a mask, read as −∞ where it is not (exp 0).
+    #[inline(always)]
+    unsafe fn softmax_numerators(row: &mut [f32]) -> (f32, f32) {
+        let (n, p) = (row.len(), row.as_mut_ptr());
+        let lanes = |i: usize| (((1u32 << (n - i).min(16)) - 1) & 0xffff) as __mmask16;
+        let minus_infinity = _mm512_set1_ps(f32::NEG_INFINITY);
+        let mut max = minus_infinity;
+        for i in (0..n).step_by(16) {
+            max = _mm512_max_ps(_mm512_mask_loadu_ps(minus_infinity, lanes(i), p.add(i)), max);
+        }
+        let max = _mm512_reduce_max_ps(max);
+        let shift = _mm512_set1_ps(max);
+        let mut sum = _mm512_setzero_ps();
+        for i in (0..n).step_by(16) {
+            let x = _mm512_mask_loadu_ps(minus_infinity, lanes(i), p.add(i));
+            let e = exp(_mm512_sub_ps(x, shift));
+            _mm512_mask_storeu_ps(p.add(i), lanes(i), e);
+            sum = _mm512_add_ps(sum, e);
+        }
+        (max, _mm512_reduce_add_ps(sum))
+    }
+
+    /// The AVX2 exp, sixteen lanes at a time.
+    #[inline(always)]
+    unsafe fn exp(x: __m512) -> __m512 {
+        let x = _mm512_max_ps(_mm512_set1_ps(-88.0), x);
+        let k = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(
+            x,
+            _mm512_set1_ps(std::f32::consts::LOG2_E),
+        ));
+        let r = _mm512_fnmadd_ps(k, _mm512_set1_ps(0.693_359_4), x);
+        let r = _mm512_fnmadd_ps(k, _mm512_set1_ps(-2.121_944_4e-4), r);
+        let mut p = _mm512_set1_ps(1.0 / 720.0);
+        for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+        }
+        let biased = _mm512_add_epi32(_mm512_cvtps_epi32(k), _mm512_set1_epi32(127));
+        let scale = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_max_epi32(biased, _mm512_setzero_si512())));
+        _mm512_mul_ps(p, scale)
+    }
+
+    /// Row r of the tile times `by[r]`.
+    #[inline(always)]
+    unsafe fn scaled<const R: usize, const W: usize>(acc: &mut [[__m512; W]; R], by: &[f32; R]) {
+        for (acc, &by) in acc.iter_mut().zip(by) {
+            acc.iter_mut().for_each(|acc| *acc = _mm512_mul_ps(*acc, _mm512_set1_ps(by)));
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    /// Both forms against the definition in f64: rows on and off the 8-lane vectors, empty,
+    type ShiftedExp = fn(&mut [f32]) -> (f32, f32);
+
+    /// Every form of `shifted_exp` this CPU runs, by name.
+    fn exp_kernels() -> Vec<(&'static str, ShiftedExp)> {
+        let mut kernels: Vec<(&'static str, ShiftedExp)> = vec![("portable", shifted_exp_portable)];
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx2") && has!("fma") {
+                kernels.push(("avx2", |row| unsafe { avx2::shifted_exp(row) }));
+            }
+            if has!("avx512f") && has!("fma") {
+                kernels.push(("avx512", |row| unsafe { avx512::shifted_exp(row) }));
+            }
+        }
+        kernels
+    }
+
+    /// Every form against the definition in f64: rows on and off the 8- and 16-lane vectors, empty,
     /// and spread far enough that exp underflows to 0.
     #[test]
     fn shifted_exp_is_exp_minus_the_max() {
-        for (n, spread) in [(0, 1.0), (1, 1.0), (7, 3.0), (8, 1.0), (37, 60.0), (513, 10.0)] {
+        for (n, spread) in [(0, 1.0), (1, 1.0), (7, 3.0), (8, 1.0), (16, 2.0), (37, 60.0), (513, 10.0)] {
             let row: Vec<f32> = (0..n).map(|i| spread * (((i * 7919) % 1009) as f32 / 1009.0 - 0.5)).collect();
             let max = row.iter().copied().fold(f64::NEG_INFINITY, |m, v| m.max(v as f64));
             let want: Vec<f64> = row.iter().map(|&v| (v as f64 - max).exp()).collect();
-            for avx in [true, false] {
+            for (kernel, shifted_exp) in exp_kernels() {
                 let mut got = row.clone();
-                let (got_max, got_sum) = if avx { shifted_exp(&mut got) } else { shifted_exp_portable(&mut got) };
-                assert_eq!(got_max as f64, max, "{n} avx {avx}: the max");
+                let (got_max, got_sum) = shifted_exp(&mut got);
+                assert_eq!(got_max as f64, max, "{n} {kernel}: the max");
                 for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
                     // x − max rounded to f32 is off by up to half an ulp of it, which e^x keeps
                     // as a relative error.
                     let x = row[i] as f64 - max;
                     let tolerance = w * (x.abs() * f32::EPSILON as f64 / 2.0 + 3e-7);
-                    assert!((g as f64 - w).abs() <= tolerance, "{n} avx {avx}: at {i}, {g} against {w}");
+                    assert!((g as f64 - w).abs() <= tolerance, "{n} {kernel}: at {i}, {g} against {w}");
                 }
                 let sum: f64 = want.iter().sum();
-                assert!((got_sum as f64 - sum).abs() <= 1e-6 * sum.max(1.0), "{n} avx {avx}: the sum");
+                assert!((got_sum as f64 - sum).abs() <= 1e-6 * sum.max(1.0), "{n} {kernel}: the sum");
             }
         }
     }
 
-    /// Both kernels against the definition in f64: query groups whole and partial, keys and
+    type Kernel = unsafe fn(&PackedHead, Strided, *mut f32, [usize; 2], &mut Vec<f32>);
+
+    /// Every kernel this CPU runs, by name.
+    fn kernels() -> Vec<(&'static str, Kernel)> {
+        let mut kernels: Vec<(&'static str, Kernel)> = vec![("portable", attend_portable)];
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            fn scratch(head: &PackedHead, scores: &mut Vec<f32>) {
+                scores.resize(GROUP * (head.padded_keys() + head.depth()), 0.0);
+            }
+            if has!("avx2") && has!("fma") {
+                kernels.push(("avx2", |head, q, out, strides, scores| unsafe {
+                    scratch(head, scores);
+                    avx2::attend(head, q, out, strides, scores)
+                }));
+            }
+            if has!("avx512f") && has!("fma") {
+                kernels.push(("avx512", |head, q, out, strides, scores| unsafe {
+                    scratch(head, scores);
+                    avx512::attend(head, q, out, strides, scores)
+                }));
+            }
+        }
+        kernels
+    }
+
+    /// Every kernel against the definition in f64: query groups whole and partial, keys and
     /// widths on and off the 16-column panels and the 8-lane vectors, depths of 1 to 64,
     /// transposed inputs and outputs, and scores spread far enough that exp underflows.
     #[test]
     fn attend_is_softmax_of_scores_times_values() {
         let value = |i: usize, seed: usize| ((i * 7919 + seed * 104_729) % 1009) as f32 / 1009.0 - 0.5;
-        for (queries, keys, depth, width, spread) in
-            [(1, 1, 1, 1, 1.0), (7, 13, 5, 4, 1.0), (12, 16, 32, 32, 3.0), (13, 100, 64, 17, 8.0), (6, 33, 3, 40, 60.0)]
-        {
+        for (queries, keys, depth, width, spread) in [
+            (1, 1, 1, 1, 1.0),
+            (7, 13, 5, 4, 1.0),
+            (12, 16, 32, 32, 3.0),
+            (13, 100, 64, 17, 8.0),
+            (6, 33, 3, 40, 60.0),
+            (5, 50, 8, 64, 2.0),
+        ] {
             // q transposed ([depth, queries] in memory), k and v row-major, out transposed
             // when the width is odd.
             let q: Vec<f32> = (0..queries * depth).map(|i| spread * value(i, 1)).collect();
@@ -313,16 +519,10 @@ mod tests {
             );
             let q_view = Strided { data: &q, strides: [1, queries], shape: [queries, depth] };
             let out_strides = if width % 2 == 1 { [1, queries] } else { [width, 1] };
-            for avx in [true, false] {
+            for (kernel, attend) in kernels() {
                 let mut out = vec![f32::NAN; queries * width];
                 let mut scratch = Vec::new();
-                unsafe {
-                    if avx {
-                        attend(&head, q_view, out.as_mut_ptr(), out_strides, &mut scratch);
-                    } else {
-                        attend_portable(&head, q_view, out.as_mut_ptr(), out_strides, &mut scratch);
-                    }
-                }
+                unsafe { attend(&head, q_view, out.as_mut_ptr(), out_strides, &mut scratch) };
                 for i in 0..queries {
                     let s: Vec<f64> = (0..keys)
                         .map(|n| (0..depth).map(|c| q[c * queries + i] as f64 * k[n * depth + c] as f64).sum())
@@ -334,7 +534,7 @@ mod tests {
                         let got = out[i * out_strides[0] + j * out_strides[1]] as f64;
                         assert!(
                             (got - want).abs() < 2e-6,
-                            "{queries}×{keys}×{depth}→{width} avx {avx}: ({i}, {j}) {got} against {want}"
+                            "{queries}×{keys}×{depth}→{width} {kernel}: ({i}, {j}) {got} against {want}"
                         );
                     }
                 }

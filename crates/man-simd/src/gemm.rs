@@ -1,6 +1,7 @@
 //! c = a·b + bias with b packed in panels of 16 columns, by tiles of six rows by one panel in
 //! registers (12 AVX2 accumulators; two loads of b and six broadcasts of a per step of the
-//! sum). The 1×1 convolutions of the backbones and the attention's two products use it.
+//! sum), or with AVX-512 six rows by two panels. The 1×1 convolutions of the backbones, the
+//! Winograd convolutions' products and the attention's two products use it.
 //!
 //! Why not faer's GEMM: with a channel-major image as b (a 1×1 convolution's pixels), faer
 //! packs the pixels on every call and ran at 15 (16 → 32 channels) to 66 GFLOP/s (128 → 129)
@@ -222,6 +223,10 @@ pub unsafe fn multiply(a: Strided, b: &Panels, bias: Bias, c: *mut f32, c_stride
 pub unsafe fn multiply_parts(a: &[Strided], b: &Panels, bias: Bias, c: *mut f32, c_strides: [usize; 2]) {
     let rows = check_parts(a, b, bias);
     #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        return avx512::multiply(a, rows, b, bias, c, c_strides);
+    }
+    #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         return avx2::multiply(a, rows, b, bias, c, c_strides);
     }
@@ -394,17 +399,192 @@ pub(crate) mod avx2 {
     }
 }
 
+/// The same product with AVX-512, where a panel is one vector: a tile is six rows by two
+/// panels (twelve accumulators again), two loads of b and six broadcasts of a per step of the
+/// sum. On one core of a Xeon (four shapes of the backbones and the GNN), this ran at
+/// 112–144 GFLOP/s against AVX2's 90–102; twelve rows by one panel, as many accumulators but
+/// thirteen loads per twelve multiply-adds, at 109–126.
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod avx512 {
+    use super::{Bias, Panels, Strided, GROUP, PANEL};
+    use std::arch::x86_64::*;
+
+    /// Panels of a tile. (Eight rows by two panels, or four by three, ran slower: the
+    /// compiler then keeps the accumulators in memory.)
+    pub(crate) const WIDE: usize = 2;
+
+    pub(crate) type Tile<const R: usize, const W: usize> = [[__m512; W]; R];
+
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn multiply(
+        a: &[Strided],
+        rows: usize,
+        b: &Panels,
+        bias: Bias,
+        c: *mut f32,
+        c_strides: [usize; 2],
+    ) {
+        // Panels by WIDE, so that they stay in L1 while every group of rows reads them.
+        let mut p = 0;
+        while p < b.panels() {
+            let wide = WIDE.min(b.panels() - p);
+            let mut first = 0;
+            while first < rows {
+                let r = GROUP.min(rows - first);
+                macro_rules! by_rows {
+                    ($w:literal) => {
+                        match r {
+                            6 => group::<6, $w>(a, b, p, first, bias, (c, c_strides)),
+                            5 => group::<5, $w>(a, b, p, first, bias, (c, c_strides)),
+                            4 => group::<4, $w>(a, b, p, first, bias, (c, c_strides)),
+                            3 => group::<3, $w>(a, b, p, first, bias, (c, c_strides)),
+                            2 => group::<2, $w>(a, b, p, first, bias, (c, c_strides)),
+                            _ => group::<1, $w>(a, b, p, first, bias, (c, c_strides)),
+                        }
+                    };
+                }
+                match wide {
+                    2 => by_rows!(2),
+                    _ => by_rows!(1),
+                }
+                first += r;
+            }
+            p += wide;
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn group<const R: usize, const W: usize>(
+        a: &[Strided],
+        b: &Panels,
+        p: usize,
+        first: usize,
+        bias: Bias,
+        (c, c_strides): (*mut f32, [usize; 2]),
+    ) {
+        let mut acc = [[_mm512_setzero_ps(); W]; R];
+        let mut k = 0;
+        for part in a {
+            let rows = part.data.as_ptr().add(first * part.strides[0]);
+            let panels = std::array::from_fn(|w| b.panel(p + w).as_ptr().add(k * PANEL));
+            accumulate::<R, W>(&mut acc, rows, part.strides, panels, part.shape[1]);
+            k += part.shape[1];
+        }
+        let columns = b.columns - p * PANEL;
+        match bias {
+            Bias::None => {}
+            Bias::Rows(_) => {
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    let value = _mm512_set1_ps(bias.at(first + r, 0));
+                    acc.iter_mut().for_each(|acc| *acc = _mm512_add_ps(*acc, value));
+                }
+            }
+            Bias::Columns(_) => {
+                for w in 0..W {
+                    let mut padded = [0.0; PANEL];
+                    for (j, v) in padded[..PANEL.min(columns - w * PANEL)].iter_mut().enumerate() {
+                        *v = bias.at(0, (p + w) * PANEL + j);
+                    }
+                    let values = _mm512_loadu_ps(padded.as_ptr());
+                    acc.iter_mut().for_each(|acc| acc[w] = _mm512_add_ps(acc[w], values));
+                }
+            }
+        }
+        store::<R, W>(&acc, c.add(first * c_strides[0] + p * PANEL * c_strides[1]), c_strides, columns);
+    }
+
+    /// R rows by W panels: Σ_k a[r·a_rows + k·a_cols] · panels[w][k·16 + j].
+    #[inline(always)]
+    pub(crate) unsafe fn tile<const R: usize, const W: usize>(
+        a: *const f32,
+        a_strides: [usize; 2],
+        panels: [*const f32; W],
+        depth: usize,
+    ) -> Tile<R, W> {
+        let mut acc = [[_mm512_setzero_ps(); W]; R];
+        accumulate::<R, W>(&mut acc, a, a_strides, panels, depth);
+        acc
+    }
+
+    /// `tile`'s sum added to `acc`.
+    #[inline(always)]
+    unsafe fn accumulate<const R: usize, const W: usize>(
+        acc: &mut Tile<R, W>,
+        a: *const f32,
+        [a_rows, a_cols]: [usize; 2],
+        panels: [*const f32; W],
+        depth: usize,
+    ) {
+        for k in 0..depth {
+            let b: [__m512; W] = std::array::from_fn(|w| _mm512_loadu_ps(panels[w].add(k * PANEL)));
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let x = _mm512_set1_ps(*a.add(r * a_rows + k * a_cols));
+                for (acc, &b) in acc.iter_mut().zip(&b) {
+                    *acc = _mm512_fmadd_ps(x, b, *acc);
+                }
+            }
+        }
+    }
+
+    /// The tile's first `columns` columns (all of its panels' from 16 · W on) to c (rows
+    /// c_rows apart, columns c_cols apart).
+    #[inline(always)]
+    pub(crate) unsafe fn store<const R: usize, const W: usize>(
+        acc: &Tile<R, W>,
+        c: *mut f32,
+        [c_rows, c_cols]: [usize; 2],
+        columns: usize,
+    ) {
+        for (r, acc) in acc.iter().enumerate() {
+            for (w, &acc) in acc.iter().enumerate() {
+                let (at, columns) = (c.add(r * c_rows + w * PANEL * c_cols), PANEL.min(columns - w * PANEL));
+                if c_cols == 1 {
+                    _mm512_mask_storeu_ps(at, ((1u32 << columns) - 1) as __mmask16, acc);
+                } else {
+                    let mut values = [0.0; PANEL];
+                    _mm512_storeu_ps(values.as_mut_ptr(), acc);
+                    for (j, &value) in values[..columns].iter().enumerate() {
+                        *at.add(j * c_cols) = value;
+                    }
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    /// Both kernels against the definition in f64: rows on and off the groups of six,
+    type Kernel = unsafe fn(&[Strided], &Panels, Bias, *mut f32, [usize; 2]);
+
+    /// Every kernel this CPU runs, by name.
+    fn kernels() -> Vec<(&'static str, Kernel)> {
+        let mut kernels: Vec<(&'static str, Kernel)> = vec![("portable", multiply_portable)];
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx2") && has!("fma") {
+                kernels.push(("avx2", |a, b, bias, c, s| unsafe {
+                    avx2::multiply(a, check_parts(a, b, bias), b, bias, c, s)
+                }));
+            }
+            if has!("avx512f") {
+                kernels.push(("avx512", |a, b, bias, c, s| unsafe {
+                    avx512::multiply(a, check_parts(a, b, bias), b, bias, c, s)
+                }));
+            }
+        }
+        kernels
+    }
+
+    /// Every kernel against the definition in f64: rows on and off the groups of six and twelve,
     /// columns on and off the panels and vectors, each bias, a, b, c transposed, and a whole
     /// and in two parts along the depth.
     #[test]
     fn multiply_is_the_product_plus_the_bias() {
         let value = |i: usize, seed: usize| ((i * 7919 + seed * 104_729) % 1009) as f32 / 1009.0 - 0.5;
-        for (rows, depth, columns) in [(1, 1, 1), (6, 3, 16), (13, 37, 33), (5, 128, 129), (20, 2, 7)] {
+        for (rows, depth, columns) in [(1, 1, 1), (6, 3, 16), (13, 37, 33), (5, 128, 129), (20, 2, 7), (31, 9, 17)] {
             let a: Vec<f32> = (0..rows * depth).map(|i| value(i, 1)).collect();
             let b: Vec<f32> = (0..depth * columns).map(|i| value(i, 2)).collect();
             let row_bias: Vec<f32> = (0..rows).map(|i| value(i, 3)).collect();
@@ -435,16 +615,11 @@ mod tests {
                 ];
                 let forms: &[&[Strided]] = if split > 0 { &[&[a_view], &parts] } else { &[&[a_view]] };
                 for (which, bias) in biases.into_iter().enumerate() {
-                    for (avx, a_parts) in [true, false].into_iter().flat_map(|avx| forms.iter().map(move |f| (avx, *f)))
+                    for ((kernel, multiply), a_parts) in
+                        kernels().into_iter().flat_map(|kernel| forms.iter().map(move |f| (kernel, *f)))
                     {
                         let mut c = vec![f32::NAN; rows * columns];
-                        unsafe {
-                            if avx {
-                                multiply_parts(a_parts, &panels, bias, c.as_mut_ptr(), c_strides);
-                            } else {
-                                multiply_portable(a_parts, &panels, bias, c.as_mut_ptr(), c_strides);
-                            }
-                        }
+                        unsafe { multiply(a_parts, &panels, bias, c.as_mut_ptr(), c_strides) };
                         for i in 0..rows {
                             for j in 0..columns {
                                 let dot: f64 =
@@ -453,7 +628,7 @@ mod tests {
                                 let got = c[i * c_strides[0] + j * c_strides[1]] as f64;
                                 assert!(
                                     (got - want).abs() < 1e-5,
-                                    "{rows}×{depth}×{columns} transposed {transposed} bias {which} avx {avx} parts {}: ({i}, {j})",
+                                    "{rows}×{depth}×{columns} transposed {transposed} bias {which} {kernel} parts {}: ({i}, {j})",
                                     a_parts.len()
                                 );
                             }

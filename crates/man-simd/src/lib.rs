@@ -163,6 +163,11 @@ pub type RowSweep = fn(&[f32], &[f32], &mut [f32], f32) -> f32;
 /// The row kernel for this CPU, chosen once per sweep rather than per row.
 pub fn row_sweep_kernel() -> RowSweep {
     #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has the features the kernel is compiled for.
+        return |row, b, part, mu| unsafe { row_sweep_avx512(row, b, part, mu) };
+    }
+    #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         // SAFETY: the CPU has the features the kernel is compiled for.
         return |row, b, part, mu| unsafe { row_sweep_avx2(row, b, part, mu) };
@@ -217,6 +222,38 @@ unsafe fn row_sweep_avx2(row: &[f32], b: &[f32], part: &mut [f32], mu: f32) -> f
     }
     for j in wide..n {
         part[j] += a * row[j];
+    }
+    a
+}
+
+/// `row_sweep_avx2` with vectors of 16 lanes, the tail under a mask.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn row_sweep_avx512(row: &[f32], b: &[f32], part: &mut [f32], mu: f32) -> f32 {
+    use std::arch::x86_64::*;
+    let n = row.len().min(b.len()).min(part.len());
+    let (r, bp, p) = (row.as_ptr(), b.as_ptr(), part.as_mut_ptr());
+    let lanes = |i: usize| (((1u32 << (n - i).min(16)) - 1) & 0xffff) as __mmask16;
+    // Four accumulators of sixteen lanes hide the FMA latency.
+    let mut sums = [_mm512_setzero_ps(); 4];
+    let wide = n / 64 * 64;
+    for i in (0..wide).step_by(64) {
+        for (lane, sum) in sums.iter_mut().enumerate() {
+            let at = i + 16 * lane;
+            *sum = _mm512_fmadd_ps(_mm512_loadu_ps(r.add(at)), _mm512_loadu_ps(bp.add(at)), *sum);
+        }
+    }
+    for i in (wide..n).step_by(16) {
+        let (x, y) = (_mm512_maskz_loadu_ps(lanes(i), r.add(i)), _mm512_maskz_loadu_ps(lanes(i), bp.add(i)));
+        sums[0] = _mm512_fmadd_ps(x, y, sums[0]);
+    }
+    let dot = _mm512_reduce_add_ps(_mm512_add_ps(_mm512_add_ps(sums[0], sums[1]), _mm512_add_ps(sums[2], sums[3])));
+    let a = mu * dot.recip();
+    let scale = _mm512_set1_ps(a);
+    for i in (0..n).step_by(16) {
+        let x = _mm512_maskz_loadu_ps(lanes(i), r.add(i));
+        let sum = _mm512_fmadd_ps(scale, x, _mm512_maskz_loadu_ps(lanes(i), p.add(i)));
+        _mm512_mask_storeu_ps(p.add(i), lanes(i), sum);
     }
     a
 }
@@ -293,6 +330,10 @@ pub unsafe fn conv_row(filters: &PackedFilters, window: Window, out: *mut f32, o
     }
     let last = (filters.c_in - 1) * window.channel_stride + (kh - 1) * window.row_stride + out_w + kw - 1;
     assert!(window.data.len() >= last, "the window holds every row and column the output reads");
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        return conv_row_avx512(filters, window, out, out_stride, out_w);
+    }
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         return conv_row_avx2(filters, window, out, out_stride, out_w);
@@ -414,41 +455,144 @@ unsafe fn conv_row_avx2(filters: &PackedFilters, window: Window, out: *mut f32, 
     }
 }
 
+/// `conv_row` on AVX-512: as on AVX2, with vectors of 16 columns and the last columns under
+/// a mask.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn conv_row_avx512(filters: &PackedFilters, window: Window, out: *mut f32, out_stride: usize, out_w: usize) {
+    use std::arch::x86_64::*;
+    /// One block of `V` vectors of 16 columns from column x for the output channels of
+    /// `group`, the last vector's columns only where `mask` is set.
+    #[inline(always)]
+    unsafe fn block<const V: usize>(
+        filters: &PackedFilters,
+        window: Window,
+        (group, x): (usize, usize),
+        (out, out_stride): (*mut f32, usize),
+        mask: __mmask16,
+    ) {
+        let [kh, kw] = filters.kernel;
+        let taps = filters.c_in * kh * kw;
+        let mut tap = filters.taps.as_ptr().add(group * taps * CONV_CHANNELS);
+        let input = window.data.as_ptr();
+        let lanes = |v: usize| if v == V - 1 { mask } else { !0 };
+        let mut acc: [[__m512; V]; CONV_CHANNELS] =
+            std::array::from_fn(|lane| [_mm512_set1_ps(filters.bias[group * CONV_CHANNELS + lane]); V]);
+        for c in 0..filters.c_in {
+            for dy in 0..kh {
+                let row = input.add(c * window.channel_stride + dy * window.row_stride + x);
+                for dx in 0..kw {
+                    let values: [__m512; V] =
+                        std::array::from_fn(|v| _mm512_maskz_loadu_ps(lanes(v), row.add(dx + 16 * v)));
+                    for (lane, acc) in acc.iter_mut().enumerate() {
+                        let w = _mm512_set1_ps(*tap.add(lane));
+                        for v in 0..V {
+                            acc[v] = _mm512_fmadd_ps(w, values[v], acc[v]);
+                        }
+                    }
+                    tap = tap.add(CONV_CHANNELS);
+                }
+            }
+        }
+        for (lane, acc) in acc.iter().enumerate() {
+            let o = group * CONV_CHANNELS + lane;
+            if o < filters.c_out {
+                for (v, &sum) in acc.iter().enumerate() {
+                    // max(sum, 0) gives 0 for NaN, as f32::max in the portable form.
+                    let sum = if filters.rectified { _mm512_max_ps(sum, _mm512_setzero_ps()) } else { sum };
+                    _mm512_mask_storeu_ps(out.add(o * out_stride + x + 16 * v), lanes(v), sum);
+                }
+            }
+        }
+    }
+    let rest = out_w % 16;
+    let rest_mask = ((1u32 << rest) - 1) as __mmask16;
+    for group in 0..filters.c_out.div_ceil(CONV_CHANNELS) {
+        let mut x = 0;
+        while x + 32 <= out_w {
+            block::<2>(filters, window, (group, x), (out, out_stride), !0);
+            x += 32;
+        }
+        if x + 16 <= out_w {
+            block::<1>(filters, window, (group, x), (out, out_stride), !0);
+            x += 16;
+        }
+        if rest > 0 {
+            block::<1>(filters, window, (group, x), (out, out_stride), rest_mask);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    /// Both row kernels against the definition in f64, at lengths on and off the vector
-    /// widths (8, 32) and shorter than one vector.
+    /// Every row kernel this CPU runs, by name.
+    fn sweep_kernels() -> Vec<(&'static str, RowSweep)> {
+        let mut kernels: Vec<(&'static str, RowSweep)> = vec![("portable", row_sweep_portable)];
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx2") && has!("fma") {
+                kernels.push(("avx2", |row, b, part, mu| unsafe { row_sweep_avx2(row, b, part, mu) }));
+            }
+            if has!("avx512f") {
+                kernels.push(("avx512", |row, b, part, mu| unsafe { row_sweep_avx512(row, b, part, mu) }));
+            }
+        }
+        kernels
+    }
+
+    /// Every row kernel against the definition in f64, at lengths on and off the vector
+    /// widths (8, 16, 32, 64) and shorter than one vector.
     #[test]
     fn row_sweep_is_a_dot_product_then_an_axpy() {
-        for n in [1, 7, 8, 31, 32, 33, 2049] {
+        for n in [1, 7, 8, 15, 16, 31, 32, 33, 64, 79, 2049] {
             let value = |i: usize, seed: usize| ((i * 7919 + seed * 104_729) % 1009) as f32 / 1009.0 + 0.1;
             let row: Vec<f32> = (0..n).map(|i| value(i, 1)).collect();
             let b: Vec<f32> = (0..n).map(|i| value(i, 2)).collect();
             let start: Vec<f32> = (0..n).map(|i| value(i, 3)).collect();
             let dot: f64 = row.iter().zip(&b).map(|(&x, &y)| x as f64 * y as f64).sum();
             let want_a = 0.7 / dot;
-            for kernel in [row_sweep_kernel(), row_sweep_portable] {
+            for (name, kernel) in sweep_kernels() {
                 let mut part = start.clone();
                 let a = kernel(&row, &b, &mut part, 0.7) as f64;
-                assert!((a - want_a).abs() <= 1e-6 * want_a, "n {n}: a {a} against {want_a}");
+                assert!((a - want_a).abs() <= 1e-6 * want_a, "n {n} {name}: a {a} against {want_a}");
                 for j in 0..n {
                     let want = start[j] as f64 + want_a * row[j] as f64;
-                    assert!((part[j] as f64 - want).abs() <= 1e-6 * want, "n {n}: part[{j}]");
+                    assert!((part[j] as f64 - want).abs() <= 1e-6 * want, "n {n} {name}: part[{j}]");
                 }
             }
         }
     }
 
-    /// Both row kernels against the convolution's definition in f64, plain and rectified:
+    type ConvRow = unsafe fn(&PackedFilters, Window, *mut f32, usize, usize);
+
+    /// Every row kernel this CPU runs, by name.
+    fn conv_kernels() -> Vec<(&'static str, ConvRow)> {
+        let mut kernels: Vec<(&'static str, ConvRow)> = vec![("portable", conv_row_portable)];
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx2") && has!("fma") {
+                kernels.push(("avx2", |f, w, out, stride, out_w| unsafe { conv_row_avx2(f, w, out, stride, out_w) }));
+            }
+            if has!("avx512f") {
+                kernels
+                    .push(("avx512", |f, w, out, stride, out_w| unsafe { conv_row_avx512(f, w, out, stride, out_w) }));
+            }
+        }
+        kernels
+    }
+
+    /// Every row kernel against the convolution's definition in f64, plain and rectified:
     /// output channels on and off the group of four, a non-square kernel, rows on and off the
-    /// 8- and 24-column blocks, and a window whose strides exceed its rows.
+    /// 8-, 16- and 32-column blocks, and a window whose strides exceed its rows.
     #[test]
     fn conv_row_is_the_convolution() {
         let value = |i: usize, seed: usize| ((i * 7919 + seed * 104_729) % 1009) as f32 / 504.5 - 1.0;
         for (c_out, c_in, kernel) in [(5, 3, [3, 3]), (1, 2, [3, 2]), (8, 4, [1, 1]), (16, 16, [3, 3])] {
-            for out_w in [1, 7, 8, 23, 24, 25, 57] {
+            for out_w in [1, 7, 8, 16, 23, 24, 25, 32, 47, 57] {
                 let [kh, kw] = kernel;
                 let (row_stride, channel_stride) = (out_w + kw + 3, (out_w + kw + 3) * (kh + 1));
                 let data: Vec<f32> = (0..c_in * channel_stride).map(|i| value(i, 1)).collect();
@@ -456,16 +600,12 @@ mod tests {
                 let bias: Vec<f32> = (0..c_out).map(|i| value(i, 3)).collect();
                 let window = Window { data: &data, channel_stride, row_stride };
                 let out_stride = out_w + 2;
-                for (avx, rectified) in [(true, false), (false, false), (true, true), (false, true)] {
+                for ((kernel_name, conv_row), rectified) in
+                    conv_kernels().into_iter().flat_map(|k| [false, true].map(move |r| (k, r)))
+                {
                     let packed = PackedFilters::new(&filters, &bias, c_out, c_in, kernel).rectified(rectified);
                     let mut out = vec![f32::NAN; c_out * out_stride];
-                    unsafe {
-                        if avx {
-                            conv_row(&packed, window, out.as_mut_ptr(), out_stride, out_w);
-                        } else {
-                            conv_row_portable(&packed, window, out.as_mut_ptr(), out_stride, out_w);
-                        }
-                    }
+                    unsafe { conv_row(&packed, window, out.as_mut_ptr(), out_stride, out_w) };
                     for o in 0..c_out {
                         for x in 0..out_w {
                             let mut want = bias[o] as f64;
@@ -483,7 +623,7 @@ mod tests {
                             let got = out[o * out_stride + x] as f64;
                             assert!(
                                 (got - want).abs() <= 1e-4,
-                                "{c_out}x{c_in} {kernel:?} w {out_w} ({o}, {x}): {got} against {want}"
+                                "{c_out}x{c_in} {kernel:?} w {out_w} {kernel_name} ({o}, {x}): {got} against {want}"
                             );
                         }
                         assert!(out[o * out_stride + out_w].is_nan(), "nothing written past the row");
