@@ -230,7 +230,7 @@ enum Command {
         /// Print JSON instead of the table.
         #[arg(long)]
         json: bool,
-        /// Instead of timing, profile one tract run of each preset's multi-arm matcher graph
+        /// Instead of timing, profile one tract run (after a first, untimed one) of each preset's multi-arm matcher graph
         /// (per keypoint count), backbone graph and full graph (per image size, 1024
         /// keypoints), and of each ALIKE variant's backbone and descriptors graph (1024
         /// keypoints): node times by spec component, by operator, and the slowest nodes.

@@ -174,11 +174,15 @@ impl TractEngine {
         self.outputs.iter().zip(outputs).map(|((name, is_i64), t)| Ok((name.clone(), output(&t, *is_i64)?))).collect()
     }
 
-    /// Runs the graph once, timing every node.
+    /// Runs the graph twice and times every node of the second run. The first pays for the
+    /// plan and for the first touch of every buffer (the dense maps' tens of megabytes of
+    /// page faults), which the timed runs of `man bench` reuse; a profile of it put those
+    /// costs on whichever ops allocate.
     pub fn profile(&self, inputs: Vec<Input>) -> Result<Vec<NodeTime>> {
         let inputs = self.bind(inputs)?;
         let plan = self.plan(&inputs)?;
         let values = input_values(inputs)?;
+        self.pool.install(|| plan.run(values.clone())).map_err(tract_err("running the graph"))?;
         let mut state = plan.spawn().map_err(tract_err("starting a run"))?;
         let mut times = Vec::new();
         self.pool

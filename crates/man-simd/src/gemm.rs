@@ -89,14 +89,26 @@ impl Panels {
         let panels = columns.div_ceil(PANEL);
         self.data.clear();
         self.data.resize(panels * depth * PANEL, 0.0);
-        for p in 0..panels {
-            let mut panel = &mut self.data[p * depth * PANEL..][..depth * PANEL];
-            let lanes = p * PANEL..columns.min((p + 1) * PANEL);
-            for b in parts {
-                let (part, rest) = std::mem::take(&mut panel).split_at_mut(b.shape[0] * PANEL);
-                pack_panel(part, b, lanes.clone());
-                panel = rest;
+        let mut first = 0;
+        for b in parts {
+            if b.strides[1] == 1 {
+                // Row by row, each row's columns to their panels: the rows are read in order.
+                // Panel by panel down the rows would read one line of every row in turn, as
+                // many streams as rows, more than the prefetchers follow (1×1 convolutions
+                // of 128 channels packed at 2.6 GB/s).
+                for r in 0..b.shape[0] {
+                    let row = &b.data[r * b.strides[0]..][..columns];
+                    for (p, lanes) in row.chunks(PANEL).enumerate() {
+                        self.data[(p * depth + first + r) * PANEL..][..lanes.len()].copy_from_slice(lanes);
+                    }
+                }
+            } else {
+                for p in 0..panels {
+                    let part = &mut self.data[(p * depth + first) * PANEL..][..b.shape[0] * PANEL];
+                    pack_panel(part, b, p * PANEL..columns.min((p + 1) * PANEL));
+                }
             }
+            first += b.shape[0];
         }
         (self.depth, self.columns) = (depth, columns);
     }

@@ -134,6 +134,9 @@ pub unsafe fn winograd_tiles(
         panels.reshape(filters.c_in, n);
     }
     for c in 0..filters.c_in {
+        if c + INPUT_PREFETCH < filters.c_in {
+            prefetch_input(image, c + INPUT_PREFETCH, tile_row, tiles.clone());
+        }
         transform_input(image, c, tile_row, tiles.clone(), scratch);
     }
     scratch.products.resize(POSITIONS * filters.c_out * n, 0.0);
@@ -144,6 +147,32 @@ pub unsafe fn winograd_tiles(
     }
     for o in 0..filters.c_out {
         transform_output(filters, o, tile_row, tiles.clone(), scratch, output);
+    }
+}
+
+/// Channels ahead whose rows of the run `winograd_tiles` asks the CPU to bring into cache.
+/// A run reads a few hundred bytes of each of four rows of every channel, a megabyte apart at
+/// full resolution: streams too short for the prefetchers to follow. Asked for two channels
+/// ahead, the input transforms of a 64-channel 640×480 image took 53 ms against 66 on one
+/// core (Xeon; four or eight ahead were no better).
+const INPUT_PREFETCH: usize = 2;
+
+/// Asks the CPU to bring channel c's rows of the run into cache.
+fn prefetch_input(image: PaddedImage, c: usize, tile_row: usize, tiles: std::ops::Range<usize>) {
+    let channel = &image.data[c * image.h * image.w..][..image.h * image.w];
+    let first = (2 * tiles.start).saturating_sub(image.left).min(image.w);
+    let last = (2 * tiles.end + 2).saturating_sub(image.left).min(image.w);
+    for r in 0..4 {
+        let Some(y) = (2 * tile_row + r).checked_sub(image.top).filter(|&y| y < image.h) else { continue };
+        let row = &channel[y * image.w..][first..last];
+        #[cfg(target_arch = "x86_64")]
+        for line in row.chunks(16) {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            // SAFETY: a prefetch reads nothing and the address lies inside the row.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(line.as_ptr().cast()) };
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = row;
     }
 }
 
