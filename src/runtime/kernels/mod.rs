@@ -16,7 +16,8 @@
 //!   Sinkhorn's z + v).
 //! - `normalize::L2Normalize`: x / max(‖x‖₂, ε) over an axis that is not the last, of x or
 //!   of a slice of it (ALIKE's dense map), in one read and one write.
-//! - `argmax::ColumnArgMax`: ArgMax over an axis that is not the last, rows read in order.
+//! - `argmax::ColumnArgMax`: ArgMax over an axis that is not the last, rows read in order;
+//!   `argmax::RowArgMax` over the last, rows split over the pool.
 //! - `conv::Conv2d`: the backbones' k×k convolutions, computed directly (four output channels
 //!   at a time in registers) or, the wider 3×3 ones, by Winograd's F(2×2, 3×3), with the ReLU
 //!   after them; `conv::Conv2dPair` two direct ones one after the other, the first's output
@@ -70,7 +71,7 @@ use tract_onnx::tract_core::ops::math::Max;
 use tract_onnx::tract_core::ops::nn::resize::Resize;
 use tract_onnx::tract_core::ops::nn::{Reduce, Softmax};
 
-pub use argmax::ColumnArgMax;
+pub use argmax::{ColumnArgMax, RowArgMax};
 pub use attention::Attention;
 pub use broadcast::RowBroadcast;
 pub use conv::{Conv2d, Conv2dPair};
@@ -108,7 +109,7 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
         .with_rule_for::<L2Normalize>("normalized-pointwise", pointwise::normalized_rule)
         .with_rule_for::<Conv>("faer-conv", conv::rule)
         .with_rule_for::<MaxPool>("max-pool", pool::rule)
-        .with_rule_for::<Reduce>("column-argmax", argmax::rule)
+        .with_rule_for::<Reduce>("argmax", argmax::rule)
         .with_rule_for::<Gather>("gather-pixels", gather::rule)
         .with_rule_for::<Resize>("resize-2d", resize::rule)
         .with_rule_for::<Slice>("cropped-resize", resize::crop_rule)
