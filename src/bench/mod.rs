@@ -82,6 +82,8 @@ pub struct Ratio {
 #[derive(Clone, Debug, Serialize)]
 pub struct BenchReport {
     pub threads: usize,
+    /// The vector instructions of our kernels (`man_simd::level`: the CPU's, or `MAN_SIMD`'s).
+    pub simd: String,
     pub sgemm_gflops_per_s: f64,
     pub rows: Vec<Row>,
     pub ratios: Vec<Ratio>,
@@ -119,6 +121,11 @@ fn time(repeats: usize, mut run: impl FnMut() -> Result<()>) -> Result<Timing> {
         samples.push(start.elapsed().as_secs_f64() * 1e3);
     }
     Ok(Timing::of_samples(&samples))
+}
+
+/// The vector instructions our kernels use here, as the reports name them.
+pub fn simd_level() -> String {
+    format!("{:?}", man_simd::level()).to_lowercase()
 }
 
 /// faer's f32 matmul rate on 1024³ with `threads` threads, in GFLOP/s.
@@ -298,7 +305,7 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
     }
     rows.extend(backbones(options, &mut rng, progress)?);
     let ratios = ratios(&rows, options, sgemm);
-    Ok(BenchReport { threads: options.threads, sgemm_gflops_per_s: sgemm, rows, ratios })
+    Ok(BenchReport { threads: options.threads, simd: simd_level(), sgemm_gflops_per_s: sgemm, rows, ratios })
 }
 
 /// Random weights of ALIKE variant `name`'s published shapes (with a `tiny` matcher).
@@ -691,8 +698,9 @@ pub fn profile_table(profiles: &[Profile]) -> String {
 /// The report as a table.
 pub fn table(report: &BenchReport) -> String {
     let mut s = format!(
-        "threads {}, faer sgemm 1024³: {:.1} GFLOP/s (rt tract+faer: tract with our faer kernels; ort-ext: onnxruntime at EXTENDED, not ALL)\n\n{:<8} {:<22} {:<6} {:<11} {:>5} {:<10} {:>6} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8} {:>8}\n",
+        "threads {}, our kernels' SIMD {}, faer sgemm 1024³: {:.1} GFLOP/s (rt tract+faer: tract with our faer kernels; ort-ext: onnxruntime at EXTENDED, not ALL)\n\n{:<8} {:<22} {:<6} {:<11} {:>5} {:<10} {:>6} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8} {:>8}\n",
         report.threads,
+        report.simd,
         report.sgemm_gflops_per_s,
         "graph",
         "preset",

@@ -65,6 +65,8 @@ pub struct StageRow {
 #[derive(Clone, Debug, Serialize)]
 pub struct PipelineReport {
     pub threads: usize,
+    /// As `BenchReport::simd`.
+    pub simd: String,
     pub keypoints: usize,
     pub rows: Vec<StageRow>,
     pub ratios: Vec<super::Ratio>,
@@ -167,7 +169,13 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
         }
     }
     let ratios = ratios(&rows);
-    Ok(PipelineReport { threads: options.threads, keypoints: options.keypoints, rows, ratios })
+    Ok(PipelineReport {
+        threads: options.threads,
+        simd: super::simd_level(),
+        keypoints: options.keypoints,
+        rows,
+        ratios,
+    })
 }
 
 /// The stages timed in rounds, in the order of the table (the first run of the match stage
@@ -280,8 +288,8 @@ fn ratios(rows: &[StageRow]) -> Vec<super::Ratio> {
 /// The report as a table.
 pub fn table(report: &PipelineReport) -> String {
     let mut s = format!(
-        "the main job, {} keypoints per image, {} threads\n\n{:<10} {:<11} {:<48} {:>10} {:>10} {:>10} {:>10}\n",
-        report.keypoints, report.threads, "image", "rt", "stage", "first ms", "median ms", "min ms", "max ms"
+        "the main job, {} keypoints per image, {} threads, our kernels' SIMD {}\n\n{:<10} {:<11} {:<48} {:>10} {:>10} {:>10} {:>10}\n",
+        report.keypoints, report.threads, report.simd, "image", "rt", "stage", "first ms", "median ms", "min ms", "max ms"
     );
     for r in &report.rows {
         s.push_str(&format!(

@@ -54,11 +54,11 @@ pub unsafe fn attend(head: &PackedHead, q: Strided, out: *mut f32, out_strides: 
     q.check("q");
     scores.resize(GROUP * (head.padded_keys() + head.depth()), 0.0);
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("fma") {
+    if crate::level() >= crate::Level::Avx512 {
         return avx512::attend(head, q, out, out_strides, scores);
     }
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+    if crate::level() >= crate::Level::Avx2 {
         return avx2::attend(head, q, out, out_strides, scores);
     }
     attend_portable(head, q, out, out_strides, scores);
@@ -103,12 +103,12 @@ pub unsafe fn attend_portable(
 /// start). With no values, (−∞, 0).
 pub fn shifted_exp(row: &mut [f32]) -> (f32, f32) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("fma") {
+    if crate::level() >= crate::Level::Avx512 {
         // SAFETY: the CPU has the features.
         return unsafe { avx512::shifted_exp(row) };
     }
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+    if crate::level() >= crate::Level::Avx2 {
         // SAFETY: the CPU has the features.
         return unsafe { avx2::shifted_exp(row) };
     }

@@ -235,11 +235,11 @@ pub unsafe fn multiply(a: Strided, b: &Panels, bias: Bias, c: *mut f32, c_stride
 pub unsafe fn multiply_parts(a: &[Strided], b: &Panels, bias: Bias, c: *mut f32, c_strides: [usize; 2]) {
     let rows = check_parts(a, b, bias);
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
+    if crate::level() >= crate::Level::Avx512 {
         return avx512::multiply(a, rows, b, bias, c, c_strides);
     }
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+    if crate::level() >= crate::Level::Avx2 {
         return avx2::multiply(a, rows, b, bias, c, c_strides);
     }
     multiply_portable(a, b, bias, c, c_strides);

@@ -12,6 +12,42 @@ pub use attention::{attend, attend_portable, shifted_exp, shifted_exp_portable, 
 pub use gemm::{multiply, multiply_parts, multiply_portable, Bias, Panels, Strided};
 pub use winograd::{winograd_tiles, Output, PaddedImage, WinogradFilters, WinogradScratch};
 
+/// The widest vector instructions the kernels use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Level {
+    Portable,
+    /// AVX2 and FMA.
+    Avx2,
+    /// AVX-512F, with AVX2 and FMA.
+    Avx512,
+}
+
+/// The CPU's level, or a lower one if the environment variable `MAN_SIMD` names it
+/// (`avx2` or `portable`): to compare the forms in one build, or to get on this CPU the
+/// numbers of one without AVX-512 (their sums are in another order). Read once per process.
+pub fn level() -> Level {
+    static LEVEL: std::sync::OnceLock<Level> = std::sync::OnceLock::new();
+    *LEVEL.get_or_init(|| {
+        let cpu = cpu_level();
+        match std::env::var("MAN_SIMD").as_deref() {
+            Ok("portable") => Level::Portable,
+            Ok("avx2") => cpu.min(Level::Avx2),
+            _ => cpu,
+        }
+    })
+}
+
+fn cpu_level() -> Level {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        if has!("avx2") && has!("fma") {
+            return if has!("avx512f") { Level::Avx512 } else { Level::Avx2 };
+        }
+    }
+    Level::Portable
+}
+
 /// out = x + y, element by element (over the shortest of the three).
 pub fn add(out: &mut [f32], x: &[f32], y: &[f32]) {
     for ((o, a), b) in out.iter_mut().zip(x).zip(y) {
@@ -93,7 +129,7 @@ pub fn max_pool_row(out: &mut [f32], row: &[f32], k: usize) {
     // The backbones' windows, with their sizes known to the compiler so that it vectorises
     // the folds (and with AVX2 where the CPU has it).
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
+    if crate::level() >= crate::Level::Avx2 {
         // SAFETY: the CPU has the feature the function is compiled for.
         return unsafe { max_pool_row_avx2(out, row, k) };
     }
@@ -160,7 +196,7 @@ pub fn argmax_update(row: &[f32], best: &mut [f32], argmax: &mut [i64], index: i
 /// NaN never wins, and a row with nothing above f32::MIN gives 0).
 pub fn row_argmax(row: &[f32]) -> usize {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
+    if crate::level() >= crate::Level::Avx2 {
         // SAFETY: the CPU has the feature the function is compiled for.
         return unsafe { row_argmax_avx2(row) };
     }
@@ -200,12 +236,12 @@ pub type RowSweep = fn(&[f32], &[f32], &mut [f32], f32) -> f32;
 /// The row kernel for this CPU, chosen once per sweep rather than per row.
 pub fn row_sweep_kernel() -> RowSweep {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
+    if crate::level() >= crate::Level::Avx512 {
         // SAFETY: the CPU has the features the kernel is compiled for.
         return |row, b, part, mu| unsafe { row_sweep_avx512(row, b, part, mu) };
     }
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+    if crate::level() >= crate::Level::Avx2 {
         // SAFETY: the CPU has the features the kernel is compiled for.
         return |row, b, part, mu| unsafe { row_sweep_avx2(row, b, part, mu) };
     }
@@ -368,11 +404,11 @@ pub unsafe fn conv_row(filters: &PackedFilters, window: Window, out: *mut f32, o
     let last = (filters.c_in - 1) * window.channel_stride + (kh - 1) * window.row_stride + out_w + kw - 1;
     assert!(window.data.len() >= last, "the window holds every row and column the output reads");
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
+    if crate::level() >= crate::Level::Avx512 {
         return conv_row_avx512(filters, window, out, out_stride, out_w);
     }
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+    if crate::level() >= crate::Level::Avx2 {
         return conv_row_avx2(filters, window, out, out_stride, out_w);
     }
     conv_row_portable(filters, window, out, out_stride, out_w);

@@ -209,7 +209,7 @@ fn transform_input(
     let outputs: [PanelRow; POSITIONS] = std::array::from_fn(|p| inputs[p].row_mut(c));
     let mut done = 0;
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
+    if crate::level() >= crate::Level::Avx2 {
         done = n / 8 * 8;
         // SAFETY: the CPU has AVX2; the rows hold 2n + 2 columns and the panels n.
         unsafe { transform_input_avx2(rows, done, &outputs) };
@@ -277,7 +277,7 @@ unsafe fn transform_output(
         .map(|y| (y < output.out_h).then(|| output.out.add(o * output.plane + y * output.out_w)));
     let mut done = 0;
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+    if crate::level() >= crate::Level::Avx2 {
         // Runs of 8 tiles whose 16 output columns are all inside.
         let whole = (output.out_w / 2).saturating_sub(tiles.start).min(n) / 8 * 8;
         transform_output_avx2(&products, (bias, rectified), rows, 2 * tiles.start, whole);
