@@ -127,6 +127,47 @@ pub fn shifted_exp_portable(row: &mut [f32]) -> (f32, f32) {
     (max, sum)
 }
 
+/// `$group::<R>(head, q, first, (out, out_strides), scores)` for the queries of q by groups
+/// of GROUP, R the group's queries.
+#[cfg(target_arch = "x86_64")]
+macro_rules! by_groups {
+    ($group:ident, $head:expr, $q:expr, $out:expr, $out_strides:expr, $scores:expr) => {{
+        let mut first = 0;
+        while first < $q.shape[0] {
+            let rows = GROUP.min($q.shape[0] - first);
+            match rows {
+                6 => $group::<6>($head, $q, first, ($out, $out_strides), $scores),
+                5 => $group::<5>($head, $q, first, ($out, $out_strides), $scores),
+                4 => $group::<4>($head, $q, first, ($out, $out_strides), $scores),
+                3 => $group::<3>($head, $q, first, ($out, $out_strides), $scores),
+                2 => $group::<2>($head, $q, first, ($out, $out_strides), $scores),
+                _ => $group::<1>($head, $q, first, ($out, $out_strides), $scores),
+            }
+            first += rows;
+        }
+    }};
+}
+
+/// A group's scratch: its scores ([R][padded keys]), then its queries `first..first + R`
+/// side by side ([depth][R]), copied there: the graph's q has a query's depth strided by a
+/// whole tensor row, and tens of those lines share one L1 set.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn group_scratch<'s, const R: usize>(
+    head: &PackedHead,
+    q: Strided,
+    first: usize,
+    scores: &'s mut [f32],
+) -> (&'s mut [f32], &'s mut [f32]) {
+    let (scores, group) = scores.split_at_mut(GROUP * head.padded_keys());
+    for c in 0..head.depth() {
+        for r in 0..R {
+            group[c * R + r] = q.at(first + r, c);
+        }
+    }
+    (scores, group)
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::{PackedHead, Strided, GROUP, PANEL};
@@ -141,19 +182,7 @@ mod avx2 {
         out_strides: [usize; 2],
         scores: &mut [f32],
     ) {
-        let mut first = 0;
-        while first < q.shape[0] {
-            let rows = GROUP.min(q.shape[0] - first);
-            match rows {
-                6 => group::<6>(head, q, first, (out, out_strides), scores),
-                5 => group::<5>(head, q, first, (out, out_strides), scores),
-                4 => group::<4>(head, q, first, (out, out_strides), scores),
-                3 => group::<3>(head, q, first, (out, out_strides), scores),
-                2 => group::<2>(head, q, first, (out, out_strides), scores),
-                _ => group::<1>(head, q, first, (out, out_strides), scores),
-            }
-            first += rows;
-        }
+        by_groups!(group, head, q, out, out_strides, scores);
     }
 
     /// Queries `first..first + R`: their scores, the softmax, their output rows.
@@ -166,16 +195,8 @@ mod avx2 {
         scores: &mut [f32],
     ) {
         let padded = head.padded_keys();
-        // The group's queries side by side ([depth][R]) after its scores: the graph's q has a
-        // query's depth strided by a whole tensor row, and tens of those lines share one L1
-        // set.
-        let (scores, group) = scores.split_at_mut(GROUP * padded);
+        let (scores, group) = super::group_scratch::<R>(head, q, first, scores);
         let s = scores.as_mut_ptr();
-        for c in 0..head.depth() {
-            for r in 0..R {
-                group[c * R + r] = q.at(first + r, c);
-            }
-        }
         for p in 0..padded / PANEL {
             let acc = tile::<R>(group.as_ptr(), [1, R], head.keys_t.panel(p).as_ptr(), head.depth());
             store::<R>(&acc, s.add(p * PANEL), [padded, 1], PANEL);
@@ -288,19 +309,7 @@ mod avx512 {
         out_strides: [usize; 2],
         scores: &mut [f32],
     ) {
-        let mut first = 0;
-        while first < q.shape[0] {
-            let rows = GROUP.min(q.shape[0] - first);
-            match rows {
-                6 => group::<6>(head, q, first, (out, out_strides), scores),
-                5 => group::<5>(head, q, first, (out, out_strides), scores),
-                4 => group::<4>(head, q, first, (out, out_strides), scores),
-                3 => group::<3>(head, q, first, (out, out_strides), scores),
-                2 => group::<2>(head, q, first, (out, out_strides), scores),
-                _ => group::<1>(head, q, first, (out, out_strides), scores),
-            }
-            first += rows;
-        }
+        by_groups!(group, head, q, out, out_strides, scores);
     }
 
     /// Queries `first..first + R`, as in the AVX2 group.
@@ -313,13 +322,8 @@ mod avx512 {
         scores: &mut [f32],
     ) {
         let padded = head.padded_keys();
-        let (scores, group) = scores.split_at_mut(GROUP * padded);
+        let (scores, group) = super::group_scratch::<R>(head, q, first, scores);
         let s = scores.as_mut_ptr();
-        for c in 0..head.depth() {
-            for r in 0..R {
-                group[c * R + r] = q.at(first + r, c);
-            }
-        }
         for_panels(padded / PANEL, |p, wide| {
             let panels = |w: usize| head.keys_t.panel((p + w).min(padded / PANEL - 1)).as_ptr();
             if wide == WIDE {
