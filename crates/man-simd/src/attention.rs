@@ -127,6 +127,15 @@ pub fn shifted_exp_portable(row: &mut [f32]) -> (f32, f32) {
     (max, sum)
 }
 
+/// ln 2 in two parts for the exp's reduction x − k·ln 2, the first exact in k's few bits.
+#[cfg(target_arch = "x86_64")]
+const LN_2_HIGH: f32 = 0.693_359_4;
+#[cfg(target_arch = "x86_64")]
+const LN_2_LOW: f32 = -2.121_944_4e-4;
+/// eʳ's Taylor coefficients to r⁶, highest first (for Horner's rule).
+#[cfg(target_arch = "x86_64")]
+const TAYLOR: [f32; 7] = [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0];
+
 /// `$group::<R>(head, q, first, (out, out_strides), scores)` for the queries of q by groups
 /// of GROUP, R the group's queries.
 #[cfg(target_arch = "x86_64")]
@@ -280,10 +289,10 @@ mod avx2 {
             x,
             _mm256_set1_ps(std::f32::consts::LOG2_E),
         ));
-        let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(0.693_359_4), x);
-        let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(-2.121_944_4e-4), r);
-        let mut p = _mm256_set1_ps(1.0 / 720.0);
-        for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(super::LN_2_HIGH), x);
+        let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(super::LN_2_LOW), r);
+        let mut p = _mm256_set1_ps(super::TAYLOR[0]);
+        for c in super::TAYLOR[1..].iter().copied() {
             p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
         }
         let biased = _mm256_add_epi32(_mm256_cvtps_epi32(k), _mm256_set1_epi32(127));
@@ -325,7 +334,7 @@ mod avx512 {
         let (scores, group) = super::group_scratch::<R>(head, q, first, scores);
         let s = scores.as_mut_ptr();
         for_panels(padded / PANEL, |p, wide| {
-            let panels = |w: usize| head.keys_t.panel((p + w).min(padded / PANEL - 1)).as_ptr();
+            let panels = |w: usize| head.keys_t.panel(p + w).as_ptr();
             if wide == WIDE {
                 let acc = tile::<R, WIDE>(group.as_ptr(), [1, R], std::array::from_fn(panels), head.depth());
                 store::<R, WIDE>(&acc, s.add(p * PANEL), [padded, 1], WIDE * PANEL);
@@ -342,7 +351,7 @@ mod avx512 {
         let out = |p: usize| out.add(first * out_rows + p * PANEL * out_cols);
         let width_panels = head.width().div_ceil(PANEL);
         for_panels(width_panels, |p, wide| {
-            let panels = |w: usize| head.values.panel((p + w).min(width_panels - 1)).as_ptr();
+            let panels = |w: usize| head.values.panel(p + w).as_ptr();
             let columns = head.width() - p * PANEL;
             if wide == WIDE {
                 let mut acc = tile::<R, WIDE>(s, [padded, 1], std::array::from_fn(panels), head.keys());
@@ -403,10 +412,10 @@ mod avx512 {
             x,
             _mm512_set1_ps(std::f32::consts::LOG2_E),
         ));
-        let r = _mm512_fnmadd_ps(k, _mm512_set1_ps(0.693_359_4), x);
-        let r = _mm512_fnmadd_ps(k, _mm512_set1_ps(-2.121_944_4e-4), r);
-        let mut p = _mm512_set1_ps(1.0 / 720.0);
-        for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        let r = _mm512_fnmadd_ps(k, _mm512_set1_ps(super::LN_2_HIGH), x);
+        let r = _mm512_fnmadd_ps(k, _mm512_set1_ps(super::LN_2_LOW), r);
+        let mut p = _mm512_set1_ps(super::TAYLOR[0]);
+        for c in super::TAYLOR[1..].iter().copied() {
             p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
         }
         let biased = _mm512_add_epi32(_mm512_cvtps_epi32(k), _mm512_set1_epi32(127));
