@@ -37,7 +37,7 @@ pub fn level() -> Level {
     })
 }
 
-fn cpu_level() -> Level {
+pub(crate) fn cpu_level() -> Level {
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::is_x86_feature_detected as has;
@@ -127,7 +127,13 @@ pub fn resample_row(
 /// are passed over as in tract.
 pub fn max_pool_row(out: &mut [f32], row: &[f32], k: usize) {
     // The backbones' windows, with their sizes known to the compiler so that it vectorises
-    // the folds (and with AVX2 where the CPU has it).
+    // the folds (and with AVX2 where the CPU has it); windows of 2 (both backbones' pools) by
+    // 16 outputs at a time with AVX-512.
+    #[cfg(target_arch = "x86_64")]
+    if k == 2 && crate::level() >= crate::Level::Avx512 {
+        // SAFETY: the CPU has the feature the function is compiled for.
+        return unsafe { max_pool_row_avx512(out, row) };
+    }
     #[cfg(target_arch = "x86_64")]
     if crate::level() >= crate::Level::Avx2 {
         // SAFETY: the CPU has the feature the function is compiled for.
@@ -140,6 +146,24 @@ pub fn max_pool_row(out: &mut [f32], row: &[f32], k: usize) {
 #[target_feature(enable = "avx2")]
 unsafe fn max_pool_row_avx2(out: &mut [f32], row: &[f32], k: usize) {
     max_pool_row_by_size(out, row, k)
+}
+
+/// `max_pool_row` for windows of 2: each window's even and odd column split in registers, and
+/// folded in as tract does (`max_ps(v, best)` is v where v > best, else best: NaN never wins).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn max_pool_row_avx512(out: &mut [f32], row: &[f32]) {
+    use std::arch::x86_64::*;
+    let whole = out.len().min(row.len() / 2) / 16 * 16;
+    let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+    let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+    for i in (0..whole).step_by(16) {
+        let at = row.as_ptr().add(2 * i);
+        let (a, b) = (_mm512_loadu_ps(at), _mm512_loadu_ps(at.add(16)));
+        let best = _mm512_max_ps(_mm512_permutex2var_ps(a, even, b), _mm512_loadu_ps(out.as_ptr().add(i)));
+        _mm512_storeu_ps(out.as_mut_ptr().add(i), _mm512_max_ps(_mm512_permutex2var_ps(a, odd, b), best));
+    }
+    max_pool_row_by_size(&mut out[whole..], &row[(2 * whole).min(row.len())..], 2);
 }
 
 #[inline(always)]
@@ -734,21 +758,43 @@ mod tests {
     /// vectors and an odd tail.
     #[test]
     fn max_pool_row_folds_windows_by_tracts_comparison() {
-        for k in [2, 3, 4] {
-            let n = 37;
-            let row: Vec<f32> =
-                (0..n * k).map(|i| if i % 11 == 3 { f32::NAN } else { ((i * 7919) % 23) as f32 - 11.0 }).collect();
-            let start: Vec<f32> = (0..n).map(|i| if i % 5 == 0 { 20.0 } else { f32::MIN }).collect();
-            let mut out = start.clone();
-            max_pool_row(&mut out, &row, k);
-            for i in 0..n {
-                let mut want = start[i];
-                for &v in &row[i * k..(i + 1) * k] {
-                    if want < v {
-                        want = v;
-                    }
+        type Pool = fn(&mut [f32], &[f32], usize);
+        let mut forms: Vec<(&str, Pool)> = vec![("portable", max_pool_row_by_size)];
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx2") {
+                forms.push(("avx2", |out, row, k| unsafe { max_pool_row_avx2(out, row, k) }));
+            }
+            if has!("avx512f") {
+                forms.push(("avx512", |out, row, _| unsafe { max_pool_row_avx512(out, row) }));
+            }
+        }
+        // Signed zeros too: the first of equal values stays.
+        let value = |i: usize| match i % 11 {
+            3 => f32::NAN,
+            4 => -0.0,
+            5 => 0.0,
+            _ => ((i * 7919) % 23) as f32 - 11.0,
+        };
+        for (name, pool) in forms {
+            for (k, n) in [(2, 37), (2, 48), (2, 5), (3, 37), (4, 37)] {
+                if name == "avx512" && k != 2 {
+                    continue;
                 }
-                assert_eq!(out[i].to_bits(), want.to_bits(), "k {k}, output {i}");
+                let row: Vec<f32> = (0..n * k).map(value).collect();
+                let start: Vec<f32> = (0..n).map(|i| if i % 5 == 0 { 20.0 } else { f32::MIN }).collect();
+                let mut out = start.clone();
+                pool(&mut out, &row, k);
+                for i in 0..n {
+                    let mut want = start[i];
+                    for &v in &row[i * k..(i + 1) * k] {
+                        if want < v {
+                            want = v;
+                        }
+                    }
+                    assert_eq!(out[i].to_bits(), want.to_bits(), "{name}: k {k}, output {i}");
+                }
             }
         }
     }

@@ -14,6 +14,7 @@
 //! Aᵀ = [1 1 1 0; 0 1 −1 −1].
 
 use crate::gemm::{multiply, Bias, PanelRow, Panels, Strided};
+use crate::Level;
 
 /// Positions of a transformed block.
 const POSITIONS: usize = 16;
@@ -123,6 +124,22 @@ pub unsafe fn winograd_tiles(
     tiles: std::ops::Range<usize>,
     output: Output,
 ) {
+    winograd_tiles_at(crate::level(), filters, scratch, image, tile_row, tiles, output);
+}
+
+/// `winograd_tiles` with the transforms' vector forms up to `level` (the tests run each).
+///
+/// # Safety
+/// As `winograd_tiles`; `level` at most the CPU's.
+unsafe fn winograd_tiles_at(
+    level: Level,
+    filters: &WinogradFilters,
+    scratch: &mut WinogradScratch,
+    image: PaddedImage,
+    tile_row: usize,
+    tiles: std::ops::Range<usize>,
+    output: Output,
+) {
     assert_eq!(image.c_in, filters.c_in, "the filters' input channels");
     assert!(image.data.len() >= image.c_in * image.h * image.w, "an image of c_in × h × w");
     let n = tiles.len();
@@ -137,7 +154,7 @@ pub unsafe fn winograd_tiles(
         if c + INPUT_PREFETCH < filters.c_in {
             prefetch_input(image, c + INPUT_PREFETCH, tile_row, tiles.clone());
         }
-        transform_input(image, c, tile_row, tiles.clone(), scratch);
+        transform_input(level, image, c, tile_row, tiles.clone(), scratch);
     }
     scratch.products.resize(POSITIONS * filters.c_out * n, 0.0);
     for p in 0..POSITIONS {
@@ -146,7 +163,7 @@ pub unsafe fn winograd_tiles(
         multiply(filters.at(p), &scratch.inputs[p], Bias::None, c, [n, 1]);
     }
     for o in 0..filters.c_out {
-        transform_output(filters, o, tile_row, tiles.clone(), scratch, output);
+        transform_output(level, filters, o, tile_row, tiles.clone(), scratch, output);
     }
 }
 
@@ -180,6 +197,7 @@ fn prefetch_input(image: PaddedImage, c: usize, tile_row: usize, tiles: std::ops
 /// reads columns 2t .. 2t + 4 of the four input rows 2·tile_row .. + 4 (counted from the
 /// padding's first row and column).
 fn transform_input(
+    level: Level,
     image: PaddedImage,
     c: usize,
     tile_row: usize,
@@ -209,11 +227,20 @@ fn transform_input(
     let outputs: [PanelRow; POSITIONS] = std::array::from_fn(|p| inputs[p].row_mut(c));
     let mut done = 0;
     #[cfg(target_arch = "x86_64")]
-    if crate::level() >= crate::Level::Avx2 {
-        done = n / 8 * 8;
-        // SAFETY: the CPU has AVX2; the rows hold 2n + 2 columns and the panels n.
-        unsafe { transform_input_avx2(rows, done, &outputs) };
+    {
+        if level >= Level::Avx512 {
+            done = n / 16 * 16;
+            // SAFETY: the CPU has AVX-512F; the rows hold 2n + 2 columns and the panels n.
+            unsafe { transform_input_avx512(rows, 0..done, &outputs) };
+        }
+        if level >= Level::Avx2 {
+            // SAFETY: the CPU has AVX2; as above.
+            unsafe { transform_input_avx2(rows, done..n / 8 * 8, &outputs) };
+            done = n / 8 * 8;
+        }
     }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = level;
     for t in done..n {
         let d: [&[f32]; 4] = rows.map(|row| &row[2 * t..][..4]);
         // d B along each row, then Bᵀ (d B) down the columns, in the AVX2 form's order.
@@ -228,23 +255,23 @@ fn transform_input(
     }
 }
 
-/// `transform_input`'s blocks for the first `tiles` tiles (a multiple of 8), 8 at a time: each
-/// row's even and odd columns split in registers.
+/// `transform_input`'s blocks for `tiles` (bounds multiples of 8), 8 at a time: each row's
+/// even and odd columns split in registers.
 ///
 /// # Safety
-/// The rows must hold 2·tiles + 2 columns and the panels' rows `tiles` columns.
+/// The rows must hold 2·tiles.end + 2 columns and the panels' rows `tiles.end` columns.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn transform_input_avx2(rows: [&[f32]; 4], tiles: usize, outputs: &[PanelRow; POSITIONS]) {
+unsafe fn transform_input_avx2(rows: [&[f32]; 4], tiles: std::ops::Range<usize>, outputs: &[PanelRow; POSITIONS]) {
     use std::arch::x86_64::*;
-    assert!(rows.iter().all(|row| row.len() >= 2 * tiles + 2), "rows of the run's columns");
+    assert!(rows.iter().all(|row| row.len() >= 2 * tiles.end + 2), "rows of the run's columns");
     // Columns 0, 2, … 14 and 1, 3, … 15 of the 16 from `at`.
     let split = |at: *const f32| {
         let (a, b) = (_mm256_loadu_ps(at), _mm256_loadu_ps(at.add(8)));
         let order = |v: __m256| _mm256_castpd_ps(_mm256_permute4x64_pd(_mm256_castps_pd(v), 0b11_01_10_00));
         (order(_mm256_shuffle_ps(a, b, 0b10_00_10_00)), order(_mm256_shuffle_ps(a, b, 0b11_01_11_01)))
     };
-    for t in (0..tiles).step_by(8) {
+    for t in tiles.step_by(8) {
         // Tiles t .. t + 8: columns 2t .. 2t + 18 of each row, as d B's four values per tile.
         let k: [[__m256; 4]; 4] = rows.map(|row| {
             let ((e, o), (e1, o1)) = (split(row.as_ptr().add(2 * t)), split(row.as_ptr().add(2 * t + 2)));
@@ -260,9 +287,44 @@ unsafe fn transform_input_avx2(rows: [&[f32]; 4], tiles: usize, outputs: &[Panel
     }
 }
 
+/// `transform_input`'s blocks for `tiles` (bounds multiples of 16), 16 at a time, a whole
+/// panel line per position: the AVX2 form's 8 tiles wrote half lines, 16 streams of them a
+/// panel (4 KB at 64 channels) apart.
+///
+/// # Safety
+/// The rows must hold 2·tiles.end + 2 columns and the panels' rows `tiles.end` columns.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn transform_input_avx512(rows: [&[f32]; 4], tiles: std::ops::Range<usize>, outputs: &[PanelRow; POSITIONS]) {
+    use std::arch::x86_64::*;
+    assert!(rows.iter().all(|row| row.len() >= 2 * tiles.end + 2), "rows of the run's columns");
+    let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+    let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+    // Columns 0, 2, … 30 and 1, 3, … 31 of the 32 from `at`.
+    let split = |at: *const f32| {
+        let (a, b) = (_mm512_loadu_ps(at), _mm512_loadu_ps(at.add(16)));
+        (_mm512_permutex2var_ps(a, even, b), _mm512_permutex2var_ps(a, odd, b))
+    };
+    for t in tiles.step_by(16) {
+        // Tiles t .. t + 16: columns 2t .. 2t + 34 of each row, as d B's four values per tile.
+        let k: [[__m512; 4]; 4] = rows.map(|row| {
+            let ((e, o), (e1, o1)) = (split(row.as_ptr().add(2 * t)), split(row.as_ptr().add(2 * t + 2)));
+            [_mm512_sub_ps(e, e1), _mm512_add_ps(o, e1), _mm512_sub_ps(e1, o), _mm512_sub_ps(o, o1)]
+        });
+        for j in 0..4 {
+            let (r0, r1, r2, r3) = (k[0][j], k[1][j], k[2][j], k[3][j]);
+            let values = [_mm512_sub_ps(r0, r2), _mm512_add_ps(r1, r2), _mm512_sub_ps(r2, r1), _mm512_sub_ps(r1, r3)];
+            for (i, v) in values.into_iter().enumerate() {
+                _mm512_storeu_ps(outputs[i * 4 + j].at(t), v);
+            }
+        }
+    }
+}
+
 /// Channel o's products of the run, transformed back (Aᵀ M A), with the bias and the ReLU,
 /// into the output.
 unsafe fn transform_output(
+    level: Level,
     filters: &WinogradFilters,
     o: usize,
     tile_row: usize,
@@ -277,12 +339,20 @@ unsafe fn transform_output(
         .map(|y| (y < output.out_h).then(|| output.out.add(o * output.plane + y * output.out_w)));
     let mut done = 0;
     #[cfg(target_arch = "x86_64")]
-    if crate::level() >= crate::Level::Avx2 {
-        // Runs of 8 tiles whose 16 output columns are all inside.
-        let whole = (output.out_w / 2).saturating_sub(tiles.start).min(n) / 8 * 8;
-        transform_output_avx2(&products, (bias, rectified), rows, 2 * tiles.start, whole);
-        done = whole;
+    {
+        // Tiles whose two output columns are both inside.
+        let whole = (output.out_w / 2).saturating_sub(tiles.start).min(n);
+        if level >= Level::Avx512 {
+            done = whole / 16 * 16;
+            transform_output_avx512(&products, (bias, rectified), rows, 2 * tiles.start, 0..done);
+        }
+        if level >= Level::Avx2 {
+            transform_output_avx2(&products, (bias, rectified), rows, 2 * tiles.start, done..whole / 8 * 8);
+            done = whole / 8 * 8;
+        }
     }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = level;
     for t in done..n {
         let block = output_block(&products, t);
         for (dy, row) in rows.iter().enumerate() {
@@ -307,8 +377,8 @@ fn output_block(m: &[&[f32]; POSITIONS], t: usize) -> [f32; 4] {
     [s0[0] + s0[1] + s0[2], s0[1] - s0[2] - s0[3], s1[0] + s1[1] + s1[2], s1[1] - s1[2] - s1[3]]
 }
 
-/// `output_block` for the first `tiles` tiles (a multiple of 8), 8 at a time, stored as
-/// pairs of columns from column `x0` of each row there is.
+/// `output_block` for `tiles` (bounds multiples of 8), 8 at a time, stored as pairs of
+/// columns from column `x0` of each row there is.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn transform_output_avx2(
@@ -316,7 +386,7 @@ unsafe fn transform_output_avx2(
     (bias, rectified): (f32, bool),
     rows: [Option<*mut f32>; 2],
     x0: usize,
-    tiles: usize,
+    tiles: std::ops::Range<usize>,
 ) {
     use std::arch::x86_64::*;
     let (bias, zero) = (_mm256_set1_ps(bias), _mm256_setzero_ps());
@@ -328,7 +398,7 @@ unsafe fn transform_output_avx2(
             v
         }
     };
-    for t in (0..tiles).step_by(8) {
+    for t in tiles.step_by(8) {
         let at = |p: usize| _mm256_loadu_ps(m[p].as_ptr().add(t));
         let s0: [__m256; 4] = std::array::from_fn(|k| _mm256_add_ps(_mm256_add_ps(at(k), at(4 + k)), at(8 + k)));
         let s1: [__m256; 4] = std::array::from_fn(|k| _mm256_sub_ps(_mm256_sub_ps(at(4 + k), at(8 + k)), at(12 + k)));
@@ -353,18 +423,71 @@ unsafe fn store_interleaved(at: *mut f32, left: std::arch::x86_64::__m256, right
     _mm256_storeu_ps(at.add(8), _mm256_permute2f128_ps(low, high, 0x31));
 }
 
+/// `transform_output_avx2` 16 tiles at a time (bounds multiples of 16).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn transform_output_avx512(
+    m: &[&[f32]; POSITIONS],
+    (bias, rectified): (f32, bool),
+    rows: [Option<*mut f32>; 2],
+    x0: usize,
+    tiles: std::ops::Range<usize>,
+) {
+    use std::arch::x86_64::*;
+    let (bias, zero) = (_mm512_set1_ps(bias), _mm512_setzero_ps());
+    let finish = |v: __m512| {
+        let v = _mm512_add_ps(v, bias);
+        if rectified {
+            _mm512_max_ps(v, zero)
+        } else {
+            v
+        }
+    };
+    // left[0], right[0], … left[7], right[7], then the same from 8.
+    let low = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+    let high = _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+    for t in tiles.step_by(16) {
+        let at = |p: usize| _mm512_loadu_ps(m[p].as_ptr().add(t));
+        let s0: [__m512; 4] = std::array::from_fn(|k| _mm512_add_ps(_mm512_add_ps(at(k), at(4 + k)), at(8 + k)));
+        let s1: [__m512; 4] = std::array::from_fn(|k| _mm512_sub_ps(_mm512_sub_ps(at(4 + k), at(8 + k)), at(12 + k)));
+        let pairs = [
+            (_mm512_add_ps(_mm512_add_ps(s0[0], s0[1]), s0[2]), _mm512_sub_ps(_mm512_sub_ps(s0[1], s0[2]), s0[3])),
+            (_mm512_add_ps(_mm512_add_ps(s1[0], s1[1]), s1[2]), _mm512_sub_ps(_mm512_sub_ps(s1[1], s1[2]), s1[3])),
+        ];
+        for (row, (left, right)) in rows.iter().zip(pairs) {
+            let Some(row) = row else { continue };
+            let (left, right) = (finish(left), finish(right));
+            let at = row.add(x0 + 2 * t);
+            _mm512_storeu_ps(at, _mm512_permutex2var_ps(left, low, right));
+            _mm512_storeu_ps(at.add(16), _mm512_permutex2var_ps(left, high, right));
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    /// Against the convolution's definition in f64, at odd and even sizes, with the padding
-    /// of 1 all round and none, plain and rectified, the run of tiles whole and split.
+    /// Every level of transforms the CPU has.
+    fn levels() -> impl Iterator<Item = Level> {
+        [Level::Portable, Level::Avx2, Level::Avx512].into_iter().filter(|&l| l <= crate::cpu_level())
+    }
+
+    /// Against the convolution's definition in f64, at odd and even sizes (runs of tiles on
+    /// and off the vector forms' 8 and 16), with the padding of 1 all round and none, plain and
+    /// rectified, the run of tiles whole and split, at every level of transforms.
     #[test]
     fn winograd_is_the_convolution() {
         let value = |i: usize, salt: usize| ((i * 7919 + salt * 104_729) % 1000) as f32 / 500.0 - 1.0;
-        for (c_in, c_out, h, w, pad) in
-            [(3, 5, 7, 9, 1), (16, 7, 6, 21, 1), (4, 3, 5, 40, 1), (2, 3, 9, 8, 0), (1, 1, 3, 3, 0)]
-        {
+        for (c_in, c_out, h, w, pad) in [
+            (3, 5, 7, 9, 1),
+            (16, 7, 6, 21, 1),
+            (4, 3, 5, 40, 1),
+            (2, 3, 9, 8, 0),
+            (1, 1, 3, 3, 0),
+            (5, 6, 5, 58, 1),
+            (3, 4, 4, 75, 0),
+        ] {
             let image: Vec<f32> = (0..c_in * h * w).map(|i| value(i, 1)).collect();
             let filters: Vec<f32> = (0..c_out * c_in * 9).map(|i| value(i, 2)).collect();
             let bias: Vec<f32> = (0..c_out).map(|i| value(i, 3)).collect();
@@ -372,7 +495,7 @@ mod tests {
             for rectified in [false, true] {
                 let packed = WinogradFilters::new(&filters, &bias, c_out, c_in).rectified(rectified);
                 let tiles = out_w.div_ceil(2);
-                for split in [tiles, 1, tiles.div_ceil(2)] {
+                for (level, split) in levels().flat_map(|l| [tiles, 1, tiles.div_ceil(2)].map(|s| (l, s))) {
                     let mut out = vec![f32::NAN; c_out * out_h * out_w];
                     let mut scratch = WinogradScratch::default();
                     let image = PaddedImage { data: &image, c_in, h, w, top: pad, left: pad };
@@ -381,7 +504,8 @@ mod tests {
                         for start in (0..tiles).step_by(split) {
                             // SAFETY: one thread, the whole output ours.
                             unsafe {
-                                winograd_tiles(
+                                winograd_tiles_at(
+                                    level,
                                     &packed,
                                     &mut scratch,
                                     image,
@@ -414,7 +538,7 @@ mod tests {
                         let got = out[(o * out_h + y) * out_w + x] as f64;
                         assert!(
                             (got - want).abs() <= 1e-5 * scale.max(1.0),
-                            "{c_in}→{c_out} {h}×{w} pad {pad} split {split} ({o}, {y}, {x}): {got} against {want}"
+                            "{level:?} {c_in}→{c_out} {h}×{w} pad {pad} split {split} ({o}, {y}, {x}): {got} against {want}"
                         );
                     }
                 }

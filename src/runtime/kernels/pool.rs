@@ -51,7 +51,8 @@ impl MaxPool2d {
         let &[n, c, h, w] = x.shape() else { bail!("MaxPool2d: the input must be [N, C, H, W]") };
         let [kh, kw] = self.kernel;
         let (oh, ow) = (h / kh, w / kw);
-        let mut out = Tensor::zero::<f32>(&[n, c, oh, ow])?;
+        // SAFETY: every row is filled below before it is folded into.
+        let mut out = unsafe { Tensor::uninitialized::<f32>(&[n, c, oh, ow])? };
         if out.len() == 0 {
             return Ok(out);
         }
@@ -61,8 +62,8 @@ impl MaxPool2d {
             let mut plain = out.try_as_plain_ram_mut()?;
             let out = plain.as_slice_mut::<f32>()?;
             let task = |(input, output): (&[f32], &mut [f32])| {
-                output.fill(f32::MIN);
                 for (oy, row) in output.chunks_exact_mut(ow).enumerate() {
+                    row.fill(f32::MIN);
                     for ky in 0..kh {
                         man_simd::max_pool_row(row, &input[(oy * kh + ky) * w..][..ow * kw], kw);
                     }
