@@ -18,6 +18,8 @@
 //!   of a slice of it (ALIKE's dense map), in one read and one write.
 //! - `argmax::ColumnArgMax`: ArgMax over an axis that is not the last, rows read in order;
 //!   `argmax::RowArgMax` over the last, rows split over the pool.
+//! - `sum::ColumnSum`: ReduceSum over an axis that is not the last, the same way (ALIKE's
+//!   corners and taps at the keypoints).
 //! - `conv::Conv2d`: the backbones' k×k convolutions, computed directly (four output channels
 //!   at a time in registers) or, the wider 3×3 ones, by Winograd's F(2×2, 3×3), with the ReLU
 //!   after them; `conv::Conv2dPair` two direct ones one after the other, the first's output
@@ -59,6 +61,7 @@ mod pool;
 mod resize;
 mod shifted_exp;
 mod sinkhorn;
+mod sum;
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::model::Rewriter;
@@ -110,6 +113,7 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
         .with_rule_for::<Conv>("faer-conv", conv::rule)
         .with_rule_for::<MaxPool>("max-pool", pool::rule)
         .with_rule_for::<Reduce>("argmax", argmax::rule)
+        .with_rule_for::<Reduce>("column-sum", sum::rule)
         .with_rule_for::<Gather>("gather-pixels", gather::rule)
         .with_rule_for::<Resize>("resize-2d", resize::rule)
         .with_rule_for::<Slice>("cropped-resize", resize::crop_rule)
