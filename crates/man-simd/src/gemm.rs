@@ -427,6 +427,11 @@ pub(crate) mod avx512 {
 
     pub(crate) type Tile<const R: usize, const W: usize> = [[__m512; W]; R];
 
+    /// Depth of b that one pass over the rows reads: WIDE panels of it, 256 × 32 floats (32
+    /// KB), stay in L1 while every group of rows reads them; the GNN's 512 deep (64 KB) did
+    /// not, and ran at 94–107 GFLOP/s on one core against 114 for 256.
+    const DEPTH: usize = 256;
+
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn multiply(
         a: &[Strided],
@@ -436,53 +441,72 @@ pub(crate) mod avx512 {
         c: *mut f32,
         c_strides: [usize; 2],
     ) {
-        // Panels by WIDE, so that they stay in L1 while every group of rows reads them.
+        // Panels by WIDE and their depth by DEPTH, so that they stay in L1 while every group
+        // of rows reads them; a pass after the first adds to what the ones before stored.
         let mut p = 0;
         while p < b.panels() {
             let wide = WIDE.min(b.panels() - p);
-            let mut first = 0;
-            while first < rows {
-                let r = GROUP.min(rows - first);
-                macro_rules! by_rows {
-                    ($w:literal) => {
-                        match r {
-                            6 => group::<6, $w>(a, b, p, first, bias, (c, c_strides)),
-                            5 => group::<5, $w>(a, b, p, first, bias, (c, c_strides)),
-                            4 => group::<4, $w>(a, b, p, first, bias, (c, c_strides)),
-                            3 => group::<3, $w>(a, b, p, first, bias, (c, c_strides)),
-                            2 => group::<2, $w>(a, b, p, first, bias, (c, c_strides)),
-                            _ => group::<1, $w>(a, b, p, first, bias, (c, c_strides)),
-                        }
-                    };
+            let mut start = 0;
+            loop {
+                let depth = start..(start + DEPTH).min(b.depth);
+                let mut first = 0;
+                while first < rows {
+                    let r = GROUP.min(rows - first);
+                    let at = (p, first, depth.clone());
+                    macro_rules! by_rows {
+                        ($w:literal) => {
+                            match r {
+                                6 => group::<6, $w>(a, b, at, bias, (c, c_strides)),
+                                5 => group::<5, $w>(a, b, at, bias, (c, c_strides)),
+                                4 => group::<4, $w>(a, b, at, bias, (c, c_strides)),
+                                3 => group::<3, $w>(a, b, at, bias, (c, c_strides)),
+                                2 => group::<2, $w>(a, b, at, bias, (c, c_strides)),
+                                _ => group::<1, $w>(a, b, at, bias, (c, c_strides)),
+                            }
+                        };
+                    }
+                    match wide {
+                        2 => by_rows!(2),
+                        _ => by_rows!(1),
+                    }
+                    first += r;
                 }
-                match wide {
-                    2 => by_rows!(2),
-                    _ => by_rows!(1),
+                if depth.end == b.depth {
+                    break;
                 }
-                first += r;
+                start = depth.end;
             }
             p += wide;
         }
     }
 
+    /// Rows first.. (R of them) by panels p.. (W of them) of c, over `depth` of the sum: from
+    /// zero on the first pass, from what c holds on the others, with the bias on the last.
     #[inline(always)]
     unsafe fn group<const R: usize, const W: usize>(
         a: &[Strided],
         b: &Panels,
-        p: usize,
-        first: usize,
+        (p, first, depth): (usize, usize, std::ops::Range<usize>),
         bias: Bias,
         (c, c_strides): (*mut f32, [usize; 2]),
     ) {
-        let mut acc = [[_mm512_setzero_ps(); W]; R];
+        let columns = b.columns - p * PANEL;
+        let c = c.add(first * c_strides[0] + p * PANEL * c_strides[1]);
+        let mut acc =
+            if depth.start == 0 { [[_mm512_setzero_ps(); W]; R] } else { load::<R, W>(c, c_strides, columns) };
         let mut k = 0;
         for part in a {
-            let rows = part.data.as_ptr().add(first * part.strides[0]);
-            let panels = std::array::from_fn(|w| b.panel(p + w).as_ptr().add(k * PANEL));
-            accumulate::<R, W>(&mut acc, rows, part.strides, panels, part.shape[1]);
+            let (start, end) = (k.max(depth.start), (k + part.shape[1]).min(depth.end));
+            if start < end {
+                let rows = part.data.as_ptr().add(first * part.strides[0] + (start - k) * part.strides[1]);
+                let panels = std::array::from_fn(|w| b.panel(p + w).as_ptr().add(start * PANEL));
+                accumulate::<R, W>(&mut acc, rows, part.strides, panels, end - start);
+            }
             k += part.shape[1];
         }
-        let columns = b.columns - p * PANEL;
+        if depth.end < b.depth {
+            return store::<R, W>(&acc, c, c_strides, columns);
+        }
         match bias {
             Bias::None => {}
             Bias::Rows(_) => {
@@ -502,7 +526,30 @@ pub(crate) mod avx512 {
                 }
             }
         }
-        store::<R, W>(&acc, c.add(first * c_strides[0] + p * PANEL * c_strides[1]), c_strides, columns);
+        store::<R, W>(&acc, c, c_strides, columns);
+    }
+
+    /// `store`'s elements back into a tile (zeros past `columns`).
+    #[inline(always)]
+    unsafe fn load<const R: usize, const W: usize>(
+        c: *const f32,
+        [c_rows, c_cols]: [usize; 2],
+        columns: usize,
+    ) -> Tile<R, W> {
+        std::array::from_fn(|r| {
+            std::array::from_fn(|w| {
+                let (at, columns) = (c.add(r * c_rows + w * PANEL * c_cols), PANEL.min(columns - w * PANEL));
+                if c_cols == 1 {
+                    _mm512_maskz_loadu_ps(((1u32 << columns) - 1) as __mmask16, at)
+                } else {
+                    let mut values = [0.0; PANEL];
+                    for (j, value) in values[..columns].iter_mut().enumerate() {
+                        *value = *at.add(j * c_cols);
+                    }
+                    _mm512_loadu_ps(values.as_ptr())
+                }
+            })
+        })
     }
 
     /// R rows by W panels: Σ_k a[r·a_rows + k·a_cols] · panels[w][k·16 + j].
@@ -591,12 +638,15 @@ mod tests {
     }
 
     /// Every kernel against the definition in f64: rows on and off the groups of six and twelve,
-    /// columns on and off the panels and vectors, each bias, a, b, c transposed, and a whole
-    /// and in two parts along the depth.
+    /// columns on and off the panels and vectors, depths on and past the avx512 form's passes
+    /// of 256 (parts across them), each bias, a, b, c transposed, and a whole and in two parts
+    /// along the depth.
     #[test]
     fn multiply_is_the_product_plus_the_bias() {
         let value = |i: usize, seed: usize| ((i * 7919 + seed * 104_729) % 1009) as f32 / 1009.0 - 0.5;
-        for (rows, depth, columns) in [(1, 1, 1), (6, 3, 16), (13, 37, 33), (5, 128, 129), (20, 2, 7), (31, 9, 17)] {
+        for (rows, depth, columns) in
+            [(1, 1, 1), (6, 3, 16), (13, 37, 33), (5, 128, 129), (20, 2, 7), (31, 9, 17), (7, 600, 35), (8, 256, 20)]
+        {
             let a: Vec<f32> = (0..rows * depth).map(|i| value(i, 1)).collect();
             let b: Vec<f32> = (0..depth * columns).map(|i| value(i, 2)).collect();
             let row_bias: Vec<f32> = (0..rows).map(|i| value(i, 3)).collect();
