@@ -127,13 +127,9 @@ pub fn resample_row(
 /// are passed over as in tract.
 pub fn max_pool_row(out: &mut [f32], row: &[f32], k: usize) {
     // The backbones' windows, with their sizes known to the compiler so that it vectorises
-    // the folds (and with AVX2 where the CPU has it); windows of 2 (both backbones' pools) by
-    // 16 outputs at a time with AVX-512.
-    #[cfg(target_arch = "x86_64")]
-    if k == 2 && crate::level() >= crate::Level::Avx512 {
-        // SAFETY: the CPU has the feature the function is compiled for.
-        return unsafe { max_pool_row_avx512(out, row) };
-    }
+    // the folds (and with AVX2 where the CPU has it). An AVX-512 form of the fold of 2 (each
+    // window's columns split in registers) was no faster: 16 planes of 640×480 on one core
+    // 1.16–1.74 ms with AVX2, 1.26–1.39 with it (the pool is bound by memory).
     #[cfg(target_arch = "x86_64")]
     if crate::level() >= crate::Level::Avx2 {
         // SAFETY: the CPU has the feature the function is compiled for.
@@ -146,24 +142,6 @@ pub fn max_pool_row(out: &mut [f32], row: &[f32], k: usize) {
 #[target_feature(enable = "avx2")]
 unsafe fn max_pool_row_avx2(out: &mut [f32], row: &[f32], k: usize) {
     max_pool_row_by_size(out, row, k)
-}
-
-/// `max_pool_row` for windows of 2: each window's even and odd column split in registers, and
-/// folded in as tract does (`max_ps(v, best)` is v where v > best, else best: NaN never wins).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn max_pool_row_avx512(out: &mut [f32], row: &[f32]) {
-    use std::arch::x86_64::*;
-    let whole = out.len().min(row.len() / 2) / 16 * 16;
-    let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
-    let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
-    for i in (0..whole).step_by(16) {
-        let at = row.as_ptr().add(2 * i);
-        let (a, b) = (_mm512_loadu_ps(at), _mm512_loadu_ps(at.add(16)));
-        let best = _mm512_max_ps(_mm512_permutex2var_ps(a, even, b), _mm512_loadu_ps(out.as_ptr().add(i)));
-        _mm512_storeu_ps(out.as_mut_ptr().add(i), _mm512_max_ps(_mm512_permutex2var_ps(a, odd, b), best));
-    }
-    max_pool_row_by_size(&mut out[whole..], &row[(2 * whole).min(row.len())..], 2);
 }
 
 #[inline(always)]
@@ -766,9 +744,6 @@ mod tests {
             if has!("avx2") {
                 forms.push(("avx2", |out, row, k| unsafe { max_pool_row_avx2(out, row, k) }));
             }
-            if has!("avx512f") {
-                forms.push(("avx512", |out, row, _| unsafe { max_pool_row_avx512(out, row) }));
-            }
         }
         // Signed zeros too: the first of equal values stays.
         let value = |i: usize| match i % 11 {
@@ -779,9 +754,6 @@ mod tests {
         };
         for (name, pool) in forms {
             for (k, n) in [(2, 37), (2, 48), (2, 5), (3, 37), (4, 37)] {
-                if name == "avx512" && k != 2 {
-                    continue;
-                }
                 let row: Vec<f32> = (0..n * k).map(value).collect();
                 let start: Vec<f32> = (0..n).map(|i| if i % 5 == 0 { 20.0 } else { f32::MIN }).collect();
                 let mut out = start.clone();
