@@ -63,18 +63,12 @@ impl ColumnArgMax {
         let plain = x.try_as_plain_ram()?;
         let x = plain.as_slice::<f32>()?;
         let strips = ColumnStrips::new(shape, self.axis, COLUMNS_PER_TASK);
-        {
-            let mut out = argmax.try_as_plain_ram_mut()?;
-            let out = out.as_slice_mut::<i64>()?;
-            // The output's chunks are the strips, in the same order.
-            let chunks = out.chunks_mut(columns).flat_map(|outer| outer.chunks_mut(COLUMNS_PER_TASK)).enumerate();
-            for_each_task(chunks, |(task, argmax): (usize, &mut [i64])| {
-                let mut best = vec![f32::MIN; argmax.len()];
-                for r in 0..rows {
-                    man_simd::argmax_update(strips.row(x, task, r), &mut best, argmax, r as i64);
-                }
-            });
-        }
+        strips.for_each_reduced(argmax.try_as_plain_ram_mut()?.as_slice_mut::<i64>()?, |task, argmax| {
+            let mut best = vec![f32::MIN; argmax.len()];
+            for r in 0..rows {
+                man_simd::argmax_update(strips.row(x, task, r), &mut best, argmax, r as i64);
+            }
+        });
         Ok(argmax)
     }
 }

@@ -247,6 +247,14 @@ impl ColumnStrips {
     fn row<'x>(&self, x: &'x [f32], task: usize, r: usize) -> &'x [f32] {
         &x[self.start(task, r)..][..self.strip_columns(task)]
     }
+
+    /// Runs `reduce(task, part)` for every strip on tract's pool, `part` the strip's columns
+    /// of `reduced` (the tensor with the rows reduced to one, [outer, columns]).
+    fn for_each_reduced<T: Send>(&self, reduced: &mut [T], reduce: impl Fn(usize, &mut [T]) + Sync + Send) {
+        // The reduced tensor's chunks are the strips, in the same order.
+        let parts = reduced.chunks_mut(self.columns).flat_map(|outer| outer.chunks_mut(self.width)).enumerate();
+        for_each_task(parts, |(task, part)| reduce(task, part));
+    }
 }
 
 /// Asserts that a plan with our kernels and tract's own give the same outputs: the same shapes,

@@ -9,7 +9,7 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
 
-use super::{for_each_task, ColumnStrips};
+use super::ColumnStrips;
 
 /// Columns per task: a slice of every row long enough for a vectorised add.
 const COLUMNS_PER_TASK: usize = 1024;
@@ -49,17 +49,11 @@ impl ColumnSum {
         let plain = x.try_as_plain_ram()?;
         let x = plain.as_slice::<f32>()?;
         let strips = ColumnStrips::new(shape, self.axis, COLUMNS_PER_TASK);
-        {
-            let mut out = sum.try_as_plain_ram_mut()?;
-            let out = out.as_slice_mut::<f32>()?;
-            // The output's chunks are the strips, in the same order.
-            let chunks = out.chunks_mut(columns).flat_map(|outer| outer.chunks_mut(COLUMNS_PER_TASK)).enumerate();
-            for_each_task(chunks, |(task, sum): (usize, &mut [f32])| {
-                for r in 0..shape[self.axis] {
-                    man_simd::axpy(sum, 1.0, strips.row(x, task, r));
-                }
-            });
-        }
+        strips.for_each_reduced(sum.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?, |task, sum| {
+            for r in 0..shape[self.axis] {
+                man_simd::axpy(sum, 1.0, strips.row(x, task, r));
+            }
+        });
         Ok(sum)
     }
 }
