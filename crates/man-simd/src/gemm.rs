@@ -421,15 +421,16 @@ pub(crate) mod avx512 {
     use super::{Bias, Panels, Strided, GROUP, PANEL};
     use std::arch::x86_64::*;
 
-    /// Panels of a tile. (Eight rows by two panels, or four by three, ran slower: the
-    /// compiler then keeps the accumulators in memory.)
+    /// Panels of a tile. (Eight rows by two panels and six by three ran level with six by
+    /// two, 118–137 GFLOP/s on one core; eight by three, twelve by two and six by four, 24
+    /// accumulators, about 60: the compiler then keeps the accumulators in memory.)
     pub(crate) const WIDE: usize = 2;
 
     pub(crate) type Tile<const R: usize, const W: usize> = [[__m512; W]; R];
 
     /// Depth of b that one pass over the rows reads: WIDE panels of it, 256 × 32 floats (32
     /// KB), stay in L1 while every group of rows reads them; the GNN's 512 deep (64 KB) did
-    /// not, and ran at 94–107 GFLOP/s on one core against 114 for 256.
+    /// not, and ran at 94–107 GFLOP/s on one core in one pass, 127–137 in two.
     const DEPTH: usize = 256;
 
     #[target_feature(enable = "avx512f")]
@@ -446,8 +447,8 @@ pub(crate) mod avx512 {
         let mut p = 0;
         while p < b.panels() {
             let wide = WIDE.min(b.panels() - p);
-            let mut start = 0;
-            loop {
+            // One pass at least, which stores the bias when b has no depth.
+            for start in (0..b.depth.max(1)).step_by(DEPTH) {
                 let depth = start..(start + DEPTH).min(b.depth);
                 let mut first = 0;
                 while first < rows {
@@ -471,10 +472,6 @@ pub(crate) mod avx512 {
                     }
                     first += r;
                 }
-                if depth.end == b.depth {
-                    break;
-                }
-                start = depth.end;
             }
             p += wide;
         }

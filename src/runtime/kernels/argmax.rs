@@ -13,7 +13,7 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
 
-use super::{for_each_task, ColumnStrips};
+use super::{for_each_task, reduced_f32_axis, ColumnStrips};
 
 /// Columns per task: a slice of every row long enough for a vectorised update.
 const COLUMNS_PER_TASK: usize = 512;
@@ -35,10 +35,8 @@ pub fn rule(
     _: &str,
     op: &Reduce,
 ) -> TractResult<Option<TypedModelPatch>> {
-    let fact = model.outlet_fact(node.inputs[0])?;
-    let Some(rank) = fact.shape.as_concrete().map(|s| s.len()) else { return Ok(None) };
-    let &[axis] = op.axes.as_slice() else { return Ok(None) };
-    if op.reducer != Reducer::ArgMax(false) || fact.datum_type != f32::datum_type() || axis >= rank {
+    let Some((axis, rank)) = reduced_f32_axis(model, node, op)? else { return Ok(None) };
+    if op.reducer != Reducer::ArgMax(false) {
         return Ok(None);
     }
     let patch = if axis + 1 == rank {

@@ -148,6 +148,15 @@ fn f32_product_facts<'m>(
 }
 
 /// Whether `node` is tract's unary `O`, with no output type of its own (not quantised).
+/// The one axis a Reduce of an f32 tensor of concrete shape reduces, and the tensor's rank,
+/// or None (what the column and row reductions take).
+fn reduced_f32_axis(model: &TypedModel, node: &TypedNode, op: &Reduce) -> TractResult<Option<(usize, usize)>> {
+    let fact = model.outlet_fact(node.inputs[0])?;
+    let Some(rank) = fact.shape.as_concrete().map(|s| s.len()) else { return Ok(None) };
+    let &[axis] = op.axes.as_slice() else { return Ok(None) };
+    Ok((fact.datum_type == f32::datum_type() && axis < rank).then_some((axis, rank)))
+}
+
 fn is_unary<O: ElementWiseMiniOp>(node: &TypedNode) -> bool {
     node.op_as::<ElementWiseOp>().is_some_and(|e| e.0.is::<O>() && e.1.is_none())
 }

@@ -9,7 +9,7 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
 
-use super::ColumnStrips;
+use super::{reduced_f32_axis, ColumnStrips};
 
 /// Columns per task: a slice of every row long enough for a vectorised add.
 const COLUMNS_PER_TASK: usize = 1024;
@@ -27,10 +27,8 @@ pub fn rule(
     _: &str,
     op: &Reduce,
 ) -> TractResult<Option<TypedModelPatch>> {
-    let fact = model.outlet_fact(node.inputs[0])?;
-    let Some(rank) = fact.shape.as_concrete().map(|s| s.len()) else { return Ok(None) };
-    let &[axis] = op.axes.as_slice() else { return Ok(None) };
-    if op.reducer != Reducer::Sum || fact.datum_type != f32::datum_type() || axis + 1 >= rank {
+    let Some((axis, rank)) = reduced_f32_axis(model, node, op)? else { return Ok(None) };
+    if op.reducer != Reducer::Sum || axis + 1 == rank {
         return Ok(None);
     }
     Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, ColumnSum { axis })?))
