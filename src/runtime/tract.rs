@@ -1,7 +1,9 @@
 //! tract as the runtime: the graph is loaded once, plans are optimised and cached per
 //! concrete input shape (image sizes and keypoint counts), and matmuls run multithreaded.
 
+use std::cell::Cell;
 use std::collections::{BTreeMap, HashMap};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
@@ -170,7 +172,7 @@ impl TractEngine {
         let inputs = self.bind(inputs)?;
         let plan = self.plan(&inputs)?;
         let values = input_values(inputs)?;
-        let outputs = self.pool.install(|| plan.run(values)).map_err(tract_err("running the graph"))?;
+        let outputs = self.pool.install(|| awake(|| plan.run(values))).map_err(tract_err("running the graph"))?;
         self.outputs.iter().zip(outputs).map(|((name, is_i64), t)| Ok((name.clone(), output(&t, *is_i64)?))).collect()
     }
 
@@ -200,6 +202,62 @@ impl TractEngine {
             })
             .map_err(tract_err("running the graph"))?;
         Ok(times)
+    }
+}
+
+/// Runs `run` on this pool thread while the pool's other threads look for its ops' tasks
+/// instead of going to sleep between ops: waking a sleeping thread took 27 µs (median) and up
+/// to hundreds, a [512 × 256] · [256 × 256] product's tasks often all ran on the plan's
+/// thread, and the GNN's products kept both threads busy 89 % of their time (93 % awake).
+fn awake<R: Send>(run: impl FnOnce() -> R + Send) -> R {
+    let done = AtomicBool::new(false);
+    // A thread that is already busy returns at once: looking on top of a plan would hold
+    // that plan until this one ended, and two plans on one pool could hold each other.
+    let look = || {
+        if !BUSY.get() {
+            let _busy = Busy::now();
+            while !done.load(Ordering::Acquire) {
+                if rayon::yield_now() != Some(rayon::Yield::Executed) {
+                    std::hint::spin_loop();
+                }
+            }
+        }
+    };
+    rayon::scope(|scope| {
+        for _ in 1..rayon::current_num_threads() {
+            scope.spawn(|_| look());
+        }
+        let (_busy, _done) = (Busy::now(), Done(&done));
+        run()
+    })
+}
+
+thread_local! {
+    /// Whether this thread runs a plan or looks for one's tasks, further down its stack.
+    static BUSY: Cell<bool> = const { Cell::new(false) };
+}
+
+/// This thread busy while it lives, and as before once dropped (unwinding too).
+struct Busy(bool);
+
+impl Busy {
+    fn now() -> Self {
+        Busy(BUSY.replace(true))
+    }
+}
+
+impl Drop for Busy {
+    fn drop(&mut self) {
+        BUSY.set(self.0);
+    }
+}
+
+/// Ends the looking when dropped: when the plan has run, or has panicked.
+struct Done<'a>(&'a AtomicBool);
+
+impl Drop for Done<'_> {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Release);
     }
 }
 

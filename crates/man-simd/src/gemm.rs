@@ -452,11 +452,12 @@ pub(crate) mod avx512 {
                 let depth = start..(start + DEPTH).min(b.depth);
                 let mut first = 0;
                 while first < rows {
-                    let r = GROUP.min(rows - first);
+                    let r = if rows - first >= 2 * GROUP { 2 * GROUP } else { GROUP.min(rows - first) };
                     let at = (p, first, depth.clone());
                     macro_rules! by_rows {
                         ($w:literal) => {
                             match r {
+                                12 => group::<12, $w>(a, b, at, bias, (c, c_strides)),
                                 6 => group::<6, $w>(a, b, at, bias, (c, c_strides)),
                                 5 => group::<5, $w>(a, b, at, bias, (c, c_strides)),
                                 4 => group::<4, $w>(a, b, at, bias, (c, c_strides)),
@@ -497,7 +498,7 @@ pub(crate) mod avx512 {
             if start < end {
                 let rows = part.data.as_ptr().add(first * part.strides[0] + (start - k) * part.strides[1]);
                 let panels = std::array::from_fn(|w| b.panel(p + w).as_ptr().add(start * PANEL));
-                accumulate::<R, W>(&mut acc, rows, part.strides, panels, end - start);
+                acc = accumulate::<R, W>(acc, rows, part.strides, panels, end - start);
             }
             k += part.shape[1];
         }
@@ -557,29 +558,33 @@ pub(crate) mod avx512 {
         panels: [*const f32; W],
         depth: usize,
     ) -> Tile<R, W> {
-        let mut acc = [[_mm512_setzero_ps(); W]; R];
-        accumulate::<R, W>(&mut acc, a, a_strides, panels, depth);
-        acc
+        accumulate::<R, W>([[_mm512_setzero_ps(); W]; R], a, a_strides, panels, depth)
     }
 
-    /// `tile`'s sum added to `acc`.
+    /// `tile`'s sum added to `acc`, walking a's and the panels' pointers. (Through a reference
+    /// to `acc`, the loop stored every accumulator on every step; with a's index computed
+    /// from k, twelve rows ran no faster than six.)
     #[inline(always)]
     unsafe fn accumulate<const R: usize, const W: usize>(
-        acc: &mut Tile<R, W>,
+        mut acc: Tile<R, W>,
         a: *const f32,
         [a_rows, a_cols]: [usize; 2],
         panels: [*const f32; W],
         depth: usize,
-    ) {
-        for k in 0..depth {
-            let b: [__m512; W] = std::array::from_fn(|w| _mm512_loadu_ps(panels[w].add(k * PANEL)));
+    ) -> Tile<R, W> {
+        let (mut a, mut panels) = (a, panels);
+        for _ in 0..depth {
+            let b: [__m512; W] = std::array::from_fn(|w| _mm512_loadu_ps(panels[w]));
             for (r, acc) in acc.iter_mut().enumerate() {
-                let x = _mm512_set1_ps(*a.add(r * a_rows + k * a_cols));
+                let x = _mm512_set1_ps(*a.add(r * a_rows));
                 for (acc, &b) in acc.iter_mut().zip(&b) {
                     *acc = _mm512_fmadd_ps(x, b, *acc);
                 }
             }
+            a = a.add(a_cols);
+            panels.iter_mut().for_each(|panel| *panel = panel.add(PANEL));
         }
+        acc
     }
 
     /// The tile's first `columns` columns (all of its panels' from 16 · W on) to c (rows

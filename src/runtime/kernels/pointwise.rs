@@ -490,13 +490,22 @@ impl Pointwise {
         })
     }
 
-    /// A point-major product packs Wᵀ now, once for every run (the weights are then no longer
-    /// an input); the other forms are left as they are.
+    /// A product with a point-major output packs Wᵀ now, once for every run (the weights are
+    /// then no longer an input); the other forms are left as they are.
     fn packing(self, weights: &[f32]) -> Self {
-        if !(point_major(self.input_strides) && point_major(self.output_strides)) {
+        if !self.by_points() {
             return self;
         }
         Self { packed: Some(PackedWeights::new(weights, self.sizes, self.transposed)), ..self }
+    }
+
+    /// Whether `multiply_points` does this product: a point-major output, from a point-major
+    /// input or a channel-major one of one batch element (the GNN's projections of the
+    /// channel-major descriptors, which faer ran at about 150 GFLOP/s on 2 threads).
+    fn by_points(&self) -> bool {
+        let [s, _, o] = self.sizes;
+        let batch = self.output_shape.iter().product::<usize>() / (s * o).max(1);
+        point_major(self.output_strides) && (point_major(self.input_strides) || batch == 1)
     }
 
     /// Whether the weights are an input (not packed into the op).
@@ -566,7 +575,7 @@ impl Pointwise {
             (false, false, _) => return self.multiply_planes(&xs, w, bias),
             // A product that was not packed when the plan was built (a 1×1 convolution of one
             // pixel, taken as channel-major before declutter): packed now.
-            (true, true, &[_]) => {
+            (_, true, &[_]) if self.by_points() => {
                 let packed = PackedWeights::new(w, self.sizes, self.transposed);
                 return Ok(tvec![self.multiply_points(&xs, &packed.0, bias, residual)?]);
             }
@@ -701,9 +710,9 @@ impl Pointwise {
     }
 
     /// The point-major product (a linear layer), Y [s, o] = X [s, k] · Wᵀ + bias, X given as
-    /// its parts along k, by `man_simd::multiply_parts` with Wᵀ packed and the points split
-    /// over the pool; then the ReLU and the residual, each task's rows while they are in
-    /// cache.
+    /// its parts along k (each point-major, or channel-major for one batch element), by
+    /// `man_simd::multiply_parts` with Wᵀ packed and the points split over the pool; then
+    /// the ReLU and the residual, each task's rows while they are in cache.
     fn multiply_points(
         &self,
         xs: &[&[f32]],
@@ -724,15 +733,21 @@ impl Pointwise {
         );
         // SAFETY: every element is written below, each point's row by the task holding it.
         let mut out = unsafe { Tensor::uninitialized::<f32>(&self.output_shape)? };
-        // At least 8 tasks, each of whole groups of six points.
-        let rows = points.div_ceil(8).div_ceil(6) * 6;
+        // 8 tasks (fewer for fewer points) of whole tiles of twelve points, as equal as they
+        // go: in tasks of 72 points, one thread had 288 of 512 points and the other 224.
+        let tiles = points.div_ceil(12);
+        let tasks = tiles.clamp(1, 8);
+        let start = |task: usize| (task * tiles / tasks * 12).min(points);
         let y = out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr() as usize;
-        for_each_task(0..points.div_ceil(rows), |task| {
-            let (first, count) = (task * rows, rows.min(points - task * rows));
+        for_each_task(0..tasks, |task| {
+            let (first, count) = (start(task), start(task + 1) - start(task));
             let parts: TVec<man_simd::Strided> = xs
                 .iter()
                 .zip(&self.parts)
-                .map(|(x, &k)| man_simd::Strided { data: &x[first * k..], strides: [k, 1], shape: [count, k] })
+                .map(|(x, &k)| {
+                    let strides = if point_major(self.input_strides) { [k, 1] } else { [1, points] };
+                    man_simd::Strided { data: &x[first * strides[0]..], strides, shape: [count, k] }
+                })
                 .collect();
             // SAFETY: points first..first + count of the output: inside it, and written (and
             // then read) by this task only.
@@ -822,7 +837,7 @@ mod tests {
     /// order or around o, refused.
     #[test]
     fn pointwise_is_the_einsum() {
-        let cases: [(&str, &[usize], &[usize]); 11] = [
+        let cases: [(&str, &[usize], &[usize]); 12] = [
             ("akm,nak->mn", &[4, 3, 7], &[5, 4, 3]),
             ("akm,akn->nm", &[2, 3, 7], &[2, 3, 5]),
             ("NIHW,OI->NOHW", &[2, 3, 5, 7], &[4, 3]),
@@ -830,6 +845,7 @@ mod tests {
             ("NIHW,OI->NOHW", &[1, 130, 3, 700], &[5, 130]),
             ("IHW,OI->NOHW", &[3, 5, 7], &[4, 3]),
             ("NIHW,OI->HWO", &[1, 6, 5, 3], &[4, 6]),
+            ("NIHW,OI->HWO", &[1, 40, 7, 11], &[33, 40]),
             ("amk,nk->mn", &[1, 37, 6], &[5, 6]),
             ("mk,kn->amn", &[37, 6], &[6, 5]),
             ("bks,ok->bso", &[3, 4, 5], &[2, 4]),
