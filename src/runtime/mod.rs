@@ -537,14 +537,19 @@ fn without_ort() -> Error {
 /// many are 50 MB, above glibc's largest mmap threshold (32 MB): each was mapped, faulted in
 /// page by page and unmapped again, 50–65 ms per tensor in the profile and a tenth of the
 /// matcher's time (onnxruntime reuses an arena of its own). With glibc's mmap off and its trim
-/// threshold at 1 GiB, they come from the heap and stay there. The process keeps its peak
-/// memory until it exits, which suits a command-line run: the `man` binary calls this first;
-/// a program using the library decides for its own process. Elsewhere than on glibc it does
-/// nothing.
+/// threshold at 1 GiB, they come from the heap and stay there. One arena for every thread:
+/// the pool threads that run the ops allocated in arenas of their own, whose heaps glibc
+/// handed back page by page as they shrank (the backbone benchmark's 2.3 million page faults
+/// became 0.4–0.5 million; the medians of VGG's 640×480 backbone 186–191 ms instead of
+/// 209–229, and of ALIKE-n's 241–264 instead of 274–292).
+/// The process keeps its peak memory until it exits, which suits a command-line run: the
+/// `man` binary calls this first; a program using the library decides for its own process.
+/// Elsewhere than on glibc it does nothing.
 pub fn keep_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only sets allocator parameters; glibc serialises it against allocations.
     unsafe {
+        libc::mallopt(libc::M_ARENA_MAX, 1);
         libc::mallopt(libc::M_MMAP_MAX, 0);
         libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
     }
