@@ -176,8 +176,7 @@ pub fn concat_rule(
     if !op.channel_major() || op.parts.len() != 1 || sole_consumer(model, concat).map(|n| n.id) != Some(node.id) {
         return Ok(None);
     }
-    let [s, _, o] = op.sizes;
-    let batch = op.output_shape.iter().product::<usize>() / (s * o).max(1);
+    let (s, batch) = (op.sizes[0], op.batch());
     let facts = model.node_input_facts(concat.id)?;
     let mut parts = tvec![];
     for fact in &facts {
@@ -503,9 +502,13 @@ impl Pointwise {
     /// input or a channel-major one of one batch element (the GNN's projections of the
     /// channel-major descriptors, which faer ran at about 150 GFLOP/s on 2 threads).
     fn by_points(&self) -> bool {
+        point_major(self.output_strides) && (point_major(self.input_strides) || self.batch() == 1)
+    }
+
+    /// The batch elements: the output's elements over each one's S × O.
+    fn batch(&self) -> usize {
         let [s, _, o] = self.sizes;
-        let batch = self.output_shape.iter().product::<usize>() / (s * o).max(1);
-        point_major(self.output_strides) && (point_major(self.input_strides) || batch == 1)
+        self.output_shape.iter().product::<usize>() / (s * o).max(1)
     }
 
     /// Whether the weights are an input (not packed into the op).
@@ -560,7 +563,7 @@ impl Pointwise {
         let [s, k, o] = self.sizes;
         let plain = inputs.iter().map(|x| x.try_as_plain_ram()).collect::<TractResult<TVec<_>>>()?;
         let xs = plain.iter().map(|x| x.as_slice::<f32>()).collect::<TractResult<TVec<_>>>()?;
-        let batch = self.output_shape.iter().product::<usize>() / (s * o);
+        let batch = self.batch();
         let sized = xs.len() == self.parts.len() && xs.iter().zip(&self.parts).all(|(x, &c)| x.len() == batch * s * c);
         let shapes = || inputs.iter().map(|x| x.shape()).collect::<Vec<_>>();
         ensure!(sized, "FaerPointwise: inputs {:?} for {:?}", shapes(), self.sizes);
@@ -643,7 +646,7 @@ impl Pointwise {
         let w = man_simd::Strided { data: w, strides: if self.transposed { [1, o] } else { [k, 1] }, shape: [o, k] };
         let bias = bias.map(|b| b.try_as_plain_ram()).transpose()?;
         let bias = bias_values(bias.as_ref(), o)?;
-        let batch = self.output_shape.iter().product::<usize>() / (s * o);
+        let batch = self.batch();
         // The output channels of each output: all, or the normalised ones and the rest.
         let d = self.normalized.map_or(o, |n| n.channels);
         let channels: TVec<std::ops::Range<usize>> = [0..d, d..o].into_iter().filter(|r| !r.is_empty()).collect();
