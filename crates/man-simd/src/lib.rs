@@ -10,7 +10,10 @@ mod winograd;
 
 pub use attention::{attend, attend_portable, shifted_exp, shifted_exp_portable, PackedHead};
 pub use gemm::{multiply, multiply_parts, multiply_portable, Bias, Panels, Strided};
-pub use winograd::{winograd_tiles, Output, PaddedImage, WinogradFilters, WinogradScratch};
+pub use winograd::{
+    winograd_tiles, Output, PaddedImage, WinogradFilters, WinogradScratch, BLOCK as WINOGRAD_BLOCK,
+    POSITIONS as WINOGRAD_POSITIONS,
+};
 
 /// The widest vector instructions the kernels use.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]

@@ -1,29 +1,35 @@
-//! 3×3 stride-1 convolutions by Winograd's minimal filtering F(2×2, 3×3) (Lavin and Gray,
-//! 2016): each 2×2 block of outputs from a 4×4 block of inputs with 16 products per input and
-//! output channel instead of 36. The products become 16 matrix products, one per position of
-//! the 4×4 transformed block, [c_out, c_in] · [c_in, tiles], which run on `multiply`. That
-//! is 2.25× fewer multiply-adds than the direct form, at the price of the transforms (a few
-//! additions per input and output value, as costly as the products at 16 channels: `man`
-//! uses this form from 32) and of rounding in a different order (the transforms' sums are
-//! exact up to f32's rounding: the tests hold the result to the definition within 1e-5
-//! relative).
+//! 3×3 stride-1 convolutions by Winograd's minimal filtering F(4×4, 3×3) (Lavin and Gray,
+//! 2016): each 4×4 block of outputs from a 6×6 block of inputs with 36 products per input and
+//! output channel instead of 144. The products become 36 matrix products, one per position of
+//! the 6×6 transformed block, [c_out, c_in] · [c_in, tiles], which run on `multiply`. That is
+//! 4× fewer multiply-adds than the direct form (F(2×2, 3×3), this module's first form, saved
+//! 2.25×; on one core this form ran 1.2–1.35× faster than it at VGG's and ALIKE's shapes), at
+//! the price of the transforms (their work grows as c_in + c_out, the products' as c_in ·
+//! c_out: `conv` uses this form from c_in · c_out ≥ 10 (c_in + c_out)) and of rounding in a
+//! different order, with coefficients up to 8 and 1/24 (the tests still hold the result to the
+//! definition within 1e-5 of the terms' magnitudes, as they did F(2×2, 3×3)).
 //!
-//! With d a 4×4 input block and g a 3×3 filter, the output block is Aᵀ [(G g Gᵀ) ⊙ (Bᵀ d B)] A,
-//! the correlation that convolution layers compute, with
-//! Bᵀ = [1 0 −1 0; 0 1 1 0; 0 −1 1 0; 0 1 0 −1], G = [1 0 0; ½ ½ ½; ½ −½ ½; 0 0 1] and
-//! Aᵀ = [1 1 1 0; 0 1 −1 −1].
+//! With d a 6×6 input block and g a 3×3 filter, the output block is Aᵀ [(G g Gᵀ) ⊙ (Bᵀ d B)] A,
+//! the correlation that convolution layers compute, with the points 0, ±1, ±2 and ∞:
+//! Bᵀ = [4 0 −5 0 1 0; 0 −4 −4 1 1 0; 0 4 −4 −1 1 0; 0 −2 −1 2 1 0; 0 2 −1 −2 1 0; 0 4 0 −5 0 1],
+//! G = [¼ 0 0; −⅙ −⅙ −⅙; −⅙ ⅙ −⅙; 1⁄24 1⁄12 ⅙; 1⁄24 −1⁄12 ⅙; 0 0 1] and
+//! Aᵀ = [1 1 1 1 1 0; 0 1 −1 2 −2 0; 0 1 1 4 4 0; 0 1 −1 8 −8 1].
 
 use crate::gemm::{multiply, Bias, PanelRow, Panels, Strided};
 use crate::Level;
 
+/// Outputs of a block along each side.
+pub const BLOCK: usize = 4;
+/// Inputs of a block along each side.
+const SIDE: usize = BLOCK + 2;
 /// Positions of a transformed block.
-const POSITIONS: usize = 16;
+pub const POSITIONS: usize = SIDE * SIDE;
 
-/// The filters of a 3×3 convolution transformed for F(2×2, 3×3): per position, the matrix
+/// The filters of a 3×3 convolution transformed for F(4×4, 3×3): per position, the matrix
 /// [c_out, c_in] of (G g Gᵀ) at that position for every filter g, and the bias.
 #[derive(Debug, Clone, PartialEq)]
 pub struct WinogradFilters {
-    /// [16][c_out][c_in].
+    /// [36][c_out][c_in].
     transformed: Vec<f32>,
     bias: Vec<f32>,
     c_out: usize,
@@ -41,17 +47,17 @@ impl WinogradFilters {
         for o in 0..c_out {
             for c in 0..c_in {
                 let g = &filters[(o * c_in + c) * 9..][..9];
-                // G g: 4 rows of 3, then (G g) Gᵀ: 4 × 4.
-                let mut gg = [[0.0f32; 3]; 4];
+                // G g: 6 rows of 3, then (G g) Gᵀ: 6 × 6, in f64 (the thirds and sixths).
+                let mut gg = [[0.0f64; 3]; SIDE];
                 for x in 0..3 {
-                    let column = [g[x], g[3 + x], g[6 + x]];
+                    let column = [g[x], g[3 + x], g[6 + x]].map(f64::from);
                     for (i, value) in transform_filter_column(column).into_iter().enumerate() {
                         gg[i][x] = value;
                     }
                 }
                 for (i, row) in gg.iter().enumerate() {
                     for (k, value) in transform_filter_column(*row).into_iter().enumerate() {
-                        transformed[((i * 4 + k) * c_out + o) * c_in + c] = value;
+                        transformed[((i * SIDE + k) * c_out + o) * c_in + c] = value as f32;
                     }
                 }
             }
@@ -73,8 +79,102 @@ impl WinogradFilters {
 }
 
 /// G v for a column v of three taps.
-fn transform_filter_column([a, b, c]: [f32; 3]) -> [f32; 4] {
-    [a, 0.5 * (a + b + c), 0.5 * (a - b + c), c]
+fn transform_filter_column([a, b, c]: [f64; 3]) -> [f64; SIDE] {
+    [a / 4.0, -(a + b + c) / 6.0, -(a - b + c) / 6.0, (a + 2.0 * b + 4.0 * c) / 24.0, (a - 2.0 * b + 4.0 * c) / 24.0, c]
+}
+
+/// The transforms' arithmetic on one value or on a vector of them, so that it is written once
+/// for every level.
+trait Lanes: Copy {
+    fn splat(value: f32) -> Self;
+    fn add(self, other: Self) -> Self;
+    fn sub(self, other: Self) -> Self;
+    /// self · k + other.
+    fn mul_add(self, k: f32, other: Self) -> Self;
+    /// max(self, 0).
+    fn rectify(self) -> Self;
+}
+
+impl Lanes for f32 {
+    fn splat(value: f32) -> Self {
+        value
+    }
+    fn add(self, other: Self) -> Self {
+        self + other
+    }
+    fn sub(self, other: Self) -> Self {
+        self - other
+    }
+    fn mul_add(self, k: f32, other: Self) -> Self {
+        self * k + other
+    }
+    fn rectify(self) -> Self {
+        self.max(0.0)
+    }
+}
+
+/// Bᵀ v for a column v of six inputs.
+#[inline(always)]
+fn transform_input_column<V: Lanes>([d0, d1, d2, d3, d4, d5]: [V; SIDE]) -> [V; SIDE] {
+    let (p, q) = (d2.mul_add(-4.0, d4), d1.mul_add(-4.0, d3));
+    let (r, s) = (d4.sub(d2), d3.sub(d1));
+    [
+        d0.mul_add(4.0, d2.mul_add(-5.0, d4)),
+        p.add(q),
+        p.sub(q),
+        s.mul_add(2.0, r),
+        s.mul_add(-2.0, r),
+        d1.mul_add(4.0, d3.mul_add(-5.0, d5)),
+    ]
+}
+
+/// Bᵀ d B for a block d of rows of six inputs, as [row][column] of the transformed block.
+/// (Loops, not `map` and `from_fn`: their closures were not inlined, and the intrinsics in
+/// them, outside the vector forms' target features, became calls: 3× slower.)
+#[inline(always)]
+fn transform_input_block<V: Lanes>(d: [[V; SIDE]; SIDE]) -> [[V; SIDE]; SIDE] {
+    // d B along each row, then Bᵀ (d B) down the columns.
+    let mut k = d;
+    for r in 0..SIDE {
+        k[r] = transform_input_column(d[r]);
+    }
+    let mut block = d;
+    for j in 0..SIDE {
+        let column = transform_input_column([k[0][j], k[1][j], k[2][j], k[3][j], k[4][j], k[5][j]]);
+        for i in 0..SIDE {
+            block[i][j] = column[i];
+        }
+    }
+    block
+}
+
+/// Aᵀ v for a column v of six products.
+#[inline(always)]
+fn transform_output_column<V: Lanes>([m0, m1, m2, m3, m4, m5]: [V; SIDE]) -> [V; BLOCK] {
+    let (a, b) = (m1.add(m2), m1.sub(m2));
+    let (c, e) = (m3.add(m4), m3.sub(m4));
+    [m0.add(a).add(c), e.mul_add(2.0, b), c.mul_add(4.0, a), e.mul_add(8.0, b).add(m5)]
+}
+
+/// Aᵀ m A for a block m of products, with the bias and the ReLU: [row][column] of the output.
+#[inline(always)]
+fn transform_output_block<V: Lanes>(m: [[V; SIDE]; SIDE], (bias, rectified): (f32, bool)) -> [[V; BLOCK]; BLOCK] {
+    let mut columns = [[m[0][0]; BLOCK]; SIDE];
+    for k in 0..SIDE {
+        columns[k] = transform_output_column([m[0][k], m[1][k], m[2][k], m[3][k], m[4][k], m[5][k]]);
+    }
+    let mut block = [[m[0][0]; BLOCK]; BLOCK];
+    for i in 0..BLOCK {
+        let c = &columns;
+        block[i] = transform_output_column([c[0][i], c[1][i], c[2][i], c[3][i], c[4][i], c[5][i]]);
+        for v in &mut block[i] {
+            *v = v.add(V::splat(bias));
+            if rectified {
+                *v = v.rectify();
+            }
+        }
+    }
+    block
 }
 
 /// One channel-major input image [c_in, h, w] and the zero padding above and left of it.
@@ -105,11 +205,11 @@ pub struct WinogradScratch {
     inputs: Vec<Panels>,
     /// Per position, the products [c_out, tiles].
     products: Vec<f32>,
-    /// Zero-padded copies of the run's four input rows where they are not inside the image.
-    padded: [Vec<f32>; 4],
+    /// Zero-padded copies of the run's six input rows where they are not inside the image.
+    padded: [Vec<f32>; SIDE],
 }
 
-/// Output rows 2·`tile_row` and 2·`tile_row` + 1, columns 2·`tiles.start` .. 2·`tiles.end`,
+/// Output rows 4·`tile_row` .. 4·`tile_row` + 4, columns 4·`tiles.start` .. 4·`tiles.end`,
 /// of the convolution of `image` (padding as it says, on the other sides as the output size
 /// needs) with `filters`.
 ///
@@ -168,19 +268,25 @@ unsafe fn winograd_tiles_at(
 }
 
 /// Channels ahead whose rows of the run `winograd_tiles` asks the CPU to bring into cache.
-/// A run reads a few hundred bytes of each of four rows of every channel, a megabyte apart at
+/// A run reads a few hundred bytes of each of six rows of every channel, a megabyte apart at
 /// full resolution: streams too short for the prefetchers to follow. Asked for two channels
-/// ahead, the input transforms of a 64-channel 640×480 image took 53 ms against 66 on one
-/// core (Xeon; four or eight ahead were no better).
+/// ahead, F(2×2, 3×3)'s input transforms of a 64-channel 640×480 image took 53 ms against 66
+/// on one core (Xeon; four or eight ahead were no better).
 const INPUT_PREFETCH: usize = 2;
+
+/// Columns of the input rows that a run of `tiles` reads, counted from the padding's first.
+fn run_columns(tiles: &std::ops::Range<usize>) -> std::ops::Range<usize> {
+    BLOCK * tiles.start..BLOCK * tiles.end + 2
+}
 
 /// Asks the CPU to bring channel c's rows of the run into cache.
 fn prefetch_input(image: PaddedImage, c: usize, tile_row: usize, tiles: std::ops::Range<usize>) {
     let channel = &image.data[c * image.h * image.w..][..image.h * image.w];
-    let first = (2 * tiles.start).saturating_sub(image.left).min(image.w);
-    let last = (2 * tiles.end + 2).saturating_sub(image.left).min(image.w);
-    for r in 0..4 {
-        let Some(y) = (2 * tile_row + r).checked_sub(image.top).filter(|&y| y < image.h) else { continue };
+    let columns = run_columns(&tiles);
+    let first = columns.start.saturating_sub(image.left).min(image.w);
+    let last = columns.end.saturating_sub(image.left).min(image.w);
+    for r in 0..SIDE {
+        let Some(y) = (BLOCK * tile_row + r).checked_sub(image.top).filter(|&y| y < image.h) else { continue };
         let row = &channel[y * image.w..][first..last];
         #[cfg(target_arch = "x86_64")]
         for line in row.chunks(16) {
@@ -194,7 +300,7 @@ fn prefetch_input(image: PaddedImage, c: usize, tile_row: usize, tiles: std::ops
 }
 
 /// Channel c's input blocks of the run, transformed (Bᵀ d B), into `scratch.inputs`: tile t
-/// reads columns 2t .. 2t + 4 of the four input rows 2·tile_row .. + 4 (counted from the
+/// reads columns 4t .. 4t + 6 of the six input rows 4·tile_row .. + 6 (counted from the
 /// padding's first row and column).
 fn transform_input(
     level: Level,
@@ -205,21 +311,22 @@ fn transform_input(
     scratch: &mut WinogradScratch,
 ) {
     let n = tiles.len();
+    let columns = run_columns(&tiles);
     let channel = &image.data[c * image.h * image.w..][..image.h * image.w];
-    let first = (2 * tiles.start).checked_sub(image.left).filter(|&x| x + 2 * n + 2 <= image.w);
-    // The rows' 2n + 2 columns: straight from the image where all of them lie inside it, a
+    let first = columns.start.checked_sub(image.left).filter(|&x| x + columns.len() <= image.w);
+    // The rows' 4n + 2 columns: straight from the image where all of them lie inside it, a
     // zero-padded copy at the edges.
     let WinogradScratch { inputs, padded, .. } = scratch;
     let mut padded = padded.iter_mut();
-    let rows: [&[f32]; 4] = std::array::from_fn(|r| {
-        let padded = padded.next().expect("four rows");
-        let y = (2 * tile_row + r).checked_sub(image.top).filter(|&y| y < image.h);
+    let rows: [&[f32]; SIDE] = std::array::from_fn(|r| {
+        let padded = padded.next().expect("six rows");
+        let y = (BLOCK * tile_row + r).checked_sub(image.top).filter(|&y| y < image.h);
         let row = y.map(|y| &channel[y * image.w..][..image.w]);
         match (row, first) {
-            (Some(row), Some(x)) => &row[x..][..2 * n + 2],
+            (Some(row), Some(x)) => &row[x..][..columns.len()],
             _ => {
-                padded.resize(2 * n + 2, 0.0);
-                crate::pad_row(padded, row, 2 * tiles.start, image.left);
+                padded.resize(columns.len(), 0.0);
+                crate::pad_row(padded, row, columns.start, image.left);
                 &padded[..]
             }
         }
@@ -230,92 +337,23 @@ fn transform_input(
     {
         if level >= Level::Avx512 {
             done = n / 16 * 16;
-            // SAFETY: the CPU has AVX-512F; the rows hold 2n + 2 columns and the panels n.
-            unsafe { transform_input_avx512(rows, 0..done, &outputs) };
+            // SAFETY: the CPU has AVX-512F; the rows hold 4n + 2 columns and the panels n.
+            unsafe { x86::transform_input_avx512(rows, 0..done, &outputs) };
         }
         if level >= Level::Avx2 {
             // SAFETY: the CPU has AVX2; as above.
-            unsafe { transform_input_avx2(rows, done..n / 8 * 8, &outputs) };
+            unsafe { x86::transform_input_avx2(rows, done..n / 8 * 8, &outputs) };
             done = n / 8 * 8;
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
     let _ = level;
     for t in done..n {
-        let d: [&[f32]; 4] = rows.map(|row| &row[2 * t..][..4]);
-        // d B along each row, then Bᵀ (d B) down the columns, in the AVX2 form's order.
-        let k: [[f32; 4]; 4] = d.map(|d| [d[0] - d[2], d[1] + d[2], d[2] - d[1], d[1] - d[3]]);
-        for j in 0..4 {
-            let (r0, r1, r2, r3) = (k[0][j], k[1][j], k[2][j], k[3][j]);
-            for (i, v) in [r0 - r2, r1 + r2, r2 - r1, r1 - r3].into_iter().enumerate() {
+        let d = rows.map(|row| std::array::from_fn(|x| row[BLOCK * t + x]));
+        for (i, row) in transform_input_block::<f32>(d).into_iter().enumerate() {
+            for (j, value) in row.into_iter().enumerate() {
                 // SAFETY: tile t < n of the panels' row.
-                unsafe { *outputs[i * 4 + j].at(t) = v };
-            }
-        }
-    }
-}
-
-/// `transform_input`'s blocks for `tiles` (bounds multiples of 8), 8 at a time: each row's
-/// even and odd columns split in registers.
-///
-/// # Safety
-/// The rows must hold 2·tiles.end + 2 columns and the panels' rows `tiles.end` columns.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn transform_input_avx2(rows: [&[f32]; 4], tiles: std::ops::Range<usize>, outputs: &[PanelRow; POSITIONS]) {
-    use std::arch::x86_64::*;
-    assert!(rows.iter().all(|row| row.len() >= 2 * tiles.end + 2), "rows of the run's columns");
-    // Columns 0, 2, … 14 and 1, 3, … 15 of the 16 from `at`.
-    let split = |at: *const f32| {
-        let (a, b) = (_mm256_loadu_ps(at), _mm256_loadu_ps(at.add(8)));
-        let order = |v: __m256| _mm256_castpd_ps(_mm256_permute4x64_pd(_mm256_castps_pd(v), 0b11_01_10_00));
-        (order(_mm256_shuffle_ps(a, b, 0b10_00_10_00)), order(_mm256_shuffle_ps(a, b, 0b11_01_11_01)))
-    };
-    for t in tiles.step_by(8) {
-        // Tiles t .. t + 8: columns 2t .. 2t + 18 of each row, as d B's four values per tile.
-        let k: [[__m256; 4]; 4] = rows.map(|row| {
-            let ((e, o), (e1, o1)) = (split(row.as_ptr().add(2 * t)), split(row.as_ptr().add(2 * t + 2)));
-            [_mm256_sub_ps(e, e1), _mm256_add_ps(o, e1), _mm256_sub_ps(e1, o), _mm256_sub_ps(o, o1)]
-        });
-        for j in 0..4 {
-            let (r0, r1, r2, r3) = (k[0][j], k[1][j], k[2][j], k[3][j]);
-            let values = [_mm256_sub_ps(r0, r2), _mm256_add_ps(r1, r2), _mm256_sub_ps(r2, r1), _mm256_sub_ps(r1, r3)];
-            for (i, v) in values.into_iter().enumerate() {
-                _mm256_storeu_ps(outputs[i * 4 + j].at(t), v);
-            }
-        }
-    }
-}
-
-/// `transform_input`'s blocks for `tiles` (bounds multiples of 16), 16 at a time, a whole
-/// panel line per position: the AVX2 form's 8 tiles wrote half lines, 16 streams of them a
-/// panel (4 KB at 64 channels) apart.
-///
-/// # Safety
-/// The rows must hold 2·tiles.end + 2 columns and the panels' rows `tiles.end` columns.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn transform_input_avx512(rows: [&[f32]; 4], tiles: std::ops::Range<usize>, outputs: &[PanelRow; POSITIONS]) {
-    use std::arch::x86_64::*;
-    assert!(rows.iter().all(|row| row.len() >= 2 * tiles.end + 2), "rows of the run's columns");
-    let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
-    let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
-    // Columns 0, 2, … 30 and 1, 3, … 31 of the 32 from `at`.
-    let split = |at: *const f32| {
-        let (a, b) = (_mm512_loadu_ps(at), _mm512_loadu_ps(at.add(16)));
-        (_mm512_permutex2var_ps(a, even, b), _mm512_permutex2var_ps(a, odd, b))
-    };
-    for t in tiles.step_by(16) {
-        // Tiles t .. t + 16: columns 2t .. 2t + 34 of each row, as d B's four values per tile.
-        let k: [[__m512; 4]; 4] = rows.map(|row| {
-            let ((e, o), (e1, o1)) = (split(row.as_ptr().add(2 * t)), split(row.as_ptr().add(2 * t + 2)));
-            [_mm512_sub_ps(e, e1), _mm512_add_ps(o, e1), _mm512_sub_ps(e1, o), _mm512_sub_ps(o, o1)]
-        });
-        for j in 0..4 {
-            let (r0, r1, r2, r3) = (k[0][j], k[1][j], k[2][j], k[3][j]);
-            let values = [_mm512_sub_ps(r0, r2), _mm512_add_ps(r1, r2), _mm512_sub_ps(r2, r1), _mm512_sub_ps(r1, r3)];
-            for (i, v) in values.into_iter().enumerate() {
-                _mm512_storeu_ps(outputs[i * 4 + j].at(t), v);
+                unsafe { *outputs[i * SIDE + j].at(t) = value };
             }
         }
     }
@@ -334,132 +372,273 @@ unsafe fn transform_output(
 ) {
     let n = tiles.len();
     let products: [&[f32]; POSITIONS] = std::array::from_fn(|p| &scratch.products[(p * filters.c_out + o) * n..][..n]);
-    let (bias, rectified) = (filters.bias[o], filters.rectified);
-    let rows = [2 * tile_row, 2 * tile_row + 1]
-        .map(|y| (y < output.out_h).then(|| output.out.add(o * output.plane + y * output.out_w)));
+    let finish = (filters.bias[o], filters.rectified);
+    let rows: [Option<*mut f32>; BLOCK] = std::array::from_fn(|dy| {
+        let y = BLOCK * tile_row + dy;
+        (y < output.out_h).then(|| output.out.add(o * output.plane + y * output.out_w))
+    });
+    let x0 = BLOCK * tiles.start;
     let mut done = 0;
     #[cfg(target_arch = "x86_64")]
     {
-        // Tiles whose two output columns are both inside.
-        let whole = (output.out_w / 2).saturating_sub(tiles.start).min(n);
+        // Tiles whose four output columns are all inside.
+        let whole = (output.out_w / BLOCK).saturating_sub(tiles.start).min(n);
         if level >= Level::Avx512 {
             done = whole / 16 * 16;
-            transform_output_avx512(&products, (bias, rectified), rows, 2 * tiles.start, 0..done);
+            x86::transform_output_avx512(&products, finish, rows, x0, 0..done);
         }
         if level >= Level::Avx2 {
-            transform_output_avx2(&products, (bias, rectified), rows, 2 * tiles.start, done..whole / 8 * 8);
+            x86::transform_output_avx2(&products, finish, rows, x0, done..whole / 8 * 8);
             done = whole / 8 * 8;
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
     let _ = level;
     for t in done..n {
-        let block = output_block(&products, t);
-        for (dy, row) in rows.iter().enumerate() {
+        let values = products.map(|p| p[t]);
+        let m = std::array::from_fn(|r| std::array::from_fn(|k| values[r * SIDE + k]));
+        for (row, values) in rows.iter().zip(transform_output_block::<f32>(m, finish)) {
             let Some(row) = row else { continue };
-            for dx in 0..2 {
-                let x = 2 * (tiles.start + t) + dx;
+            for (dx, value) in values.into_iter().enumerate() {
+                let x = x0 + BLOCK * t + dx;
                 if x < output.out_w {
-                    let v = block[dy * 2 + dx] + bias;
-                    *row.add(x) = if rectified { v.max(0.0) } else { v };
+                    *row.add(x) = value;
                 }
             }
         }
     }
 }
 
-/// Tile t's 2×2 outputs [y00, y01, y10, y11] from its 16 products m (position i·4 + k):
-/// Aᵀ M gives the rows s0 = m0k + m1k + m2k and s1 = m1k − m2k − m3k, and · A the same along
-/// the columns.
-fn output_block(m: &[&[f32]; POSITIONS], t: usize) -> [f32; 4] {
-    let s0: [f32; 4] = std::array::from_fn(|k| m[k][t] + m[4 + k][t] + m[8 + k][t]);
-    let s1: [f32; 4] = std::array::from_fn(|k| m[4 + k][t] - m[8 + k][t] - m[12 + k][t]);
-    [s0[0] + s0[1] + s0[2], s0[1] - s0[2] - s0[3], s1[0] + s1[1] + s1[2], s1[1] - s1[2] - s1[3]]
-}
-
-/// `output_block` for `tiles` (bounds multiples of 8), 8 at a time, stored as pairs of
-/// columns from column `x0` of each row there is.
+/// The transforms' vector forms: 8 tiles at a time with AVX2, 16 with AVX-512.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn transform_output_avx2(
-    m: &[&[f32]; POSITIONS],
-    (bias, rectified): (f32, bool),
-    rows: [Option<*mut f32>; 2],
-    x0: usize,
-    tiles: std::ops::Range<usize>,
-) {
+mod x86 {
+    use super::{transform_input_block, transform_output_block, Lanes, PanelRow, BLOCK, POSITIONS, SIDE};
     use std::arch::x86_64::*;
-    let (bias, zero) = (_mm256_set1_ps(bias), _mm256_setzero_ps());
-    let finish = |v: __m256| {
-        let v = _mm256_add_ps(v, bias);
-        if rectified {
-            _mm256_max_ps(v, zero)
-        } else {
-            v
+
+    #[derive(Clone, Copy)]
+    struct Avx2(__m256);
+
+    #[derive(Clone, Copy)]
+    struct Avx512(__m512);
+
+    // SAFETY (both impls): their values exist only inside the functions below, which run
+    // where the CPU has the instructions.
+    impl Lanes for Avx2 {
+        #[inline(always)]
+        fn splat(value: f32) -> Self {
+            Self(unsafe { _mm256_set1_ps(value) })
         }
-    };
-    for t in tiles.step_by(8) {
-        let at = |p: usize| _mm256_loadu_ps(m[p].as_ptr().add(t));
-        let s0: [__m256; 4] = std::array::from_fn(|k| _mm256_add_ps(_mm256_add_ps(at(k), at(4 + k)), at(8 + k)));
-        let s1: [__m256; 4] = std::array::from_fn(|k| _mm256_sub_ps(_mm256_sub_ps(at(4 + k), at(8 + k)), at(12 + k)));
-        let pairs = [
-            (_mm256_add_ps(_mm256_add_ps(s0[0], s0[1]), s0[2]), _mm256_sub_ps(_mm256_sub_ps(s0[1], s0[2]), s0[3])),
-            (_mm256_add_ps(_mm256_add_ps(s1[0], s1[1]), s1[2]), _mm256_sub_ps(_mm256_sub_ps(s1[1], s1[2]), s1[3])),
-        ];
-        for (row, (left, right)) in rows.iter().zip(pairs) {
-            let Some(row) = row else { continue };
-            store_interleaved(row.add(x0 + 2 * t), finish(left), finish(right));
+        #[inline(always)]
+        fn add(self, other: Self) -> Self {
+            Self(unsafe { _mm256_add_ps(self.0, other.0) })
+        }
+        #[inline(always)]
+        fn sub(self, other: Self) -> Self {
+            Self(unsafe { _mm256_sub_ps(self.0, other.0) })
+        }
+        #[inline(always)]
+        fn mul_add(self, k: f32, other: Self) -> Self {
+            Self(unsafe { _mm256_fmadd_ps(self.0, _mm256_set1_ps(k), other.0) })
+        }
+        #[inline(always)]
+        fn rectify(self) -> Self {
+            Self(unsafe { _mm256_max_ps(self.0, _mm256_setzero_ps()) })
         }
     }
-}
 
-/// left[0], right[0], left[1], right[1], … at `at` (16 values).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn store_interleaved(at: *mut f32, left: std::arch::x86_64::__m256, right: std::arch::x86_64::__m256) {
-    use std::arch::x86_64::*;
-    let (low, high) = (_mm256_unpacklo_ps(left, right), _mm256_unpackhi_ps(left, right));
-    _mm256_storeu_ps(at, _mm256_permute2f128_ps(low, high, 0x20));
-    _mm256_storeu_ps(at.add(8), _mm256_permute2f128_ps(low, high, 0x31));
-}
-
-/// `transform_output_avx2` 16 tiles at a time (bounds multiples of 16).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn transform_output_avx512(
-    m: &[&[f32]; POSITIONS],
-    (bias, rectified): (f32, bool),
-    rows: [Option<*mut f32>; 2],
-    x0: usize,
-    tiles: std::ops::Range<usize>,
-) {
-    use std::arch::x86_64::*;
-    let (bias, zero) = (_mm512_set1_ps(bias), _mm512_setzero_ps());
-    let finish = |v: __m512| {
-        let v = _mm512_add_ps(v, bias);
-        if rectified {
-            _mm512_max_ps(v, zero)
-        } else {
-            v
+    impl Lanes for Avx512 {
+        #[inline(always)]
+        fn splat(value: f32) -> Self {
+            Self(unsafe { _mm512_set1_ps(value) })
         }
-    };
-    // left[0], right[0], … left[7], right[7], then the same from 8.
-    let low = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
-    let high = _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
-    for t in tiles.step_by(16) {
-        let at = |p: usize| _mm512_loadu_ps(m[p].as_ptr().add(t));
-        let s0: [__m512; 4] = std::array::from_fn(|k| _mm512_add_ps(_mm512_add_ps(at(k), at(4 + k)), at(8 + k)));
-        let s1: [__m512; 4] = std::array::from_fn(|k| _mm512_sub_ps(_mm512_sub_ps(at(4 + k), at(8 + k)), at(12 + k)));
-        let pairs = [
-            (_mm512_add_ps(_mm512_add_ps(s0[0], s0[1]), s0[2]), _mm512_sub_ps(_mm512_sub_ps(s0[1], s0[2]), s0[3])),
-            (_mm512_add_ps(_mm512_add_ps(s1[0], s1[1]), s1[2]), _mm512_sub_ps(_mm512_sub_ps(s1[1], s1[2]), s1[3])),
+        #[inline(always)]
+        fn add(self, other: Self) -> Self {
+            Self(unsafe { _mm512_add_ps(self.0, other.0) })
+        }
+        #[inline(always)]
+        fn sub(self, other: Self) -> Self {
+            Self(unsafe { _mm512_sub_ps(self.0, other.0) })
+        }
+        #[inline(always)]
+        fn mul_add(self, k: f32, other: Self) -> Self {
+            Self(unsafe { _mm512_fmadd_ps(self.0, _mm512_set1_ps(k), other.0) })
+        }
+        #[inline(always)]
+        fn rectify(self) -> Self {
+            Self(unsafe { _mm512_max_ps(self.0, _mm512_setzero_ps()) })
+        }
+    }
+
+    /// Columns 4t + j of a row's 32 values from `at` for the 8 tiles t, j = 0 .. 6 (the last
+    /// two are columns 0 and 1 one tile on).
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn columns_avx2(at: *const f32) -> [Avx2; SIDE] {
+        // Tiles t and t + 4 in the two halves, then a 4 × 4 transpose in each half.
+        let v =
+            [_mm256_loadu_ps(at), _mm256_loadu_ps(at.add(8)), _mm256_loadu_ps(at.add(16)), _mm256_loadu_ps(at.add(24))];
+        let e = [
+            _mm256_permute2f128_ps(v[0], v[2], 0x20),
+            _mm256_permute2f128_ps(v[0], v[2], 0x31),
+            _mm256_permute2f128_ps(v[1], v[3], 0x20),
+            _mm256_permute2f128_ps(v[1], v[3], 0x31),
         ];
-        for (row, (left, right)) in rows.iter().zip(pairs) {
-            let Some(row) = row else { continue };
-            let (left, right) = (finish(left), finish(right));
-            let at = row.add(x0 + 2 * t);
-            _mm512_storeu_ps(at, _mm512_permutex2var_ps(left, low, right));
-            _mm512_storeu_ps(at.add(16), _mm512_permutex2var_ps(left, high, right));
+        let (t0, t1) = (_mm256_unpacklo_ps(e[0], e[1]), _mm256_unpackhi_ps(e[0], e[1]));
+        let (t2, t3) = (_mm256_unpacklo_ps(e[2], e[3]), _mm256_unpackhi_ps(e[2], e[3]));
+        let c0 = _mm256_shuffle_ps(t0, t2, 0b01_00_01_00);
+        let c1 = _mm256_shuffle_ps(t0, t2, 0b11_10_11_10);
+        let c2 = _mm256_shuffle_ps(t1, t3, 0b01_00_01_00);
+        let c3 = _mm256_shuffle_ps(t1, t3, 0b11_10_11_10);
+        // Columns 4 and 5: 0 and 1 moved down a tile, the next tile's in the last lane.
+        let down = _mm256_setr_epi32(1, 2, 3, 4, 5, 6, 7, 7);
+        let c4 = _mm256_blend_ps(_mm256_permutevar8x32_ps(c0, down), _mm256_set1_ps(*at.add(32)), 0x80);
+        let c5 = _mm256_blend_ps(_mm256_permutevar8x32_ps(c1, down), _mm256_set1_ps(*at.add(33)), 0x80);
+        [Avx2(c0), Avx2(c1), Avx2(c2), Avx2(c3), Avx2(c4), Avx2(c5)]
+    }
+
+    /// `transform_input`'s blocks for `tiles` (bounds multiples of 8), 8 at a time.
+    ///
+    /// # Safety
+    /// The rows must hold 4·tiles.end + 2 columns and the panels' rows `tiles.end` columns.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn transform_input_avx2(
+        rows: [&[f32]; SIDE],
+        tiles: std::ops::Range<usize>,
+        outputs: &[PanelRow; POSITIONS],
+    ) {
+        assert!(rows.iter().all(|row| row.len() >= BLOCK * tiles.end + 2), "rows of the run's columns");
+        for t in tiles.step_by(8) {
+            let mut d = [[Avx2::splat(0.0); SIDE]; SIDE];
+            for r in 0..SIDE {
+                d[r] = columns_avx2(rows[r].as_ptr().add(BLOCK * t));
+            }
+            for (i, row) in transform_input_block(d).into_iter().enumerate() {
+                for (j, value) in row.into_iter().enumerate() {
+                    _mm256_storeu_ps(outputs[i * SIDE + j].at(t), value.0);
+                }
+            }
+        }
+    }
+
+    /// Columns 4t + j of a row's 64 values from `at` for the 16 tiles t, j = 0 .. 6.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn columns_avx512(at: *const f32) -> [Avx512; SIDE] {
+        let v = [
+            _mm512_loadu_ps(at),
+            _mm512_loadu_ps(at.add(16)),
+            _mm512_loadu_ps(at.add(32)),
+            _mm512_loadu_ps(at.add(48)),
+        ];
+        // Columns 0 and 1 (2 and 3) of 8 tiles from each pair of vectors, then of all 16.
+        let low = _mm512_setr_epi32(0, 4, 8, 12, 16, 20, 24, 28, 1, 5, 9, 13, 17, 21, 25, 29);
+        let high = _mm512_setr_epi32(2, 6, 10, 14, 18, 22, 26, 30, 3, 7, 11, 15, 19, 23, 27, 31);
+        let (a01, a23) = (_mm512_permutex2var_ps(v[0], low, v[1]), _mm512_permutex2var_ps(v[0], high, v[1]));
+        let (b01, b23) = (_mm512_permutex2var_ps(v[2], low, v[3]), _mm512_permutex2var_ps(v[2], high, v[3]));
+        let first = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23);
+        let second = _mm512_setr_epi32(8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31);
+        let c0 = _mm512_permutex2var_ps(a01, first, b01);
+        let c1 = _mm512_permutex2var_ps(a01, second, b01);
+        let c2 = _mm512_permutex2var_ps(a23, first, b23);
+        let c3 = _mm512_permutex2var_ps(a23, second, b23);
+        let down = _mm512_setr_epi32(1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16);
+        let c4 = _mm512_permutex2var_ps(c0, down, _mm512_set1_ps(*at.add(64)));
+        let c5 = _mm512_permutex2var_ps(c1, down, _mm512_set1_ps(*at.add(65)));
+        [Avx512(c0), Avx512(c1), Avx512(c2), Avx512(c3), Avx512(c4), Avx512(c5)]
+    }
+
+    /// `transform_input`'s blocks for `tiles` (bounds multiples of 16), 16 at a time, a whole
+    /// panel line per position.
+    ///
+    /// # Safety
+    /// The rows must hold 4·tiles.end + 2 columns and the panels' rows `tiles.end` columns.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn transform_input_avx512(
+        rows: [&[f32]; SIDE],
+        tiles: std::ops::Range<usize>,
+        outputs: &[PanelRow; POSITIONS],
+    ) {
+        assert!(rows.iter().all(|row| row.len() >= BLOCK * tiles.end + 2), "rows of the run's columns");
+        for t in tiles.step_by(16) {
+            let mut d = [[Avx512::splat(0.0); SIDE]; SIDE];
+            for r in 0..SIDE {
+                d[r] = columns_avx512(rows[r].as_ptr().add(BLOCK * t));
+            }
+            for (i, row) in transform_input_block(d).into_iter().enumerate() {
+                for (j, value) in row.into_iter().enumerate() {
+                    _mm512_storeu_ps(outputs[i * SIDE + j].at(t), value.0);
+                }
+            }
+        }
+    }
+
+    /// `transform_output`'s blocks for `tiles` (bounds multiples of 8), 8 at a time, stored
+    /// as runs of four columns from column `x0` of each row there is.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn transform_output_avx2(
+        m: &[&[f32]; POSITIONS],
+        finish: (f32, bool),
+        rows: [Option<*mut f32>; BLOCK],
+        x0: usize,
+        tiles: std::ops::Range<usize>,
+    ) {
+        for t in tiles.step_by(8) {
+            let mut products = [[Avx2::splat(0.0); SIDE]; SIDE];
+            for (p, &m) in m.iter().enumerate() {
+                products[p / SIDE][p % SIDE] = Avx2(_mm256_loadu_ps(m.as_ptr().add(t)));
+            }
+            for (row, values) in rows.iter().zip(transform_output_block(products, finish)) {
+                let Some(row) = row else { continue };
+                // `columns_avx2`'s transpose backwards.
+                let [c0, c1, c2, c3] = [values[0].0, values[1].0, values[2].0, values[3].0];
+                let (t0, t1) = (_mm256_unpacklo_ps(c0, c1), _mm256_unpackhi_ps(c0, c1));
+                let (t2, t3) = (_mm256_unpacklo_ps(c2, c3), _mm256_unpackhi_ps(c2, c3));
+                let e0 = _mm256_shuffle_ps(t0, t2, 0b01_00_01_00);
+                let e1 = _mm256_shuffle_ps(t0, t2, 0b11_10_11_10);
+                let e2 = _mm256_shuffle_ps(t1, t3, 0b01_00_01_00);
+                let e3 = _mm256_shuffle_ps(t1, t3, 0b11_10_11_10);
+                let at = row.add(x0 + BLOCK * t);
+                _mm256_storeu_ps(at, _mm256_permute2f128_ps(e0, e1, 0x20));
+                _mm256_storeu_ps(at.add(8), _mm256_permute2f128_ps(e2, e3, 0x20));
+                _mm256_storeu_ps(at.add(16), _mm256_permute2f128_ps(e0, e1, 0x31));
+                _mm256_storeu_ps(at.add(24), _mm256_permute2f128_ps(e2, e3, 0x31));
+            }
+        }
+    }
+
+    /// `transform_output_avx2` 16 tiles at a time (bounds multiples of 16).
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn transform_output_avx512(
+        m: &[&[f32]; POSITIONS],
+        finish: (f32, bool),
+        rows: [Option<*mut f32>; BLOCK],
+        x0: usize,
+        tiles: std::ops::Range<usize>,
+    ) {
+        // Pairs (a[t], b[t]) for the tiles 0 .. 8 and 8 .. 16, then the pairs of columns 0, 1
+        // and 2, 3 side by side, four tiles to a vector.
+        let pairs = [
+            _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23),
+            _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31),
+        ];
+        let quads = [
+            _mm512_setr_epi32(0, 1, 16, 17, 2, 3, 18, 19, 4, 5, 20, 21, 6, 7, 22, 23),
+            _mm512_setr_epi32(8, 9, 24, 25, 10, 11, 26, 27, 12, 13, 28, 29, 14, 15, 30, 31),
+        ];
+        for t in tiles.step_by(16) {
+            let mut products = [[Avx512::splat(0.0); SIDE]; SIDE];
+            for (p, &m) in m.iter().enumerate() {
+                products[p / SIDE][p % SIDE] = Avx512(_mm512_loadu_ps(m.as_ptr().add(t)));
+            }
+            for (row, values) in rows.iter().zip(transform_output_block(products, finish)) {
+                let Some(row) = row else { continue };
+                let [c0, c1, c2, c3] = [values[0].0, values[1].0, values[2].0, values[3].0];
+                let at = row.add(x0 + BLOCK * t);
+                for (half, pair) in pairs.iter().enumerate() {
+                    let (p01, p23) = (_mm512_permutex2var_ps(c0, *pair, c1), _mm512_permutex2var_ps(c2, *pair, c3));
+                    for (quarter, quad) in quads.iter().enumerate() {
+                        _mm512_storeu_ps(at.add(32 * half + 16 * quarter), _mm512_permutex2var_ps(p01, *quad, p23));
+                    }
+                }
+            }
         }
     }
 }
@@ -474,7 +653,7 @@ mod tests {
     }
 
     /// Against the convolution's definition in f64, at odd and even sizes (runs of tiles on
-    /// and off the vector forms' 8 and 16), with the padding of 1 all round and none, plain and
+    /// and off the vector forms' 8 and 16, and of 16 + 8 + 4), with the padding of 1 all round and none, plain and
     /// rectified, the run of tiles whole and split, at every level of transforms.
     #[test]
     fn winograd_is_the_convolution() {
@@ -487,6 +666,7 @@ mod tests {
             (1, 1, 3, 3, 0),
             (5, 6, 5, 58, 1),
             (3, 4, 4, 75, 0),
+            (2, 3, 11, 111, 1),
         ] {
             let image: Vec<f32> = (0..c_in * h * w).map(|i| value(i, 1)).collect();
             let filters: Vec<f32> = (0..c_out * c_in * 9).map(|i| value(i, 2)).collect();
@@ -494,13 +674,13 @@ mod tests {
             let (out_h, out_w) = (h + 2 * pad - 2, w + 2 * pad - 2);
             for rectified in [false, true] {
                 let packed = WinogradFilters::new(&filters, &bias, c_out, c_in).rectified(rectified);
-                let tiles = out_w.div_ceil(2);
+                let tiles = out_w.div_ceil(BLOCK);
                 for (level, split) in levels().flat_map(|l| [tiles, 1, tiles.div_ceil(2)].map(|s| (l, s))) {
                     let mut out = vec![f32::NAN; c_out * out_h * out_w];
                     let mut scratch = WinogradScratch::default();
                     let image = PaddedImage { data: &image, c_in, h, w, top: pad, left: pad };
                     let output = Output { out: out.as_mut_ptr(), plane: out_h * out_w, out_h, out_w };
-                    for tile_row in 0..out_h.div_ceil(2) {
+                    for tile_row in 0..out_h.div_ceil(BLOCK) {
                         for start in (0..tiles).step_by(split) {
                             // SAFETY: one thread, the whole output ours.
                             unsafe {

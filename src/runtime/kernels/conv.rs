@@ -20,15 +20,26 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 
 use super::{fused_patch, on_tract_pool, relu_after, sole_consumer};
 
-/// Values of the transformed inputs and products of one run of Winograd blocks (16 positions
-/// × (c_in + c_out) × tiles), 768 KB: each position's part in a core's L2 while its product
-/// runs (runs half this long were 4–30 % slower at 64 and 128 channels).
+/// Values of the transformed inputs and products of one run of Winograd blocks (36 positions
+/// × (c_in + c_out) × tiles), 768 KB, with the filters in a core's L2 (VGG's 64 → 64: 590 KB).
+/// With F(2×2, 3×3), runs half this long were 4–30 % slower at 64 and 128 channels.
 const WINOGRAD_ENTRIES: usize = 192 * 1024;
 
-/// Whether a 3×3 convolution of `c_in` → `c_out` channels goes through Winograd's F(2×2, 3×3)
+/// Tiles of a Winograd run at least: 128 → 128's transformed filters (2.4 MB) do not stay in
+/// L2 and are read again by every run (one core, F(4×4, 3×3) at 160×120: runs of 16 tiles 182
+/// GFLOP/s of the direct form's operations, 32 216, 48 236, 96 235; 64 → 64 at 320×240: 32
+/// 208, 48 212, 96 193).
+const WINOGRAD_RUN: usize = 48;
+
+/// `WINOGRAD_ENTRIES`, or `WINOGRAD_RUN` tiles' values where that is more.
+fn winograd_entries(c_in: usize, c_out: usize) -> usize {
+    WINOGRAD_ENTRIES.max(WINOGRAD_RUN * man_simd::WINOGRAD_POSITIONS * (c_in + c_out))
+}
+
+/// Whether a 3×3 convolution of `c_in` → `c_out` channels goes through Winograd's F(4×4, 3×3)
 /// rather than the direct form: the products it saves grow as c_in · c_out, its transforms as
 /// c_in + c_out (one per input and per output value), and it pays from c_in · c_out / (c_in +
-/// c_out) = 10 on. Timed side by side on 2 threads: 16 → 32 1.08–1.11× faster, 32 → 32
+/// c_out) = 10 on. Timed side by side on 2 threads, F(2×2, 3×3) then: 16 → 32 1.08–1.11× faster, 32 → 32
 /// 1.12–1.25×, 64 → 64 1.5–1.7×; 16 → 16 0.84–1.01× and 8 → 16 0.8×.
 fn by_winograd(c_in: usize, c_out: usize) -> bool {
     c_in * c_out >= 10 * (c_in + c_out)
@@ -49,7 +60,7 @@ pub struct Conv2d {
     /// With the ReLU that follows it (max(x, 0)) taken in: the convolutions of both backbones
     /// are each followed by one, which tract ran as a pass of its own over the output.
     rectified: bool,
-    /// By Winograd's F(2×2, 3×3) (`man_simd::winograd_tiles`) instead of directly.
+    /// By Winograd's F(4×4, 3×3) (`man_simd::winograd_tiles`) instead of directly.
     winograd: bool,
 }
 
@@ -159,7 +170,7 @@ impl EvalOp for Conv2d {
 
     fn eval(&self, _: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         let out = if self.winograd {
-            self.convolve_winograd(&inputs, WINOGRAD_ENTRIES)?
+            self.convolve_winograd(&inputs, winograd_entries)?
         } else {
             self.convolve(&inputs, WINDOW_ENTRIES)?
         };
@@ -233,22 +244,24 @@ impl Conv2d {
         Ok(out)
     }
 
-    /// The output by Winograd's F(2×2, 3×3), in runs of 2×2 blocks along a pair of output
-    /// rows, of about equal length, none longer than `entries` values of transformed inputs
-    /// and products allow (a multiple of the products' 16 columns).
-    fn convolve_winograd(&self, inputs: &[TValue], entries: usize) -> TractResult<Tensor> {
+    /// The output by Winograd's F(4×4, 3×3), in runs of 4×4 blocks along four output rows, of
+    /// about equal length, none longer than `entries(c_in, c_out)` values of transformed
+    /// inputs and products allow (a multiple of the products' 16 columns).
+    fn convolve_winograd(&self, inputs: &[TValue], entries: fn(usize, usize) -> usize) -> TractResult<Tensor> {
         let Operands { shape: [n, c_in, h, w], c_out, out: (out_h, out_w), image, filters, bias } =
             self.operands(inputs)?;
         let packed = man_simd::WinogradFilters::new(filters, bias, c_out, c_in).rectified(self.rectified);
-        let tiles = out_w.div_ceil(2);
-        let longest = (entries / (16 * (c_in + c_out)) / 16 * 16).clamp(16, tiles.next_multiple_of(16));
-        // Runs of about equal length rather than a short last one (425 columns of 32 → 32:
-        // 112 + 101 tiles rather than 192 + 21, 4–7 % faster).
+        let (side, positions) = (man_simd::WINOGRAD_BLOCK, man_simd::WINOGRAD_POSITIONS);
+        let tiles = out_w.div_ceil(side);
+        let longest =
+            (entries(c_in, c_out) / (positions * (c_in + c_out)) / 16 * 16).clamp(16, tiles.next_multiple_of(16));
+        // Runs of about equal length rather than a short last one (F(2×2, 3×3) on 425 columns
+        // of 32 → 32: 112 + 101 tiles rather than 192 + 21, 4–7 % faster).
         let run = tiles.div_ceil(tiles.div_ceil(longest)).next_multiple_of(16);
-        let (tile_rows, runs) = (out_h.div_ceil(2), tiles.div_ceil(run));
+        let (tile_rows, runs) = (out_h.div_ceil(side), tiles.div_ceil(run));
         let [top, _, left, _] = self.padding;
-        // SAFETY: every element is written below: each pair of output rows' columns by the
-        // run holding them.
+        // SAFETY: every element is written below: each four output rows' columns by the run
+        // holding them.
         let mut out = unsafe { Tensor::uninitialized::<f32>(&[n, c_out, out_h, out_w])? };
         let planes = OutputPlanes::of(&mut out)?;
         let run_tiles = |index: usize, scratch: &mut man_simd::WinogradScratch| {
@@ -257,7 +270,7 @@ impl Conv2d {
             let image =
                 man_simd::PaddedImage { data: &image[batch * c_in * h * w..][..c_in * h * w], c_in, h, w, top, left };
             let output = man_simd::Output { out: planes.batch(batch), plane: planes.strides()[0], out_h, out_w };
-            // SAFETY: output rows 2·tile_row, 2·tile_row + 1 and the run's columns of this
+            // SAFETY: output rows 4·tile_row .. 4·tile_row + 4 and the run's columns of this
             // batch's planes: inside the output, and written by this run only.
             unsafe {
                 man_simd::winograd_tiles(&packed, scratch, image, tile_row, first..(first + run).min(tiles), output)
@@ -565,10 +578,10 @@ mod tests {
     /// Against the convolution's definition (`reference`), with uneven padding and a
     /// non-square kernel and with a padded 3×3 one and its ReLU, in blocks of rows, of rows
     /// and columns (the padding at a block's edge), and in one; the 3×3 one also by
-    /// Winograd's F(2×2, 3×3), in runs of tiles and in one per pair of rows.
+    /// Winograd's F(4×4, 3×3), in runs of tiles and in one per four rows.
     #[test]
     fn conv2d_is_the_convolution() {
-        let (n, c_in, h, w, c_out) = (2, 3, 7, 37, 5);
+        let (n, c_in, h, w, c_out) = (2, 3, 9, 75, 5);
         let value = |i: usize, salt: usize| ((i * 7919 + salt * 104_729) % 1000) as f32 / 500.0 - 1.0;
         let image: Vec<f32> = (0..n * c_in * h * w).map(|i| value(i, 1)).collect();
         let bias: Vec<f32> = (0..c_out).map(|i| value(i, 3)).collect();
@@ -588,26 +601,26 @@ mod tests {
             // Windows of four padded input rows: blocks of two output rows, the last one
             // short; windows too small for four rows of every column: blocks of 16 columns
             // and of the last 4; and the whole image in one block.
-            // And for the 3×3 kernel by Winograd's F(2×2, 3×3): runs of one panel of tiles
-            // (16 of them, and the rest), and each pair of rows in one run.
-            let winograd = [16 * 16 * (c_in + c_out), 1 << 20].map(|entries| (true, entries));
-            let direct = [4 * c_in * (out_w + kw - 1), 6 * c_in * (16 + kw - 1), 1 << 20].map(|window| (false, window));
-            let forms = direct.iter().chain(if op.kernel == [3, 3] { &winograd[..] } else { &[] });
-            for &(by_winograd, window) in forms {
-                let out = if by_winograd {
-                    op.convolve_winograd(&inputs, window).unwrap()
-                } else {
-                    op.convolve(&inputs, window).unwrap()
-                };
+            // And for the 3×3 kernel by Winograd's F(4×4, 3×3): runs of one panel of tiles
+            // (16 of them, and the rest), and each four rows in one run.
+            let winograd: [fn(usize, usize) -> usize; 2] =
+                [|c_in, c_out| 16 * man_simd::WINOGRAD_POSITIONS * (c_in + c_out), |_, _| 1 << 20];
+            let direct = [4 * c_in * (out_w + kw - 1), 6 * c_in * (16 + kw - 1), 1 << 20];
+            let mut outs: Vec<_> = direct
+                .iter()
+                .map(|&window| (format!("window {window}"), op.convolve(&inputs, window).unwrap()))
+                .collect();
+            if op.kernel == [3, 3] {
+                for (form, &entries) in ["runs of 16 tiles", "runs of all tiles"].iter().zip(&winograd) {
+                    outs.push((format!("winograd {form}"), op.convolve_winograd(&inputs, entries).unwrap()));
+                }
+            }
+            for (form, out) in outs {
                 assert_eq!(out.shape(), &[n, c_out, out_h, out_w]);
                 let out = out.try_as_plain_ram().unwrap();
                 let out = out.as_slice::<f32>().unwrap();
                 for (i, (&got, &sum)) in out.iter().zip(&want).enumerate() {
-                    assert!(
-                        (got - sum).abs() < 1e-5,
-                        "{:?} winograd {by_winograd} window {window} at {i}: {got} against {sum}",
-                        op.kernel
-                    );
+                    assert!((got - sum).abs() < 1e-5, "{:?} {form} at {i}: {got} against {sum}", op.kernel);
                 }
             }
         }
