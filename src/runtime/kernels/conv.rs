@@ -39,8 +39,8 @@ fn winograd_entries(c_in: usize, c_out: usize) -> usize {
 /// Whether a 3×3 convolution of `c_in` → `c_out` channels goes through Winograd's F(4×4, 3×3)
 /// rather than the direct form: the products it saves grow as c_in · c_out, its transforms as
 /// c_in + c_out (one per input and per output value), and it pays from c_in · c_out / (c_in +
-/// c_out) = 10 on. Timed side by side on 2 threads, F(2×2, 3×3) then: 16 → 32 1.08–1.11× faster, 32 → 32
-/// 1.12–1.25×, 64 → 64 1.5–1.7×; 16 → 16 0.84–1.01× and 8 → 16 0.8×.
+/// c_out) = 10 on. Timed side by side on 2 threads, with F(2×2, 3×3): 16 → 32 1.08–1.11×
+/// faster, 32 → 32 1.12–1.25×, 64 → 64 1.5–1.7×; 16 → 16 0.84–1.01× and 8 → 16 0.8×.
 fn by_winograd(c_in: usize, c_out: usize) -> bool {
     c_in * c_out >= 10 * (c_in + c_out)
 }
