@@ -476,8 +476,11 @@ fn bench_pipeline_times_every_stage_for_every_runtime() {
         ] {
             assert!(median(runtime, stage) > 0.0, "{runtime} {stage}");
         }
-        assert!(median(runtime, "plan: optimise for this size (first run)").is_finite());
+        let first_run = median(runtime, "plan: optimise for this size (first run)");
+        assert!(first_run.is_finite() && first_run >= 0.0, "{runtime}: a first run's extra cost of {first_run} ms");
     }
-    let ratio = report["ratios"].as_array().unwrap().iter().find(|r| r["name"] == "96x64 matcher: tract/ort");
+    let ratios = report["ratios"].as_array().unwrap();
+    assert!(ratios.iter().all(|r| r["value"].as_f64().is_some_and(|v| v.is_finite() && v >= 0.0)), "{ratios:?}");
+    let ratio = ratios.iter().find(|r| r["name"] == "96x64 matcher: tract/ort");
     assert!(ratio.unwrap()["value"].as_f64().unwrap() > 0.0);
 }

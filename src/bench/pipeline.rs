@@ -158,7 +158,10 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
             let timings: Vec<Timing> = samples.iter().map(|s| Timing::of_samples(s)).collect();
             for (stage, &name) in STAGES.iter().enumerate() {
                 if name == MATCH_STAGE {
-                    let first = timings[stage].first_ms - timings[stage].median_ms;
+                    // What the first run costs beyond the others; onnxruntime's first run can
+                    // come out faster than their median (it prepares nothing per size), and a
+                    // negative cost would only be noise.
+                    let first = (timings[stage].first_ms - timings[stage].median_ms).max(0.0);
                     rows.push(row(
                         FIRST_RUN,
                         Timing { first_ms: first, median_ms: first, min_ms: first, max_ms: first },
@@ -276,7 +279,8 @@ fn ratios(rows: &[StageRow]) -> Vec<super::Ratio> {
     for [w, h] in images {
         for stage in [PLAN, FIRST_RUN, BACKBONE, DESCRIBE, MATCHER, MATCH_STAGE, FULL, END_TO_END] {
             for (a, b) in [("tract", "ort"), ("tract+faer", "ort"), ("tract+faer", "tract"), ("ort-ext", "ort")] {
-                if let Some((x, y)) = find([w, h], a, stage).zip(find([w, h], b, stage)) {
+                // (No ratio to a first run that cost nothing extra.)
+                if let Some((x, y)) = find([w, h], a, stage).zip(find([w, h], b, stage)).filter(|&(_, y)| y > 0.0) {
                     out.push(super::Ratio { name: format!("{w}x{h} {stage}: {a}/{b}"), value: x / y });
                 }
             }
