@@ -233,107 +233,188 @@ fn row_argmax_portable(row: &[f32]) -> usize {
     row.iter().position(|&x| x == max).unwrap_or(0)
 }
 
-/// One row of a Sinkhorn iteration's sweep over its kernel K: `(row, b, part, μ)` → a = μ ·
-/// recip(row·b), then part += a · row (the row still in L1 from the dot product); returns a.
-/// The numbers are those of a dot product followed by tract's Recip and Mul.
-pub type RowSweep = fn(&[f32], &[f32], &mut [f32], f32) -> f32;
+/// Rows of a Sinkhorn iteration's sweep over its kernel K: `(rows, b, part, μ, a)`, with
+/// `a.len()` rows of `b.len()` columns one after the other → for each row r, a[r] = μ[r] ·
+/// recip(row·b), then part += a[r] · row. The numbers are those of a dot product followed by
+/// tract's Recip and Mul.
+pub type RowSweep = fn(&[f32], &[f32], &mut [f32], &[f32], &mut [f32]);
 
-/// The row kernel for this CPU, chosen once per sweep rather than per row.
+/// The rows kernel for this CPU, chosen once per sweep rather than per task.
 pub fn row_sweep_kernel() -> RowSweep {
     #[cfg(target_arch = "x86_64")]
     if crate::level() >= crate::Level::Avx512 {
         // SAFETY: the CPU has the features the kernel is compiled for.
-        return |row, b, part, mu| unsafe { row_sweep_avx512(row, b, part, mu) };
+        return |rows, b, part, mu, a| unsafe { row_sweep_avx512(rows, b, part, mu, a) };
     }
     #[cfg(target_arch = "x86_64")]
     if crate::level() >= crate::Level::Avx2 {
         // SAFETY: the CPU has the features the kernel is compiled for.
-        return |row, b, part, mu| unsafe { row_sweep_avx2(row, b, part, mu) };
+        return |rows, b, part, mu, a| unsafe { row_sweep_avx2(rows, b, part, mu, a) };
     }
     row_sweep_portable
 }
 
-/// The row kernel without SIMD intrinsics (other CPUs; also the reference the tests hold the
+/// The rows kernel without SIMD intrinsics (other CPUs; also the reference the tests hold the
 /// intrinsics to).
-pub fn row_sweep_portable(row: &[f32], b: &[f32], part: &mut [f32], mu: f32) -> f32 {
-    let n = row.len().min(b.len()).min(part.len());
-    // Eight partial sums, so that the compiler vectorises the dot product.
-    let mut sums = [0f32; 8];
-    let (row_body, b_body) = (row[..n].chunks_exact(8), b[..n].chunks_exact(8));
-    let tail: f32 = row_body.remainder().iter().zip(b_body.remainder()).map(|(x, y)| x * y).sum();
-    for (x, y) in row_body.zip(b_body) {
-        for lane in 0..8 {
-            sums[lane] += x[lane] * y[lane];
+pub fn row_sweep_portable(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], a: &mut [f32]) {
+    let n = b.len().min(part.len());
+    for ((row, a), &mu) in rows.chunks(b.len()).zip(a.iter_mut()).zip(mu) {
+        // Eight partial sums, so that the compiler vectorises the dot product.
+        let mut sums = [0f32; 8];
+        let (row_body, b_body) = (row[..n].chunks_exact(8), b[..n].chunks_exact(8));
+        let tail: f32 = row_body.remainder().iter().zip(b_body.remainder()).map(|(x, y)| x * y).sum();
+        for (x, y) in row_body.zip(b_body) {
+            for lane in 0..8 {
+                sums[lane] += x[lane] * y[lane];
+            }
+        }
+        *a = mu * (sums.iter().sum::<f32>() + tail).recip();
+        for (p, x) in part[..n].iter_mut().zip(&row[..n]) {
+            *p += *a * x;
         }
     }
-    let a = mu * (sums.iter().sum::<f32>() + tail).recip();
-    for (p, x) in part[..n].iter_mut().zip(&row[..n]) {
-        *p += a * x;
-    }
-    a
 }
 
+/// Checks the shapes of a rows kernel's operands: `a.len()` rows of b's columns, and a part
+/// and a μ to match.
+fn check_sweep(rows: &[f32], b: &[f32], part: &[f32], mu: &[f32], a: &[f32]) {
+    assert!(rows.len() == a.len() * b.len() && part.len() == b.len() && mu.len() >= a.len(), "a sweep's shapes");
+}
+
+/// `row_sweep_portable` with AVX2: each row's share of part (the row in L1 from its dot
+/// product) is added in the same loop as the next row's dot product, so that K keeps
+/// streaming in from memory meanwhile. (A K of 3 × 2049 × 2049 swept on the Xeon's 2 cores,
+/// alternating runs: 31, 24 and 32 GB/s with the share added in a loop of its own, 38, 28 and
+/// 35 in this one; a plain sum of as much memory reads 45.)
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn row_sweep_avx2(row: &[f32], b: &[f32], part: &mut [f32], mu: f32) -> f32 {
+unsafe fn row_sweep_avx2(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], a: &mut [f32]) {
     use std::arch::x86_64::*;
-    let n = row.len().min(b.len()).min(part.len());
-    let (r, bp, p) = (row.as_ptr(), b.as_ptr(), part.as_mut_ptr());
+    check_sweep(rows, b, part, mu, a);
+    let n = b.len();
+    if a.is_empty() || n == 0 {
+        return;
+    }
+    let (bp, p) = (b.as_ptr(), part.as_mut_ptr());
+    let (wide, narrow) = (n / 32 * 32, n / 8 * 8);
     // Four accumulators of eight lanes hide the FMA latency.
-    let mut sums = [_mm256_setzero_ps(); 4];
-    let wide = n / 32 * 32;
-    for i in (0..wide).step_by(32) {
-        for (lane, sum) in sums.iter_mut().enumerate() {
-            let at = i + 8 * lane;
-            *sum = _mm256_fmadd_ps(_mm256_loadu_ps(r.add(at)), _mm256_loadu_ps(bp.add(at)), *sum);
+    let finish = |sums: [__m256; 4], next: *const f32| {
+        let mut lanes = [0f32; 8];
+        let total = _mm256_add_ps(_mm256_add_ps(sums[0], sums[1]), _mm256_add_ps(sums[2], sums[3]));
+        _mm256_storeu_ps(lanes.as_mut_ptr(), total);
+        lanes.iter().sum::<f32>() + (wide..n).map(|j| *next.add(j) * b[j]).sum::<f32>()
+    };
+    // Row r's dot product, and row r − 1's share of part at `scale` (none for the first).
+    let step = |r: usize, previous: Option<(*const f32, f32)>| {
+        let next = rows.as_ptr().add(r * n);
+        let mut sums = [_mm256_setzero_ps(); 4];
+        for i in (0..wide).step_by(32) {
+            for (lane, sum) in sums.iter_mut().enumerate() {
+                let at = i + 8 * lane;
+                *sum = _mm256_fmadd_ps(_mm256_loadu_ps(next.add(at)), _mm256_loadu_ps(bp.add(at)), *sum);
+                if let Some((row, scale)) = previous {
+                    let share = _mm256_fmadd_ps(
+                        _mm256_set1_ps(scale),
+                        _mm256_loadu_ps(row.add(at)),
+                        _mm256_loadu_ps(p.add(at)),
+                    );
+                    _mm256_storeu_ps(p.add(at), share);
+                }
+            }
+        }
+        finish(sums, next)
+    };
+    // The rest of row r's share, from column `wide` on.
+    let share_tail = |row: *const f32, scale: f32| {
+        for i in (wide..narrow).step_by(8) {
+            _mm256_storeu_ps(
+                p.add(i),
+                _mm256_fmadd_ps(_mm256_set1_ps(scale), _mm256_loadu_ps(row.add(i)), _mm256_loadu_ps(p.add(i))),
+            );
+        }
+        for j in narrow..n {
+            *p.add(j) += scale * *row.add(j);
+        }
+    };
+    let mut dot = step(0, None);
+    for r in 0..a.len() {
+        a[r] = mu[r] * dot.recip();
+        let row = rows.as_ptr().add(r * n);
+        if r + 1 < a.len() {
+            dot = step(r + 1, Some((row, a[r])));
+            share_tail(row, a[r]);
+        } else {
+            for i in (0..wide).step_by(8) {
+                _mm256_storeu_ps(
+                    p.add(i),
+                    _mm256_fmadd_ps(_mm256_set1_ps(a[r]), _mm256_loadu_ps(row.add(i)), _mm256_loadu_ps(p.add(i))),
+                );
+            }
+            share_tail(row, a[r]);
         }
     }
-    let mut lanes = [0f32; 8];
-    let total = _mm256_add_ps(_mm256_add_ps(sums[0], sums[1]), _mm256_add_ps(sums[2], sums[3]));
-    _mm256_storeu_ps(lanes.as_mut_ptr(), total);
-    let dot = lanes.iter().sum::<f32>() + (wide..n).map(|j| row[j] * b[j]).sum::<f32>();
-    let a = mu * dot.recip();
-    let scale = _mm256_set1_ps(a);
-    let wide = n / 8 * 8;
-    for i in (0..wide).step_by(8) {
-        _mm256_storeu_ps(p.add(i), _mm256_fmadd_ps(scale, _mm256_loadu_ps(r.add(i)), _mm256_loadu_ps(p.add(i))));
-    }
-    for j in wide..n {
-        part[j] += a * row[j];
-    }
-    a
 }
 
-/// `row_sweep_avx2` with vectors of 16 lanes, the tail under a mask.
+/// `row_sweep_avx2` with vectors of 16 lanes, the tails under a mask.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn row_sweep_avx512(row: &[f32], b: &[f32], part: &mut [f32], mu: f32) -> f32 {
+unsafe fn row_sweep_avx512(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], a: &mut [f32]) {
     use std::arch::x86_64::*;
-    let n = row.len().min(b.len()).min(part.len());
-    let (r, bp, p) = (row.as_ptr(), b.as_ptr(), part.as_mut_ptr());
+    check_sweep(rows, b, part, mu, a);
+    let n = b.len();
+    if a.is_empty() || n == 0 {
+        return;
+    }
+    let (bp, p) = (b.as_ptr(), part.as_mut_ptr());
     let lanes = |i: usize| (((1u32 << (n - i).min(16)) - 1) & 0xffff) as __mmask16;
-    // Four accumulators of sixteen lanes hide the FMA latency.
-    let mut sums = [_mm512_setzero_ps(); 4];
     let wide = n / 64 * 64;
-    for i in (0..wide).step_by(64) {
-        for (lane, sum) in sums.iter_mut().enumerate() {
-            let at = i + 16 * lane;
-            *sum = _mm512_fmadd_ps(_mm512_loadu_ps(r.add(at)), _mm512_loadu_ps(bp.add(at)), *sum);
+    // Row r's dot product, and row r − 1's share of part at `scale` (none for the first).
+    let step = |r: usize, previous: Option<(*const f32, f32)>| {
+        let next = rows.as_ptr().add(r * n);
+        // Four accumulators of sixteen lanes hide the FMA latency.
+        let mut sums = [_mm512_setzero_ps(); 4];
+        for i in (0..wide).step_by(64) {
+            for (lane, sum) in sums.iter_mut().enumerate() {
+                let at = i + 16 * lane;
+                *sum = _mm512_fmadd_ps(_mm512_loadu_ps(next.add(at)), _mm512_loadu_ps(bp.add(at)), *sum);
+                if let Some((row, scale)) = previous {
+                    let share = _mm512_fmadd_ps(
+                        _mm512_set1_ps(scale),
+                        _mm512_loadu_ps(row.add(at)),
+                        _mm512_loadu_ps(p.add(at)),
+                    );
+                    _mm512_storeu_ps(p.add(at), share);
+                }
+            }
+        }
+        for i in (wide..n).step_by(16) {
+            let (x, y) = (_mm512_maskz_loadu_ps(lanes(i), next.add(i)), _mm512_maskz_loadu_ps(lanes(i), bp.add(i)));
+            sums[0] = _mm512_fmadd_ps(x, y, sums[0]);
+        }
+        _mm512_reduce_add_ps(_mm512_add_ps(_mm512_add_ps(sums[0], sums[1]), _mm512_add_ps(sums[2], sums[3])))
+    };
+    // Row r's share of part at `scale` for the columns `columns` (multiples of 16 apart).
+    let share = |row: *const f32, scale: f32, columns: std::ops::Range<usize>| {
+        for i in columns.step_by(16) {
+            let sum = _mm512_fmadd_ps(
+                _mm512_set1_ps(scale),
+                _mm512_maskz_loadu_ps(lanes(i), row.add(i)),
+                _mm512_maskz_loadu_ps(lanes(i), p.add(i)),
+            );
+            _mm512_mask_storeu_ps(p.add(i), lanes(i), sum);
+        }
+    };
+    let mut dot = step(0, None);
+    for r in 0..a.len() {
+        a[r] = mu[r] * dot.recip();
+        let row = rows.as_ptr().add(r * n);
+        if r + 1 < a.len() {
+            dot = step(r + 1, Some((row, a[r])));
+            share(row, a[r], wide..n);
+        } else {
+            share(row, a[r], 0..n);
         }
     }
-    for i in (wide..n).step_by(16) {
-        let (x, y) = (_mm512_maskz_loadu_ps(lanes(i), r.add(i)), _mm512_maskz_loadu_ps(lanes(i), bp.add(i)));
-        sums[0] = _mm512_fmadd_ps(x, y, sums[0]);
-    }
-    let dot = _mm512_reduce_add_ps(_mm512_add_ps(_mm512_add_ps(sums[0], sums[1]), _mm512_add_ps(sums[2], sums[3])));
-    let a = mu * dot.recip();
-    let scale = _mm512_set1_ps(a);
-    for i in (0..n).step_by(16) {
-        let x = _mm512_maskz_loadu_ps(lanes(i), r.add(i));
-        let sum = _mm512_fmadd_ps(scale, x, _mm512_maskz_loadu_ps(lanes(i), p.add(i)));
-        _mm512_mask_storeu_ps(p.add(i), lanes(i), sum);
-    }
-    a
 }
 
 /// Output channels a direct convolution computes together: each input value loaded once
@@ -628,40 +709,51 @@ mod tests {
         }
     }
 
-    /// Every row kernel this CPU runs, by name.
+    /// Every rows kernel this CPU runs, by name.
     fn sweep_kernels() -> Vec<(&'static str, RowSweep)> {
         let mut kernels: Vec<(&'static str, RowSweep)> = vec![("portable", row_sweep_portable)];
         #[cfg(target_arch = "x86_64")]
         {
             use std::arch::is_x86_feature_detected as has;
             if has!("avx2") && has!("fma") {
-                kernels.push(("avx2", |row, b, part, mu| unsafe { row_sweep_avx2(row, b, part, mu) }));
+                kernels.push(("avx2", |rows, b, part, mu, a| unsafe { row_sweep_avx2(rows, b, part, mu, a) }));
             }
             if has!("avx512f") {
-                kernels.push(("avx512", |row, b, part, mu| unsafe { row_sweep_avx512(row, b, part, mu) }));
+                kernels.push(("avx512", |rows, b, part, mu, a| unsafe { row_sweep_avx512(rows, b, part, mu, a) }));
             }
         }
         kernels
     }
 
-    /// Every row kernel against the definition in f64, at lengths on and off the vector
-    /// widths (8, 16, 32, 64) and shorter than one vector.
+    /// Every rows kernel against the definition in f64, at lengths on and off the vector
+    /// widths (8, 16, 32, 64) and shorter than one vector, for one row, two and five (each
+    /// row's share added beside the next row's dot product, the last's alone).
     #[test]
     fn row_sweep_is_a_dot_product_then_an_axpy() {
-        for n in [1, 7, 8, 15, 16, 31, 32, 33, 64, 79, 2049] {
+        for (count, n) in
+            [1, 7, 8, 15, 16, 31, 32, 33, 64, 79, 2049].into_iter().flat_map(|n| [1, 2, 5].map(|c| (c, n)))
+        {
             let value = |i: usize, seed: usize| ((i * 7919 + seed * 104_729) % 1009) as f32 / 1009.0 + 0.1;
-            let row: Vec<f32> = (0..n).map(|i| value(i, 1)).collect();
+            let rows: Vec<f32> = (0..count * n).map(|i| value(i, 1)).collect();
             let b: Vec<f32> = (0..n).map(|i| value(i, 2)).collect();
             let start: Vec<f32> = (0..n).map(|i| value(i, 3)).collect();
-            let dot: f64 = row.iter().zip(&b).map(|(&x, &y)| x as f64 * y as f64).sum();
-            let want_a = 0.7 / dot;
+            let mu: Vec<f32> = (0..count).map(|r| 0.7 + 0.1 * r as f32).collect();
+            let want_a: Vec<f64> = (0..count)
+                .map(|r| {
+                    let dot: f64 = rows[r * n..][..n].iter().zip(&b).map(|(&x, &y)| x as f64 * y as f64).sum();
+                    mu[r] as f64 / dot
+                })
+                .collect();
             for (name, kernel) in sweep_kernels() {
-                let mut part = start.clone();
-                let a = kernel(&row, &b, &mut part, 0.7) as f64;
-                assert!((a - want_a).abs() <= 1e-6 * want_a, "n {n} {name}: a {a} against {want_a}");
+                let (mut part, mut a) = (start.clone(), vec![f32::NAN; count]);
+                kernel(&rows, &b, &mut part, &mu, &mut a);
+                for r in 0..count {
+                    let (got, want) = (a[r] as f64, want_a[r]);
+                    assert!((got - want).abs() <= 1e-6 * want, "{count} × {n} {name}: a[{r}] {got} against {want}");
+                }
                 for j in 0..n {
-                    let want = start[j] as f64 + want_a * row[j] as f64;
-                    assert!((part[j] as f64 - want).abs() <= 1e-6 * want, "n {n} {name}: part[{j}]");
+                    let want = start[j] as f64 + (0..count).map(|r| want_a[r] * rows[r * n + j] as f64).sum::<f64>();
+                    assert!((part[j] as f64 - want).abs() <= 1e-6 * want, "{count} × {n} {name}: part[{j}]");
                 }
             }
         }

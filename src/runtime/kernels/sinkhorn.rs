@@ -140,10 +140,8 @@ impl SinkhornSweep {
                 let (arm, first) = (index / tasks_per_arm, index % tasks_per_arm * TASK_ROWS);
                 let b = &b[arm * cols..][..cols];
                 let mu = if mu.len() == rows { mu } else { &mu[arm * rows..][..rows] };
-                for (r, a) in a.iter_mut().enumerate() {
-                    let row = &k[(arm * rows + first + r) * cols..][..cols];
-                    *a = row_sweep(row, b, part, mu[first + r]);
-                }
+                let count = a.len();
+                row_sweep(&k[(arm * rows + first) * cols..][..count * cols], b, part, &mu[first..][..count], a);
             };
             for_each_task(tasks, task);
         }
