@@ -811,6 +811,7 @@ fn run(cli: Cli) -> man::Result<()> {
                     repeats,
                     threads,
                     runtimes,
+                    memory: None,
                 };
                 let report = man::bench::pipeline::run(&options, &progress)?;
                 if json {

@@ -35,6 +35,9 @@ pub struct PipelineOptions {
     pub repeats: usize,
     pub threads: usize,
     pub runtimes: Vec<RuntimeKind>,
+    /// Bytes of memory the runtimes' engines may hold at once; `None`: what this process holds
+    /// and the machine has available when the bench starts.
+    pub memory: Option<u64>,
 }
 
 /// A runtime as the pipeline is timed on it: tract with or without our faer kernels,
@@ -70,6 +73,8 @@ pub struct PipelineReport {
     pub keypoints: usize,
     pub rows: Vec<StageRow>,
     pub ratios: Vec<super::Ratio>,
+    /// How the runtimes were timed where not all side by side.
+    pub notes: Vec<String>,
 }
 
 /// The stages of one runtime (their names, as the table and the ratios give them).
@@ -107,7 +112,8 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
     // descriptors graph, the cheapest to load).
     let reference = load_model(source, GraphKind::Descriptors, RuntimeKind::Tract, options.threads, None)?;
     let (channels, limits) = (reference.layout.backbone.input_channels(), &reference.limits);
-    let mut rows = Vec::new();
+    let memory = memory::Budget::new(options.memory);
+    let (mut rows, mut notes) = (Vec::new(), Vec::new());
     for paths in &pairs {
         let paths = [paths[0].as_path(), paths[1].as_path()];
         progress(&format!("pipeline {} {}", paths[0].display(), paths[1].display()));
@@ -130,31 +136,69 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
         let images = [&prepared[0].resized.image, &prepared[1].resized.image];
         let kp = [prepared[0].model_keypoints.as_slice(), prepared[1].model_keypoints.as_slice()];
         let sizes = [0, 1].map(|i| (images[i].width as f32, images[i].height as f32));
-        let mut loaded = Vec::new();
-        for &flavour in &flavours {
-            progress(&format!("pipeline {}x{} {flavour}: load", size[0], size[1]));
-            loaded.push(Loaded::new(source, flavour, options.threads, images, kp)?);
-        }
-        // Round by round, every runtime's stages one after another, so that a slow spell of
-        // this (shared, noisy) machine falls on all runtimes alike rather than on the one
-        // whose turn it is; round 0 is each stage's first run.
-        let mut samples = vec![vec![Vec::new(); STAGES.len()]; loaded.len()];
-        for round in 0..=options.repeats.max(1) {
-            progress(&format!("pipeline {}x{} round {round}", size[0], size[1]));
-            for (graphs, samples) in loaded.iter().zip(&mut samples) {
-                for (stage, samples) in samples.iter_mut().enumerate() {
-                    // A pause first: onnxruntime's threads spin after a run and rayon's
-                    // before they sleep, and either would take a core from the next stage of
-                    // another session (a process runs one of them at a time).
-                    std::thread::sleep(SETTLE);
-                    let start = Instant::now();
-                    graphs.run(stage, (paths, images, kp, sizes), &keypoints, source, options.threads)?;
-                    samples.push(start.elapsed().as_secs_f64() * 1e3);
+        let inputs = (paths, images, kp, sizes);
+        let run_round = |graphs: &Loaded, samples: &mut Vec<Vec<f64>>| -> Result<()> {
+            for (stage, samples) in samples.iter_mut().enumerate() {
+                // A pause first: onnxruntime's threads spin after a run and rayon's before
+                // they sleep, and either would take a core from the next stage of another
+                // session (a process runs one of them at a time).
+                std::thread::sleep(SETTLE);
+                let start = Instant::now();
+                graphs.run(stage, inputs, &keypoints, source, options.threads)?;
+                samples.push(start.elapsed().as_secs_f64() * 1e3);
+            }
+            Ok(())
+        };
+        // The runtimes in groups whose engines fit in memory together (all of them in one,
+        // unless the images are large): each loaded and run once (round 0, the first runs),
+        // then round by round every runtime of the group one after another, so that a slow
+        // spell of this (shared, noisy) machine falls on all of them alike rather than on the
+        // one whose turn it is. A group ends before the next runtime's engines might not fit,
+        // judged by the most memory one runtime's engines took so far; its engines are
+        // dropped before the next group's are loaded. (With all four runtimes side by side,
+        // 1600×1200 ran out of 24 GiB: onnxruntime's sessions keep their arenas, 10 GB a
+        // runtime there.)
+        let mut timed: Vec<(Flavour, Vec<Vec<f64>>)> = Vec::new();
+        let mut group: Vec<(Loaded, Vec<Vec<f64>>)> = Vec::new();
+        let mut groups: Vec<Vec<Flavour>> = Vec::new();
+        let mut largest = 0;
+        let mut finish = |group: &mut Vec<(Loaded, Vec<Vec<f64>>)>| -> Result<()> {
+            for round in 1..=options.repeats.max(1) {
+                progress(&format!("pipeline {}x{} round {round}", size[0], size[1]));
+                for (graphs, samples) in group.iter_mut() {
+                    run_round(graphs, samples)?;
                 }
             }
+            groups.push(group.iter().map(|(graphs, _)| graphs.flavour).collect());
+            timed.extend(group.drain(..).map(|(graphs, samples)| (graphs.flavour, samples)));
+            Ok(())
+        };
+        for &flavour in &flavours {
+            if !group.is_empty() && !memory.fits(largest) {
+                finish(&mut group)?;
+            }
+            let before = memory::resident();
+            progress(&format!("pipeline {}x{} {flavour}: load", size[0], size[1]));
+            let graphs = Loaded::new(source, flavour, options.threads, images, kp)?;
+            let mut samples = vec![Vec::new(); STAGES.len()];
+            run_round(&graphs, &mut samples)?;
+            largest =
+                largest.max(memory::resident().zip(before).map_or(0, |(after, before)| after.saturating_sub(before)));
+            group.push((graphs, samples));
         }
-        for (graphs, samples) in loaded.iter().zip(&samples) {
-            let row = |stage, time| StageRow { image: size, runtime: graphs.flavour.to_string(), stage, time };
+        finish(&mut group)?;
+        if groups.len() > 1 {
+            let groups: Vec<String> =
+                groups.iter().map(|g| g.iter().map(|f| f.to_string()).collect::<Vec<_>>().join(", ")).collect();
+            notes.push(format!(
+                "{}x{}: runtimes timed in groups one after another, their engines together too large for memory: {}",
+                size[0],
+                size[1],
+                groups.join(" | ")
+            ));
+        }
+        for (flavour, samples) in &timed {
+            let row = |stage, time| StageRow { image: size, runtime: flavour.to_string(), stage, time };
             let timings: Vec<Timing> = samples.iter().map(|s| Timing::of_samples(s)).collect();
             for (stage, &name) in STAGES.iter().enumerate() {
                 if name == MATCH_STAGE {
@@ -178,7 +222,50 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
         keypoints: options.keypoints,
         rows,
         ratios,
+        notes,
     })
+}
+
+/// What memory the runtimes' engines may take, as the bench sees it on Linux (elsewhere it
+/// assumes they all fit).
+mod memory {
+    /// The bytes this process may grow to.
+    #[derive(Clone, Copy, Debug)]
+    pub struct Budget(Option<u64>);
+
+    impl Budget {
+        /// `bytes`, or what this process holds and the machine has available now.
+        pub fn new(bytes: Option<u64>) -> Self {
+            Self(bytes.or_else(|| Some(resident()? + available()?)))
+        }
+
+        /// Whether `more` bytes fit beside what this process holds, with a fifth of the budget
+        /// to spare (the estimate is one runtime's engines, and the next may take more).
+        pub fn fits(&self, more: u64) -> bool {
+            match (self.0, resident()) {
+                (Some(budget), Some(resident)) => (resident + more) as f64 <= 0.8 * budget as f64,
+                _ => true,
+            }
+        }
+    }
+
+    /// This process's resident bytes (`VmRSS`).
+    pub fn resident() -> Option<u64> {
+        kilobytes("/proc/self/status", "VmRSS:")
+    }
+
+    /// The machine's available memory (`MemAvailable`), in bytes.
+    fn available() -> Option<u64> {
+        kilobytes("/proc/meminfo", "MemAvailable:")
+    }
+
+    /// The value of the line `key … kB` of `file`, in bytes.
+    fn kilobytes(file: &str, key: &str) -> Option<u64> {
+        let text = std::fs::read_to_string(file).ok()?;
+        let line = text.lines().find(|l| l.starts_with(key))?;
+        let kb: u64 = line[key.len()..].split_whitespace().next()?.parse().ok()?;
+        Some(kb * 1024)
+    }
 }
 
 /// The stages timed in rounds, in the order of the table (the first run of the match stage
@@ -307,9 +394,46 @@ pub fn table(report: &PipelineReport) -> String {
             r.time.max_ms
         ));
     }
+    for note in &report.notes {
+        s.push_str(&format!("\nnote: {note}\n"));
+    }
     s.push_str("\nratios\n");
     for r in &report.ratios {
         s.push_str(&format!("  {:<75} {:>7.3}\n", r.name, r.value));
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// With no memory to spare, each runtime is loaded, timed and dropped before the next: all
+    /// stages still timed for each, every round, and the report says so.
+    #[test]
+    fn runtimes_too_large_together_are_timed_one_after_another() {
+        let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("model/man-tiny-generated");
+        let options = PipelineOptions {
+            model: Some(model),
+            images: vec![(96, 64)],
+            pair: None,
+            keypoints: 40,
+            detector: Detector::Harris,
+            repeats: 2,
+            threads: 2,
+            runtimes: vec![RuntimeKind::Tract],
+            memory: Some(0),
+        };
+        let report = run(&options, &|_| {}).unwrap();
+        for runtime in ["tract", "tract+faer"] {
+            for stage in STAGES {
+                let row = report.rows.iter().find(|r| r.runtime == runtime && r.stage == stage).unwrap();
+                assert!(row.time.median_ms > 0.0 && row.time.min_ms <= row.time.max_ms, "{runtime} {stage}");
+            }
+        }
+        assert_eq!(report.notes.len(), 1, "{:?}", report.notes);
+        assert!(report.notes[0].ends_with("tract | tract+faer"), "{}", report.notes[0]);
+        assert!(!memory::Budget::new(Some(0)).fits(0) || memory::resident().is_none());
+        assert!(memory::Budget::new(Some(u64::MAX)).fits(1 << 30));
+    }
 }
