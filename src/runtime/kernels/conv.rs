@@ -18,6 +18,8 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
+use std::sync::Arc;
+
 use super::{fused_patch, on_tract_pool, relu_after, sole_consumer};
 
 /// Values of the transformed inputs and products of one run of Winograd blocks (36 positions
@@ -60,8 +62,37 @@ pub struct Conv2d {
     /// With the ReLU that follows it (max(x, 0)) taken in: the convolutions of both backbones
     /// are each followed by one, which tract ran as a pass of its own over the output.
     rectified: bool,
-    /// By Winograd's F(4×4, 3×3) (`man_simd::winograd_tiles`) instead of directly.
-    winograd: bool,
+    /// By Winograd's F(4×4, 3×3) (`man_simd::winograd_tiles`) with these filters instead of
+    /// directly.
+    winograd: Option<Transformed>,
+}
+
+/// A convolution's filters transformed for Winograd's F(4×4, 3×3) when the plan is built
+/// (they are the model's constants): transformed on every run, they took about 9 ms of a
+/// `man match` run's CPU time (ALIKE-n, two images).
+#[derive(Clone)]
+struct Transformed(Arc<man_simd::WinogradFilters>);
+
+impl std::fmt::Debug for Transformed {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str("filters transformed for F(4×4, 3×3)")
+    }
+}
+
+/// The same transform, not equal values (as `pointwise::PackedWeights`: tract compares and
+/// hashes ops while it optimises a plan).
+impl PartialEq for Transformed {
+    fn eq(&self, other: &Self) -> bool {
+        Arc::ptr_eq(&self.0, &other.0)
+    }
+}
+
+impl Eq for Transformed {}
+
+impl std::hash::Hash for Transformed {
+    fn hash<H: std::hash::Hasher>(&self, state: &mut H) {
+        Arc::as_ptr(&self.0).hash(state);
+    }
 }
 
 pub fn rule(_: &(), model: &TypedModel, node: &TypedNode, _: &str, op: &Conv) -> TractResult<Option<TypedModelPatch>> {
@@ -70,21 +101,30 @@ pub fn rule(_: &(), model: &TypedModel, node: &TypedNode, _: &str, op: &Conv) ->
         return Ok(None);
     }
     let padding = op.pool_spec.computed_padding(&input[2..]);
+    let relu = relu_after(model, node)?;
     let mut kernel = Conv2d {
         kernel: [filters[2], filters[3]],
         padding: [padding[0].pad_before, padding[0].pad_after, padding[1].pad_before, padding[1].pad_after],
-        rectified: false,
-        winograd: filters[2..] == [3, 3] && by_winograd(filters[1], filters[0]),
+        rectified: relu.is_some(),
+        winograd: None,
     };
     if kernel.output_size(input[2], input[3]).is_none() {
         return Ok(None);
     }
-    let Some(relu) = relu_after(model, node)? else {
-        return Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?));
-    };
-    kernel.rectified = true;
-    let name = format!("{}.relu", node.name);
-    Ok(Some(fused_patch(model, name, kernel, &node.inputs, &[OutletId::new(relu.id, 0)])?.0))
+    let facts = model.node_input_facts(node.id)?;
+    if let (true, Some(weights), Some(bias)) = (filters[2..] == [3, 3], &facts[1].konst, &facts[2].konst) {
+        if by_winograd(filters[1], filters[0]) {
+            let [weights, bias] = [weights, bias].map(|t| t.try_as_plain_ram());
+            kernel.winograd = Some(kernel.transformed(weights?.as_slice()?, bias?.as_slice()?, filters[0], filters[1]));
+        }
+    }
+    match relu {
+        None => Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?)),
+        Some(relu) => {
+            let name = format!("{}.relu", node.name);
+            Ok(Some(fused_patch(model, name, kernel, &node.inputs, &[OutletId::new(relu.id, 0)])?.0))
+        }
+    }
 }
 
 /// Two direct convolutions one after the other, the second alone reading the first (its ReLU
@@ -104,7 +144,8 @@ pub fn pair_rule(
     let [kh, kw] = second.kernel;
     // The second's window of PAIR_ROWS rows of 16 columns has to fit.
     let fits = channels * (PAIR_ROWS + kh - 1) * (16 + kw - 1) <= WINDOW_ENTRIES;
-    if first.winograd || second.winograd || next.inputs[0] != OutletId::new(node.id, 0) || !fits {
+    let direct = first.winograd.is_none() && second.winograd.is_none();
+    if !direct || next.inputs[0] != OutletId::new(node.id, 0) || !fits {
         return Ok(None);
     }
     let pair = Conv2dPair { first: first.clone(), second: second.clone() };
@@ -159,7 +200,7 @@ impl Conv2d {
 
 impl Op for Conv2d {
     fn name(&self) -> StaticName {
-        if self.winograd { "WinogradConv2d" } else { "DirectConv2d" }.into()
+        if self.winograd.is_some() { "WinogradConv2d" } else { "DirectConv2d" }.into()
     }
 
     op_as_typed_op!();
@@ -169,8 +210,8 @@ impl EvalOp for Conv2d {
     not_out_of_plan!();
 
     fn eval(&self, _: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let out = if self.winograd {
-            self.convolve_winograd(&inputs, winograd_entries)?
+        let out = if let Some(filters) = &self.winograd {
+            self.convolve_winograd(&inputs, &filters.0, winograd_entries)?
         } else {
             self.convolve(&inputs, WINDOW_ENTRIES)?
         };
@@ -194,6 +235,12 @@ struct Operands<'a> {
 }
 
 impl Conv2d {
+    /// Filters [c_out, c_in, 3, 3] and bias transformed for Winograd's F(4×4, 3×3), with this
+    /// op's ReLU.
+    fn transformed(&self, filters: &[f32], bias: &[f32], c_out: usize, c_in: usize) -> Transformed {
+        Transformed(Arc::new(man_simd::WinogradFilters::new(filters, bias, c_out, c_in).rectified(self.rectified)))
+    }
+
     /// Filters [c_out, c_in, kh, kw] and bias packed for the direct form, with this op's ReLU.
     fn packed(&self, filters: &[f32], bias: &[f32], c_out: usize, c_in: usize) -> man_simd::PackedFilters {
         man_simd::PackedFilters::new(filters, bias, c_out, c_in, self.kernel).rectified(self.rectified)
@@ -244,13 +291,17 @@ impl Conv2d {
         Ok(out)
     }
 
-    /// The output by Winograd's F(4×4, 3×3), in runs of 4×4 blocks along four output rows, of
-    /// about equal length, none longer than `entries(c_in, c_out)` values of transformed
-    /// inputs and products allow (a multiple of the products' 16 columns).
-    fn convolve_winograd(&self, inputs: &[TValue], entries: fn(usize, usize) -> usize) -> TractResult<Tensor> {
-        let Operands { shape: [n, c_in, h, w], c_out, out: (out_h, out_w), image, filters, bias } =
-            self.operands(inputs)?;
-        let packed = man_simd::WinogradFilters::new(filters, bias, c_out, c_in).rectified(self.rectified);
+    /// The output by Winograd's F(4×4, 3×3) with `packed` (the inputs' filters and bias,
+    /// transformed), in runs of 4×4 blocks along four output rows, of about equal length, none
+    /// longer than `entries(c_in, c_out)` values of transformed inputs and products allow (a
+    /// multiple of the products' 16 columns).
+    fn convolve_winograd(
+        &self,
+        inputs: &[TValue],
+        packed: &man_simd::WinogradFilters,
+        entries: fn(usize, usize) -> usize,
+    ) -> TractResult<Tensor> {
+        let Operands { shape: [n, c_in, h, w], c_out, out: (out_h, out_w), image, .. } = self.operands(inputs)?;
         let (side, positions) = (man_simd::WINOGRAD_BLOCK, man_simd::WINOGRAD_POSITIONS);
         let tiles = out_w.div_ceil(side);
         let longest =
@@ -273,7 +324,7 @@ impl Conv2d {
             // SAFETY: output rows 4·tile_row .. 4·tile_row + 4 and the run's columns of this
             // batch's planes: inside the output, and written by this run only.
             unsafe {
-                man_simd::winograd_tiles(&packed, scratch, image, tile_row, first..(first + run).min(tiles), output)
+                man_simd::winograd_tiles(packed, scratch, image, tile_row, first..(first + run).min(tiles), output)
             };
         };
         for_each_with_scratch(n * tile_rows * runs, run_tiles);
@@ -586,8 +637,8 @@ mod tests {
         let image: Vec<f32> = (0..n * c_in * h * w).map(|i| value(i, 1)).collect();
         let bias: Vec<f32> = (0..c_out).map(|i| value(i, 3)).collect();
         for op in [
-            Conv2d { kernel: [3, 2], padding: [1, 1, 0, 1], rectified: false, winograd: false },
-            Conv2d { kernel: [3, 3], padding: [1, 1, 1, 1], rectified: true, winograd: false },
+            Conv2d { kernel: [3, 2], padding: [1, 1, 0, 1], rectified: false, winograd: None },
+            Conv2d { kernel: [3, 3], padding: [1, 1, 1, 1], rectified: true, winograd: None },
         ] {
             let [kh, kw] = op.kernel;
             let filters: Vec<f32> = (0..c_out * c_in * kh * kw).map(|i| value(i, 2)).collect();
@@ -611,8 +662,12 @@ mod tests {
                 .map(|&window| (format!("window {window}"), op.convolve(&inputs, window).unwrap()))
                 .collect();
             if op.kernel == [3, 3] {
+                let transformed = op.transformed(&filters, &bias, c_out, c_in);
                 for (form, &entries) in ["runs of 16 tiles", "runs of all tiles"].iter().zip(&winograd) {
-                    outs.push((format!("winograd {form}"), op.convolve_winograd(&inputs, entries).unwrap()));
+                    outs.push((
+                        format!("winograd {form}"),
+                        op.convolve_winograd(&inputs, &transformed.0, entries).unwrap(),
+                    ));
                 }
             }
             for (form, out) in outs {
@@ -637,12 +692,12 @@ mod tests {
         let image: Vec<f32> = (0..n * c_in * h * w).map(|i| value(i, 1)).collect();
         for (first, second) in [
             (
-                Conv2d { kernel: [3, 3], padding: [1, 1, 1, 1], rectified: true, winograd: false },
-                Conv2d { kernel: [3, 3], padding: [1, 1, 1, 1], rectified: true, winograd: false },
+                Conv2d { kernel: [3, 3], padding: [1, 1, 1, 1], rectified: true, winograd: None },
+                Conv2d { kernel: [3, 3], padding: [1, 1, 1, 1], rectified: true, winograd: None },
             ),
             (
-                Conv2d { kernel: [3, 2], padding: [0, 2, 1, 0], rectified: false, winograd: false },
-                Conv2d { kernel: [2, 3], padding: [2, 0, 0, 2], rectified: false, winograd: false },
+                Conv2d { kernel: [3, 2], padding: [0, 2, 1, 0], rectified: false, winograd: None },
+                Conv2d { kernel: [2, 3], padding: [2, 0, 0, 2], rectified: false, winograd: None },
             ),
         ] {
             let ([kh, kw], [kh2, kw2]) = (first.kernel, second.kernel);
