@@ -1,6 +1,6 @@
 //! c = a·b + bias with b packed in panels of 16 columns, by tiles of six rows by one panel in
 //! registers (12 AVX2 accumulators; two loads of b and six broadcasts of a per step of the
-//! sum), or with AVX-512 six rows by two panels. The 1×1 convolutions of the backbones, the
+//! sum), or with AVX-512 twelve rows by two panels. The 1×1 convolutions of the backbones, the
 //! Winograd convolutions' products and the attention's two products use it.
 //!
 //! Why not faer's GEMM: with a channel-major image as b (a 1×1 convolution's pixels), faer
@@ -411,19 +411,19 @@ pub(crate) mod avx2 {
     }
 }
 
-/// The same product with AVX-512, where a panel is one vector: a tile is six rows by two
-/// panels (twelve accumulators again), two loads of b and six broadcasts of a per step of the
-/// sum. On one core of a Xeon (four shapes of the backbones and the GNN), this ran at
-/// 112–144 GFLOP/s against AVX2's 90–102; twelve rows by one panel, as many accumulators but
-/// thirteen loads per twelve multiply-adds, at 109–126.
+/// The same product with AVX-512, where a panel is one vector: a tile is twelve rows by two
+/// panels (24 accumulators; six rows where fewer than twelve are left), two loads of b and
+/// twelve broadcasts of a per step of the sum. On one core of a Xeon, six rows by two panels
+/// ran at 112–144 GFLOP/s (four shapes of the backbones and the GNN) against AVX2's 90–102,
+/// and twelve rows at 138–164 once the accumulators were passed by value (`accumulate`).
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod avx512 {
     use super::{Bias, Panels, Strided, GROUP, PANEL};
     use std::arch::x86_64::*;
 
-    /// Panels of a tile. (Eight rows by two panels and six by three ran level with six by
-    /// two, 118–137 GFLOP/s on one core; eight by three, twelve by two and six by four, 24
-    /// accumulators, about 60: the compiler then keeps the accumulators in memory.)
+    /// Panels of a tile. (Before `accumulate` took its accumulators by value, eight rows by two
+    /// panels and six by three ran level with six by two, 118–137 GFLOP/s on one core, and 24
+    /// accumulators at about 60: the compiler kept them in memory.)
     pub(crate) const WIDE: usize = 2;
 
     pub(crate) type Tile<const R: usize, const W: usize> = [[__m512; W]; R];
