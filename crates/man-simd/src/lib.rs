@@ -324,9 +324,9 @@ unsafe fn row_sweep_avx2(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], 
         }
         finish(sums, next)
     };
-    // The rest of row r's share, from column `wide` on.
-    let share_tail = |row: *const f32, scale: f32| {
-        for i in (wide..narrow).step_by(8) {
+    // Row r's share of part at `scale` from column `from` (0 or `wide`) on.
+    let share = |row: *const f32, scale: f32, from: usize| {
+        for i in (from..narrow).step_by(8) {
             _mm256_storeu_ps(
                 p.add(i),
                 _mm256_fmadd_ps(_mm256_set1_ps(scale), _mm256_loadu_ps(row.add(i)), _mm256_loadu_ps(p.add(i))),
@@ -336,22 +336,31 @@ unsafe fn row_sweep_avx2(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], 
             *p.add(j) += scale * *row.add(j);
         }
     };
+    sweep_rows(rows, n, mu, a, step, |row, scale, alone| share(row, scale, if alone { 0 } else { wide }));
+}
+
+/// The vector forms' order of a sweep's rows: `step(r, previous)` gives row r's dot product,
+/// adding to part in the same loop row r − 1's share (its first columns, those the step's
+/// loop covers) where `previous` gives that row and its a; then `rest(row, a, alone)` adds
+/// the rest of a row's share, all of it for the last row (`alone`).
+#[inline(always)]
+fn sweep_rows(
+    rows: &[f32],
+    n: usize,
+    mu: &[f32],
+    a: &mut [f32],
+    step: impl Fn(usize, Option<(*const f32, f32)>) -> f32,
+    rest: impl Fn(*const f32, f32, bool),
+) {
     let mut dot = step(0, None);
     for r in 0..a.len() {
         a[r] = mu[r] * dot.recip();
-        let row = rows.as_ptr().add(r * n);
-        if r + 1 < a.len() {
+        let row = rows[r * n..].as_ptr();
+        let alone = r + 1 == a.len();
+        if !alone {
             dot = step(r + 1, Some((row, a[r])));
-            share_tail(row, a[r]);
-        } else {
-            for i in (0..wide).step_by(8) {
-                _mm256_storeu_ps(
-                    p.add(i),
-                    _mm256_fmadd_ps(_mm256_set1_ps(a[r]), _mm256_loadu_ps(row.add(i)), _mm256_loadu_ps(p.add(i))),
-                );
-            }
-            share_tail(row, a[r]);
         }
+        rest(row, a[r], alone);
     }
 }
 
@@ -404,17 +413,7 @@ unsafe fn row_sweep_avx512(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32]
             _mm512_mask_storeu_ps(p.add(i), lanes(i), sum);
         }
     };
-    let mut dot = step(0, None);
-    for r in 0..a.len() {
-        a[r] = mu[r] * dot.recip();
-        let row = rows.as_ptr().add(r * n);
-        if r + 1 < a.len() {
-            dot = step(r + 1, Some((row, a[r])));
-            share(row, a[r], wide..n);
-        } else {
-            share(row, a[r], 0..n);
-        }
-    }
+    sweep_rows(rows, n, mu, a, step, |row, scale, alone| share(row, scale, if alone { 0..n } else { wide..n }));
 }
 
 /// Output channels a direct convolution computes together: each input value loaded once
