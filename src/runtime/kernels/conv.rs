@@ -20,7 +20,7 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 
 use std::sync::Arc;
 
-use super::{fused_patch, on_tract_pool, relu_after, sole_consumer};
+use super::{fused_patch, on_tract_pool, relu_after, sole_consumer, Prepared};
 
 /// Values of the transformed inputs and products of one run of Winograd blocks (36 positions
 /// × (c_in + c_out) × tiles), 768 KB, with the filters in a core's L2 (VGG's 64 → 64: 590 KB).
@@ -70,28 +70,11 @@ pub struct Conv2d {
 /// A convolution's filters transformed for Winograd's F(4×4, 3×3) when the plan is built
 /// (they are the model's constants): transformed on every run, they took about 9 ms of a
 /// `man match` run's CPU time (ALIKE-n, two images).
-#[derive(Clone)]
-struct Transformed(Arc<man_simd::WinogradFilters>);
+type Transformed = Prepared<man_simd::WinogradFilters>;
 
 impl std::fmt::Debug for Transformed {
     fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
         f.write_str("filters transformed for F(4×4, 3×3)")
-    }
-}
-
-/// The same transform, not equal values (as `pointwise::PackedWeights`: tract compares and
-/// hashes ops while it optimises a plan).
-impl PartialEq for Transformed {
-    fn eq(&self, other: &Self) -> bool {
-        Arc::ptr_eq(&self.0, &other.0)
-    }
-}
-
-impl Eq for Transformed {}
-
-impl std::hash::Hash for Transformed {
-    fn hash<H: std::hash::Hasher>(&self, state: &mut H) {
-        Arc::as_ptr(&self.0).hash(state);
     }
 }
 
@@ -112,11 +95,10 @@ pub fn rule(_: &(), model: &TypedModel, node: &TypedNode, _: &str, op: &Conv) ->
         return Ok(None);
     }
     let facts = model.node_input_facts(node.id)?;
-    if let (true, Some(weights), Some(bias)) = (filters[2..] == [3, 3], &facts[1].konst, &facts[2].konst) {
-        if by_winograd(filters[1], filters[0]) {
-            let [weights, bias] = [weights, bias].map(|t| t.try_as_plain_ram());
-            kernel.winograd = Some(kernel.transformed(weights?.as_slice()?, bias?.as_slice()?, filters[0], filters[1]));
-        }
+    let winograd = filters[2..] == [3, 3] && by_winograd(filters[1], filters[0]);
+    if let (true, Some(weights), Some(bias)) = (winograd, &facts[1].konst, &facts[2].konst) {
+        let [weights, bias] = [weights, bias].map(|t| t.try_as_plain_ram());
+        kernel.winograd = Some(kernel.transformed(weights?.as_slice()?, bias?.as_slice()?, filters[0], filters[1]));
     }
     match relu {
         None => Ok(Some(TypedModelPatch::replace_single_op(model, node, &node.inputs, kernel)?)),
@@ -238,7 +220,7 @@ impl Conv2d {
     /// Filters [c_out, c_in, 3, 3] and bias transformed for Winograd's F(4×4, 3×3), with this
     /// op's ReLU.
     fn transformed(&self, filters: &[f32], bias: &[f32], c_out: usize, c_in: usize) -> Transformed {
-        Transformed(Arc::new(man_simd::WinogradFilters::new(filters, bias, c_out, c_in).rectified(self.rectified)))
+        Prepared(Arc::new(man_simd::WinogradFilters::new(filters, bias, c_out, c_in).rectified(self.rectified)))
     }
 
     /// Filters [c_out, c_in, kh, kw] and bias packed for the direct form, with this op's ReLU.

@@ -88,6 +88,27 @@ pub use resize::Resize2d;
 pub use shifted_exp::ShiftedExp;
 pub use sinkhorn::SinkhornSweep;
 
+/// What an op prepares from the model's constants when the plan is built (packed or
+/// transformed weights), shared by the op's copies and compared by identity, not by value:
+/// tract compares and hashes ops while it optimises a plan, and comparing every value of
+/// every product's weights took most of a second at the superglue size.
+#[derive(Clone)]
+struct Prepared<T>(std::sync::Arc<T>);
+
+impl<T> PartialEq for Prepared<T> {
+    fn eq(&self, other: &Self) -> bool {
+        std::sync::Arc::ptr_eq(&self.0, &other.0)
+    }
+}
+
+impl<T> Eq for Prepared<T> {}
+
+impl<T> std::hash::Hash for Prepared<T> {
+    fn hash<H: std::hash::Hasher>(&self, state: &mut H) {
+        std::sync::Arc::as_ptr(&self.0).hash(state);
+    }
+}
+
 /// Whether plans get our kernels by default: unless `MAN_TRACT_KERNELS=off`.
 pub fn enabled() -> bool {
     std::env::var("MAN_TRACT_KERNELS").map_or(true, |v| v != "off")

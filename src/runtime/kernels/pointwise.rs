@@ -20,7 +20,7 @@ use tract_onnx::tract_core::ops::math::Add;
 
 use super::conv::PlainConv;
 use super::normalize::L2Normalize;
-use super::{for_each_task, fused_patch, is_binary, on_tract_pool, relu_after, sole_consumer};
+use super::{for_each_task, fused_patch, is_binary, on_tract_pool, relu_after, sole_consumer, Prepared};
 
 /// Per batch element b: `Y_b [s, o] = X_b [s, k] · Wᵀ`, the matrices read with their strides
 /// (`[s, k]` of the input and `[s, o]` of the output: (K, 1) for a point-major tensor, (1, S)
@@ -51,38 +51,20 @@ pub struct Pointwise {
 
 /// Wᵀ [k, o] as `man_simd::multiply` reads it. Packing it on every call cost 6–8 % of the
 /// superglue-size GNN's products at 512 keypoints, on one thread while the other waited.
-#[derive(Clone)]
-struct PackedWeights(Arc<man_simd::Panels>);
+type PackedWeights = Prepared<man_simd::Panels>;
 
 impl PackedWeights {
     fn new(weights: &[f32], [_, k, o]: [usize; 3], transposed: bool) -> Self {
         let mut panels = man_simd::Panels::default();
         let strides = if transposed { [o, 1] } else { [1, k] };
         panels.pack(man_simd::Strided { data: weights, strides, shape: [k, o] });
-        Self(Arc::new(panels))
+        Prepared(Arc::new(panels))
     }
 }
 
 impl std::fmt::Debug for PackedWeights {
     fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
         write!(f, "Wᵀ [{}, {}] packed", self.0.depth(), self.0.columns())
-    }
-}
-
-/// The same packing, not equal values: tract compares and hashes ops while it optimises a
-/// plan, and comparing every value of every product's weights took most of a second at the
-/// superglue size.
-impl PartialEq for PackedWeights {
-    fn eq(&self, other: &Self) -> bool {
-        Arc::ptr_eq(&self.0, &other.0)
-    }
-}
-
-impl Eq for PackedWeights {}
-
-impl std::hash::Hash for PackedWeights {
-    fn hash<H: std::hash::Hasher>(&self, state: &mut H) {
-        (self.0.depth(), self.0.columns()).hash(state);
     }
 }
 
@@ -280,7 +262,7 @@ pub fn epilogue_rule(
                 sizes: [op.sizes[0], k, op.sizes[2]],
                 input_strides: [k as isize, 1],
                 parts: op.parts.iter().chain(&theirs.parts).copied().collect(),
-                packed: Some(PackedWeights(Arc::new(man_simd::Panels::stacked(&[&packed.0, their_packed])))),
+                packed: Some(Prepared(Arc::new(man_simd::Panels::stacked(&[&packed.0, their_packed])))),
                 biased: op.biased || theirs.biased,
                 ..op.clone()
             };
