@@ -83,10 +83,18 @@ fn transform_filter_column([a, b, c]: [f64; 3]) -> [f64; SIDE] {
     [a / 4.0, -(a + b + c) / 6.0, -(a - b + c) / 6.0, (a + 2.0 * b + 4.0 * c) / 24.0, (a - 2.0 * b + 4.0 * c) / 24.0, c]
 }
 
-/// The transforms' arithmetic on one value or on a vector of them, so that it is written once
-/// for every level.
+/// The transforms' arithmetic, loads and stores on one value or on a vector of them, so that
+/// they are written once for every level.
 trait Lanes: Copy {
+    /// Tiles at a time: the values in a vector.
+    const WIDTH: usize;
     fn splat(value: f32) -> Self;
+    /// # Safety
+    /// WIDTH values from `at` must be readable.
+    unsafe fn load(at: *const f32) -> Self;
+    /// # Safety
+    /// WIDTH values from `at` must be writable.
+    unsafe fn store(self, at: *mut f32);
     fn add(self, other: Self) -> Self;
     fn sub(self, other: Self) -> Self;
     /// self · k + other.
@@ -96,8 +104,15 @@ trait Lanes: Copy {
 }
 
 impl Lanes for f32 {
+    const WIDTH: usize = 1;
     fn splat(value: f32) -> Self {
         value
+    }
+    unsafe fn load(at: *const f32) -> Self {
+        *at
+    }
+    unsafe fn store(self, at: *mut f32) {
+        *at = self;
     }
     fn add(self, other: Self) -> Self {
         self + other
@@ -175,6 +190,61 @@ fn transform_output_block<V: Lanes>(m: [[V; SIDE]; SIDE], (bias, rectified): (f3
         }
     }
     block
+}
+
+/// `transform_input`'s blocks for `tiles` (bounds multiples of V::WIDTH), V::WIDTH tiles at
+/// a time: `columns(at)` gives columns 4t + j, j = 0 .. 6, of those tiles t from a row's
+/// column `at` (the first tile's first).
+///
+/// # Safety
+/// The rows must hold 4·tiles.end + 2 columns and the panels' rows `tiles.end` columns, and
+/// the CPU V's instructions.
+#[inline(always)]
+unsafe fn transform_inputs<V: Lanes>(
+    rows: [&[f32]; SIDE],
+    tiles: std::ops::Range<usize>,
+    outputs: &[PanelRow; POSITIONS],
+    columns: impl Fn(*const f32) -> [V; SIDE],
+) {
+    assert!(rows.iter().all(|row| row.len() >= BLOCK * tiles.end + 2), "rows of the run's columns");
+    for t in tiles.step_by(V::WIDTH) {
+        let mut d = [[V::splat(0.0); SIDE]; SIDE];
+        for r in 0..SIDE {
+            d[r] = columns(rows[r].as_ptr().add(BLOCK * t));
+        }
+        for (i, row) in transform_input_block(d).into_iter().enumerate() {
+            for (j, value) in row.into_iter().enumerate() {
+                value.store(outputs[i * SIDE + j].at(t));
+            }
+        }
+    }
+}
+
+/// `transform_output`'s blocks for `tiles` (bounds multiples of V::WIDTH), V::WIDTH tiles at
+/// a time: `store(row, x, values)` writes each output row there is its four columns of those
+/// tiles, values[j] column 4t + j, from column x (the first tile's first).
+///
+/// # Safety
+/// As `transform_output`, and the CPU V's instructions.
+#[inline(always)]
+unsafe fn transform_outputs<V: Lanes>(
+    m: &[&[f32]; POSITIONS],
+    finish: (f32, bool),
+    rows: [Option<*mut f32>; BLOCK],
+    x0: usize,
+    tiles: std::ops::Range<usize>,
+    store: impl Fn(*mut f32, usize, [V; BLOCK]),
+) {
+    for t in tiles.step_by(V::WIDTH) {
+        let mut products = [[V::splat(0.0); SIDE]; SIDE];
+        for (p, &m) in m.iter().enumerate() {
+            products[p / SIDE][p % SIDE] = V::load(m.as_ptr().add(t));
+        }
+        for (row, values) in rows.iter().zip(transform_output_block(products, finish)) {
+            let Some(row) = row else { continue };
+            store(*row, x0 + BLOCK * t, values);
+        }
+    }
 }
 
 /// One channel-major input image [c_in, h, w] and the zero padding above and left of it.
@@ -348,15 +418,8 @@ fn transform_input(
     }
     #[cfg(not(target_arch = "x86_64"))]
     let _ = level;
-    for t in done..n {
-        let d = rows.map(|row| std::array::from_fn(|x| row[BLOCK * t + x]));
-        for (i, row) in transform_input_block::<f32>(d).into_iter().enumerate() {
-            for (j, value) in row.into_iter().enumerate() {
-                // SAFETY: tile t < n of the panels' row.
-                unsafe { *outputs[i * SIDE + j].at(t) = value };
-            }
-        }
-    }
+    // SAFETY: as above, with no vector instructions.
+    unsafe { transform_inputs::<f32>(rows, done..n, &outputs, |at| std::array::from_fn(|x| *at.add(x))) };
 }
 
 /// Channel o's products of the run, transformed back (Aᵀ M A), with the bias and the ReLU,
@@ -394,25 +457,20 @@ unsafe fn transform_output(
     }
     #[cfg(not(target_arch = "x86_64"))]
     let _ = level;
-    for t in done..n {
-        let values = products.map(|p| p[t]);
-        let m = std::array::from_fn(|r| std::array::from_fn(|k| values[r * SIDE + k]));
-        for (row, values) in rows.iter().zip(transform_output_block::<f32>(m, finish)) {
-            let Some(row) = row else { continue };
-            for (dx, value) in values.into_iter().enumerate() {
-                let x = x0 + BLOCK * t + dx;
-                if x < output.out_w {
-                    *row.add(x) = value;
-                }
+    // The rest, and the columns of the last tile that are inside.
+    transform_outputs::<f32>(&products, finish, rows, x0, done..n, |row, x, values| {
+        for (dx, value) in values.into_iter().enumerate() {
+            if x + dx < output.out_w {
+                *row.add(x + dx) = value;
             }
         }
-    }
+    });
 }
 
 /// The transforms' vector forms: 8 tiles at a time with AVX2, 16 with AVX-512.
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{transform_input_block, transform_output_block, Lanes, PanelRow, BLOCK, POSITIONS, SIDE};
+    use super::{transform_inputs, transform_outputs, Lanes, PanelRow, BLOCK, POSITIONS, SIDE};
     use std::arch::x86_64::*;
 
     #[derive(Clone, Copy)]
@@ -424,9 +482,18 @@ mod x86 {
     // SAFETY (both impls): their values exist only inside the functions below, which run
     // where the CPU has the instructions.
     impl Lanes for Avx2 {
+        const WIDTH: usize = 8;
         #[inline(always)]
         fn splat(value: f32) -> Self {
             Self(unsafe { _mm256_set1_ps(value) })
+        }
+        #[inline(always)]
+        unsafe fn load(at: *const f32) -> Self {
+            Self(_mm256_loadu_ps(at))
+        }
+        #[inline(always)]
+        unsafe fn store(self, at: *mut f32) {
+            _mm256_storeu_ps(at, self.0)
         }
         #[inline(always)]
         fn add(self, other: Self) -> Self {
@@ -447,9 +514,18 @@ mod x86 {
     }
 
     impl Lanes for Avx512 {
+        const WIDTH: usize = 16;
         #[inline(always)]
         fn splat(value: f32) -> Self {
             Self(unsafe { _mm512_set1_ps(value) })
+        }
+        #[inline(always)]
+        unsafe fn load(at: *const f32) -> Self {
+            Self(_mm512_loadu_ps(at))
+        }
+        #[inline(always)]
+        unsafe fn store(self, at: *mut f32) {
+            _mm512_storeu_ps(at, self.0)
         }
         #[inline(always)]
         fn add(self, other: Self) -> Self {
@@ -495,28 +571,17 @@ mod x86 {
         [Avx2(c0), Avx2(c1), Avx2(c2), Avx2(c3), Avx2(c4), Avx2(c5)]
     }
 
-    /// `transform_input`'s blocks for `tiles` (bounds multiples of 8), 8 at a time.
+    /// `transform_inputs` 8 tiles at a time.
     ///
     /// # Safety
-    /// The rows must hold 4·tiles.end + 2 columns and the panels' rows `tiles.end` columns.
+    /// As `transform_inputs`.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn transform_input_avx2(
         rows: [&[f32]; SIDE],
         tiles: std::ops::Range<usize>,
         outputs: &[PanelRow; POSITIONS],
     ) {
-        assert!(rows.iter().all(|row| row.len() >= BLOCK * tiles.end + 2), "rows of the run's columns");
-        for t in tiles.step_by(8) {
-            let mut d = [[Avx2::splat(0.0); SIDE]; SIDE];
-            for r in 0..SIDE {
-                d[r] = columns_avx2(rows[r].as_ptr().add(BLOCK * t));
-            }
-            for (i, row) in transform_input_block(d).into_iter().enumerate() {
-                for (j, value) in row.into_iter().enumerate() {
-                    _mm256_storeu_ps(outputs[i * SIDE + j].at(t), value.0);
-                }
-            }
-        }
+        transform_inputs(rows, tiles, outputs, |at| columns_avx2(at));
     }
 
     /// Columns 4t + j of a row's 64 values from `at` for the 16 tiles t, j = 0 .. 6.
@@ -545,33 +610,20 @@ mod x86 {
         [Avx512(c0), Avx512(c1), Avx512(c2), Avx512(c3), Avx512(c4), Avx512(c5)]
     }
 
-    /// `transform_input`'s blocks for `tiles` (bounds multiples of 16), 16 at a time, a whole
-    /// panel line per position.
+    /// `transform_inputs` 16 tiles at a time, a whole panel line per position.
     ///
     /// # Safety
-    /// The rows must hold 4·tiles.end + 2 columns and the panels' rows `tiles.end` columns.
+    /// As `transform_inputs`.
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn transform_input_avx512(
         rows: [&[f32]; SIDE],
         tiles: std::ops::Range<usize>,
         outputs: &[PanelRow; POSITIONS],
     ) {
-        assert!(rows.iter().all(|row| row.len() >= BLOCK * tiles.end + 2), "rows of the run's columns");
-        for t in tiles.step_by(16) {
-            let mut d = [[Avx512::splat(0.0); SIDE]; SIDE];
-            for r in 0..SIDE {
-                d[r] = columns_avx512(rows[r].as_ptr().add(BLOCK * t));
-            }
-            for (i, row) in transform_input_block(d).into_iter().enumerate() {
-                for (j, value) in row.into_iter().enumerate() {
-                    _mm512_storeu_ps(outputs[i * SIDE + j].at(t), value.0);
-                }
-            }
-        }
+        transform_inputs(rows, tiles, outputs, |at| columns_avx512(at));
     }
 
-    /// `transform_output`'s blocks for `tiles` (bounds multiples of 8), 8 at a time, stored
-    /// as runs of four columns from column `x0` of each row there is.
+    /// `transform_outputs` 8 tiles at a time.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn transform_output_avx2(
         m: &[&[f32]; POSITIONS],
@@ -580,31 +632,23 @@ mod x86 {
         x0: usize,
         tiles: std::ops::Range<usize>,
     ) {
-        for t in tiles.step_by(8) {
-            let mut products = [[Avx2::splat(0.0); SIDE]; SIDE];
-            for (p, &m) in m.iter().enumerate() {
-                products[p / SIDE][p % SIDE] = Avx2(_mm256_loadu_ps(m.as_ptr().add(t)));
-            }
-            for (row, values) in rows.iter().zip(transform_output_block(products, finish)) {
-                let Some(row) = row else { continue };
-                // `columns_avx2`'s transpose backwards.
-                let [c0, c1, c2, c3] = [values[0].0, values[1].0, values[2].0, values[3].0];
-                let (t0, t1) = (_mm256_unpacklo_ps(c0, c1), _mm256_unpackhi_ps(c0, c1));
-                let (t2, t3) = (_mm256_unpacklo_ps(c2, c3), _mm256_unpackhi_ps(c2, c3));
-                let e0 = _mm256_shuffle_ps(t0, t2, 0b01_00_01_00);
-                let e1 = _mm256_shuffle_ps(t0, t2, 0b11_10_11_10);
-                let e2 = _mm256_shuffle_ps(t1, t3, 0b01_00_01_00);
-                let e3 = _mm256_shuffle_ps(t1, t3, 0b11_10_11_10);
-                let at = row.add(x0 + BLOCK * t);
-                _mm256_storeu_ps(at, _mm256_permute2f128_ps(e0, e1, 0x20));
-                _mm256_storeu_ps(at.add(8), _mm256_permute2f128_ps(e2, e3, 0x20));
-                _mm256_storeu_ps(at.add(16), _mm256_permute2f128_ps(e0, e1, 0x31));
-                _mm256_storeu_ps(at.add(24), _mm256_permute2f128_ps(e2, e3, 0x31));
-            }
-        }
+        transform_outputs(m, finish, rows, x0, tiles, |row, x, [c0, c1, c2, c3]: [Avx2; BLOCK]| {
+            // `columns_avx2`'s transpose backwards.
+            let (t0, t1) = (_mm256_unpacklo_ps(c0.0, c1.0), _mm256_unpackhi_ps(c0.0, c1.0));
+            let (t2, t3) = (_mm256_unpacklo_ps(c2.0, c3.0), _mm256_unpackhi_ps(c2.0, c3.0));
+            let e0 = _mm256_shuffle_ps(t0, t2, 0b01_00_01_00);
+            let e1 = _mm256_shuffle_ps(t0, t2, 0b11_10_11_10);
+            let e2 = _mm256_shuffle_ps(t1, t3, 0b01_00_01_00);
+            let e3 = _mm256_shuffle_ps(t1, t3, 0b11_10_11_10);
+            let at = row.add(x);
+            _mm256_storeu_ps(at, _mm256_permute2f128_ps(e0, e1, 0x20));
+            _mm256_storeu_ps(at.add(8), _mm256_permute2f128_ps(e2, e3, 0x20));
+            _mm256_storeu_ps(at.add(16), _mm256_permute2f128_ps(e0, e1, 0x31));
+            _mm256_storeu_ps(at.add(24), _mm256_permute2f128_ps(e2, e3, 0x31));
+        });
     }
 
-    /// `transform_output_avx2` 16 tiles at a time (bounds multiples of 16).
+    /// `transform_outputs` 16 tiles at a time.
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn transform_output_avx512(
         m: &[&[f32]; POSITIONS],
@@ -623,23 +667,15 @@ mod x86 {
             _mm512_setr_epi32(0, 1, 16, 17, 2, 3, 18, 19, 4, 5, 20, 21, 6, 7, 22, 23),
             _mm512_setr_epi32(8, 9, 24, 25, 10, 11, 26, 27, 12, 13, 28, 29, 14, 15, 30, 31),
         ];
-        for t in tiles.step_by(16) {
-            let mut products = [[Avx512::splat(0.0); SIDE]; SIDE];
-            for (p, &m) in m.iter().enumerate() {
-                products[p / SIDE][p % SIDE] = Avx512(_mm512_loadu_ps(m.as_ptr().add(t)));
-            }
-            for (row, values) in rows.iter().zip(transform_output_block(products, finish)) {
-                let Some(row) = row else { continue };
-                let [c0, c1, c2, c3] = [values[0].0, values[1].0, values[2].0, values[3].0];
-                let at = row.add(x0 + BLOCK * t);
-                for (half, pair) in pairs.iter().enumerate() {
-                    let (p01, p23) = (_mm512_permutex2var_ps(c0, *pair, c1), _mm512_permutex2var_ps(c2, *pair, c3));
-                    for (quarter, quad) in quads.iter().enumerate() {
-                        _mm512_storeu_ps(at.add(32 * half + 16 * quarter), _mm512_permutex2var_ps(p01, *quad, p23));
-                    }
+        transform_outputs(m, finish, rows, x0, tiles, |row, x, [c0, c1, c2, c3]: [Avx512; BLOCK]| {
+            let at = row.add(x);
+            for (half, pair) in pairs.iter().enumerate() {
+                let (p01, p23) = (_mm512_permutex2var_ps(c0.0, *pair, c1.0), _mm512_permutex2var_ps(c2.0, *pair, c3.0));
+                for (quarter, quad) in quads.iter().enumerate() {
+                    _mm512_storeu_ps(at.add(32 * half + 16 * quarter), _mm512_permutex2var_ps(p01, *quad, p23));
                 }
             }
-        }
+        });
     }
 }
 
