@@ -479,71 +479,55 @@ mod x86 {
     #[derive(Clone, Copy)]
     struct Avx512(__m512);
 
-    // SAFETY (both impls): their values exist only inside the functions below, which run
-    // where the CPU has the instructions.
-    impl Lanes for Avx2 {
-        const WIDTH: usize = 8;
-        #[inline(always)]
-        fn splat(value: f32) -> Self {
-            Self(unsafe { _mm256_set1_ps(value) })
-        }
-        #[inline(always)]
-        unsafe fn load(at: *const f32) -> Self {
-            Self(_mm256_loadu_ps(at))
-        }
-        #[inline(always)]
-        unsafe fn store(self, at: *mut f32) {
-            _mm256_storeu_ps(at, self.0)
-        }
-        #[inline(always)]
-        fn add(self, other: Self) -> Self {
-            Self(unsafe { _mm256_add_ps(self.0, other.0) })
-        }
-        #[inline(always)]
-        fn sub(self, other: Self) -> Self {
-            Self(unsafe { _mm256_sub_ps(self.0, other.0) })
-        }
-        #[inline(always)]
-        fn mul_add(self, k: f32, other: Self) -> Self {
-            Self(unsafe { _mm256_fmadd_ps(self.0, _mm256_set1_ps(k), other.0) })
-        }
-        #[inline(always)]
-        fn rectify(self) -> Self {
-            Self(unsafe { _mm256_max_ps(self.0, _mm256_setzero_ps()) })
-        }
+    /// `Lanes` for a vector type by its intrinsics.
+    macro_rules! lanes {
+        ($lanes:ident: $width:literal,
+         $set1:ident, $loadu:ident, $storeu:ident, $add:ident,
+         $sub:ident, $fmadd:ident, $max:ident, $zero:ident) => {
+            // SAFETY: the type's values exist only inside the functions below, which run where
+            // the CPU has the instructions.
+            impl Lanes for $lanes {
+                const WIDTH: usize = $width;
+                #[inline(always)]
+                fn splat(value: f32) -> Self {
+                    Self(unsafe { $set1(value) })
+                }
+                #[inline(always)]
+                unsafe fn load(at: *const f32) -> Self {
+                    Self($loadu(at))
+                }
+                #[inline(always)]
+                unsafe fn store(self, at: *mut f32) {
+                    $storeu(at, self.0)
+                }
+                #[inline(always)]
+                fn add(self, other: Self) -> Self {
+                    Self(unsafe { $add(self.0, other.0) })
+                }
+                #[inline(always)]
+                fn sub(self, other: Self) -> Self {
+                    Self(unsafe { $sub(self.0, other.0) })
+                }
+                #[inline(always)]
+                fn mul_add(self, k: f32, other: Self) -> Self {
+                    Self(unsafe { $fmadd(self.0, $set1(k), other.0) })
+                }
+                #[inline(always)]
+                fn rectify(self) -> Self {
+                    Self(unsafe { $max(self.0, $zero()) })
+                }
+            }
+        };
     }
 
-    impl Lanes for Avx512 {
-        const WIDTH: usize = 16;
-        #[inline(always)]
-        fn splat(value: f32) -> Self {
-            Self(unsafe { _mm512_set1_ps(value) })
-        }
-        #[inline(always)]
-        unsafe fn load(at: *const f32) -> Self {
-            Self(_mm512_loadu_ps(at))
-        }
-        #[inline(always)]
-        unsafe fn store(self, at: *mut f32) {
-            _mm512_storeu_ps(at, self.0)
-        }
-        #[inline(always)]
-        fn add(self, other: Self) -> Self {
-            Self(unsafe { _mm512_add_ps(self.0, other.0) })
-        }
-        #[inline(always)]
-        fn sub(self, other: Self) -> Self {
-            Self(unsafe { _mm512_sub_ps(self.0, other.0) })
-        }
-        #[inline(always)]
-        fn mul_add(self, k: f32, other: Self) -> Self {
-            Self(unsafe { _mm512_fmadd_ps(self.0, _mm512_set1_ps(k), other.0) })
-        }
-        #[inline(always)]
-        fn rectify(self) -> Self {
-            Self(unsafe { _mm512_max_ps(self.0, _mm512_setzero_ps()) })
-        }
-    }
+    lanes!(Avx2: 8,
+        _mm256_set1_ps, _mm256_loadu_ps, _mm256_storeu_ps, _mm256_add_ps,
+        _mm256_sub_ps, _mm256_fmadd_ps, _mm256_max_ps, _mm256_setzero_ps
+    );
+    lanes!(Avx512: 16,
+        _mm512_set1_ps, _mm512_loadu_ps, _mm512_storeu_ps, _mm512_add_ps,
+        _mm512_sub_ps, _mm512_fmadd_ps, _mm512_max_ps, _mm512_setzero_ps
+    );
 
     /// Columns 4t + j of a row's 32 values from `at` for the 8 tiles t, j = 0 .. 6 (the last
     /// two are columns 0 and 1 one tile on).
