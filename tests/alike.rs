@@ -199,8 +199,8 @@ fn batch_norm_folding_is_exact() {
 }
 
 /// The full graph on ALIKE is planned per image size (its padding depends on it), so tract
-/// declutters it with concrete shapes, which squeezes the Sinkhorn's vectors to [A, C]: every
-/// iteration after the block start still goes to a sweep, as in the matcher graph.
+/// declutters it with concrete shapes, which squeezes the Sinkhorn's vectors to [A, C]: the
+/// iterations after the block start still go to one sweep, as in the matcher graph.
 #[test]
 fn the_full_graph_sweeps_its_sinkhorn() {
     let Some(weights) = import("t") else { return };
@@ -212,6 +212,8 @@ fn the_full_graph_sweeps_its_sinkhorn() {
     let kp = [common::keypoints(30, 70, 50, 3), common::keypoints(21, 64, 48, 4)];
     let times = full.profile_images([&images[0], &images[1]], [&kp[0], &kp[1]]).unwrap();
     let count = |op: &str| times.iter().filter(|t| t.op == op).count();
-    assert_eq!(count("SinkhornSweep"), 19, "every iteration but the block start's swept");
+    assert_eq!(count("SinkhornSweep"), 1, "the block's iterations after its start in one sweep");
+    let recips = times.iter().filter(|t| t.op == "Recip" && t.node.starts_with("sinkhorn")).count();
+    assert_eq!(recips, 3, "every iteration swept but the block start's (its a and b) and the last b");
     assert_eq!(count("OptMatMul"), 0, "no product left to tract's matmul");
 }

@@ -564,11 +564,11 @@ fn tract_kernels_on_and_off_agree() {
         let times = g.profile_images([&images[0], &images[1]], [&kp[0], &kp[1]]).unwrap();
         times.iter().filter(|t| t.op == op).count()
     };
-    let iterations = 20;
-    assert_eq!(
-        ops(&on, "SinkhornSweep"),
-        iterations - 1,
-        "tiny full graph: every iteration but the block starts' swept"
-    );
+    // 20 iterations, one block: every iteration after the block start's in one sweep, which
+    // leaves the Sinkhorn three Recips (the block start's a and b, the last b).
+    assert_eq!(ops(&on, "SinkhornSweep"), 1, "tiny full graph: the block's iterations in one sweep");
+    let times = on.profile_images([&images[0], &images[1]], [&kp[0], &kp[1]]).unwrap();
+    let recips = times.iter().filter(|t| t.op == "Recip" && t.node.starts_with("sinkhorn")).count();
+    assert_eq!(recips, 3, "tiny full graph: every iteration after the block start's swept");
     assert_eq!(ops(&off, "SinkhornSweep"), 0, "tiny full graph: swept though switched off");
 }

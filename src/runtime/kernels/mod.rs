@@ -8,8 +8,8 @@
 //! - `attention::Attention`: softmax(q·k)·v fused, by groups of queries (the GNN's attention).
 //! - `matmul::BatchedMatMul`: the other matrix products of two run-time operands (the arms'
 //!   scores, the Sinkhorn's products that are not in a sweep).
-//! - `sinkhorn::SinkhornSweep`: an iteration of the scaling-form Sinkhorn (K·b, then aᵀ·K) in
-//!   one pass over K.
+//! - `sinkhorn::SinkhornSweep`: the iterations of a block of the scaling-form Sinkhorn (K·b,
+//!   then aᵀ·K), each in one pass over K, a large K arm by arm.
 //! - `shifted_exp::ShiftedExp`: exp(z + v − rowmax) and its row sums in one pass (the
 //!   Sinkhorn's block start).
 //! - `broadcast::RowBroadcast`: sums and products with rows broadcast over leading axes (the
@@ -125,6 +125,7 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<()> {
         .with_rule_for::<ElementWiseOp>("l2-normalize", normalize::rule)
         .rewrite(&(), model)?;
     Rewriter::<()>::default()
+        .with_rule_for::<SinkhornSweep>("sinkhorn-chain", sinkhorn::chain_rule)
         .with_rule_for::<EinSum>("faer-batched-matmul", matmul::rule)
         .with_rule_for::<EinSum>("faer-pointwise", pointwise::rule)
         .with_rule_for::<Pointwise>("pointwise-of-concat", pointwise::concat_rule)
