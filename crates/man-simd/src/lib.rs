@@ -306,6 +306,10 @@ unsafe fn row_sweep_avx2(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], 
     };
     // Row r's dot product, and row r − 1's share of part at `scale` (none for the first).
     let step = |r: usize, previous: Option<(*const f32, f32)>| {
+        // The pointers as locals: read through the closure's captures, they were loaded again
+        // after every store to part (which might have changed them), which made the sweep 1.3×
+        // slower in L2 on an AMD EPYC.
+        let (bp, p) = (bp, p);
         let next = rows.as_ptr().add(r * n);
         let mut sums = [_mm256_setzero_ps(); 4];
         for i in (0..wide).step_by(32) {
@@ -326,6 +330,7 @@ unsafe fn row_sweep_avx2(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], 
     };
     // Row r's share of part at `scale` from column `from` (0 or `wide`) on.
     let share = |row: *const f32, scale: f32, from: usize| {
+        let p = p;
         for i in (from..narrow).step_by(8) {
             _mm256_storeu_ps(
                 p.add(i),
@@ -379,6 +384,7 @@ unsafe fn row_sweep_avx512(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32]
     let wide = n / 64 * 64;
     // Row r's dot product, and row r − 1's share of part at `scale` (none for the first).
     let step = |r: usize, previous: Option<(*const f32, f32)>| {
+        let (bp, p) = (bp, p); // as locals, as in `row_sweep_avx2`
         let next = rows.as_ptr().add(r * n);
         // Four accumulators of sixteen lanes hide the FMA latency.
         let mut sums = [_mm512_setzero_ps(); 4];
@@ -404,6 +410,7 @@ unsafe fn row_sweep_avx512(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32]
     };
     // Row r's share of part at `scale` for the columns `columns` (multiples of 16 apart).
     let share = |row: *const f32, scale: f32, columns: std::ops::Range<usize>| {
+        let p = p;
         for i in columns.step_by(16) {
             let sum = _mm512_fmadd_ps(
                 _mm512_set1_ps(scale),
