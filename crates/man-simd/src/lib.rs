@@ -330,7 +330,6 @@ unsafe fn row_sweep_avx2(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], 
     };
     // Row r's share of part at `scale` from column `from` (0 or `wide`) on.
     let share = |row: *const f32, scale: f32, from: usize| {
-        let p = p;
         for i in (from..narrow).step_by(8) {
             _mm256_storeu_ps(
                 p.add(i),
@@ -410,7 +409,6 @@ unsafe fn row_sweep_avx512(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32]
     };
     // Row r's share of part at `scale` for the columns `columns` (multiples of 16 apart).
     let share = |row: *const f32, scale: f32, columns: std::ops::Range<usize>| {
-        let p = p;
         for i in columns.step_by(16) {
             let sum = _mm512_fmadd_ps(
                 _mm512_set1_ps(scale),

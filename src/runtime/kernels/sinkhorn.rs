@@ -206,7 +206,7 @@ impl SinkhornSweep {
     ) -> TractResult<(Tensor, Tensor)> {
         let mut a = Tensor::zero::<f32>(&[arms, rows, 1])?;
         let mut kta = Tensor::zero::<f32>(&[arms, 1, cols])?;
-        if rows == 0 || cols == 0 {
+        if arms == 0 || rows == 0 || cols == 0 {
             return Ok((a, kta));
         }
         let mut b = b.to_vec();
@@ -226,16 +226,9 @@ impl SinkhornSweep {
                             b.iter_mut().zip(kta).zip(nu).for_each(|((b, kta), nu)| *b = nu * kta.recip());
                         }
                     }
-                    let ranges = (arms.start * rows, arms.end * rows);
-                    Self::pass(
-                        k,
-                        &b,
-                        mu,
-                        &mut a[ranges.0..ranges.1],
-                        &mut kta[arms.start * cols..arms.end * cols],
-                        first_arm,
-                        [rows, cols],
-                    );
+                    let (a, kta) =
+                        (&mut a[arms.start * rows..arms.end * rows], &mut kta[arms.start * cols..arms.end * cols]);
+                    Self::pass(k, &b, mu, a, kta, first_arm, [rows, cols]);
                 }
             }
         }
