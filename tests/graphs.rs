@@ -518,7 +518,7 @@ fn tract_kernels_on_and_off_agree() {
             };
             let man::layout::BackboneLayout::Vgg(layers) = &weights.layout.backbone else { panic!("a VGG preset") };
             let one_by_one = layers.iter().filter(|l| l.conv.kernel == 1).count();
-            // 3×3 convolutions by Winograd's F(2×2, 3×3) where c_in · c_out / (c_in + c_out)
+            // 3×3 convolutions by Winograd's F(4×4, 3×3) where c_in · c_out / (c_in + c_out)
             // ≥ 10 (16 → 32 and up), the others directly.
             let by_winograd = |l: &man::layout::VggLayer| {
                 let (i, o) = (l.conv.inp, l.conv.out);

@@ -21,7 +21,7 @@
 //! - `sum::ColumnSum`: ReduceSum over an axis that is not the last, the same way (ALIKE's
 //!   corners and taps at the keypoints).
 //! - `conv::Conv2d`: the backbones' k×k convolutions, computed directly (four output channels
-//!   at a time in registers) or, the wider 3×3 ones, by Winograd's F(2×2, 3×3), with the ReLU
+//!   at a time in registers) or, the wider 3×3 ones, by Winograd's F(4×4, 3×3), with the ReLU
 //!   after them; `conv::Conv2dPair` two direct ones one after the other, the first's output
 //!   kept in cache (ALIKE's block1).
 //! - `dustbins::Dustbins`: the scores with the dustbins' column and row (two Concats) in one
