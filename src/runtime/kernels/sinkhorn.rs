@@ -89,14 +89,7 @@ pub fn rule(
     // a = μ · recip(K·b): a Mul of μ and a Recip of the first product, each read by the next
     // alone.
     let scale = model.node(node.inputs[0].node);
-    if !is_binary::<Mul>(scale) || scale.inputs.len() != 2 {
-        return Ok(None);
-    }
-    let Some(recip_slot) = (0..2).find(|&slot| sole_producer(model, scale, slot).is_some_and(is_unary::<Recip>)) else {
-        return Ok(None);
-    };
-    let recip = model.node(scale.inputs[recip_slot].node);
-    let mu = scale.inputs[1 - recip_slot];
+    let Some((recip, mu)) = scaled_recip(model, scale) else { return Ok(None) };
     let Some(product) = sole_producer(model, recip, 0) else { return Ok(None) };
     let Some(product_op) = product.op_as::<EinSum>() else { return Ok(None) };
     let Some(forward) = BatchedMatMul::for_node(model, product, product_op)? else { return Ok(None) };
@@ -133,7 +126,18 @@ pub fn rule(
     Ok(Some(patch))
 }
 
-/// Whether `outlet` is read by the node `reader` alone and is not a model output.
+/// `node` as x · recip(y), tract's decluttered x / y: a Mul with a Recip that only it reads;
+/// that Recip and x.
+fn scaled_recip<'m>(model: &'m TypedModel, node: &TypedNode) -> Option<(&'m TypedNode, OutletId)> {
+    if !is_binary::<Mul>(node) || node.inputs.len() != 2 {
+        return None;
+    }
+    let slot = (0..2).find(|&slot| sole_producer(model, node, slot).is_some_and(is_unary::<Recip>))?;
+    Some((model.node(node.inputs[slot].node), node.inputs[1 - slot]))
+}
+
+/// Whether `outlet` is read by the node `reader` alone and is not a model output (for the
+/// outputs of a node of several, which `sole_consumer` does not take).
 fn read_alone_by(model: &TypedModel, outlet: OutletId, reader: usize) -> bool {
     let successors = &model.node(outlet.node).outputs[outlet.slot].successors;
     !model.outputs.contains(&outlet) && successors.len() == 1 && successors[0].node == reader
@@ -149,21 +153,13 @@ pub fn chain_rule(
     _: &str,
     op: &SinkhornSweep,
 ) -> TractResult<Option<TypedModelPatch>> {
-    let scale = model.node(node.inputs[1].node);
-    if !is_binary::<Mul>(scale) || scale.inputs.len() != 2 || !read_alone_by(model, node.inputs[1], node.id) {
-        return Ok(None);
-    }
-    let recip_slot = (0..2).find(|&slot| {
-        let producer = model.node(scale.inputs[slot].node);
-        is_unary::<Recip>(producer) && read_alone_by(model, scale.inputs[slot], scale.id)
-    });
-    let Some(recip_slot) = recip_slot else { return Ok(None) };
-    let (recip, nu) = (model.node(scale.inputs[recip_slot].node), scale.inputs[1 - recip_slot]);
-    let (mut kta, mut kta_reader) = (recip.inputs[0], recip.id);
-    let squeeze = model.node(kta.node);
-    if squeeze.op_as::<AxisOp>() == Some(&AxisOp::Rm(1)) && read_alone_by(model, kta, recip.id) {
-        (kta, kta_reader) = (squeeze.inputs[0], squeeze.id);
-    }
+    let Some(scale) = sole_producer(model, node, 1) else { return Ok(None) };
+    let Some((recip, nu)) = scaled_recip(model, scale) else { return Ok(None) };
+    let squeeze = sole_producer(model, recip, 0).filter(|n| n.op_as::<AxisOp>() == Some(&AxisOp::Rm(1)));
+    let (kta, kta_reader) = match squeeze {
+        Some(squeeze) => (squeeze.inputs[0], squeeze.id),
+        None => (recip.inputs[0], recip.id),
+    };
     let earlier = model.node(kta.node);
     let Some(earlier_op) = earlier.op_as::<SinkhornSweep>() else { return Ok(None) };
     let same_problem = earlier.inputs[0] == node.inputs[0] && earlier.inputs[2] == node.inputs[2];
@@ -215,6 +211,8 @@ impl SinkhornSweep {
             let [a, kta] = plain.each_mut().map(|t| t.as_slice_mut::<f32>());
             let (a, kta) = (a?, kta?);
             let group = if arm_by_arm { 1 } else { arms };
+            let mut parts = vec![0f32; group * rows.div_ceil(TASK_ROWS) * cols];
+            let row_sweep = man_simd::row_sweep_kernel();
             for first_arm in (0..arms).step_by(group) {
                 let arms = first_arm..first_arm + group;
                 for iteration in 0..self.iterations {
@@ -228,7 +226,7 @@ impl SinkhornSweep {
                     }
                     let (a, kta) =
                         (&mut a[arms.start * rows..arms.end * rows], &mut kta[arms.start * cols..arms.end * cols]);
-                    Self::pass(k, &b, mu, a, kta, first_arm, [rows, cols]);
+                    Self::pass(row_sweep, k, &b, mu, (a, kta, &mut parts), first_arm, [rows, cols]);
                 }
             }
         }
@@ -236,20 +234,21 @@ impl SinkhornSweep {
     }
 
     /// One pass over the arms from `first_arm` on whose a and aᵀ·K are given: each arm's rows
-    /// in tasks of `TASK_ROWS`, each task's part of aᵀ·K summed in task order at the end, so
-    /// that the result does not depend on the pool.
+    /// in tasks of `TASK_ROWS`, each task's part of aᵀ·K (in `parts`, room for every task of
+    /// a group) summed in task order at the end, so that the result does not depend on the
+    /// pool.
     fn pass(
+        row_sweep: man_simd::RowSweep,
         k: &[f32],
         b: &[f32],
         mu: &[f32],
-        a: &mut [f32],
-        kta: &mut [f32],
+        (a, kta, parts): (&mut [f32], &mut [f32], &mut [f32]),
         first_arm: usize,
         [rows, cols]: [usize; 2],
     ) {
         let tasks_per_arm = rows.div_ceil(TASK_ROWS);
-        let row_sweep = man_simd::row_sweep_kernel();
-        let mut parts = vec![0f32; kta.len() / cols * tasks_per_arm * cols];
+        let parts = &mut parts[..kta.len() / cols * tasks_per_arm * cols];
+        parts.fill(0.0);
         let task_rows = a.chunks_mut(rows).flat_map(|arm| arm.chunks_mut(TASK_ROWS));
         let tasks = task_rows.zip(parts.chunks_mut(cols)).enumerate();
         let task = |(index, (a, part)): (usize, (&mut [f32], &mut [f32]))| {
