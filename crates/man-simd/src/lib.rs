@@ -281,69 +281,81 @@ fn check_sweep(rows: &[f32], b: &[f32], part: &[f32], mu: &[f32], a: &[f32]) {
     assert!(rows.len() == a.len() * b.len() && part.len() == b.len() && mu.len() >= a.len(), "a sweep's shapes");
 }
 
-/// `row_sweep_portable` with AVX2: each row's share of part (the row in L1 from its dot
-/// product) is added in the same loop as the next row's dot product, so that K keeps
-/// streaming in from memory meanwhile. (A K of 3 × 2049 × 2049 swept on the Xeon's 2 cores,
-/// alternating runs: 31, 24 and 32 GB/s with the share added in a loop of its own, 38, 28 and
-/// 35 in this one; a plain sum of as much memory reads 45.)
+/// Rows `row_sweep_avx2` takes at a time.
+const SWEEP_ROWS: usize = 4;
+
+/// `row_sweep_portable` with AVX2, `SWEEP_ROWS` rows at a time: their dot products share
+/// each load of b, and their shares one load and store of part. One row at a time, with its
+/// share added in the loop of the next row's dot product (as `row_sweep_avx512` still
+/// does), the loads and stores of b and part held the loop back: on an AMD EPYC (Zen 3),
+/// 2049 rows of 2049 swept on one core, 16–27 GB/s one row at a time, 26–48 four at a time;
+/// on both cores, each on half the rows, 39–42 against 47–55. Each dot product keeps its
+/// own four accumulators, so the sums are those of one row at a time, to the bit.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn row_sweep_avx2(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], a: &mut [f32]) {
-    use std::arch::x86_64::*;
     check_sweep(rows, b, part, mu, a);
     let n = b.len();
     if a.is_empty() || n == 0 {
         return;
     }
-    let (bp, p) = (b.as_ptr(), part.as_mut_ptr());
-    let (wide, narrow) = (n / 32 * 32, n / 8 * 8);
-    // Four accumulators of eight lanes hide the FMA latency.
-    let finish = |sums: [__m256; 4], next: *const f32| {
-        let mut lanes = [0f32; 8];
-        let total = _mm256_add_ps(_mm256_add_ps(sums[0], sums[1]), _mm256_add_ps(sums[2], sums[3]));
-        _mm256_storeu_ps(lanes.as_mut_ptr(), total);
-        lanes.iter().sum::<f32>() + (wide..n).map(|j| *next.add(j) * b[j]).sum::<f32>()
-    };
-    // Row r's dot product, and row r − 1's share of part at `scale` (none for the first).
-    let step = |r: usize, previous: Option<(*const f32, f32)>| {
-        // The pointers as locals: read through the closure's captures, they were loaded again
-        // after every store to part (which might have changed them), which made the sweep 1.3×
-        // slower in L2 on an AMD EPYC.
-        let (bp, p) = (bp, p);
-        let next = rows.as_ptr().add(r * n);
-        let mut sums = [_mm256_setzero_ps(); 4];
-        for i in (0..wide).step_by(32) {
-            for (lane, sum) in sums.iter_mut().enumerate() {
-                let at = i + 8 * lane;
-                *sum = _mm256_fmadd_ps(_mm256_loadu_ps(next.add(at)), _mm256_loadu_ps(bp.add(at)), *sum);
-                if let Some((row, scale)) = previous {
-                    let share = _mm256_fmadd_ps(
-                        _mm256_set1_ps(scale),
-                        _mm256_loadu_ps(row.add(at)),
-                        _mm256_loadu_ps(p.add(at)),
-                    );
-                    _mm256_storeu_ps(p.add(at), share);
-                }
-            }
-        }
-        finish(sums, next)
-    };
-    // Row r's share of part at `scale` from column `from` (0 or `wide`) on.
-    let share = |row: *const f32, scale: f32, from: usize| {
-        for i in (from..narrow).step_by(8) {
-            _mm256_storeu_ps(
-                p.add(i),
-                _mm256_fmadd_ps(_mm256_set1_ps(scale), _mm256_loadu_ps(row.add(i)), _mm256_loadu_ps(p.add(i))),
-            );
-        }
-        for j in narrow..n {
-            *p.add(j) += scale * *row.add(j);
-        }
-    };
-    sweep_rows(rows, n, mu, a, step, |row, scale, alone| share(row, scale, if alone { 0 } else { wide }));
+    let blocked = a.len() / SWEEP_ROWS * SWEEP_ROWS;
+    for first in (0..blocked).step_by(SWEEP_ROWS) {
+        let block = first..first + SWEEP_ROWS;
+        sweep_rows_avx2::<SWEEP_ROWS>(&rows[first * n..], b, part, &mu[block.clone()], &mut a[block]);
+    }
+    for r in blocked..a.len() {
+        sweep_rows_avx2::<1>(&rows[r * n..], b, part, &mu[r..=r], &mut a[r..=r]);
+    }
 }
 
-/// The vector forms' order of a sweep's rows: `step(r, previous)` gives row r's dot product,
+/// `row_sweep_avx2` on its first `R` rows: their dot products, then their shares, added to
+/// part in row order.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn sweep_rows_avx2<const R: usize>(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], a: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let n = b.len();
+    assert!(rows.len() >= R * n && part.len() == n && mu.len() == R && a.len() == R, "a block's shapes");
+    let (wide, narrow) = (n / 32 * 32, n / 8 * 8);
+    let (k, bp, p) = (rows.as_ptr(), b.as_ptr(), part.as_mut_ptr());
+    // Four accumulators of eight lanes per row hide the FMA latency.
+    let mut sums = [[_mm256_setzero_ps(); 4]; R];
+    for i in (0..wide).step_by(32) {
+        for lane in 0..4 {
+            let at = i + 8 * lane;
+            let y = _mm256_loadu_ps(bp.add(at));
+            for (q, row) in sums.iter_mut().enumerate() {
+                row[lane] = _mm256_fmadd_ps(_mm256_loadu_ps(k.add(q * n + at)), y, row[lane]);
+            }
+        }
+    }
+    let mut scales = [_mm256_setzero_ps(); R];
+    for q in 0..R {
+        let [s0, s1, s2, s3] = sums[q];
+        let mut lanes = [0f32; 8];
+        _mm256_storeu_ps(lanes.as_mut_ptr(), _mm256_add_ps(_mm256_add_ps(s0, s1), _mm256_add_ps(s2, s3)));
+        let row = &rows[q * n..][..n];
+        let dot = lanes.iter().sum::<f32>() + row[wide..].iter().zip(&b[wide..]).map(|(x, y)| x * y).sum::<f32>();
+        a[q] = mu[q] * dot.recip();
+        scales[q] = _mm256_set1_ps(a[q]);
+    }
+    for i in (0..narrow).step_by(8) {
+        let mut share = _mm256_loadu_ps(p.add(i));
+        for (q, scale) in scales.iter().enumerate() {
+            share = _mm256_fmadd_ps(*scale, _mm256_loadu_ps(k.add(q * n + i)), share);
+        }
+        _mm256_storeu_ps(p.add(i), share);
+    }
+    for (j, out) in part.iter_mut().enumerate().skip(narrow) {
+        for (q, scale) in a.iter().enumerate() {
+            *out += scale * rows[q * n + j];
+        }
+    }
+}
+
+/// `row_sweep_avx512`'s order of a sweep's rows: `step(r, previous)` gives row r's dot product,
 /// adding to part in the same loop row r − 1's share (its first columns, those the step's
 /// loop covers) where `previous` gives that row and its a; then `rest(row, a, alone)` adds
 /// the rest of a row's share, all of it for the last row (`alone`).
@@ -368,7 +380,12 @@ fn sweep_rows(
     }
 }
 
-/// `row_sweep_avx2` with vectors of 16 lanes, the tails under a mask.
+/// `row_sweep_portable` with AVX-512, the tails under a mask, one row at a time: each row's
+/// share of part (the row in L1 from its dot product) is added in the same loop as the next
+/// row's dot product, so that K keeps streaming in meanwhile (a K of 3 × 2049 × 2049 swept on
+/// an Intel Xeon's 2 cores, alternating runs: 31, 24 and 32 GB/s with the share added in a
+/// loop of its own, 38, 28 and 35 in this one). Not yet by blocks of rows as
+/// `row_sweep_avx2`: the machine that measured those has no AVX-512.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn row_sweep_avx512(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], a: &mut [f32]) {
@@ -383,7 +400,10 @@ unsafe fn row_sweep_avx512(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32]
     let wide = n / 64 * 64;
     // Row r's dot product, and row r − 1's share of part at `scale` (none for the first).
     let step = |r: usize, previous: Option<(*const f32, f32)>| {
-        let (bp, p) = (bp, p); // as locals, as in `row_sweep_avx2`
+        // The pointers as locals: read through the closure's captures, they were loaded again
+        // after every store to part (which might have changed them), which made the sweep 1.3×
+        // slower in L2 on an AMD EPYC (Zen 4).
+        let (bp, p) = (bp, p);
         let next = rows.as_ptr().add(r * n);
         // Four accumulators of sixteen lanes hide the FMA latency.
         let mut sums = [_mm512_setzero_ps(); 4];
@@ -730,12 +750,14 @@ mod tests {
     }
 
     /// Every rows kernel against the definition in f64, at lengths on and off the vector
-    /// widths (8, 16, 32, 64) and shorter than one vector, for one row, two and five (each
-    /// row's share added beside the next row's dot product, the last's alone).
+    /// widths (8, 16, 32, 64) and shorter than one vector, for one row, two, four, five and
+    /// nine (whole blocks of rows and the rows after them; in the AVX-512 form, each row's
+    /// share added beside the next row's dot product, the last's alone); and the same to the
+    /// bit as the rows swept one at a time.
     #[test]
     fn row_sweep_is_a_dot_product_then_an_axpy() {
         for (count, n) in
-            [1, 7, 8, 15, 16, 31, 32, 33, 64, 79, 2049].into_iter().flat_map(|n| [1, 2, 5].map(|c| (c, n)))
+            [1, 7, 8, 15, 16, 31, 32, 33, 64, 79, 2049].into_iter().flat_map(|n| [1, 2, 4, 5, 9].map(|c| (c, n)))
         {
             let value = |i: usize, seed: usize| ((i * 7919 + seed * 104_729) % 1009) as f32 / 1009.0 + 0.1;
             let rows: Vec<f32> = (0..count * n).map(|i| value(i, 1)).collect();
@@ -759,6 +781,11 @@ mod tests {
                     let want = start[j] as f64 + (0..count).map(|r| want_a[r] * rows[r * n + j] as f64).sum::<f64>();
                     assert!((part[j] as f64 - want).abs() <= 1e-6 * want, "{count} × {n} {name}: part[{j}]");
                 }
+                let (mut alone_part, mut alone_a) = (start.clone(), vec![f32::NAN; count]);
+                for r in 0..count {
+                    kernel(&rows[r * n..][..n], &b, &mut alone_part, &mu[r..=r], &mut alone_a[r..=r]);
+                }
+                assert_eq!((&a, &part), (&alone_a, &alone_part), "{count} × {n} {name}: row by row");
             }
         }
     }
