@@ -289,13 +289,18 @@ fn input_values(inputs: Vec<Input>) -> Result<TVec<TValue>> {
 }
 
 fn output(t: &Tensor, is_i64: bool) -> Result<Output> {
-    let read = tract_err("reading an output");
     let shape = t.shape().to_vec();
     Ok(if is_i64 {
-        let cast = t.cast_to::<i64>().map_err(&read)?;
-        Output::I64(shape, cast.to_plain_array_view::<i64>().map_err(&read)?.iter().copied().collect())
+        Output::I64(shape, values(&*t.cast_to::<i64>().map_err(tract_err("reading an output"))?)?)
     } else {
-        let cast = t.cast_to::<f32>().map_err(&read)?;
-        Output::F32(shape, cast.to_plain_array_view::<f32>().map_err(&read)?.iter().copied().collect())
+        Output::F32(shape, values(&*t.cast_to::<f32>().map_err(tract_err("reading an output"))?)?)
     })
+}
+
+/// A tensor's values in order, its memory copied at once: ndarray's iteration over a view of
+/// dynamic rank, value by value, took about 200 ms of ALIKE-n's 640×480 dense map (40
+/// million values), longer than the backbone's own ops.
+fn values<T: Datum + Copy>(t: &Tensor) -> Result<Vec<T>> {
+    let read = tract_err("reading an output");
+    Ok(t.try_as_plain_ram().map_err(&read)?.as_slice::<T>().map_err(&read)?.to_vec())
 }
