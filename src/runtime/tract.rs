@@ -298,8 +298,8 @@ fn output(t: &Tensor, is_i64: bool) -> Result<Output> {
 }
 
 /// A tensor's values in order, its memory copied at once: ndarray's iteration over a view of
-/// dynamic rank, value by value, took about 200 ms of ALIKE-n's 640×480 dense map (40
-/// million values), longer than the backbone's own ops.
+/// dynamic rank, value by value, took about 130 ms of ALIKE-n's 640×480 dense map (39
+/// million values), about as long as the backbone's own ops.
 fn values<T: Datum + Copy>(t: &Tensor) -> Result<Vec<T>> {
     let read = tract_err("reading an output");
     Ok(t.try_as_plain_ram().map_err(&read)?.as_slice::<T>().map_err(&read)?.to_vec())
