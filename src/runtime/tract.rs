@@ -290,17 +290,14 @@ fn input_values(inputs: Vec<Input>) -> Result<TVec<TValue>> {
 
 fn output(t: &Tensor, is_i64: bool) -> Result<Output> {
     let shape = t.shape().to_vec();
-    Ok(if is_i64 {
-        Output::I64(shape, values(&*t.cast_to::<i64>().map_err(tract_err("reading an output"))?)?)
-    } else {
-        Output::F32(shape, values(&*t.cast_to::<f32>().map_err(tract_err("reading an output"))?)?)
-    })
+    Ok(if is_i64 { Output::I64(shape, values(t)?) } else { Output::F32(shape, values(t)?) })
 }
 
-/// A tensor's values in order, its memory copied at once: ndarray's iteration over a view of
-/// dynamic rank, value by value, took about 130 ms of ALIKE-n's 640×480 dense map (39
+/// A tensor's values as `T`, in order, its memory copied at once: ndarray's iteration over a
+/// view of dynamic rank, value by value, took about 130 ms of ALIKE-n's 640×480 dense map (39
 /// million values), about as long as the backbone's own ops.
 fn values<T: Datum + Copy>(t: &Tensor) -> Result<Vec<T>> {
     let read = tract_err("reading an output");
-    Ok(t.try_as_plain_ram().map_err(&read)?.as_slice::<T>().map_err(&read)?.to_vec())
+    let cast = t.cast_to::<T>().map_err(&read)?;
+    Ok(cast.try_as_plain_ram().map_err(&read)?.as_slice::<T>().map_err(&read)?.to_vec())
 }
