@@ -832,6 +832,7 @@ fn run(cli: Cli) -> man::Result<()> {
                 alike: alike.into_iter().filter(|v| v != "none").collect(),
                 backbones_only,
                 model,
+                memory: None,
             };
             if profile {
                 let profiles = man::bench::profile(&options, &progress)?;

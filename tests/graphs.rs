@@ -279,6 +279,7 @@ fn tract_profiles_account_for_every_component() {
         alike: vec![],
         backbones_only: false,
         model: None,
+        memory: None,
     };
     let profiles = man::bench::profile(&options, &|_| {}).unwrap();
     assert_eq!(profiles.len(), 3, "one matcher, one backbone and one full-graph profile");
@@ -304,6 +305,56 @@ fn tract_profiles_account_for_every_component() {
     let expected = ["matcher, 24 kp", "backbone, 40x32", "descriptors, 40x32, 1024 kp", "full graph, 40x32, 1024 kp"];
     assert_eq!(cases, expected);
     assert!(profiles.iter().all(|p| p.total_ms > 0.0 && p.preset == "model/man-default"));
+}
+
+/// `man bench` times every case at every size, with more keypoint counts than tract keeps
+/// plans for (timed in two parts) and with no memory to spare (each case loaded alone), and
+/// derives the goals' ratios from them.
+#[test]
+fn bench_times_every_case_at_every_size() {
+    let counts = vec![8, 12, 16, 20, 24];
+    let options = man::bench::BenchOptions {
+        presets: vec!["tiny".into()],
+        keypoints: counts.clone(),
+        images: vec![(40, 32), (24, 16)],
+        iterations: 5,
+        repeats: 2,
+        threads: 2,
+        runtimes: vec![RuntimeKind::Tract],
+        alike: vec!["t".into()],
+        backbones_only: false,
+        model: None,
+        memory: Some(0),
+    };
+    let report = man::bench::run(&options, &|_| {}).unwrap();
+    let count =
+        |graph: GraphKind, preset: &str| report.rows.iter().filter(|r| r.graph == graph && r.preset == preset).count();
+    // Per arm mode: scaling at T and at 1 iteration, kernels off and on, and log at T.
+    for preset in ["tiny", "tiny-single"] {
+        assert_eq!(count(GraphKind::Matcher, preset), 5 * counts.len(), "{preset} matchers");
+        assert_eq!(count(GraphKind::Full, preset), 2 * 2, "{preset} full graphs");
+    }
+    for preset in ["tiny", "alike-t"] {
+        assert_eq!(count(GraphKind::Backbone, preset), 2 * 2, "{preset} backbones");
+    }
+    for &k in &counts {
+        let at_k = report.rows.iter().filter(|r| r.graph == GraphKind::Matcher && r.keypoints == k).count();
+        assert_eq!(at_k, 10, "matchers at {k} keypoints");
+    }
+    for r in &report.rows {
+        let t = r.time;
+        assert!(t.first_ms > 0.0 && 0.0 < t.min_ms && t.min_ms <= t.median_ms && t.median_ms <= t.max_ms, "{r:?}");
+    }
+    let ratio = |name: &str| report.ratios.iter().find(|r| r.name == name).map(|r| r.value);
+    for k in [8, 24] {
+        let multi_single = ratio(&format!("tiny multi/single arm, tract with faer kernels, scaling, {k} kp"));
+        assert!(multi_single.is_some_and(|v| v > 0.0), "{:?}", report.ratios);
+    }
+    assert!(ratio("alike-t backbone tract with faer kernels/ort, 40x32").is_none(), "no onnxruntime, no ratio to it");
+    // Memory for one case at a time: every round robin ran in groups of one, and says so.
+    for title in ["matchers tiny (part 1 of 2)", "matchers tiny (part 2 of 2)", "full graphs tiny", "backbones"] {
+        assert!(report.notes.iter().any(|n| n.starts_with(&format!("{title} timed in groups"))), "{:?}", report.notes);
+    }
 }
 
 #[test]

@@ -1,8 +1,10 @@
 //! `man bench`: inference speed measured side by side in one process, so that ratios are
-//! meaningful on a noisy machine. Every case runs `repeats` times after one warm-up run; the
-//! machine's practical limit is faer's f32 matmul rate on the same threads, in the same run.
+//! meaningful on a noisy machine. Every case runs once to warm up, then `repeats` times in
+//! rounds with the cases it is compared with (`rounds`); the machine's practical limit is
+//! faer's f32 matmul rate on the same threads, in the same run.
 
 pub mod pipeline;
+mod rounds;
 
 use std::time::Instant;
 
@@ -18,6 +20,7 @@ use crate::image::Image;
 use crate::layout::Layout;
 use crate::runtime::{Model, NodeTime, OrtOptimisation, RuntimeKind};
 use crate::weights::Weights;
+use rounds::{in_rounds, Budget, Timed};
 
 #[derive(Clone, Debug)]
 pub struct BenchOptions {
@@ -35,6 +38,9 @@ pub struct BenchOptions {
     /// Profile this model directory's graphs (as `man match` builds them) instead of the
     /// presets' and ALIKE variants'.
     pub model: Option<std::path::PathBuf>,
+    /// Bytes of memory the runtimes' engines may hold at once; `None`: what this process holds
+    /// and the machine has available when the bench starts.
+    pub memory: Option<u64>,
 }
 
 #[derive(Clone, Copy, Debug, Serialize)]
@@ -87,6 +93,8 @@ pub struct BenchReport {
     pub sgemm_gflops_per_s: f64,
     pub rows: Vec<Row>,
     pub ratios: Vec<Ratio>,
+    /// How the cases were timed where not all side by side.
+    pub notes: Vec<String>,
 }
 
 /// An image size written `WxH` (e.g. `640x480`) as (W, H).
@@ -146,6 +154,7 @@ fn keypoints(count: usize, (w, h): (usize, usize), rng: &mut ChaCha8Rng) -> Vec<
     (0..count).map(|_| [rng.random_range(0.0..w as f32 - 1.0), rng.random_range(0.0..h as f32 - 1.0)]).collect()
 }
 
+#[derive(Clone)]
 struct Case<'a> {
     weights: &'a Weights,
     preset: &'a str,
@@ -216,6 +225,14 @@ impl<'a> Case<'a> {
     }
 }
 
+/// As progress and notes name a case (a backbone's Sinkhorn fields are those of its weights'
+/// matcher, unused).
+impl std::fmt::Display for Case<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        write!(f, "{} {} ({}, T={})", self.preset, self.label(), self.form, self.iterations)
+    }
+}
+
 pub(crate) fn runtime_label(runtime: RuntimeKind, kernels: bool, ort_extended: bool) -> String {
     match (kernels, ort_extended) {
         (true, _) => "tract+faer".into(),
@@ -229,17 +246,24 @@ fn matcher_flops(weights: &Weights, k: usize, iterations: usize, form: SinkhornF
     flops::matcher_without_sinkhorn(layout, d, k, k) + flops::sinkhorn(layout, k, k, iterations, form)
 }
 
-/// Runs every case and derives the ratios the speed goals are stated in.
+/// Runs every case and derives the ratios the speed goals are stated in. The cases a ratio
+/// compares are timed in the same rounds (`rounds`): a preset's matchers (both arm modes, every
+/// runtime, form and iteration count) at each keypoint count, its full graphs at each image
+/// size, and all backbones at each image size.
 pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchReport> {
     options.runtimes.iter().try_for_each(|&r| crate::runtime::check_available(r))?;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut timer = Timer { options, memory: Budget::new(options.memory), notes: Vec::new(), progress };
     let mut rows = Vec::new();
     let scaling = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };
     let sgemm = sgemm_rate(options.threads, options.repeats)?;
     for preset in options.presets.iter().filter(|_| !options.backbones_only) {
-        for arms_preset in [preset.clone(), format!("{preset}-single")] {
-            let weights = Weights::init(&ModelConfig::preset(&arms_preset)?, 0)?;
-            let d = weights.config.descriptor_dim;
+        let arms_presets = [preset.clone(), format!("{preset}-single")];
+        let weights =
+            arms_presets.iter().map(|p| Weights::init(&ModelConfig::preset(p)?, 0)).collect::<Result<Vec<_>>>()?;
+        let mut matchers = Vec::new();
+        let mut fulls = Vec::new();
+        for (weights, arms_preset) in weights.iter().zip(&arms_presets) {
             for &runtime in &options.runtimes {
                 for form in [scaling, SinkhornForm::Log] {
                     // Sinkhorn's share is read off the difference to a 1-iteration graph.
@@ -251,61 +275,130 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                         // tract's kernels in the 1-iteration graph, for their Sinkhorn share).
                         let both = form == scaling && (iterations > 1 || runtime == RuntimeKind::Tract);
                         for (kernels, ort) in variants(runtime).into_iter().take(if both { 2 } else { 1 }) {
-                            let case = Case {
-                                weights: &weights,
-                                preset: &arms_preset,
-                                form,
-                                iterations,
-                                runtime,
-                                kernels,
-                                ort,
-                            };
-                            let model = case.model(GraphKind::Matcher, options.threads)?.into_matcher()?;
-                            for &k in &options.keypoints {
-                                progress(&format!("matcher {arms_preset} {form} {} {k}", case.label()));
-                                let kp = [keypoints(k, (640, 480), &mut rng), keypoints(k, (640, 480), &mut rng)];
-                                let desc: Vec<f32> = (0..k * d).map(|_| rng.random_range(-1.0..1.0)).collect();
-                                let t = time(options.repeats, || {
-                                    model
-                                        .match_descriptors([&kp[0], &kp[1]], [&desc, &desc], [(640.0, 480.0); 2])
-                                        .map(|_| ())
-                                })?;
-                                let flop = matcher_flops(&weights, k, iterations, form);
-                                rows.push(case.row(GraphKind::Matcher, k, None, t, flop));
-                            }
+                            let case = Case { weights, preset: arms_preset, form, iterations, runtime, kernels, ort };
+                            matchers.push(case);
                         }
                     }
                 }
                 for (kernels, ort) in variants(runtime) {
-                    let case = Case {
-                        weights: &weights,
-                        preset: &arms_preset,
-                        form: scaling,
-                        iterations: options.iterations,
-                        runtime,
-                        kernels,
-                        ort,
-                    };
-                    let model = case.model(GraphKind::Full, options.threads)?.into_full()?;
-                    let k = 1024;
-                    for &(w, h) in &options.images {
-                        progress(&format!("full {arms_preset} {} {w}x{h}", case.label()));
-                        let image = random_image((w, h), &mut rng)?;
-                        let kp = [keypoints(k, (w, h), &mut rng), keypoints(k, (w, h), &mut rng)];
-                        let t = time(options.repeats, || {
-                            model.match_images([&image, &image], [&kp[0], &kp[1]]).map(|_| ())
-                        })?;
-                        let flop = 2 * flops::backbone(&weights.layout, h, w)
-                            + matcher_flops(&weights, k, options.iterations, scaling);
-                        rows.push(case.row(GraphKind::Full, k, Some([w, h]), t, flop));
-                    }
+                    let (form, iterations) = (scaling, options.iterations);
+                    fulls.push(Case { weights, preset: arms_preset, form, iterations, runtime, kernels, ort });
                 }
             }
         }
+        let d = weights[0].config.descriptor_dim;
+        rows.extend(timer.timed_at(
+            (&format!("matchers {preset}"), &matchers, &options.keypoints),
+            |case| case.model(GraphKind::Matcher, options.threads)?.into_matcher(),
+            |k| {
+                let kp = [keypoints(k, (640, 480), &mut rng), keypoints(k, (640, 480), &mut rng)];
+                Ok((kp, (0..k * d).map(|_| rng.random_range(-1.0..1.0)).collect::<Vec<f32>>()))
+            },
+            |model, (kp, desc)| {
+                model.match_descriptors([&kp[0], &kp[1]], [desc, desc], [(640.0, 480.0); 2]).map(|_| ())
+            },
+            |case, k, time| {
+                let flop = matcher_flops(case.weights, k, case.iterations, case.form);
+                case.row(GraphKind::Matcher, k, None, time, flop)
+            },
+        )?);
+        let k = 1024;
+        rows.extend(timer.timed_at(
+            (&format!("full graphs {preset}"), &fulls, &options.images),
+            |case| case.model(GraphKind::Full, options.threads)?.into_full(),
+            |(w, h)| {
+                Ok((random_image((w, h), &mut rng)?, [keypoints(k, (w, h), &mut rng), keypoints(k, (w, h), &mut rng)]))
+            },
+            |model, (image, kp)| model.match_images([image, image], [&kp[0], &kp[1]]).map(|_| ()),
+            |case, (w, h), time| {
+                let weights = case.weights;
+                let flop =
+                    2 * flops::backbone(&weights.layout, h, w) + matcher_flops(weights, k, case.iterations, case.form);
+                case.row(GraphKind::Full, k, Some([w, h]), time, flop)
+            },
+        )?);
     }
-    rows.extend(backbones(options, &mut rng, progress)?);
+    let alikes = options.alike.iter().map(|name| Ok((format!("alike-{name}"), alike_weights(name)?)));
+    let vggs = options.presets.iter().map(|p| Ok((p.clone(), Weights::init(&ModelConfig::preset(p)?, 0)?)));
+    let backbones = vggs.chain(alikes).collect::<Result<Vec<_>>>()?;
+    let cases: Vec<Case> = backbones
+        .iter()
+        .flat_map(|(name, weights)| {
+            let variants = options.runtimes.iter().flat_map(|&r| variants(r).map(move |v| (r, v)));
+            variants.map(move |(runtime, (kernels, ort))| Case {
+                weights,
+                preset: name,
+                form: scaling,
+                iterations: 1,
+                runtime,
+                kernels,
+                ort,
+            })
+        })
+        .collect();
+    rows.extend(timer.timed_at(
+        ("backbones", &cases, &options.images),
+        |case| case.model(GraphKind::Backbone, options.threads)?.into_backbone(),
+        |size| random_image(size, &mut rng),
+        |model, image| model.dense(image).map(|_| ()),
+        |case, (w, h), time| {
+            let flop = flops::backbone(&case.weights.layout, h, w);
+            case.row(GraphKind::Backbone, 0, Some([w, h]), time, flop)
+        },
+    )?);
     let ratios = ratios(&rows, options, sgemm);
-    Ok(BenchReport { threads: options.threads, simd: simd_level(), sgemm_gflops_per_s: sgemm, rows, ratios })
+    Ok(BenchReport {
+        threads: options.threads,
+        simd: simd_level(),
+        sgemm_gflops_per_s: sgemm,
+        rows,
+        ratios,
+        notes: timer.notes,
+    })
+}
+
+/// What every round robin of one bench shares: its options, the memory its engines may take,
+/// the notes they leave for the report, and where progress goes.
+struct Timer<'a> {
+    options: &'a BenchOptions,
+    memory: Budget,
+    notes: Vec<String>,
+    progress: &'a dyn Fn(&str),
+}
+
+impl Timer<'_> {
+    /// The rows of `cases`' graphs (each loaded by `load`) at each of `sizes` (keypoint counts
+    /// or image sizes), timed in rounds: on what `draw` draws for a size, run by `run`, a row
+    /// made by `row` of the case, the size and its timing.
+    fn timed_at<S: Copy, G, I>(
+        &mut self,
+        (title, cases, sizes): (&str, &[Case], &[S]),
+        load: impl Fn(&Case) -> Result<G>,
+        mut draw: impl FnMut(S) -> Result<I>,
+        run: impl Fn(&G, &I) -> Result<()>,
+        row: impl Fn(&Case, S, Timing) -> Row,
+    ) -> Result<Vec<Row>> {
+        let (options, memory, progress) = (self.options, self.memory, self.progress);
+        let mut rows = Vec::new();
+        // A round runs every size of a part, so a part's plans must all stay in tract's cache.
+        let parts: Vec<&[S]> = sizes.chunks(crate::runtime::tract::MAX_PLANS).collect();
+        for (part, sizes) in parts.iter().enumerate() {
+            let inputs = sizes.iter().map(|&size| draw(size)).collect::<Result<Vec<_>>>()?;
+            let title = match parts.len() {
+                1 => title.to_string(),
+                n => format!("{title} (part {} of {n})", part + 1),
+            };
+            let run = |graph: &G, stage: usize| run(graph, &inputs[stage]);
+            let rounds = in_rounds(cases, sizes.len(), options.repeats, memory, &load, run, (&title, progress))?;
+            self.notes.extend(rounds.note(&title));
+            for Timed { case, samples } in &rounds.timed {
+                for (&size, samples) in sizes.iter().zip(samples) {
+                    rows.push(row(case, size, Timing::of_samples(samples)));
+                }
+            }
+        }
+        Ok(rows)
+    }
 }
 
 /// Random weights of ALIKE variant `name`'s published shapes (with a `tiny` matcher).
@@ -314,33 +407,6 @@ fn alike_weights(name: &str) -> Result<Weights> {
     let mut config = ModelConfig::preset("tiny")?;
     (config.backbone, config.descriptor_dim) = (variant.backbone(), variant.dim);
     Weights::init(&config, 0)
-}
-
-/// The backbone graphs alone at each image size: the presets' VGG and the ALIKE variants
-/// (random weights of the published shapes; speed does not depend on the values).
-fn backbones(options: &BenchOptions, rng: &mut ChaCha8Rng, progress: &dyn Fn(&str)) -> Result<Vec<Row>> {
-    let mut cases = Vec::new();
-    for preset in &options.presets {
-        cases.push((preset.clone(), Weights::init(&ModelConfig::preset(preset)?, 0)?));
-    }
-    for name in &options.alike {
-        cases.push((format!("alike-{name}"), alike_weights(name)?));
-    }
-    let mut rows = Vec::new();
-    for (name, weights) in &cases {
-        for (runtime, (kernels, ort)) in options.runtimes.iter().flat_map(|&r| variants(r).map(|v| (r, v))) {
-            let scaling = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };
-            let case = Case { weights, preset: name, form: scaling, iterations: 1, runtime, kernels, ort };
-            let model = case.model(GraphKind::Backbone, options.threads)?.into_backbone()?;
-            for &(w, h) in &options.images {
-                progress(&format!("backbone {name} {} {w}x{h}", case.label()));
-                let image = random_image((w, h), rng)?;
-                let t = time(options.repeats, || model.dense(&image).map(|_| ()))?;
-                rows.push(case.row(GraphKind::Backbone, 0, Some([w, h]), t, flops::backbone(&weights.layout, h, w)));
-            }
-        }
-    }
-    Ok(rows)
 }
 
 fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
@@ -736,6 +802,9 @@ pub fn table(report: &BenchReport) -> String {
             r.gflop,
             r.gflops_per_s
         ));
+    }
+    for note in &report.notes {
+        s.push_str(&format!("\nnote: {note}\n"));
     }
     s.push_str("\nratios\n");
     for r in &report.ratios {

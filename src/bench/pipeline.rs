@@ -6,8 +6,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use std::time::Instant;
-
+use super::rounds::{in_rounds, Budget, Timed};
 use super::{time, Timing};
 use crate::error::{Error, Result};
 use crate::graph::GraphKind;
@@ -112,7 +111,7 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
     // descriptors graph, the cheapest to load).
     let reference = load_model(source, GraphKind::Descriptors, RuntimeKind::Tract, options.threads, None)?;
     let (channels, limits) = (reference.layout.backbone.input_channels(), &reference.limits);
-    let memory = memory::Budget::new(options.memory);
+    let memory = Budget::new(options.memory);
     let (mut rows, mut notes) = (Vec::new(), Vec::new());
     for paths in &pairs {
         let paths = [paths[0].as_path(), paths[1].as_path()];
@@ -137,67 +136,17 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
         let kp = [prepared[0].model_keypoints.as_slice(), prepared[1].model_keypoints.as_slice()];
         let sizes = [0, 1].map(|i| (images[i].width as f32, images[i].height as f32));
         let inputs = (paths, images, kp, sizes);
-        let run_round = |graphs: &Loaded, samples: &mut Vec<Vec<f64>>| -> Result<()> {
-            for (stage, samples) in samples.iter_mut().enumerate() {
-                // A pause first: onnxruntime's threads spin after a run and rayon's before
-                // they sleep, and either would take a core from the next stage of another
-                // session (a process runs one of them at a time).
-                std::thread::sleep(SETTLE);
-                let start = Instant::now();
-                graphs.run(stage, inputs, &keypoints, source, options.threads)?;
-                samples.push(start.elapsed().as_secs_f64() * 1e3);
-            }
-            Ok(())
-        };
-        // The runtimes in groups whose engines fit in memory together (all of them in one,
-        // unless the images are large): each loaded and run once (round 0, the first runs),
-        // then round by round every runtime of the group one after another, so that a slow
-        // spell of this (shared, noisy) machine falls on all of them alike rather than on the
-        // one whose turn it is. A group ends before the next runtime's engines might not fit,
-        // judged by the most memory one runtime's engines took so far; its engines are
-        // dropped before the next group's are loaded. (With all four runtimes side by side,
-        // 1600×1200 ran out of 24 GiB: onnxruntime's sessions keep their arenas, 10 GB a
-        // runtime there.)
-        let mut timed: Vec<(Flavour, Vec<Vec<f64>>)> = Vec::new();
-        let mut group: Vec<(Loaded, Vec<Vec<f64>>)> = Vec::new();
-        let mut groups: Vec<Vec<Flavour>> = Vec::new();
-        let mut largest = 0;
-        let mut finish = |group: &mut Vec<(Loaded, Vec<Vec<f64>>)>| -> Result<()> {
-            for round in 1..=options.repeats.max(1) {
-                progress(&format!("pipeline {}x{} round {round}", size[0], size[1]));
-                for (graphs, samples) in group.iter_mut() {
-                    run_round(graphs, samples)?;
-                }
-            }
-            groups.push(group.iter().map(|(graphs, _)| graphs.flavour).collect());
-            timed.extend(group.drain(..).map(|(graphs, samples)| (graphs.flavour, samples)));
-            Ok(())
-        };
-        for &flavour in &flavours {
-            if !group.is_empty() && !memory.fits(largest) {
-                finish(&mut group)?;
-            }
-            let before = memory::resident();
-            progress(&format!("pipeline {}x{} {flavour}: load", size[0], size[1]));
-            let graphs = Loaded::new(source, flavour, options.threads, images, kp)?;
-            let mut samples = vec![Vec::new(); STAGES.len()];
-            run_round(&graphs, &mut samples)?;
-            largest =
-                largest.max(memory::resident().zip(before).map_or(0, |(after, before)| after.saturating_sub(before)));
-            group.push((graphs, samples));
-        }
-        finish(&mut group)?;
-        if groups.len() > 1 {
-            let groups: Vec<String> =
-                groups.iter().map(|g| g.iter().map(|f| f.to_string()).collect::<Vec<_>>().join(", ")).collect();
-            notes.push(format!(
-                "{}x{}: runtimes timed in groups one after another, their engines together too large for memory: {}",
-                size[0],
-                size[1],
-                groups.join(" | ")
-            ));
-        }
-        for (flavour, samples) in &timed {
+        let rounds = in_rounds(
+            &flavours,
+            STAGES.len(),
+            options.repeats,
+            memory,
+            |&flavour| Loaded::new(source, flavour, options.threads, images, kp),
+            |graphs, stage| graphs.run(stage, inputs, &keypoints, source, options.threads),
+            (&format!("pipeline {}x{}", size[0], size[1]), progress),
+        )?;
+        notes.extend(rounds.note(&format!("{}x{}: runtimes", size[0], size[1])));
+        for Timed { case: flavour, samples } in &rounds.timed {
             let row = |stage, time| StageRow { image: size, runtime: flavour.to_string(), stage, time };
             let timings: Vec<Timing> = samples.iter().map(|s| Timing::of_samples(s)).collect();
             for (stage, &name) in STAGES.iter().enumerate() {
@@ -226,54 +175,9 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
     })
 }
 
-/// What memory the runtimes' engines may take, as the bench sees it on Linux (elsewhere it
-/// assumes they all fit).
-mod memory {
-    /// The bytes this process may grow to.
-    #[derive(Clone, Copy, Debug)]
-    pub struct Budget(Option<u64>);
-
-    impl Budget {
-        /// `bytes`, or what this process holds and the machine has available now.
-        pub fn new(bytes: Option<u64>) -> Self {
-            Self(bytes.or_else(|| Some(resident()? + available()?)))
-        }
-
-        /// Whether `more` bytes fit beside what this process holds, with a fifth of the budget
-        /// to spare (the estimate is one runtime's engines, and the next may take more).
-        pub fn fits(&self, more: u64) -> bool {
-            match (self.0, resident()) {
-                (Some(budget), Some(resident)) => (resident + more) as f64 <= 0.8 * budget as f64,
-                _ => true,
-            }
-        }
-    }
-
-    /// This process's resident bytes (`VmRSS`).
-    pub fn resident() -> Option<u64> {
-        kilobytes("/proc/self/status", "VmRSS:")
-    }
-
-    /// The machine's available memory (`MemAvailable`), in bytes.
-    fn available() -> Option<u64> {
-        kilobytes("/proc/meminfo", "MemAvailable:")
-    }
-
-    /// The value of the line `key … kB` of `file`, in bytes.
-    fn kilobytes(file: &str, key: &str) -> Option<u64> {
-        let text = std::fs::read_to_string(file).ok()?;
-        let line = text.lines().find(|l| l.starts_with(key))?;
-        let kb: u64 = line[key.len()..].split_whitespace().next()?.parse().ok()?;
-        Some(kb * 1024)
-    }
-}
-
 /// The stages timed in rounds, in the order of the table (the first run of the match stage
 /// follows from its own samples).
 const STAGES: [&str; 7] = [PLAN, MATCH_STAGE, BACKBONE, DESCRIBE, MATCHER, FULL, END_TO_END];
-
-/// The pause before each timed stage (see its use).
-const SETTLE: std::time::Duration = std::time::Duration::from_millis(30);
 
 /// One pair's images and keypoints, as the stages take them.
 type Inputs<'a> = ([&'a Path; 2], [&'a Image; 2], [&'a [[f32; 2]]; 2], [(f32, f32); 2]);
@@ -433,7 +337,5 @@ mod tests {
         }
         assert_eq!(report.notes.len(), 1, "{:?}", report.notes);
         assert!(report.notes[0].ends_with("tract | tract+faer"), "{}", report.notes[0]);
-        assert!(!memory::Budget::new(Some(0)).fits(0) || memory::resident().is_none());
-        assert!(memory::Budget::new(Some(u64::MAX)).fits(1 << 30));
     }
 }

@@ -16,7 +16,7 @@ use crate::error::{Error, Result};
 type Plan = Arc<TypedRunnableModel>;
 
 /// Plans kept at once; each holds its packed weights, so the cache is bounded.
-const MAX_PLANS: usize = 4;
+pub const MAX_PLANS: usize = 4;
 
 /// The loaded graph: typed once with symbolic dims, or, where tract can type a graph only
 /// with concrete shapes (the `alike` backbone's size-dependent Pad), kept untyped and typed
