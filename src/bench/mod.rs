@@ -261,33 +261,35 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
         let arms_presets = [preset.clone(), format!("{preset}-single")];
         let weights =
             arms_presets.iter().map(|p| Weights::init(&ModelConfig::preset(p)?, 0)).collect::<Result<Vec<_>>>()?;
-        let mut matchers = Vec::new();
-        let mut fulls = Vec::new();
-        for (weights, arms_preset) in weights.iter().zip(&arms_presets) {
-            for &runtime in &options.runtimes {
-                for form in [scaling, SinkhornForm::Log] {
-                    // Sinkhorn's share is read off the difference to a 1-iteration graph.
-                    for iterations in [options.iterations, 1] {
-                        if iterations == 1 && form == SinkhornForm::Log {
-                            continue;
-                        }
-                        // The runtime's variant too, side by side, in the main configuration (and
-                        // tract's kernels in the 1-iteration graph, for their Sinkhorn share).
-                        let both = form == scaling && (iterations > 1 || runtime == RuntimeKind::Tract);
-                        for (kernels, ort) in variants(runtime).into_iter().take(if both { 2 } else { 1 }) {
-                            let case = Case { weights, preset: arms_preset, form, iterations, runtime, kernels, ort };
-                            matchers.push(case);
+        // Ordered so that the cases a ratio compares run close together in a round: the arm
+        // modes innermost, then the runtime's variant.
+        let (mut matchers, mut fulls) = (Vec::new(), Vec::new());
+        for &runtime in &options.runtimes {
+            for form in [scaling, SinkhornForm::Log] {
+                // Sinkhorn's share is read off the difference to a 1-iteration graph.
+                for iterations in [options.iterations, 1] {
+                    if iterations == 1 && form == SinkhornForm::Log {
+                        continue;
+                    }
+                    // The runtime's variant too, side by side, in the main configuration (and
+                    // tract's kernels in the 1-iteration graph, for their Sinkhorn share).
+                    let both = form == scaling && (iterations > 1 || runtime == RuntimeKind::Tract);
+                    for (kernels, ort) in variants(runtime).into_iter().take(if both { 2 } else { 1 }) {
+                        for (weights, preset) in weights.iter().zip(&arms_presets) {
+                            matchers.push(Case { weights, preset, form, iterations, runtime, kernels, ort });
                         }
                     }
                 }
-                for (kernels, ort) in variants(runtime) {
-                    let (form, iterations) = (scaling, options.iterations);
-                    fulls.push(Case { weights, preset: arms_preset, form, iterations, runtime, kernels, ort });
+            }
+            for (kernels, ort) in variants(runtime) {
+                let (form, iterations) = (scaling, options.iterations);
+                for (weights, preset) in weights.iter().zip(&arms_presets) {
+                    fulls.push(Case { weights, preset, form, iterations, runtime, kernels, ort });
                 }
             }
         }
         let d = weights[0].config.descriptor_dim;
-        rows.extend(timer.timed_at(
+        let mut timed = timer.timed_at(
             (&format!("matchers {preset}"), &matchers, &options.keypoints),
             |case| case.model(GraphKind::Matcher, options.threads)?.into_matcher(),
             |k| {
@@ -301,9 +303,9 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                 let flop = matcher_flops(case.weights, k, case.iterations, case.form);
                 case.row(GraphKind::Matcher, k, None, time, flop)
             },
-        )?);
+        )?;
         let k = 1024;
-        rows.extend(timer.timed_at(
+        timed.extend(timer.timed_at(
             (&format!("full graphs {preset}"), &fulls, &options.images),
             |case| case.model(GraphKind::Full, options.threads)?.into_full(),
             |(w, h)| {
@@ -317,6 +319,9 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                 case.row(GraphKind::Full, k, Some([w, h]), time, flop)
             },
         )?);
+        // The table gives each arm mode's rows together, in the cases' order otherwise.
+        timed.sort_by_key(|r| (r.graph != GraphKind::Matcher, r.preset != *preset));
+        rows.extend(timed);
     }
     let alikes = options.alike.iter().map(|name| Ok((format!("alike-{name}"), alike_weights(name)?)));
     let vggs = options.presets.iter().map(|p| Ok((p.clone(), Weights::init(&ModelConfig::preset(p)?, 0)?)));
