@@ -480,7 +480,8 @@ fn bench_pipeline_times_every_stage_for_every_runtime() {
         assert!(first_run.is_finite() && first_run >= 0.0, "{runtime}: a first run's extra cost of {first_run} ms");
     }
     let ratios = report["ratios"].as_array().unwrap();
-    assert!(ratios.iter().all(|r| r["value"].as_f64().is_some_and(|v| v.is_finite() && v >= 0.0)), "{ratios:?}");
+    let finite = |r: &serde_json::Value, key: &str| r[key].as_f64().is_some_and(|v| v.is_finite() && v >= 0.0);
+    assert!(ratios.iter().all(|r| finite(r, "value") && finite(r, "fastest")), "{ratios:?}");
     let ratio = ratios.iter().find(|r| r["name"] == "96x64 matcher: tract/ort");
     assert!(ratio.unwrap()["value"].as_f64().unwrap() > 0.0);
 }

@@ -345,12 +345,26 @@ fn bench_times_every_case_at_every_size() {
         let t = r.time;
         assert!(t.first_ms > 0.0 && 0.0 < t.min_ms && t.min_ms <= t.median_ms && t.median_ms <= t.max_ms, "{r:?}");
     }
-    let ratio = |name: &str| report.ratios.iter().find(|r| r.name == name).map(|r| r.value);
+    let ratio = |name: &str| report.ratios.iter().find(|r| r.name == name);
     for k in [8, 24] {
-        let multi_single = ratio(&format!("tiny multi/single arm, tract with faer kernels, scaling, {k} kp"));
-        assert!(multi_single.is_some_and(|v| v > 0.0), "{:?}", report.ratios);
+        // Of the medians and of the fastest runs, each from the two rows' times.
+        let multi_single = ratio(&format!("tiny multi/single arm, tract with faer kernels, scaling, {k} kp")).unwrap();
+        let time = |preset: &str| {
+            let row = report.rows.iter().find(|r| {
+                r.graph == GraphKind::Matcher
+                    && r.preset == preset
+                    && r.kernels
+                    && r.iterations == 5
+                    && r.keypoints == k
+            });
+            row.unwrap().time
+        };
+        let (multi, single) = (time("tiny"), time("tiny-single"));
+        assert_eq!(multi_single.value, multi.median_ms / single.median_ms);
+        assert_eq!(multi_single.fastest, multi.min_ms / single.min_ms);
     }
     assert!(ratio("alike-t backbone tract with faer kernels/ort, 40x32").is_none(), "no onnxruntime, no ratio to it");
+    assert!(report.ratios.iter().all(|r| r.value.is_finite() && r.fastest.is_finite()), "{:?}", report.ratios);
     // Memory for one case at a time: every round robin ran in groups of one, and says so.
     for title in ["matchers tiny (part 1 of 2)", "matchers tiny (part 2 of 2)", "full graphs tiny", "backbones"] {
         assert!(report.notes.iter().any(|n| n.starts_with(&format!("{title} timed in groups"))), "{:?}", report.notes);

@@ -82,7 +82,25 @@ pub struct Row {
 #[derive(Clone, Debug, Serialize)]
 pub struct Ratio {
     pub name: String,
+    /// Of the cases' median times.
     pub value: f64,
+    /// Of their fastest runs: this machine's noise only ever slows a run down (the same
+    /// unchanged matcher took 582 ms in one bench and 793 in the next), so the fastest runs
+    /// are the steadier estimate of what the code costs, the medians of what a user meets.
+    pub fastest: f64,
+}
+
+impl Ratio {
+    /// The ratios `derive` gives of the median times and of the fastest runs, paired by name.
+    fn of_both(derive: impl Fn(fn(&Timing) -> f64) -> Vec<(String, f64)>) -> Vec<Ratio> {
+        let fastest = derive(|t| t.min_ms);
+        let medians = derive(|t| t.median_ms);
+        let fastest_of = |name: &str| fastest.iter().find(|(n, _)| n == name).map(|&(_, v)| v);
+        medians
+            .into_iter()
+            .filter_map(|(name, value)| Some(Ratio { fastest: fastest_of(&name)?, name, value }))
+            .collect()
+    }
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -351,7 +369,7 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
             case.row(GraphKind::Backbone, 0, Some([w, h]), time, flop)
         },
     )?);
-    let ratios = ratios(&rows, options, sgemm);
+    let ratios = Ratio::of_both(|stat| ratios(&rows, options, sgemm, stat));
     Ok(BenchReport {
         threads: options.threads,
         simd: simd_level(),
@@ -414,7 +432,8 @@ fn alike_weights(name: &str) -> Result<Weights> {
     Weights::init(&config, 0)
 }
 
-fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
+/// The goals' ratios of the rows' times as `stat` takes them from a timing.
+fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64, stat: fn(&Timing) -> f64) -> Vec<(String, f64)> {
     // A matcher row by its case; `variant` picks tract's kernels or onnxruntime's EXTENDED.
     let find_with = |preset: &str, form: SinkhornForm, runtime: RuntimeKind, iterations: usize, k: usize, variant| {
         rows.iter()
@@ -427,7 +446,7 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
                     && r.keypoints == k
                     && (r.kernels || r.ort_extended) == variant
             })
-            .map(|r| r.time.median_ms)
+            .map(|r| stat(&r.time))
     };
     let find = |preset: &str, form, runtime, iterations, k| find_with(preset, form, runtime, iterations, k, false);
     let full = |preset: &str, runtime: RuntimeKind, image: [usize; 2], variant: bool| {
@@ -439,7 +458,7 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
                     && r.image == Some(image)
                     && (r.kernels || r.ort_extended) == variant
             })
-            .map(|r| r.time.median_ms)
+            .map(|r| stat(&r.time))
     };
     let scaling = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };
     let (tract, ort) = (RuntimeKind::Tract, RuntimeKind::Ort);
@@ -447,7 +466,7 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
     let mut out = Vec::new();
     let mut push = |name: String, value: Option<f64>| {
         if let Some(value) = value {
-            out.push(Ratio { name, value });
+            out.push((name, value));
         }
     };
     // A backbone row; `variant` as for `find_with`.
@@ -460,7 +479,7 @@ fn ratios(rows: &[Row], options: &BenchOptions, sgemm: f64) -> Vec<Ratio> {
                     && r.image == Some(image)
                     && (r.kernels || r.ort_extended) == variant
             })
-            .map(|r| r.time.median_ms)
+            .map(|r| stat(&r.time))
     };
     let alikes: Vec<String> = options.alike.iter().map(|v| format!("alike-{v}")).collect();
     for &(w, h) in &options.images {
@@ -811,9 +830,15 @@ pub fn table(report: &BenchReport) -> String {
     for note in &report.notes {
         s.push_str(&format!("\nnote: {note}\n"));
     }
-    s.push_str("\nratios\n");
-    for r in &report.ratios {
-        s.push_str(&format!("  {:<75} {:>7.3}\n", r.name, r.value));
+    s.push_str(&ratio_table(&report.ratios));
+    s
+}
+
+/// Ratios as text: of the medians, and of the fastest runs.
+fn ratio_table(ratios: &[Ratio]) -> String {
+    let mut s = format!("\nratios {:>70} {:>8}\n", "median", "fastest");
+    for r in ratios {
+        s.push_str(&format!("  {:<75} {:>7.3} {:>8.3}\n", r.name, r.value, r.fastest));
     }
     s
 }

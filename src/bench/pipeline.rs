@@ -164,7 +164,7 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
             }
         }
     }
-    let ratios = ratios(&rows);
+    let ratios = super::Ratio::of_both(|stat| ratios(&rows, stat));
     Ok(PipelineReport {
         threads: options.threads,
         simd: super::simd_level(),
@@ -259,10 +259,11 @@ fn generated_pair(dir: &Path, (width, height): (usize, usize)) -> Result<[PathBu
     Ok(paths)
 }
 
-/// Each runtime's stage time against onnxruntime's, and the kernels on against off.
-fn ratios(rows: &[StageRow]) -> Vec<super::Ratio> {
+/// Each runtime's stage time against onnxruntime's, and the kernels on against off, of the
+/// times as `stat` takes them from a timing.
+fn ratios(rows: &[StageRow], stat: fn(&Timing) -> f64) -> Vec<(String, f64)> {
     let find = |image: [usize; 2], runtime: &str, stage: &str| {
-        rows.iter().find(|r| r.image == image && r.runtime == runtime && r.stage == stage).map(|r| r.time.median_ms)
+        rows.iter().find(|r| r.image == image && r.runtime == runtime && r.stage == stage).map(|r| stat(&r.time))
     };
     let mut images: Vec<[usize; 2]> = rows.iter().map(|r| r.image).collect();
     images.dedup();
@@ -272,7 +273,7 @@ fn ratios(rows: &[StageRow]) -> Vec<super::Ratio> {
             for (a, b) in [("tract", "ort"), ("tract+faer", "ort"), ("tract+faer", "tract"), ("ort-ext", "ort")] {
                 // (No ratio to a first run that cost nothing extra.)
                 if let Some((x, y)) = find([w, h], a, stage).zip(find([w, h], b, stage)).filter(|&(_, y)| y > 0.0) {
-                    out.push(super::Ratio { name: format!("{w}x{h} {stage}: {a}/{b}"), value: x / y });
+                    out.push((format!("{w}x{h} {stage}: {a}/{b}"), x / y));
                 }
             }
         }
@@ -301,10 +302,7 @@ pub fn table(report: &PipelineReport) -> String {
     for note in &report.notes {
         s.push_str(&format!("\nnote: {note}\n"));
     }
-    s.push_str("\nratios\n");
-    for r in &report.ratios {
-        s.push_str(&format!("  {:<75} {:>7.3}\n", r.name, r.value));
-    }
+    s.push_str(&super::ratio_table(&report.ratios));
     s
 }
 
