@@ -371,6 +371,33 @@ fn bench_times_every_case_at_every_size() {
     }
 }
 
+/// Graphs run from several threads at once on the process's shared pool give each thread
+/// the outputs it gets alone. (A pool thread waiting inside one plan's matmul took another
+/// thread's whole plan as its next job, and that plan's matmul found tract's thread-local
+/// scratch space borrowed: a panic inside rayon, which aborted the test binary.)
+#[test]
+fn graphs_run_from_several_threads_at_once() {
+    let weights = Weights::init(&man::ModelConfig::preset("tiny").unwrap(), 3).unwrap();
+    let image = common::image(64, 48, 5);
+    let kp = [common::keypoints(30, 64, 48, 6), common::keypoints(25, 64, 48, 7)];
+    let full = |kernels: bool| tract(&export(&weights, GraphKind::Full, 17, false, 20)).with_tract_kernels(kernels);
+    let graphs = [full(false).into_full().unwrap(), full(true).into_full().unwrap()];
+    let alone: Vec<GraphOutputs> =
+        graphs.iter().map(|g| g.match_images([&image, &image], [&kp[0], &kp[1]]).unwrap()).collect();
+    std::thread::scope(|scope| {
+        for thread in 0..4 {
+            let (graph, expected, image, kp) = (&graphs[thread % 2], &alone[thread % 2], &image, &kp);
+            scope.spawn(move || {
+                for _ in 0..15 {
+                    let out = graph.match_images([image, image], [&kp[0], &kp[1]]).unwrap();
+                    assert_eq!(out.matches.matches0, expected.matches.matches0, "thread {thread}");
+                    assert_eq!(out.matches.scores0, expected.matches.scores0, "thread {thread}");
+                }
+            });
+        }
+    });
+}
+
 #[test]
 fn matcher_and_backbone_graphs_agree_with_eager() {
     let image = common::image(88, 60, 3);

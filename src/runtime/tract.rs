@@ -34,7 +34,7 @@ pub struct TractEngine {
     /// type, e.g. TDim, for values it derived from shapes).
     outputs: Vec<(String, bool)>,
     /// The pool every plan of this graph runs on, shared with the process's other graphs.
-    pool: Arc<rayon::ThreadPool>,
+    pool: Arc<SharedPool>,
     /// Whether plans get the faer kernels (`super::kernels`).
     kernels: bool,
     plans: Mutex<HashMap<Vec<usize>, Plan>>,
@@ -120,7 +120,7 @@ impl TractEngine {
             }
         };
         let options = RunOptions {
-            executor: Some(tract_linalg::multithread::Executor::MultiThread(self.pool.clone())),
+            executor: Some(tract_linalg::multithread::Executor::MultiThread(self.pool.threads.clone())),
             ..Default::default()
         };
         let plan = concrete
@@ -172,7 +172,7 @@ impl TractEngine {
         let inputs = self.bind(inputs)?;
         let plan = self.plan(&inputs)?;
         let values = input_values(inputs)?;
-        let outputs = self.pool.install(|| awake(|| plan.run(values))).map_err(tract_err("running the graph"))?;
+        let outputs = self.pool.run(|| awake(|| plan.run(values))).map_err(tract_err("running the graph"))?;
         self.outputs.iter().zip(outputs).map(|((name, is_i64), t)| Ok((name.clone(), output(&t, *is_i64)?))).collect()
     }
 
@@ -184,11 +184,11 @@ impl TractEngine {
         let inputs = self.bind(inputs)?;
         let plan = self.plan(&inputs)?;
         let values = input_values(inputs)?;
-        self.pool.install(|| plan.run(values.clone())).map_err(tract_err("running the graph"))?;
+        self.pool.run(|| plan.run(values.clone())).map_err(tract_err("running the graph"))?;
         let mut state = plan.spawn().map_err(tract_err("starting a run"))?;
         let mut times = Vec::new();
         self.pool
-            .install(|| {
+            .run(|| {
                 state.run_plan_with_eval(values, |context, op_state, node, inputs| {
                     let start = Instant::now();
                     let outputs = tract_onnx::tract_core::plan::eval(context, op_state, node, inputs);
@@ -211,8 +211,8 @@ impl TractEngine {
 /// thread, and the GNN's products kept both threads busy 89 % of their time (93 % awake).
 fn awake<R: Send>(run: impl FnOnce() -> R + Send) -> R {
     let done = AtomicBool::new(false);
-    // A thread that is already busy returns at once: looking on top of a plan would hold
-    // that plan until this one ended, and two plans on one pool could hold each other.
+    // A thread that is already busy returns at once: the plan's own thread, waiting inside
+    // one of the plan's ops, would otherwise look on top of it until the plan ended, never.
     let look = || {
         if !BUSY.get() {
             let _busy = Busy::now();
@@ -261,13 +261,32 @@ impl Drop for Done<'_> {
     }
 }
 
+/// A pool of threads with the turn its plans take: one plan at a time. A pool thread that
+/// waits inside one plan's op runs whatever job the pool has, another caller's whole plan
+/// included, and tract's matmul holds a thread-local scratch space for the whole op: the
+/// second plan's matmul on that thread found it borrowed and panicked (inside rayon, an
+/// abort), when plans were run from several threads at once.
+struct SharedPool {
+    threads: Arc<rayon::ThreadPool>,
+    turn: Mutex<()>,
+}
+
+impl SharedPool {
+    /// Runs `run` inside the pool once no other plan runs there.
+    fn run<R: Send>(&self, run: impl FnOnce() -> R + Send) -> R {
+        // The turn guards no data: a plan that panicked leaves nothing to repair.
+        let _turn = self.turn.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        self.threads.install(run)
+    }
+}
+
 /// The process's pool of `threads` threads, built on first use. A plan runs inside it, not
 /// beside it: each multithreaded op then starts on the thread already running the plan,
 /// instead of handing its work to sleeping pool threads and waiting for them (that hand-off
 /// took 0.2–0.25 ms per op here, a [256 × 256] · [256 × 256] product's worth). One pool for
 /// every graph, so that a process's graphs do not keep pools of their own on the same cores.
-fn shared_pool(threads: usize) -> Result<Arc<rayon::ThreadPool>> {
-    static POOLS: Mutex<BTreeMap<usize, Arc<rayon::ThreadPool>>> = Mutex::new(BTreeMap::new());
+fn shared_pool(threads: usize) -> Result<Arc<SharedPool>> {
+    static POOLS: Mutex<BTreeMap<usize, Arc<SharedPool>>> = Mutex::new(BTreeMap::new());
     let mut pools = POOLS.lock().expect("thread pools");
     if let Some(pool) = pools.get(&threads) {
         return Ok(pool.clone());
@@ -277,7 +296,8 @@ fn shared_pool(threads: usize) -> Result<Arc<rayon::ThreadPool>> {
         .num_threads(threads)
         .build()
         .map_err(|e| Error::runtime("tract", format!("starting {threads} threads: {e}")))?;
-    Ok(pools.entry(threads).or_insert(Arc::new(pool)).clone())
+    let shared = SharedPool { threads: Arc::new(pool), turn: Mutex::new(()) };
+    Ok(pools.entry(threads).or_insert(Arc::new(shared)).clone())
 }
 
 fn input_values(inputs: Vec<Input>) -> Result<TVec<TValue>> {
