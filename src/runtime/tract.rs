@@ -33,8 +33,8 @@ pub struct TractEngine {
     /// Output names, and whether each is declared i64 (tract may hand back another integer
     /// type, e.g. TDim, for values it derived from shapes).
     outputs: Vec<(String, bool)>,
-    /// The pool every plan of this graph runs on, shared with the process's other graphs.
-    pool: Arc<SharedPool>,
+    /// Where this graph's plans run.
+    threads: Threads,
     /// Whether plans get the faer kernels (`super::kernels`).
     kernels: bool,
     plans: Mutex<HashMap<Vec<usize>, Plan>>,
@@ -74,7 +74,10 @@ impl TractEngine {
             loaded,
             input_names,
             outputs,
-            pool: shared_pool(threads.max(1))?,
+            threads: match threads {
+                0 | 1 => Threads::Caller,
+                threads => Threads::Pool(shared_pool(threads)?),
+            },
             kernels: super::kernels::enabled(),
             plans: Mutex::new(HashMap::new()),
         })
@@ -119,10 +122,11 @@ impl TractEngine {
                     .and_then(|m| m.into_decluttered())
             }
         };
-        let options = RunOptions {
-            executor: Some(tract_linalg::multithread::Executor::MultiThread(self.pool.threads.clone())),
-            ..Default::default()
+        let executor = match &self.threads {
+            Threads::Caller => tract_linalg::multithread::Executor::SingleThread,
+            Threads::Pool(pool) => tract_linalg::multithread::Executor::MultiThread(pool.threads.clone()),
         };
+        let options = RunOptions { executor: Some(executor), ..Default::default() };
         let plan = concrete
             .and_then(|mut m| {
                 if self.kernels {
@@ -172,7 +176,7 @@ impl TractEngine {
         let inputs = self.bind(inputs)?;
         let plan = self.plan(&inputs)?;
         let values = input_values(inputs)?;
-        let outputs = self.pool.run(|| awake(|| plan.run(values))).map_err(tract_err("running the graph"))?;
+        let outputs = self.threads.run(|| plan.run(values)).map_err(tract_err("running the graph"))?;
         self.outputs.iter().zip(outputs).map(|((name, is_i64), t)| Ok((name.clone(), output(&t, *is_i64)?))).collect()
     }
 
@@ -184,10 +188,10 @@ impl TractEngine {
         let inputs = self.bind(inputs)?;
         let plan = self.plan(&inputs)?;
         let values = input_values(inputs)?;
-        self.pool.run(|| plan.run(values.clone())).map_err(tract_err("running the graph"))?;
+        self.threads.run(|| plan.run(values.clone())).map_err(tract_err("running the graph"))?;
         let mut state = plan.spawn().map_err(tract_err("starting a run"))?;
         let mut times = Vec::new();
-        self.pool
+        self.threads
             .run(|| {
                 state.run_plan_with_eval(values, |context, op_state, node, inputs| {
                     let start = Instant::now();
@@ -258,6 +262,24 @@ struct Done<'a>(&'a AtomicBool);
 impl Drop for Done<'_> {
     fn drop(&mut self) {
         self.0.store(true, Ordering::Release);
+    }
+}
+
+/// Where a graph's plans run: on the calling thread (a graph of one thread, so that callers on
+/// several threads, as `man extract`'s jobs, run their plans side by side), or on a pool of
+/// threads shared with the process's other graphs of its size.
+enum Threads {
+    Caller,
+    Pool(Arc<SharedPool>),
+}
+
+impl Threads {
+    /// Runs a plan's `run`, its ops' tasks spread over the pool.
+    fn run<R: Send>(&self, run: impl FnOnce() -> R + Send) -> R {
+        match self {
+            Threads::Caller => run(),
+            Threads::Pool(pool) => pool.run(|| awake(run)),
+        }
     }
 }
 
