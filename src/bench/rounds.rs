@@ -37,7 +37,7 @@ pub struct Rounds<C> {
 impl<C: Display> Rounds<C> {
     /// A line for the report where the cases could not all be held at once.
     pub fn note(&self, what: &str) -> Option<String> {
-        (self.groups.len() > 1).then(|| {
+        (!self.groups.is_empty()).then(|| {
             let groups: Vec<String> =
                 self.groups.iter().map(|g| g.iter().map(|c| c.to_string()).collect::<Vec<_>>().join(", ")).collect();
             format!(
