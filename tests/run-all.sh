@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The whole test suite. Installs what it needs when missing (a Python venv with onnx,
 # onnxruntime, numpy, Pillow, OpenCV, h5py and pycolmap from tests/requirements.txt), points the `ort` feature at the
-# onnxruntime library of that wheel, then runs every Rust test.
+# onnxruntime library of that wheel, then runs every Rust test (and, on a CPU without AVX-512,
+# man-simd's tests again on an emulated one: tests/avx512-emulated.sh).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -17,6 +18,10 @@ export ORT_DYLIB_PATH
 
 rm -f target/fuzz-report.txt
 cargo test --workspace --all-targets --features ort
+if [ "$(uname -m)" = x86_64 ] && ! grep -qw avx512f /proc/cpuinfo; then
+  echo "this CPU has no AVX-512, so man-simd's AVX-512 forms are tested on an emulated one:"
+  bash tests/avx512-emulated.sh
+fi
 echo "fuzzing (tests/fuzz.rs):"
 cat target/fuzz-report.txt
 awk '{ for (i = 1; i < NF; i++) { if ($i == "executions") n += $(i + 1); if ($i == "cpu") s += $(i + 1) } }

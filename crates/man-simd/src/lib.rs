@@ -281,32 +281,40 @@ fn check_sweep(rows: &[f32], b: &[f32], part: &[f32], mu: &[f32], a: &[f32]) {
     assert!(rows.len() == a.len() * b.len() && part.len() == b.len() && mu.len() >= a.len(), "a sweep's shapes");
 }
 
-/// Rows `row_sweep_avx2` takes at a time.
+/// Rows the vector forms of the sweep take at a time.
 const SWEEP_ROWS: usize = 4;
+
+/// A sweep's rows by blocks of `SWEEP_ROWS`, then the rows after the last block one at a
+/// time: `block(rows, μ, a)` sweeps the rows of one block (or one row) into part.
+#[inline(always)]
+fn by_blocks(rows: &[f32], n: usize, mu: &[f32], a: &mut [f32], mut block: impl FnMut(&[f32], &[f32], &mut [f32])) {
+    if n == 0 {
+        return;
+    }
+    let blocked = a.len() / SWEEP_ROWS * SWEEP_ROWS;
+    let mut first = 0;
+    while first < a.len() {
+        let at = first..first + if first < blocked { SWEEP_ROWS } else { 1 };
+        first = at.end;
+        block(&rows[at.start * n..], &mu[at.clone()], &mut a[at]);
+    }
+}
 
 /// `row_sweep_portable` with AVX2, `SWEEP_ROWS` rows at a time: their dot products share
 /// each load of b, and their shares one load and store of part. One row at a time, with its
-/// share added in the loop of the next row's dot product (as `row_sweep_avx512` still
-/// does), the loads and stores of b and part held the loop back: on an AMD EPYC (Zen 3),
-/// 2049 rows of 2049 swept on one core, 16–27 GB/s one row at a time, 26–48 four at a time;
-/// on both cores, each on half the rows, 39–42 against 47–55. Each dot product keeps its
-/// own four accumulators, so the sums are those of one row at a time, to the bit.
+/// share added in the loop of the next row's dot product, the loads and stores of b and
+/// part held the loop back: on an AMD EPYC (Zen 3), 2049 rows of 2049 swept on one core,
+/// 16–27 GB/s one row at a time, 26–48 four at a time; on both cores, each on half the rows,
+/// 39–42 against 47–55. Each dot product keeps its own four accumulators, so the sums are
+/// those of one row at a time, to the bit.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn row_sweep_avx2(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], a: &mut [f32]) {
     check_sweep(rows, b, part, mu, a);
-    let n = b.len();
-    if a.is_empty() || n == 0 {
-        return;
-    }
-    let blocked = a.len() / SWEEP_ROWS * SWEEP_ROWS;
-    for first in (0..blocked).step_by(SWEEP_ROWS) {
-        let block = first..first + SWEEP_ROWS;
-        sweep_rows_avx2::<SWEEP_ROWS>(&rows[first * n..], b, part, &mu[block.clone()], &mut a[block]);
-    }
-    for r in blocked..a.len() {
-        sweep_rows_avx2::<1>(&rows[r * n..], b, part, &mu[r..=r], &mut a[r..=r]);
-    }
+    by_blocks(rows, b.len(), mu, a, |rows, mu, a| match a.len() {
+        SWEEP_ROWS => sweep_rows_avx2::<SWEEP_ROWS>(rows, b, part, mu, a),
+        _ => sweep_rows_avx2::<1>(rows, b, part, mu, a),
+    });
 }
 
 /// `row_sweep_avx2` on its first `R` rows: their dot products, then their shares, added to
@@ -355,90 +363,70 @@ unsafe fn sweep_rows_avx2<const R: usize>(rows: &[f32], b: &[f32], part: &mut [f
     }
 }
 
-/// `row_sweep_avx512`'s order of a sweep's rows: `step(r, previous)` gives row r's dot product,
-/// adding to part in the same loop row r − 1's share (its first columns, those the step's
-/// loop covers) where `previous` gives that row and its a; then `rest(row, a, alone)` adds
-/// the rest of a row's share, all of it for the last row (`alone`).
-#[inline(always)]
-fn sweep_rows(
-    rows: &[f32],
-    n: usize,
-    mu: &[f32],
-    a: &mut [f32],
-    step: impl Fn(usize, Option<(*const f32, f32)>) -> f32,
-    rest: impl Fn(*const f32, f32, bool),
-) {
-    let mut dot = step(0, None);
-    for r in 0..a.len() {
-        a[r] = mu[r] * dot.recip();
-        let row = rows[r * n..].as_ptr();
-        let alone = r + 1 == a.len();
-        if !alone {
-            dot = step(r + 1, Some((row, a[r])));
-        }
-        rest(row, a[r], alone);
-    }
-}
-
-/// `row_sweep_portable` with AVX-512, the tails under a mask, one row at a time: each row's
-/// share of part (the row in L1 from its dot product) is added in the same loop as the next
-/// row's dot product, so that K keeps streaming in meanwhile (a K of 3 × 2049 × 2049 swept on
-/// an Intel Xeon's 2 cores, alternating runs: 31, 24 and 32 GB/s with the share added in a
-/// loop of its own, 38, 28 and 35 in this one). Not yet by blocks of rows as
-/// `row_sweep_avx2`: the machine that measured those has no AVX-512.
+/// `row_sweep_avx2` with AVX-512: the same blocks of rows, sixteen lanes, the tails under a
+/// mask. Timed on no AVX-512 machine yet: the blocks were measured on one without it, and
+/// this form is held to the rows one at a time (`man_simd`'s test) under an emulated
+/// AVX-512 CPU (`tests/avx512-emulated.sh`).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn row_sweep_avx512(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], a: &mut [f32]) {
-    use std::arch::x86_64::*;
     check_sweep(rows, b, part, mu, a);
+    by_blocks(rows, b.len(), mu, a, |rows, mu, a| match a.len() {
+        SWEEP_ROWS => sweep_rows_avx512::<SWEEP_ROWS>(rows, b, part, mu, a),
+        _ => sweep_rows_avx512::<1>(rows, b, part, mu, a),
+    });
+}
+
+/// `row_sweep_avx512` on its first `R` rows, as `sweep_rows_avx2`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn sweep_rows_avx512<const R: usize>(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], a: &mut [f32]) {
+    use std::arch::x86_64::*;
     let n = b.len();
-    if a.is_empty() || n == 0 {
-        return;
-    }
-    let (bp, p) = (b.as_ptr(), part.as_mut_ptr());
+    assert!(rows.len() >= R * n && part.len() == n && mu.len() == R && a.len() == R, "a block's shapes");
+    let (wide, narrow) = (n / 64 * 64, n / 16 * 16);
+    // The first n − i of sixteen lanes.
     let lanes = |i: usize| (((1u32 << (n - i).min(16)) - 1) & 0xffff) as __mmask16;
-    let wide = n / 64 * 64;
-    // Row r's dot product, and row r − 1's share of part at `scale` (none for the first).
-    let step = |r: usize, previous: Option<(*const f32, f32)>| {
-        // The pointers as locals: read through the closure's captures, they were loaded again
-        // after every store to part (which might have changed them), which made the sweep 1.3×
-        // slower in L2 on an AMD EPYC (Zen 4).
-        let (bp, p) = (bp, p);
-        let next = rows.as_ptr().add(r * n);
-        // Four accumulators of sixteen lanes hide the FMA latency.
-        let mut sums = [_mm512_setzero_ps(); 4];
-        for i in (0..wide).step_by(64) {
-            for (lane, sum) in sums.iter_mut().enumerate() {
-                let at = i + 16 * lane;
-                *sum = _mm512_fmadd_ps(_mm512_loadu_ps(next.add(at)), _mm512_loadu_ps(bp.add(at)), *sum);
-                if let Some((row, scale)) = previous {
-                    let share = _mm512_fmadd_ps(
-                        _mm512_set1_ps(scale),
-                        _mm512_loadu_ps(row.add(at)),
-                        _mm512_loadu_ps(p.add(at)),
-                    );
-                    _mm512_storeu_ps(p.add(at), share);
-                }
+    let (k, bp, p) = (rows.as_ptr(), b.as_ptr(), part.as_mut_ptr());
+    // Four accumulators of sixteen lanes per row hide the FMA latency.
+    let mut sums = [[_mm512_setzero_ps(); 4]; R];
+    for i in (0..wide).step_by(64) {
+        for lane in 0..4 {
+            let at = i + 16 * lane;
+            let y = _mm512_loadu_ps(bp.add(at));
+            for (q, row) in sums.iter_mut().enumerate() {
+                row[lane] = _mm512_fmadd_ps(_mm512_loadu_ps(k.add(q * n + at)), y, row[lane]);
             }
         }
-        for i in (wide..n).step_by(16) {
-            let (x, y) = (_mm512_maskz_loadu_ps(lanes(i), next.add(i)), _mm512_maskz_loadu_ps(lanes(i), bp.add(i)));
-            sums[0] = _mm512_fmadd_ps(x, y, sums[0]);
+    }
+    for i in (wide..n).step_by(16) {
+        let y = _mm512_maskz_loadu_ps(lanes(i), bp.add(i));
+        for (q, row) in sums.iter_mut().enumerate() {
+            row[0] = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(lanes(i), k.add(q * n + i)), y, row[0]);
         }
-        _mm512_reduce_add_ps(_mm512_add_ps(_mm512_add_ps(sums[0], sums[1]), _mm512_add_ps(sums[2], sums[3])))
-    };
-    // Row r's share of part at `scale` for the columns `columns` (multiples of 16 apart).
-    let share = |row: *const f32, scale: f32, columns: std::ops::Range<usize>| {
-        for i in columns.step_by(16) {
-            let sum = _mm512_fmadd_ps(
-                _mm512_set1_ps(scale),
-                _mm512_maskz_loadu_ps(lanes(i), row.add(i)),
-                _mm512_maskz_loadu_ps(lanes(i), p.add(i)),
-            );
-            _mm512_mask_storeu_ps(p.add(i), lanes(i), sum);
+    }
+    let mut scales = [_mm512_setzero_ps(); R];
+    for q in 0..R {
+        let [s0, s1, s2, s3] = sums[q];
+        let dot = _mm512_reduce_add_ps(_mm512_add_ps(_mm512_add_ps(s0, s1), _mm512_add_ps(s2, s3)));
+        a[q] = mu[q] * dot.recip();
+        scales[q] = _mm512_set1_ps(a[q]);
+    }
+    let share = |i: usize, mask: __mmask16| {
+        let mut share = _mm512_maskz_loadu_ps(mask, p.add(i));
+        for (q, scale) in scales.iter().enumerate() {
+            share = _mm512_fmadd_ps(*scale, _mm512_maskz_loadu_ps(mask, k.add(q * n + i)), share);
         }
+        _mm512_mask_storeu_ps(p.add(i), mask, share);
     };
-    sweep_rows(rows, n, mu, a, step, |row, scale, alone| share(row, scale, if alone { 0..n } else { wide..n }));
+    // Whole vectors unmasked: masked stores are slower on some CPUs.
+    for i in (0..narrow).step_by(16) {
+        share(i, 0xffff);
+    }
+    if narrow < n {
+        share(narrow, lanes(narrow));
+    }
 }
 
 /// Output channels a direct convolution computes together: each input value loaded once
@@ -750,14 +738,14 @@ mod tests {
     }
 
     /// Every rows kernel against the definition in f64, at lengths on and off the vector
-    /// widths (8, 16, 32, 64) and shorter than one vector, for one row, two, four, five and
-    /// nine (whole blocks of rows and the rows after them; in the AVX-512 form, each row's
-    /// share added beside the next row's dot product, the last's alone); and the same to the
-    /// bit as the rows swept one at a time.
+    /// widths (8, 16, 32, 64) and shorter than one vector, for one row, two, four, five, six
+    /// and nine (whole blocks of rows and the rows after them); and the same to the bit as the
+    /// rows swept one at a time.
     #[test]
     fn row_sweep_is_a_dot_product_then_an_axpy() {
-        for (count, n) in
-            [1, 7, 8, 15, 16, 31, 32, 33, 64, 79, 2049].into_iter().flat_map(|n| [1, 2, 4, 5, 9].map(|c| (c, n)))
+        for (count, n) in [1, 7, 8, 15, 16, 31, 32, 33, 64, 79, 95, 128, 2049]
+            .into_iter()
+            .flat_map(|n| [1, 2, 4, 5, 6, 9].map(|c| (c, n)))
         {
             let value = |i: usize, seed: usize| ((i * 7919 + seed * 104_729) % 1009) as f32 / 1009.0 + 0.1;
             let rows: Vec<f32> = (0..count * n).map(|i| value(i, 1)).collect();
