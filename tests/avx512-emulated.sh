@@ -11,7 +11,7 @@
 # Installs what it needs from Debian's packages (Bochs, GRUB, xorriso, busybox) and fetches
 # Debian's cloud kernel with apt; everything it builds goes under target/avx512-emulated.
 # Exits 0 only when the emulated tests ran and passed. EMULATED_TIMEOUT (seconds, default
-# 900) bounds the emulator's run: the whole of man-simd's tests take about 40 s of it.
+# 900) bounds the emulator's run: the whole of man-simd's tests take under a minute of it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -84,12 +84,14 @@ cp "$kernel" "$image/iso/boot/vmlinuz"
 for word in "$@"; do
   [[ "$word" =~ ^[A-Za-z0-9_:=.-]+$ ]] || { echo "a test filter the kernel's command line cannot carry: '$word'" >&2; exit 1; }
 done
-# clearcpuid: with XSAVES or XSAVEC the guest kernel leaves AVX-512 off on Bochs's model (no
-# avx512f in its /proc/cpuinfo); with plain XSAVE it turns it on.
+# clearcpuid: Bochs 2.7's Skylake-X gives a wrong size for the compacted XSAVE area, so the
+# kernel ("XSAVE consistency problem") turns the extended state off and AVX-512 with it (no
+# avx512f in /proc/cpuinfo); with the standard format it turns AVX-512 on. cryptomgr.notests
+# and acpi=off halve the boot.
 cat >"$image/iso/boot/grub/grub.cfg" <<EOF
 set timeout=0
 menuentry "man-simd tests" {
-  linux /boot/vmlinuz console=ttyS0,115200 quiet clearcpuid=xsaves,xsavec panic=-1 reboot=t nokaslr nosmp mitigations=off -- @@tests@@ $*
+  linux /boot/vmlinuz console=ttyS0,115200 quiet clearcpuid=xsaves,xsavec cryptomgr.notests acpi=off panic=-1 reboot=t nokaslr nosmp mitigations=off -- @@tests@@ $*
   initrd /boot/initrd.gz
 }
 EOF
