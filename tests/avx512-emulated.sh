@@ -19,20 +19,27 @@ work="$PWD/target/avx512-emulated"
 timeout="${EMULATED_TIMEOUT:-900}"
 mkdir -p "$work"
 
-packages=(bochs bochsbios vgabios grub-pc-bin grub-common xorriso mtools cpio busybox-static file)
+# bochs-term is the lightest of the front ends Bochs's package asks for (the run itself uses
+# its built-in VNC display, which waits for no one).
+packages=(bochs bochs-term bochsbios vgabios grub-pc-bin grub-common xorriso mtools cpio busybox-static file)
 missing=()
 for package in "${packages[@]}"; do
-  dpkg -s "$package" >/dev/null 2>&1 || missing+=("$package")
+  # A removed package whose configuration files are left still has a status: ask for "installed".
+  dpkg-query -W -f '${Status}' "$package" 2>/dev/null | grep -q 'install ok installed' || missing+=("$package")
 done
 if ((${#missing[@]})); then
   echo "installing ${missing[*]} (Debian's packages) for the emulated AVX-512 tests"
   sudo=""
   [ "$(id -u)" = 0 ] || sudo=sudo
-  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${missing[@]}" >"$work/apt.log" 2>&1 || {
+  install() { DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${missing[@]}" >>"$work/apt.log" 2>&1; }
+  # Package lists older than the registry's files fail the download: refresh them once.
+  install || { $sudo apt-get update -qq >>"$work/apt.log" 2>&1 && install; } || {
     echo "could not install ${missing[*]}: see $work/apt.log" >&2
     exit 1
   }
 fi
+
+command -v bochs-bin >/dev/null || { echo "no bochs-bin after installing Bochs" >&2; exit 1; }
 
 # Debian's cloud kernel: few drivers and LZ4-compressed, so it boots in seconds of emulation
 # (the generic kernel's XZ alone takes about 85 s in Bochs). It has the 8250 serial console.
