@@ -11,12 +11,12 @@
 # Installs what it needs from Debian's packages (Bochs, GRUB, xorriso, busybox) and fetches
 # Debian's cloud kernel with apt; everything it builds goes under target/avx512-emulated.
 # Exits 0 only when the emulated tests ran and passed. EMULATED_TIMEOUT (seconds, default
-# 900) bounds the emulator's run: the whole of man-simd's tests take under a minute of it.
+# 300) bounds the emulator's run: the whole of man-simd's tests take under a minute of it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 work="$PWD/target/avx512-emulated"
-timeout="${EMULATED_TIMEOUT:-900}"
+timeout="${EMULATED_TIMEOUT:-300}"
 mkdir -p "$work"
 
 # bochs-term is the lightest of the front ends Bochs's package asks for (the run itself uses

@@ -300,134 +300,100 @@ fn by_blocks(rows: &[f32], n: usize, mu: &[f32], a: &mut [f32], mut block: impl 
     }
 }
 
-/// `row_sweep_portable` with AVX2, `SWEEP_ROWS` rows at a time: their dot products share
+/// `row_sweep_portable` in vectors, `SWEEP_ROWS` rows at a time: their dot products share
 /// each load of b, and their shares one load and store of part. One row at a time, with its
 /// share added in the loop of the next row's dot product, the loads and stores of b and
-/// part held the loop back: on an AMD EPYC (Zen 3), 2049 rows of 2049 swept on one core,
-/// 16–27 GB/s one row at a time, 26–48 four at a time; on both cores, each on half the rows,
-/// 39–42 against 47–55. Each dot product keeps its own four accumulators, so the sums are
-/// those of one row at a time, to the bit.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn row_sweep_avx2(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], a: &mut [f32]) {
-    check_sweep(rows, b, part, mu, a);
-    by_blocks(rows, b.len(), mu, a, |rows, mu, a| match a.len() {
-        SWEEP_ROWS => sweep_rows_avx2::<SWEEP_ROWS>(rows, b, part, mu, a),
-        _ => sweep_rows_avx2::<1>(rows, b, part, mu, a),
-    });
-}
+/// part held the loop back: on an AMD EPYC (Zen 3), AVX2, 2049 rows of 2049 swept on one
+/// core, 16–27 GB/s one row at a time, 26–48 four at a time; on both cores, each on half the
+/// rows, 39–42 against 47–55. Each dot product keeps its own four accumulators, so the sums
+/// are those of one row at a time, to the bit. `$sweep` is the kernel, `$block` its loop over
+/// a block of `R` rows: their dot products, then their shares, added to part in row order.
+macro_rules! row_sweep {
+    ($sweep:ident, $block:ident, $features:literal, $width:literal, $zero:ident, $set1:ident,
+     $loadu:ident, $storeu:ident, $add:ident, $fmadd:ident) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        unsafe fn $sweep(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], a: &mut [f32]) {
+            check_sweep(rows, b, part, mu, a);
+            by_blocks(rows, b.len(), mu, a, |rows, mu, a| match a.len() {
+                SWEEP_ROWS => $block::<SWEEP_ROWS>(rows, b, part, mu, a),
+                _ => $block::<1>(rows, b, part, mu, a),
+            });
+        }
 
-/// `row_sweep_avx2` on its first `R` rows: their dot products, then their shares, added to
-/// part in row order.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-unsafe fn sweep_rows_avx2<const R: usize>(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], a: &mut [f32]) {
-    use std::arch::x86_64::*;
-    let n = b.len();
-    assert!(rows.len() >= R * n && part.len() == n && mu.len() == R && a.len() == R, "a block's shapes");
-    let (wide, narrow) = (n / 32 * 32, n / 8 * 8);
-    let (k, bp, p) = (rows.as_ptr(), b.as_ptr(), part.as_mut_ptr());
-    // Four accumulators of eight lanes per row hide the FMA latency.
-    let mut sums = [[_mm256_setzero_ps(); 4]; R];
-    for i in (0..wide).step_by(32) {
-        for lane in 0..4 {
-            let at = i + 8 * lane;
-            let y = _mm256_loadu_ps(bp.add(at));
-            for (q, row) in sums.iter_mut().enumerate() {
-                row[lane] = _mm256_fmadd_ps(_mm256_loadu_ps(k.add(q * n + at)), y, row[lane]);
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        #[inline]
+        unsafe fn $block<const R: usize>(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], a: &mut [f32]) {
+            use std::arch::x86_64::*;
+            let n = b.len();
+            assert!(rows.len() >= R * n && part.len() == n && mu.len() == R && a.len() == R, "a block's shapes");
+            let (wide, narrow) = (n / (4 * $width) * (4 * $width), n / $width * $width);
+            let (k, bp, p) = (rows.as_ptr(), b.as_ptr(), part.as_mut_ptr());
+            // Four accumulators per row hide the FMA latency.
+            let mut sums = [[$zero(); 4]; R];
+            for i in (0..wide).step_by(4 * $width) {
+                for lane in 0..4 {
+                    let at = i + $width * lane;
+                    let y = $loadu(bp.add(at));
+                    for (q, row) in sums.iter_mut().enumerate() {
+                        row[lane] = $fmadd($loadu(k.add(q * n + at)), y, row[lane]);
+                    }
+                }
+            }
+            let mut scales = [$zero(); R];
+            for q in 0..R {
+                let [s0, s1, s2, s3] = sums[q];
+                let mut lanes = [0f32; $width];
+                $storeu(lanes.as_mut_ptr(), $add($add(s0, s1), $add(s2, s3)));
+                let row = &rows[q * n..][..n];
+                let dot =
+                    lanes.iter().sum::<f32>() + row[wide..].iter().zip(&b[wide..]).map(|(x, y)| x * y).sum::<f32>();
+                a[q] = mu[q] * dot.recip();
+                scales[q] = $set1(a[q]);
+            }
+            for i in (0..narrow).step_by($width) {
+                let mut share = $loadu(p.add(i));
+                for (q, scale) in scales.iter().enumerate() {
+                    share = $fmadd(*scale, $loadu(k.add(q * n + i)), share);
+                }
+                $storeu(p.add(i), share);
+            }
+            for (j, out) in part.iter_mut().enumerate().skip(narrow) {
+                for (q, scale) in a.iter().enumerate() {
+                    *out += scale * rows[q * n + j];
+                }
             }
         }
-    }
-    let mut scales = [_mm256_setzero_ps(); R];
-    for q in 0..R {
-        let [s0, s1, s2, s3] = sums[q];
-        let mut lanes = [0f32; 8];
-        _mm256_storeu_ps(lanes.as_mut_ptr(), _mm256_add_ps(_mm256_add_ps(s0, s1), _mm256_add_ps(s2, s3)));
-        let row = &rows[q * n..][..n];
-        let dot = lanes.iter().sum::<f32>() + row[wide..].iter().zip(&b[wide..]).map(|(x, y)| x * y).sum::<f32>();
-        a[q] = mu[q] * dot.recip();
-        scales[q] = _mm256_set1_ps(a[q]);
-    }
-    for i in (0..narrow).step_by(8) {
-        let mut share = _mm256_loadu_ps(p.add(i));
-        for (q, scale) in scales.iter().enumerate() {
-            share = _mm256_fmadd_ps(*scale, _mm256_loadu_ps(k.add(q * n + i)), share);
-        }
-        _mm256_storeu_ps(p.add(i), share);
-    }
-    for (j, out) in part.iter_mut().enumerate().skip(narrow) {
-        for (q, scale) in a.iter().enumerate() {
-            *out += scale * rows[q * n + j];
-        }
-    }
-}
-
-/// `row_sweep_avx2` with AVX-512: the same blocks of rows, sixteen lanes, the tails under a
-/// mask. Timed on no AVX-512 machine yet: the blocks were measured on one without it, and
-/// this form is held to the rows one at a time (`man_simd`'s test) under an emulated
-/// AVX-512 CPU (`tests/avx512-emulated.sh`).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn row_sweep_avx512(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], a: &mut [f32]) {
-    check_sweep(rows, b, part, mu, a);
-    by_blocks(rows, b.len(), mu, a, |rows, mu, a| match a.len() {
-        SWEEP_ROWS => sweep_rows_avx512::<SWEEP_ROWS>(rows, b, part, mu, a),
-        _ => sweep_rows_avx512::<1>(rows, b, part, mu, a),
-    });
-}
-
-/// `row_sweep_avx512` on its first `R` rows, as `sweep_rows_avx2`.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[inline]
-unsafe fn sweep_rows_avx512<const R: usize>(rows: &[f32], b: &[f32], part: &mut [f32], mu: &[f32], a: &mut [f32]) {
-    use std::arch::x86_64::*;
-    let n = b.len();
-    assert!(rows.len() >= R * n && part.len() == n && mu.len() == R && a.len() == R, "a block's shapes");
-    let (wide, narrow) = (n / 64 * 64, n / 16 * 16);
-    // The first n − i of sixteen lanes.
-    let lanes = |i: usize| (((1u32 << (n - i).min(16)) - 1) & 0xffff) as __mmask16;
-    let (k, bp, p) = (rows.as_ptr(), b.as_ptr(), part.as_mut_ptr());
-    // Four accumulators of sixteen lanes per row hide the FMA latency.
-    let mut sums = [[_mm512_setzero_ps(); 4]; R];
-    for i in (0..wide).step_by(64) {
-        for lane in 0..4 {
-            let at = i + 16 * lane;
-            let y = _mm512_loadu_ps(bp.add(at));
-            for (q, row) in sums.iter_mut().enumerate() {
-                row[lane] = _mm512_fmadd_ps(_mm512_loadu_ps(k.add(q * n + at)), y, row[lane]);
-            }
-        }
-    }
-    for i in (wide..n).step_by(16) {
-        let y = _mm512_maskz_loadu_ps(lanes(i), bp.add(i));
-        for (q, row) in sums.iter_mut().enumerate() {
-            row[0] = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(lanes(i), k.add(q * n + i)), y, row[0]);
-        }
-    }
-    let mut scales = [_mm512_setzero_ps(); R];
-    for q in 0..R {
-        let [s0, s1, s2, s3] = sums[q];
-        let dot = _mm512_reduce_add_ps(_mm512_add_ps(_mm512_add_ps(s0, s1), _mm512_add_ps(s2, s3)));
-        a[q] = mu[q] * dot.recip();
-        scales[q] = _mm512_set1_ps(a[q]);
-    }
-    let share = |i: usize, mask: __mmask16| {
-        let mut share = _mm512_maskz_loadu_ps(mask, p.add(i));
-        for (q, scale) in scales.iter().enumerate() {
-            share = _mm512_fmadd_ps(*scale, _mm512_maskz_loadu_ps(mask, k.add(q * n + i)), share);
-        }
-        _mm512_mask_storeu_ps(p.add(i), mask, share);
     };
-    // Whole vectors unmasked: masked stores are slower on some CPUs.
-    for i in (0..narrow).step_by(16) {
-        share(i, 0xffff);
-    }
-    if narrow < n {
-        share(narrow, lanes(narrow));
-    }
 }
+
+row_sweep!(
+    row_sweep_avx2,
+    sweep_rows_avx2,
+    "avx2,fma",
+    8,
+    _mm256_setzero_ps,
+    _mm256_set1_ps,
+    _mm256_loadu_ps,
+    _mm256_storeu_ps,
+    _mm256_add_ps,
+    _mm256_fmadd_ps
+);
+// The AVX-512 form is timed on no machine yet: none of the sessions since the blocks were
+// measured has had AVX-512. Its tests run on an emulated one (`tests/avx512-emulated.sh`).
+row_sweep!(
+    row_sweep_avx512,
+    sweep_rows_avx512,
+    "avx512f",
+    16,
+    _mm512_setzero_ps,
+    _mm512_set1_ps,
+    _mm512_loadu_ps,
+    _mm512_storeu_ps,
+    _mm512_add_ps,
+    _mm512_fmadd_ps
+);
 
 /// Output channels a direct convolution computes together: each input value loaded once
 /// serves four of them.
