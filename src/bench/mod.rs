@@ -275,10 +275,16 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
     let mut rows = Vec::new();
     let scaling = SinkhornForm::Scaling { block: SinkhornForm::DEFAULT_BLOCK };
     let sgemm = sgemm_rate(options.threads, options.repeats)?;
-    for preset in options.presets.iter().filter(|_| !options.backbones_only) {
+    // Each preset's weights, built once for its multi-arm graphs and its backbone.
+    let vggs = options
+        .presets
+        .iter()
+        .map(|p| Ok((p.clone(), Weights::init(&ModelConfig::preset(p)?, 0)?)))
+        .collect::<Result<Vec<_>>>()?;
+    for (preset, multi) in vggs.iter().filter(|_| !options.backbones_only) {
         let arms_presets = [preset.clone(), format!("{preset}-single")];
-        let weights =
-            arms_presets.iter().map(|p| Weights::init(&ModelConfig::preset(p)?, 0)).collect::<Result<Vec<_>>>()?;
+        let single = Weights::init(&ModelConfig::preset(&arms_presets[1])?, 0)?;
+        let weights = [multi, &single];
         // Ordered so that the cases a ratio compares run close together in a round: the arm
         // modes innermost, then the runtime's variant.
         let (mut matchers, mut fulls) = (Vec::new(), Vec::new());
@@ -293,7 +299,7 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
                     // tract's kernels in the 1-iteration graph, for their Sinkhorn share).
                     let both = form == scaling && (iterations > 1 || runtime == RuntimeKind::Tract);
                     for (kernels, ort) in variants(runtime).into_iter().take(if both { 2 } else { 1 }) {
-                        for (weights, preset) in weights.iter().zip(&arms_presets) {
+                        for (weights, preset) in weights.into_iter().zip(&arms_presets) {
                             matchers.push(Case { weights, preset, form, iterations, runtime, kernels, ort });
                         }
                     }
@@ -301,7 +307,7 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
             }
             for (kernels, ort) in variants(runtime) {
                 let (form, iterations) = (scaling, options.iterations);
-                for (weights, preset) in weights.iter().zip(&arms_presets) {
+                for (weights, preset) in weights.into_iter().zip(&arms_presets) {
                     fulls.push(Case { weights, preset, form, iterations, runtime, kernels, ort });
                 }
             }
@@ -341,11 +347,14 @@ pub fn run(options: &BenchOptions, progress: &dyn Fn(&str)) -> Result<BenchRepor
         timed.sort_by_key(|r| (r.graph != GraphKind::Matcher, r.preset != *preset));
         rows.extend(timed);
     }
-    let alikes = options.alike.iter().map(|name| Ok((format!("alike-{name}"), alike_weights(name)?)));
-    let vggs = options.presets.iter().map(|p| Ok((p.clone(), Weights::init(&ModelConfig::preset(p)?, 0)?)));
-    let backbones = vggs.chain(alikes).collect::<Result<Vec<_>>>()?;
-    let cases: Vec<Case> = backbones
+    let alikes = options
+        .alike
         .iter()
+        .map(|name| Ok((format!("alike-{name}"), alike_weights(name)?)))
+        .collect::<Result<Vec<_>>>()?;
+    let cases: Vec<Case> = vggs
+        .iter()
+        .chain(&alikes)
         .flat_map(|(name, weights)| {
             let variants = options.runtimes.iter().flat_map(|&r| variants(r).map(move |v| (r, v)));
             variants.map(move |(runtime, (kernels, ort))| Case {
