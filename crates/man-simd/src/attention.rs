@@ -1,9 +1,9 @@
 //! softmax(q·kᵀ)·v for one attention head, by groups of six queries (twelve with AVX-512): a
 //! group's scores are computed, normalised and multiplied by v while they are in cache (six
 //! rows of 2048 keys are 48 KB), and the normalisation's division is applied to the group's
-//! output rows (width d) rather than to its scores (width N). Twelve queries at a time ran
-//! one core's heads of 512 to 2048 keys (depth 64) at 113–121 GFLOP/s against 103–106 for
-//! six, 2048 keys too, where their scores (96 KB) leave L1.
+//! output rows (width d) rather than to its scores (width N). Twelve queries at a time run
+//! heads of 512 to 2048 keys (depth 64) faster than six, 2048 keys too, where their scores
+//! (96 KB) leave L1.
 //!
 //! Its products are `gemm`'s tiles: k and v are packed once per head, and each group's
 //! queries are copied side by side.

@@ -4,9 +4,9 @@
 //! Winograd convolutions' products and the attention's two products use it.
 //!
 //! Why not faer's GEMM: with a channel-major image as b (a 1×1 convolution's pixels), faer
-//! packs the pixels on every call and ran at 15 (16 → 32 channels) to 66 GFLOP/s (128 → 129)
-//! on 2 threads; at the attention's depths (32, 64) its per-call packing and dispatch are a
-//! third of the time. Here b is packed by the caller, once for as many rows as it has.
+//! packs the pixels on every call, and at the attention's depths (32, 64) its per-call
+//! packing and dispatch weigh on every product. Here b is packed by the caller, once for as
+//! many rows as it has.
 
 /// Columns of a panel: two AVX2 vectors.
 pub(crate) const PANEL: usize = 16;
@@ -94,8 +94,7 @@ impl Panels {
             if b.strides[1] == 1 {
                 // Row by row, each row's columns to their panels: the rows are read in order.
                 // Panel by panel down the rows would read one line of every row in turn, as
-                // many streams as rows, more than the prefetchers follow (1×1 convolutions
-                // of 128 channels packed at 2.6 GB/s).
+                // many streams as rows, more than the prefetchers follow.
                 for r in 0..b.shape[0] {
                     let row = &b.data[r * b.strides[0]..][..columns];
                     for (p, lanes) in row.chunks(PANEL).enumerate() {
@@ -413,24 +412,23 @@ pub(crate) mod avx2 {
 
 /// The same product with AVX-512, where a panel is one vector: a tile is twelve rows by two
 /// panels (24 accumulators; six rows where fewer than twelve are left), two loads of b and
-/// twelve broadcasts of a per step of the sum. On one core of a Xeon, six rows by two panels
-/// ran at 112–144 GFLOP/s (four shapes of the backbones and the GNN) against AVX2's 90–102,
-/// and twelve rows at 138–164 once the accumulators were passed by value (`accumulate`).
+/// twelve broadcasts of a per step of the sum. Six rows by two panels already beat the AVX2
+/// tiles; twelve rows beat six as long as the accumulators are passed by value
+/// (`accumulate`).
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod avx512 {
     use super::{Bias, Panels, Strided, GROUP, PANEL};
     use std::arch::x86_64::*;
 
-    /// Panels of a tile. (Before `accumulate` took its accumulators by value, eight rows by two
-    /// panels and six by three ran level with six by two, 118–137 GFLOP/s on one core, and 24
-    /// accumulators at about 60: the compiler kept them in memory.)
+    /// Panels of a tile. (Its 24 accumulators stay in registers only because `accumulate`
+    /// takes them by value: through a reference, the compiler keeps them in memory.)
     pub(crate) const WIDE: usize = 2;
 
     pub(crate) type Tile<const R: usize, const W: usize> = [[__m512; W]; R];
 
     /// Depth of b that one pass over the rows reads: WIDE panels of it, 256 × 32 floats (32
-    /// KB), stay in L1 while every group of rows reads them; the GNN's 512 deep (64 KB) did
-    /// not, and ran at 94–107 GFLOP/s on one core in one pass, 127–137 in two.
+    /// KB), stay in L1 while every group of rows reads them; the GNN's 512 deep (64 KB) do
+    /// not, and run faster in two passes than in one.
     const DEPTH: usize = 256;
 
     #[target_feature(enable = "avx512f")]

@@ -2,12 +2,11 @@
 //! 2016): each 4×4 block of outputs from a 6×6 block of inputs with 36 products per input and
 //! output channel instead of 144. The products become 36 matrix products, one per position of
 //! the 6×6 transformed block, [c_out, c_in] · [c_in, tiles], which run on `multiply`. That is
-//! 4× fewer multiply-adds than the direct form (F(2×2, 3×3), this module's first form, saved
-//! 2.25×; on one core this form ran 1.2–1.35× faster than it at VGG's and ALIKE's shapes), at
-//! the price of the transforms (their work grows as c_in + c_out, the products' as c_in ·
-//! c_out: `conv` uses this form from c_in · c_out ≥ 10 (c_in + c_out)) and of rounding in a
-//! different order, with coefficients up to 8 and 1/24 (the tests still hold the result to the
-//! definition within 1e-5 of the terms' magnitudes, as they did F(2×2, 3×3)).
+//! 4× fewer multiply-adds than the direct form (F(2×2, 3×3) saves 2.25×, and runs slower than
+//! this form at VGG's and ALIKE's shapes), at the price of the transforms (their work grows as
+//! c_in + c_out, the products' as c_in · c_out: `conv` uses this form from c_in · c_out ≥ 10
+//! (c_in + c_out)) and of rounding in a different order, with coefficients up to 8 and 1/24
+//! (the tests hold the result to the definition within 1e-5 of the terms' magnitudes).
 //!
 //! With d a 6×6 input block and g a 3×3 filter, the output block is Aᵀ [(G g Gᵀ) ⊙ (Bᵀ d B)] A,
 //! the correlation that convolution layers compute, with the points 0, ±1, ±2 and ∞:
@@ -145,7 +144,7 @@ fn transform_input_column<V: Lanes>([d0, d1, d2, d3, d4, d5]: [V; SIDE]) -> [V; 
 
 /// Bᵀ d B for a block d of rows of six inputs, as [row][column] of the transformed block.
 /// (Loops, not `map` and `from_fn`: their closures were not inlined, and the intrinsics in
-/// them, outside the vector forms' target features, became calls: 3× slower.)
+/// them, outside the vector forms' target features, became calls.)
 #[inline(always)]
 fn transform_input_block<V: Lanes>(d: [[V; SIDE]; SIDE]) -> [[V; SIDE]; SIDE] {
     // d B along each row, then Bᵀ (d B) down the columns.
@@ -339,9 +338,8 @@ unsafe fn winograd_tiles_at(
 
 /// Channels ahead whose rows of the run `winograd_tiles` asks the CPU to bring into cache.
 /// A run reads a few hundred bytes of each of six rows of every channel, a megabyte apart at
-/// full resolution: streams too short for the prefetchers to follow. Asked for two channels
-/// ahead, F(2×2, 3×3)'s input transforms of a 64-channel 640×480 image took 53 ms against 66
-/// on one core (Xeon; four or eight ahead were no better).
+/// full resolution: streams too short for the prefetchers to follow. Two channels ahead speed
+/// the input transforms up; four or eight ahead are no better.
 const INPUT_PREFETCH: usize = 2;
 
 /// Columns of the input rows that a run of `tiles` reads, counted from the padding's first.
@@ -669,7 +667,7 @@ mod tests {
 
     /// Every level of transforms the CPU has.
     fn levels() -> impl Iterator<Item = Level> {
-        [Level::Portable, Level::Avx2, Level::Avx512].into_iter().filter(|&l| l <= crate::cpu_level())
+        [Level::Portable, Level::Avx2, Level::Avx512].into_iter().filter(|&l| l <= crate::dispatch::cpu_level())
     }
 
     /// Against the convolution's definition in f64, at odd and even sizes (runs of tiles on
