@@ -1,6 +1,6 @@
 //! The `alike` backbone on the real ALIKE-t and ALIKE-n weights: the eager model, the
 //! exported backbone graph in tract (and onnxruntime with `--features ort`) against an
-//! independent numpy implementation of SPEC §3a (tests/python/alike_reference.py, which runs
+//! independent numpy implementation of design §3a (tests/python/alike_reference.py, which runs
 //! the unfolded BatchNorms), and BN folding layer by layer.
 
 mod common;
@@ -12,13 +12,13 @@ use man::graph::{build_graph, encode, ExportOptions, GraphKind};
 use man::image::Image;
 use man::import::alike::{self, MatcherSource, BN_EPS};
 use man::import::pth::{read_pth, Values};
-use man::runtime::{BackboneGraph, DescriptorGraph, Model, RuntimeKind};
+use man::runtime::{BackboneGraph, DescriptorGraph, Model, RuntimeKind, RuntimeOptions};
 use man::{ModelConfig, Weights};
 
-fn import(variant: &str) -> Option<Weights> {
-    let pth = common::alike_file(&format!("alike-{variant}.pth"))?;
+fn import(variant: &str) -> Weights {
+    let pth = common::alike_file(&format!("alike-{variant}.pth"));
     let tiny = ModelConfig::preset("tiny").unwrap();
-    Some(alike::import(&pth, None, MatcherSource::Init { config: &tiny, seed: 0 }).unwrap().weights)
+    alike::import(&pth, None, MatcherSource::Init { config: &tiny, seed: 0 }).unwrap().weights
 }
 
 /// An RGB test image: three differently textured planes.
@@ -34,7 +34,7 @@ fn reference(variant: &str, image: &Image) -> (Vec<f32>, Vec<f32>) {
     let array = ndarray::Array4::from_shape_vec((1, 3, image.height, image.width), image.data.clone()).unwrap();
     ndarray_npy::write_npy(&input, &array).unwrap();
     let output = dir.path().join("out.npz");
-    let weights = common::alike_file(&format!("alike-{variant}.safetensors")).unwrap();
+    let weights = common::alike_file(&format!("alike-{variant}.safetensors"));
     let script = common::script("alike_reference.py");
     common::run_python(&[script.as_os_str(), weights.as_os_str(), input.as_os_str(), output.as_os_str()]);
     let mut npz = ndarray_npy::NpzReader::new(std::fs::File::open(&output).unwrap()).unwrap();
@@ -46,7 +46,7 @@ fn reference(variant: &str, image: &Image) -> (Vec<f32>, Vec<f32>) {
 #[test]
 fn alike_backbone_matches_an_independent_numpy_implementation() {
     for variant in ["t", "n"] {
-        let Some(weights) = import(variant) else { return };
+        let weights = import(variant);
         let eager = Man::from_weights(&weights).unwrap();
         let bytes = encode(&build_graph(&weights, &ExportOptions::new(GraphKind::Backbone)).unwrap());
         let mut runtimes = vec![RuntimeKind::Tract];
@@ -57,12 +57,26 @@ fn alike_backbone_matches_an_independent_numpy_implementation() {
         let describers: Vec<(RuntimeKind, DescriptorGraph)> = runtimes
             .iter()
             .map(|&r| {
-                (r, Model::from_bytes(&describe_bytes, "alike descriptors", r, 2).unwrap().into_descriptors().unwrap())
+                (
+                    r,
+                    Model::from_bytes(&describe_bytes, "alike descriptors", &RuntimeOptions::new(r, 2))
+                        .unwrap()
+                        .into_descriptors()
+                        .unwrap(),
+                )
             })
             .collect();
         let runtimes: Vec<(RuntimeKind, BackboneGraph)> = runtimes
             .into_iter()
-            .map(|r| (r, Model::from_bytes(&bytes, "alike backbone", r, 2).unwrap().into_backbone().unwrap()))
+            .map(|r| {
+                (
+                    r,
+                    Model::from_bytes(&bytes, "alike backbone", &RuntimeOptions::new(r, 2))
+                        .unwrap()
+                        .into_backbone()
+                        .unwrap(),
+                )
+            })
             .collect();
         // A multiple of 32, one that is not, and one smaller than 32.
         for (case, (w, h)) in [(96, 64), (70, 50), (24, 20)].into_iter().enumerate() {
@@ -156,9 +170,9 @@ fn alike_backbone_matches_an_independent_numpy_implementation() {
 /// Every folded conv against conv-then-BatchNorm in candle, on a random input.
 #[test]
 fn batch_norm_folding_is_exact() {
-    let Some(pth) = common::alike_file("alike-n.pth") else { return };
+    let pth = common::alike_file("alike-n.pth");
     let tensors = read_pth(&pth).unwrap();
-    let weights = import("n").unwrap();
+    let weights = import("n");
     let f32s = |name: &str| match &tensors[name].values {
         Values::F32(v) => v.clone(),
         Values::I64(_) => panic!("{name} is not f32"),
@@ -203,11 +217,11 @@ fn batch_norm_folding_is_exact() {
 /// iterations after the block start still go to one sweep, as in the matcher graph.
 #[test]
 fn the_full_graph_sweeps_its_sinkhorn() {
-    let Some(weights) = import("t") else { return };
+    let weights = import("t");
     let mut options = ExportOptions::new(GraphKind::Full);
     options.sinkhorn_iterations = Some(20);
     let bytes = encode(&build_graph(&weights, &options).unwrap());
-    let full = Model::from_bytes(&bytes, "alike full", RuntimeKind::Tract, 2).unwrap().into_full().unwrap();
+    let full = Model::from_bytes(&bytes, "alike full", &RuntimeOptions::tract(2)).unwrap().into_full().unwrap();
     let images = [rgb(70, 50, 1), rgb(64, 48, 2)];
     let kp = [common::keypoints(30, 70, 50, 3), common::keypoints(21, 64, 48, 4)];
     let times = full.profile_images([&images[0], &images[1]], [&kp[0], &kp[1]]).unwrap();

@@ -1,6 +1,6 @@
 //! PyTorch checkpoints read without executing anything, and ALIKE imported as the `alike`
 //! backbone: small checkpoints written torch-free by tests/python/pth_fixtures.py, hostile
-//! files, and the real ALIKE files of ../shared/data when they are there.
+//! files, and the real ALIKE checkpoints shipped in weights/alike.
 
 mod common;
 
@@ -77,7 +77,7 @@ fn a_checkpoint_that_is_not_alike_is_refused_naming_the_tensor() {
 #[test]
 fn real_alike_checkpoints_read_bit_exactly_and_import() {
     for variant in ["t", "n"] {
-        let Some(pth) = common::alike_file(&format!("alike-{variant}.pth")) else { return };
+        let pth = common::alike_file(&format!("alike-{variant}.pth"));
         let tensors = read_pth(&pth).unwrap();
         // The safetensors conversion beside it holds the same float tensors.
         let bytes = std::fs::read(pth.with_extension("safetensors")).unwrap();

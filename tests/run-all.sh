@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # The whole test suite. Installs what it needs when missing (a Python venv with onnx,
 # onnxruntime, numpy, Pillow, OpenCV, h5py and pycolmap from tests/requirements.txt), points the `ort` feature at the
-# onnxruntime library of that wheel, then runs every Rust test (and, on a CPU without AVX-512,
-# man-simd's tests again on an emulated one: tests/avx512-emulated.sh).
+# onnxruntime library of that wheel, then runs every Rust test. It changes nothing outside the
+# project's folders (.venv, target/). With MAN_AVX512_EMULATED=1, on an x86 CPU without AVX-512,
+# it also runs man-simd's tests on an emulated one (tests/avx512-emulated.sh, which installs
+# Bochs and a kernel with apt-get: hence opt-in; CI turns it on).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -19,8 +21,12 @@ export ORT_DYLIB_PATH
 rm -f target/fuzz-report.txt
 cargo test --workspace --all-targets --features ort
 if [ "$(uname -m)" = x86_64 ] && ! grep -qw avx512f /proc/cpuinfo; then
-  echo "this CPU has no AVX-512, so man-simd's AVX-512 forms are tested on an emulated one:"
-  bash tests/avx512-emulated.sh
+  if [ "${MAN_AVX512_EMULATED:-0}" = 1 ]; then
+    echo "this CPU has no AVX-512, so man-simd's AVX-512 forms are tested on an emulated one:"
+    bash tests/avx512-emulated.sh
+  else
+    echo "this CPU has no AVX-512: man-simd's AVX-512 forms were not run (MAN_AVX512_EMULATED=1 runs them on an emulated CPU)"
+  fi
 fi
 echo "fuzzing (tests/fuzz.rs):"
 cat target/fuzz-report.txt

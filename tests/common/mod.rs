@@ -54,9 +54,9 @@ pub fn ok(args: &[&str]) -> String {
 pub fn python() -> PathBuf {
     let from_env = std::env::var_os("MAN_PYTHON").map(PathBuf::from);
     let local = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
-    from_env
-        .or_else(|| local.exists().then_some(local))
-        .expect("no test Python: run the suite with `bash tests/run-all.sh`, which installs onnx and onnxruntime")
+    from_env.or_else(|| local.exists().then_some(local)).unwrap_or_else(|| {
+        panic!("this test needs the test venv's Python: run `bash tests/run-all.sh`, which installs it in .venv")
+    })
 }
 
 pub fn run_python(args: &[&std::ffi::OsStr]) -> String {
@@ -70,14 +70,9 @@ pub fn script(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/python").join(name)
 }
 
-/// A file of ../shared/data/weights/alike, or None with a note when the shared data is absent.
-pub fn alike_file(name: &str) -> Option<PathBuf> {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/weights/alike").join(name);
-    if !path.exists() {
-        eprintln!("skipping: {} is absent (the shared evaluation data is not on this machine)", path.display());
-        return None;
-    }
-    Some(path)
+/// A file of ALIKE's checkpoints shipped in `weights/alike/`.
+pub fn alike_file(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("weights/alike").join(name)
 }
 
 /// The largest elementwise |a − b| of two equally long slices, NaN where any is NaN.
