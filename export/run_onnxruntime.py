@@ -3,8 +3,10 @@ and prints the same JSON as `man match` (without resizing).
 
     python export/run_onnxruntime.py man-default-full.onnx IMAGE0 IMAGE1 KEYPOINTS0 KEYPOINTS1
 
-Needs numpy, onnxruntime and Pillow. Images become grayscale in [0, 1] as in `man`: 8-bit and
-16-bit gray images as they are, colour images with the Rec. 709 luma weights. Keypoint files:
+Needs numpy, onnxruntime and Pillow. Images enter in [0, 1] as in `man`, in the channels the
+graph's `image0` input declares: RGB for a model with an ALIKE γ (a gray image replicated to
+three channels), grayscale for a VGG γ (8-bit and 16-bit gray images as they are, colour
+images with the Rec. 709 luma weights). Keypoint files:
 JSON ([[x, y], ...] or {"keypoints": [...]}), CSV (x, y per row) or .npy (float [K, 2]), in
 pixels with (0, 0) the centre of the top-left pixel.
 """
@@ -17,13 +19,17 @@ import onnxruntime as ort
 from PIL import Image
 
 
-def load_gray(path):
+def load_image(path, channels):
+    """[channels, H, W] float32 in [0, 1]."""
     image = Image.open(path)
     if image.mode in ("L", "I;16", "I;16B", "I"):
         data = np.asarray(image).astype(np.float32)
-        return data / (65535.0 if data.max() > 255 else 255.0)
+        gray = data / (65535.0 if data.max() > 255 else 255.0)
+        return np.repeat(gray[None], channels, axis=0)
     rgb = np.asarray(image.convert("RGB")).astype(np.float32) / 255.0
-    return rgb @ np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
+    if channels == 3:
+        return np.ascontiguousarray(rgb.transpose(2, 0, 1))
+    return (rgb @ np.array([0.2126, 0.7152, 0.0722], dtype=np.float32))[None]
 
 
 def load_keypoints(path):
@@ -40,17 +46,18 @@ def load_keypoints(path):
 
 def main(model_path, image0, image1, keypoints0, keypoints1):
     start = time.perf_counter()
-    images = [load_gray(image0), load_gray(image1)]
+    session = ort.InferenceSession(model_path, providers=["CPUExecutionProvider"])
+    channels = next(i.shape[1] for i in session.get_inputs() if i.name == "image0")
+    images = [load_image(image0, channels), load_image(image1, channels)]
     kps = [load_keypoints(keypoints0), load_keypoints(keypoints1)]
     loaded = time.perf_counter()
     m, n = len(kps[0]), len(kps[1])
     if m == 0 or n == 0:  # the graph needs M, N >= 1 (ArgMax over an empty axis)
         matches0, scores0 = np.full(m, -1, dtype=np.int64), np.zeros(m, dtype=np.float32)
     else:
-        session = ort.InferenceSession(model_path, providers=["CPUExecutionProvider"])
         feeds = {
-            "image0": images[0][None, None],
-            "image1": images[1][None, None],
+            "image0": images[0][None],
+            "image1": images[1][None],
             "keypoints0": kps[0][None],
             "keypoints1": kps[1][None],
         }
@@ -61,8 +68,8 @@ def main(model_path, image0, image1, keypoints0, keypoints1):
     report = {
         "image0": image0,
         "image1": image1,
-        "size0": [images[0].shape[1], images[0].shape[0]],
-        "size1": [images[1].shape[1], images[1].shape[0]],
+        "size0": [images[0].shape[2], images[0].shape[1]],
+        "size1": [images[1].shape[2], images[1].shape[1]],
         "keypoints0": kps[0].tolist(),
         "keypoints1": kps[1].tolist(),
         "matches": [[i, j] for i, j in matched],

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The paper's ablation (SPEC §6: #1 single arm, #2 + OVE, #4 multi-arm + OVE + DEE, #5 multi-arm
+# The paper's ablation (design §6: #1 single arm, #2 + OVE, #4 multi-arm + OVE + DEE, #5 multi-arm
 # alone) and a GNN twice as deep as #4, all on ALIKE-n's frozen γ at one budget: the configs of
 # model/train/ablation-alike/ (same pool of 500 homographic + 500 scene pairs, seed, nearest-
 # neighbour start and 500-step schedule). Two runs at a time, one thread each; the first builds

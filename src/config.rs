@@ -1,4 +1,4 @@
-//! Model configuration: every architectural choice of SPEC §3 as a field, with presets and
+//! Model configuration: every architectural choice of design §3 as a field, with presets and
 //! validation. The config travels with the weights (safetensors metadata) and the graphs
 //! (ONNX `metadata_props`), so a file always explains itself.
 
@@ -12,8 +12,11 @@ use crate::error::{Error, Result};
 pub enum BackboneKind {
     /// SuperPoint-style VGG: conv1a/b … conv4a/b, max-pool after stages 1–3, convDa, convDb.
     Vgg,
-    /// ALIKE's ALNet (SPEC §3a): stride 1, RGB input, a keypoint score map beside the dense map.
+    /// ALIKE's ALNet (design §3a): stride 1, RGB input, a keypoint score map beside the dense map.
     Alike,
+    /// ALIKED (design §3b): ALNet's successor with deformable convolutions in block3 and
+    /// block4, a score head of its own and the SDDH descriptor head at the keypoints.
+    Aliked,
 }
 
 impl std::fmt::Display for BackboneKind {
@@ -21,6 +24,7 @@ impl std::fmt::Display for BackboneKind {
         f.write_str(match self {
             BackboneKind::Vgg => "vgg",
             BackboneKind::Alike => "alike",
+            BackboneKind::Aliked => "aliked",
         })
     }
 }
@@ -32,8 +36,22 @@ pub struct BackboneConfig {
     /// Channel widths of the four stages (vgg: conv1 … conv4; alike: c1 … c4 of block1 … block4).
     pub widths: [usize; 4],
     /// Width of the descriptor head's hidden layer: vgg's convDa; alike's convhead1, 0 for the
-    /// variants without it (t, s, n).
+    /// variants without it (t, s, n); 0 for aliked, whose heads have fixed widths.
     pub head_width: usize,
+    /// aliked's SDDH descriptor head (absent for the other kinds).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sddh: Option<SddhConfig>,
+}
+
+/// ALIKED's SDDH descriptor head: the K×K patch of the dense map around a keypoint predicts
+/// the offsets of M samples, whose features are aggregated into the descriptor.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SddhConfig {
+    /// K, the side of the patch.
+    pub kernel: usize,
+    /// M, the samples per keypoint.
+    pub samples: usize,
 }
 
 /// Type of one GNN layer: attention over the own keypoints or the other image's.
@@ -99,7 +117,12 @@ impl ModelConfig {
             "superglue-size-single" => Self::superglue_size().single_arm(),
             "tiny" => Self::tiny(),
             "tiny-single" => Self::tiny().single_arm(),
-            _ => return Err(Error::config("", format!("unknown preset `{name}` (known: {})", PRESETS.join(", ")))),
+            _ => {
+                return Err(Error::config(
+                    format!("preset `{name}`"),
+                    format!("unknown (known: {})", PRESETS.join(", ")),
+                ))
+            }
         };
         config.validate()?;
         Ok(config)
@@ -108,7 +131,12 @@ impl ModelConfig {
     /// The size of SuperGlue's outdoor model: D = 256, 4 heads, [self, cross] × 9.
     fn superglue_size() -> Self {
         Self {
-            backbone: BackboneConfig { kind: BackboneKind::Vgg, widths: [64, 64, 128, 128], head_width: 256 },
+            backbone: BackboneConfig {
+                kind: BackboneKind::Vgg,
+                widths: [64, 64, 128, 128],
+                head_width: 256,
+                sddh: None,
+            },
             descriptor_dim: 256,
             heads: 4,
             layers: alternating_layers(9),
@@ -125,7 +153,7 @@ impl ModelConfig {
     /// Small enough to train on a 2-core machine (about 0.4M parameters).
     fn tiny() -> Self {
         Self {
-            backbone: BackboneConfig { kind: BackboneKind::Vgg, widths: [16, 32, 64, 64], head_width: 128 },
+            backbone: BackboneConfig { kind: BackboneKind::Vgg, widths: [16, 32, 64, 64], head_width: 128, sddh: None },
             descriptor_dim: 64,
             heads: 4,
             layers: alternating_layers(2),
@@ -154,7 +182,7 @@ impl ModelConfig {
 
     pub fn from_json(text: &str) -> Result<Self> {
         let config: Self =
-            serde_json::from_str(text).map_err(|e| Error::config("", format!("invalid model config JSON: {e}")))?;
+            serde_json::from_str(text).map_err(|e| Error::config("model config", format!("invalid JSON: {e}")))?;
         config.validate()?;
         Ok(config)
     }
@@ -164,50 +192,77 @@ impl ModelConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
-        let fail = |msg: String| Err(Error::config("", msg));
+        let fail = |field: &str, msg: String| Err(Error::config(field, msg));
         let d = self.descriptor_dim;
         if d == 0 {
-            return fail("descriptor_dim must be positive".into());
+            return fail("descriptor_dim", "must be positive".into());
         }
         if self.heads == 0 || !d.is_multiple_of(self.heads) {
-            return fail(format!("heads = {} must be positive and divide descriptor_dim = {d}", self.heads));
+            return fail("heads", format!("{} must be positive and divide descriptor_dim = {d}", self.heads));
         }
         let b = &self.backbone;
         if b.widths.contains(&0) || (b.kind == BackboneKind::Vgg && b.head_width == 0) {
-            return fail(format!(
-                "backbone widths must be positive (backbone.widths {:?}, backbone.head_width {})",
-                b.widths, b.head_width
-            ));
+            return fail(
+                "backbone",
+                format!(
+                    "widths must be positive (backbone.widths {:?}, backbone.head_width {})",
+                    b.widths, b.head_width
+                ),
+            );
         }
-        if b.kind == BackboneKind::Alike && !d.is_multiple_of(4) {
-            return fail(format!(
-                "an alike backbone concatenates four D/4 maps: descriptor_dim = {d} must be a multiple of 4"
-            ));
+        if matches!(b.kind, BackboneKind::Alike | BackboneKind::Aliked) && !d.is_multiple_of(4) {
+            return fail(
+                "descriptor_dim",
+                format!(
+                    "an {} backbone concatenates four D/4 maps: descriptor_dim = {d} must be a multiple of 4",
+                    b.kind
+                ),
+            );
+        }
+        match (b.kind, b.sddh) {
+            (BackboneKind::Aliked, Some(sddh)) => {
+                if sddh.kernel == 0 || sddh.samples == 0 || b.head_width != 0 {
+                    return fail(
+                        "backbone.sddh",
+                        format!(
+                            "an aliked backbone needs backbone.sddh.kernel and .samples positive and \
+                         backbone.head_width = 0 (got {sddh:?}, head_width {})",
+                            b.head_width
+                        ),
+                    );
+                }
+            }
+            (BackboneKind::Aliked, None) => return fail("backbone.sddh", "an aliked backbone needs it".into()),
+            (kind, Some(_)) => return fail("backbone.sddh", format!("is for aliked backbones, not {kind}")),
+            (_, None) => {}
         }
         if self.kenc_widths.contains(&0) {
-            return fail(format!("kenc_widths must be positive: {:?}", self.kenc_widths));
+            return fail("kenc_widths", format!("must be positive: {:?}", self.kenc_widths));
         }
         if self.arm_widths.contains(&0) {
-            return fail(format!("arm_widths must be positive: {:?}", self.arm_widths));
+            return fail("arm_widths", format!("must be positive: {:?}", self.arm_widths));
         }
         if self.aux.depth && self.arms == ArmMode::Single {
-            return fail("aux.depth needs the alpha and beta arms: set arms = \"multi\"".into());
+            return fail("aux.depth", "needs the alpha and beta arms: set arms = \"multi\"".into());
         }
         if !self.match_arm && self.arms == ArmMode::Multi {
-            return fail("match_arm = false (identity) is only allowed for single-arm models".into());
+            return fail("match_arm", "false (identity) is only allowed for single-arm models".into());
         }
         if (self.aux.overlap || self.aux.depth) && d < 4 {
-            return fail(format!("auxiliary heads need descriptor_dim >= 4 (D/4 wide), got {d}"));
+            return fail("aux", format!("auxiliary heads need descriptor_dim >= 4 (D/4 wide), got {d}"));
         }
         if !(1..=crate::limits::MAX_SINKHORN_ITERATIONS).contains(&self.sinkhorn_iterations) {
-            return fail(format!(
-                "sinkhorn_iterations = {} must be in 1..={} (the graph unrolls every iteration)",
-                self.sinkhorn_iterations,
-                crate::limits::MAX_SINKHORN_ITERATIONS
-            ));
+            return fail(
+                "sinkhorn_iterations",
+                format!(
+                    "{} must be in 1..={} (the graph unrolls every iteration)",
+                    self.sinkhorn_iterations,
+                    crate::limits::MAX_SINKHORN_ITERATIONS
+                ),
+            );
         }
         if !(self.match_threshold.is_finite() && (0.0..1.0).contains(&self.match_threshold)) {
-            return fail(format!("match_threshold must be in [0, 1), got {}", self.match_threshold));
+            return fail("match_threshold", format!("must be in [0, 1), got {}", self.match_threshold));
         }
         Ok(())
     }
@@ -241,7 +296,7 @@ mod tests {
     fn invalid_configs_are_named() {
         let mut c = ModelConfig::preset("tiny").unwrap();
         c.heads = 5;
-        assert!(c.validate().unwrap_err().to_string().contains("heads = 5"));
+        assert!(c.validate().unwrap_err().to_string().contains("heads: 5 must be positive"));
         let mut c = ModelConfig::preset("tiny-single").unwrap();
         c.aux.depth = true;
         assert!(c.validate().unwrap_err().to_string().contains("aux.depth"));
@@ -252,5 +307,23 @@ mod tests {
         let err = ModelConfig::from_json(&json.to_string()).unwrap_err();
         assert!(err.to_string().contains("unknown field `colour`"), "{err}");
         assert!(ModelConfig::preset("huge").unwrap_err().to_string().contains("huge"));
+    }
+
+    #[test]
+    fn an_aliked_backbone_needs_its_sddh_head_and_only_it_has_one() {
+        let mut c = ModelConfig::preset("tiny").unwrap();
+        c.backbone.kind = BackboneKind::Aliked;
+        c.backbone.head_width = 0;
+        assert!(c.validate().unwrap_err().to_string().contains("needs backbone.sddh"));
+        c.backbone.sddh = Some(SddhConfig { kernel: 3, samples: 0 });
+        assert!(c.validate().unwrap_err().to_string().contains("positive"));
+        c.backbone.sddh = Some(SddhConfig { kernel: 3, samples: 16 });
+        c.validate().unwrap();
+        assert_eq!(ModelConfig::from_json(&c.to_json()).unwrap(), c);
+        c.backbone.kind = BackboneKind::Vgg;
+        c.backbone.head_width = 128;
+        assert!(c.validate().unwrap_err().to_string().contains("backbone.sddh is for aliked"));
+        // The other kinds' JSON has no `sddh`.
+        assert!(!ModelConfig::preset("tiny").unwrap().to_json().contains("sddh"));
     }
 }

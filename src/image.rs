@@ -29,7 +29,7 @@ impl Image {
     /// An image of 1 or 3 channel planes.
     pub fn with_channels(width: usize, height: usize, channels: usize, data: Vec<f32>) -> Result<Self> {
         if channels != 1 && channels != 3 {
-            return Err(Error::image("", format!("{channels} channels: an image has 1 (gray) or 3 (RGB)")));
+            return Err(Error::image(format!("{channels} channels"), "an image has 1 (gray) or 3 (RGB)"));
         }
         if data.len() != width * height * channels {
             return Err(Error::image(

@@ -1,11 +1,11 @@
 //! The structure of the model, derived once from a `ModelConfig`: every layer with its
-//! parameter name, widths and wiring (SPEC §3, §5), and the graphs' input and output names
-//! (SPEC §4). The weights table, the graph builder, the eager model and the FLOP counter all
+//! parameter name, widths and wiring (design §3, §5), and the graphs' input and output names
+//! (design §4). The weights table, the graph builder, the eager model and the FLOP counter all
 //! read this; the numerics are written twice (graph/, eager/), the structure only here.
 
-use crate::config::{ArmMode, BackboneKind, LayerKind, ModelConfig};
+use crate::config::{ArmMode, BackboneKind, LayerKind, ModelConfig, SddhConfig};
 
-/// Input and output names of the graphs (SPEC §4); `[image 0, image 1]` where there are two.
+/// Input and output names of the graphs (design §4); `[image 0, image 1]` where there are two.
 pub mod io {
     pub const IMAGE: &str = "image";
     pub const IMAGES: [&str; 2] = ["image0", "image1"];
@@ -16,7 +16,7 @@ pub mod io {
     pub const KEYPOINT_SET: &str = "keypoints";
     pub const DESCRIPTOR_SET: &str = "descriptors";
     pub const DENSE: &str = "dense";
-    /// The keypoint score map of backbones that have one (`alike`).
+    /// The keypoint score map of backbones that have one (`alike`, `aliked`).
     pub const SCORE: &str = "score";
     pub const MATCHES: [&str; 2] = ["matches0", "matches1"];
     pub const MATCHING_SCORES: [&str; 2] = ["matching_scores0", "matching_scores1"];
@@ -64,8 +64,10 @@ impl Mlp {
 pub enum BackboneLayout {
     /// SuperPoint-style: convolutions in sequence, 2×2 max-pools between stages.
     Vgg(Vec<VggLayer>),
-    /// ALIKE's ALNet (SPEC §3a).
+    /// ALIKE's ALNet (design §3a).
     Alike(Box<AlikeLayout>),
+    /// ALIKED (design §3b).
+    Aliked(Box<AlikedLayout>),
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -75,7 +77,7 @@ pub struct VggLayer {
     pub pool_after: bool,
 }
 
-/// SPEC §3a: block1, three residual blocks behind max-pools, four 1×1 aggregation convs
+/// design §3a: block1, three residual blocks behind max-pools, four 1×1 aggregation convs
 /// upsampled to full resolution and concatenated, then the head.
 #[derive(Clone, Debug, PartialEq)]
 pub struct AlikeLayout {
@@ -104,6 +106,84 @@ pub struct Aggregation {
     pub conv: Conv,
     /// Bilinear (align_corners) upsampling factor back to the padded full resolution.
     pub upsample: usize,
+}
+
+/// Widths of ALIKED's score head: 1×1 dim → 8, then 3×3 8 → 4 → 4 → 1.
+pub const ALIKED_SCORE_WIDTHS: [usize; 3] = [8, 4, 4];
+
+/// ALIKED's gate, SELU(x) = λ·x for x > 0 and λ·α·(eˣ − 1) otherwise (torch's constants).
+pub const SELU_SCALE: f32 = 1.050_701;
+pub const SELU_ALPHA: f32 = 1.673_263_2;
+
+/// design §3b: ALIKE's four-block structure with SELU for ReLU, average pools, deformable 3×3
+/// convolutions in block3 and block4, a score head of its own and the SDDH descriptor head.
+/// No conv here has `relu` set: SELU follows where the structure says (each field's doc).
+#[derive(Clone, Debug, PartialEq)]
+pub struct AlikedLayout {
+    /// [3×3 conv → SELU] × 2 (3 → c1 → c1), BN folded.
+    pub block1: [Conv; 2],
+    /// block2 (plain 3×3), block3 and block4 (deformable 3×3).
+    pub blocks: [AlikedBlock; 3],
+    /// `conv1` … `conv4` (1×1, no bias), each followed by SELU, in concatenation order.
+    pub aggregation: [Aggregation; 4],
+    /// `score_head.{0,2,4,6}`: 1×1 and three 3×3 (zero padding 1), no bias; SELU after each
+    /// but the last, which has a sigmoid. Runs on the padded map.
+    pub score_head: [Conv; 4],
+    pub descriptor_head: SddhLayout,
+    /// The image is padded by edge replication to multiples of this, half before (rounded
+    /// down) and the rest after, on each axis.
+    pub pad_multiple: usize,
+}
+
+/// A residual block of ALIKED: x → conv1 → SELU → conv2, plus `downsample` of x, then SELU.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AlikedBlock {
+    /// Average-pool (kernel = stride) applied to the block's input.
+    pub pool: usize,
+    pub conv1: AlikedConv,
+    pub conv2: AlikedConv,
+    /// 1×1 with bias.
+    pub downsample: Conv,
+}
+
+/// A 3×3 convolution of an ALIKED block, BN folded (so with bias): plain, or deformable.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AlikedConv {
+    /// The 3×3 weights (`regular_conv` in a deformable one).
+    pub conv: Conv,
+    /// A deformable one's `offset_conv` (3×3 with bias, 18 channels: dy, dx of each tap).
+    pub offset: Option<Conv>,
+}
+
+impl AlikedConv {
+    /// The convolutions in parameter order.
+    pub fn convs(&self) -> impl Iterator<Item = &Conv> {
+        self.offset.iter().chain([&self.conv])
+    }
+}
+
+/// SDDH, ALIKED's descriptor head at the keypoints (`desc_head.*`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SddhLayout {
+    /// K, the side of the patch of the dense map the offsets are predicted from.
+    pub kernel: usize,
+    /// M, the samples per keypoint.
+    pub samples: usize,
+    /// `offset_conv.0`: K×K (valid, on the patch) dim → 2M with bias, then SELU.
+    pub patch_conv: Conv,
+    /// `offset_conv.2`: 1×1 2M → 2M with bias: the M offsets, all x then all y.
+    pub offset_conv: Conv,
+    /// `sf_conv`: 1×1 dim → dim without bias on each sample, then SELU.
+    pub sample_conv: Conv,
+    /// `agg_weights` [M, dim, dim]: descriptor[d] = Σ_m Σ_c feature[c, m] · agg[m, c, d].
+    pub agg_weights: String,
+    pub dim: usize,
+}
+
+impl SddhLayout {
+    pub fn agg_shape(&self) -> [usize; 3] {
+        [self.samples, self.dim, self.dim]
+    }
 }
 
 impl BackboneLayout {
@@ -168,6 +248,10 @@ impl BackboneLayout {
                     pad_multiple: 32,
                 }))
             }
+            BackboneKind::Aliked => {
+                let sddh = b.sddh.expect("a validated aliked config has its SDDH head");
+                BackboneLayout::Aliked(Box::new(AlikedLayout::new(b.widths, d, sddh)))
+            }
         }
     }
 
@@ -197,14 +281,35 @@ impl BackboneLayout {
                 out.extend(a.head.iter().map(|c| (c, 1)));
                 out
             }
+            BackboneLayout::Aliked(a) => {
+                let mut out: Vec<(&Conv, usize)> = a.block1.iter().map(|c| (c, 1)).collect();
+                let mut scale = 1;
+                for block in &a.blocks {
+                    scale *= block.pool;
+                    out.extend(block.conv1.convs().chain(block.conv2.convs()).map(|c| (c, scale)));
+                    out.push((&block.downsample, scale));
+                }
+                out.extend(a.aggregation.iter().map(|agg| (&agg.conv, agg.upsample)));
+                out.extend(a.score_head.iter().map(|c| (c, 1)));
+                out
+            }
         }
     }
 
-    /// Image channels: grayscale for `vgg`, RGB for `alike`.
+    /// The descriptor head that runs at the keypoints rather than on the map (`aliked`'s
+    /// SDDH), whose parameters `convs` does not list.
+    pub fn descriptor_head(&self) -> Option<&SddhLayout> {
+        match self {
+            BackboneLayout::Aliked(a) => Some(&a.descriptor_head),
+            _ => None,
+        }
+    }
+
+    /// Image channels: grayscale for `vgg`, RGB for `alike` and `aliked`.
     pub fn input_channels(&self) -> usize {
         match self {
             BackboneLayout::Vgg(_) => 1,
-            BackboneLayout::Alike(_) => 3,
+            BackboneLayout::Alike(_) | BackboneLayout::Aliked(_) => 3,
         }
     }
 
@@ -212,13 +317,75 @@ impl BackboneLayout {
     pub fn stride(&self) -> usize {
         match self {
             BackboneLayout::Vgg(layers) => 1 << layers.iter().filter(|l| l.pool_after).count(),
-            BackboneLayout::Alike(_) => 1,
+            BackboneLayout::Alike(_) | BackboneLayout::Aliked(_) => 1,
         }
     }
 
     /// Whether the backbone also gives a keypoint score map (graph output `score`).
     pub fn has_score(&self) -> bool {
-        matches!(self, BackboneLayout::Alike(_))
+        matches!(self, BackboneLayout::Alike(_) | BackboneLayout::Aliked(_))
+    }
+
+    /// The size (w, h) the backbone's convolutions run at for a w×h image.
+    pub fn padded_size(&self, (w, h): (usize, usize)) -> (usize, usize) {
+        match self {
+            BackboneLayout::Vgg(_) => (w, h),
+            BackboneLayout::Alike(a) => (w.next_multiple_of(a.pad_multiple), h.next_multiple_of(a.pad_multiple)),
+            BackboneLayout::Aliked(a) => (w.next_multiple_of(a.pad_multiple), h.next_multiple_of(a.pad_multiple)),
+        }
+    }
+}
+
+impl AlikedLayout {
+    /// Widths c1..c4 of the blocks, descriptor width `dim`.
+    fn new(c: [usize; 4], dim: usize, sddh: SddhConfig) -> Self {
+        let conv = |name: &str, inp, out, kernel, bias| Conv {
+            name: format!("backbone.{name}"),
+            inp,
+            out,
+            kernel,
+            bias,
+            relu: false,
+        };
+        let plain = |name: &str, inp, out| AlikedConv { conv: conv(name, inp, out, 3, true), offset: None };
+        let deformable = |name: &str, inp, out| AlikedConv {
+            conv: conv(&format!("{name}.regular_conv"), inp, out, 3, true),
+            offset: Some(conv(&format!("{name}.offset_conv"), inp, 18, 3, true)),
+        };
+        let block = |k: usize, pool, conv_of: &dyn Fn(&str, usize, usize) -> AlikedConv| {
+            let (inp, out) = (c[k - 2], c[k - 1]);
+            AlikedBlock {
+                pool,
+                conv1: conv_of(&format!("block{k}.conv1"), inp, out),
+                conv2: conv_of(&format!("block{k}.conv2"), out, out),
+                downsample: conv(&format!("block{k}.downsample"), inp, out, 1, true),
+            }
+        };
+        let aggregation =
+            |k: usize, upsample| Aggregation { conv: conv(&format!("conv{k}"), c[k - 1], dim / 4, 1, false), upsample };
+        let [s0, s1, s2] = ALIKED_SCORE_WIDTHS;
+        let m2 = 2 * sddh.samples;
+        AlikedLayout {
+            block1: [conv("block1.conv1", 3, c[0], 3, true), conv("block1.conv2", c[0], c[0], 3, true)],
+            blocks: [block(2, 2, &plain), block(3, 4, &deformable), block(4, 4, &deformable)],
+            aggregation: [aggregation(1, 1), aggregation(2, 2), aggregation(3, 8), aggregation(4, 32)],
+            score_head: [
+                conv("score_head.0", dim, s0, 1, false),
+                conv("score_head.2", s0, s1, 3, false),
+                conv("score_head.4", s1, s2, 3, false),
+                conv("score_head.6", s2, 1, 3, false),
+            ],
+            descriptor_head: SddhLayout {
+                kernel: sddh.kernel,
+                samples: sddh.samples,
+                patch_conv: conv("desc_head.offset_conv.0", dim, m2, sddh.kernel, true),
+                offset_conv: conv("desc_head.offset_conv.2", m2, m2, 1, true),
+                sample_conv: conv("desc_head.sf_conv", dim, dim, 1, false),
+                agg_weights: "backbone.desc_head.agg_weights".into(),
+                dim,
+            },
+            pad_multiple: 32,
+        }
     }
 }
 
@@ -240,7 +407,7 @@ impl GnnLayer {
 }
 
 /// The per-keypoint features the arms give: `matched` = arm.match(f) (f itself where
-/// arm.match is the identity), and for multi-arm models `own` and `cross` (SPEC §3).
+/// arm.match is the identity), and for multi-arm models `own` and `cross` (design §3).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Feature {
     Matched,
@@ -315,7 +482,7 @@ pub struct AuxHead {
     pub outputs: [&'static str; 2],
 }
 
-/// The whole model's structure in SPEC order.
+/// The whole model's structure in the design's order.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Layout {
     pub backbone: BackboneLayout,
@@ -401,6 +568,35 @@ mod tests {
         assert_eq!(convs.len(), 10);
         let scale = |name: &str| convs.iter().find(|(c, _)| c.name == format!("backbone.{name}")).unwrap().1;
         assert_eq!((scale("conv1b"), scale("conv2a"), scale("conv4b"), scale("convDb")), (1, 2, 8, 8));
+    }
+
+    #[test]
+    fn aliked_lists_its_map_convs_at_their_scales_and_sddh_apart() {
+        let mut config = ModelConfig::preset("tiny").unwrap();
+        let sddh = Some(SddhConfig { kernel: 3, samples: 32 });
+        config.backbone = crate::config::BackboneConfig {
+            kind: BackboneKind::Aliked,
+            widths: [16, 32, 64, 128],
+            head_width: 0,
+            sddh,
+        };
+        config.descriptor_dim = 128;
+        let backbone = Layout::new(&config).backbone;
+        let convs = backbone.convs();
+        // block1 2, block2 2 + downsample, block3 and block4 2 × (offset + regular) + downsample,
+        // conv1..4, the score head's 4.
+        assert_eq!(convs.len(), 2 + 3 + 5 + 5 + 4 + 4);
+        let scale = |name: &str| convs.iter().find(|(c, _)| c.name == format!("backbone.{name}")).unwrap().1;
+        assert_eq!(scale("block2.conv2"), 2);
+        assert_eq!(scale("block3.conv2.offset_conv"), 8);
+        assert_eq!((scale("block4.conv1.regular_conv"), scale("conv4")), (32, 32));
+        assert_eq!(scale("score_head.6"), 1);
+        assert!(convs.iter().all(|(c, _)| !c.relu && !c.name.contains("desc_head")));
+        let head = backbone.descriptor_head().unwrap();
+        assert_eq!((head.patch_conv.inp, head.patch_conv.out, head.patch_conv.kernel), (128, 64, 3));
+        assert_eq!(head.agg_shape(), [32, 128, 128]);
+        assert_eq!((backbone.input_channels(), backbone.stride(), backbone.has_score()), (3, 1, true));
+        assert_eq!(backbone.padded_size((123, 97)), (128, 128));
     }
 
     #[test]

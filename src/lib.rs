@@ -1,5 +1,5 @@
 //! `man`: a compiler and runtime for MAN, the detector-oblivious Multi-Arm Network for
-//! keypoint matching. See SPEC.md for the model; the modules follow the data flow:
+//! keypoint matching. See docs/design.md for the model; the modules follow the data flow:
 //! config and weights → graph (ONNX) or eager model → runtime → matches → geometry.
 
 pub mod choice;

@@ -4,7 +4,7 @@
 //! every refusal says what was asked, what it would take, and which flag changes it.
 
 use crate::error::{Error, Result};
-use crate::layout::{BackboneLayout, Layout};
+use crate::layout::Layout;
 
 /// Largest Sinkhorn iteration count a config or export accepts (the graph is unrolled: each
 /// iteration adds nodes).
@@ -80,10 +80,7 @@ pub fn estimate_bytes(layout: &Layout, d: usize, heads: usize, images: &[(usize,
     let backbone = images
         .iter()
         .map(|&(w, h)| {
-            let (w, h) = match &layout.backbone {
-                BackboneLayout::Vgg(_) => (w, h),
-                BackboneLayout::Alike(a) => (w.next_multiple_of(a.pad_multiple), h.next_multiple_of(a.pad_multiple)),
-            };
+            let (w, h) = layout.backbone.padded_size((w, h));
             // The widest activation at each resolution, a few of them alive at once (a conv's
             // input, its lazily packed patches and its output), plus the dense map.
             let widest = layout

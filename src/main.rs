@@ -1,39 +1,32 @@
-//! The `man` command line: parses, calls the library, prints.
+//! The `man` command line: clap's definitions of the commands, and a dispatch of each to the
+//! library function that does its work.
 
-use std::ops::ControlFlow;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Parser, Subcommand};
+use serde::Serialize;
 
 use man::choice::Choice;
-use man::config::{ModelConfig, PRESETS};
-use man::eval::pairs::read_pairs;
-use man::eval::report::{summarize_homography, summarize_pose, table, Report};
-use man::eval::run::{evaluate_homography, evaluate_pose, PairMatcher};
+use man::config::PRESETS;
+use man::eval::run::{Benchmark, Evaluation};
 use man::eval::MatcherKind;
-use man::geometry::homography::Homography;
 use man::graph::builder::DEFAULT_OPSET;
 use man::graph::sinkhorn::SinkhornForm;
-use man::graph::{build_graph, encode, inspect, ExportOptions, GraphKind};
-use man::import::alike::{self, MatcherSource};
+use man::graph::{export_model_dir, inspect, ExportOptions, GraphKind};
+use man::import::alike::{self, AlikeImport};
 use man::limits::{Limits, MAX_THREADS};
-use man::output::{check_outputs, write_atomic};
-use man::pipeline::{load_model, load_pair_graphs, match_files, Given, KeypointSource, ModelSource};
-use man::runtime::{DescriptorGraph, RuntimeKind};
-use man::sfm::colmap::{write_database, CameraModel, DatabaseOptions};
-use man::sfm::features::{Extractor, KeypointFiles};
-use man::sfm::h5::H5File;
-use man::sfm::jobs::{self, RunOptions, RunSummary, Shard};
-use man::sfm::matching::{pair_key, FeatureMatcher};
-use man::train::holdout::{write_holdout, write_homographic, write_views};
-use man::train::homographic::PhotoPairParams;
-use man::train::scene::{Motion, SceneParams, TexturePool};
-use man::train::trainer::{Event, TrainConfig, Trainer};
+use man::pipeline::{Given, KeypointSource, LoadOptions, MatchJob, ModelSource, CORRECT_PX};
+use man::runtime::{RuntimeKind, RuntimeOptions};
+use man::sfm::collection::{self, CollectionOptions, DatabaseInputs, Extraction, FeatureSource, ImageNames, PairPlan};
+use man::sfm::colmap::{CameraModel, DatabaseOptions};
+use man::sfm::jobs::{RunSummary, Shard};
+use man::train::holdout::{generate, HoldOut};
+use man::train::progress::{train, TrainOptions};
+use man::train::scene::Motion;
 use man::vision::detect::Detector;
-use man::vision::viz::{render, save_png, Colouring};
-use man::weights::{check_new_model_dir, load_model_dir, save_model_dir, Weights};
+use man::weights::{init_model_dir, ConfigSource};
 
 #[derive(Parser)]
 #[command(name = "man", version, about = "MAN: detector-oblivious multi-arm keypoint matching")]
@@ -198,64 +191,8 @@ enum Command {
     },
     /// Inference speed side by side: matcher and full graphs, single vs multi arm, tract vs
     /// onnxruntime, log vs scaling Sinkhorn, against the machine's sgemm rate.
-    Bench {
-        /// Model presets to time (comma-separated).
-        #[arg(long, value_delimiter = ',', default_value = "superglue-size,tiny")]
-        presets: Vec<String>,
-        /// Keypoints per image for the matcher graphs (comma-separated).
-        #[arg(long, value_delimiter = ',', default_value = "512,1024,2048")]
-        keypoints: Vec<usize>,
-        /// Image sizes WxH for the full graph.
-        #[arg(long, value_delimiter = ',', default_value = "640x480,1600x1200", value_parser = man::bench::parse_image_size)]
-        images: Vec<(usize, usize)>,
-        /// Sinkhorn iterations of the timed graphs.
-        #[arg(long, default_value_t = 100)]
-        sinkhorn_iters: usize,
-        /// Timed runs per measurement (the median is reported).
-        #[arg(long, default_value_t = 3)]
-        repeats: usize,
-        /// Threads of the runtimes and of the sgemm reference (1 to 256).
-        #[arg(long, default_value_t = 2, value_parser = threads)]
-        threads: usize,
-        /// Runtimes to compare (comma-separated).
-        #[arg(long, value_parser = choice::<RuntimeKind>(), value_delimiter = ',', default_value = "tract,ort")]
-        runtimes: Vec<RuntimeKind>,
-        /// ALIKE variants whose backbones are timed beside the presets' (t, s, n, l; `none`
-        /// for none).
-        #[arg(long, value_delimiter = ',', default_value = "t,n")]
-        alike: Vec<String>,
-        /// Time only the backbone graphs (VGG of each preset, ALIKE variants).
-        #[arg(long)]
-        backbones_only: bool,
-        /// Print JSON instead of the table.
-        #[arg(long)]
-        json: bool,
-        /// Instead of timing, profile one tract run (after a first, untimed one) of each preset's multi-arm matcher graph
-        /// (per keypoint count), backbone graph and full graph (per image size, 1024
-        /// keypoints), and of each ALIKE variant's backbone and descriptors graph (1024
-        /// keypoints): node times by spec component, by operator, and the slowest nodes.
-        #[arg(long)]
-        profile: bool,
-        /// Instead, time the main job as `man match` runs it, stage by stage (decode, detect,
-        /// backbone x2, matcher, full graph, end to end, and the plan building a fresh process
-        /// pays), per runtime, on a generated pair of each `--images` size or on `--pair`.
-        #[arg(long)]
-        pipeline: bool,
-        /// With --pipeline: a real pair to time (comma-separated), at its own size.
-        #[arg(long, value_delimiter = ',', num_args = 1, requires = "pipeline")]
-        pair: Option<Vec<PathBuf>>,
-        /// With --pipeline: the model directory (default: the embedded model); with --profile:
-        /// profile this model's graphs instead of the presets'.
-        #[arg(long)]
-        model: Option<PathBuf>,
-        /// With --pipeline: keypoints per image.
-        #[arg(long, default_value_t = 1024, requires = "pipeline")]
-        pipeline_keypoints: usize,
-        /// With --pipeline: the keypoint detector.
-        #[arg(long, value_parser = choice::<Detector>(), default_value_t = Detector::Harris, requires = "pipeline")]
-        detector: Detector,
-    },
-    /// Train a model on generated scenes with the paper's objective (SPEC §6).
+    Bench(BenchArgs),
+    /// Train a model on generated scenes with the paper's objective (design §6).
     Train {
         /// Training config JSON (model config, data, optimiser); see model/train/.
         #[arg(long)]
@@ -349,10 +286,10 @@ struct Collection {
 }
 
 impl Collection {
-    fn names(&self) -> man::Result<Vec<String>> {
+    fn names(&self) -> ImageNames<'_> {
         match &self.image_list {
-            Some(list) => man::sfm::pairs::read_image_list(list),
-            None => man::sfm::pairs::list_images(&self.images),
+            Some(list) => ImageNames::List(list),
+            None => ImageNames::Below(&self.images),
         }
     }
 }
@@ -374,38 +311,19 @@ struct RunArgs {
 }
 
 impl RunArgs {
-    fn source(&self) -> ModelSource<'_> {
-        self.model.as_deref().map_or(ModelSource::Default, ModelSource::Dir)
-    }
-
-    /// γ's descriptors graph, single-threaded (one image per thread).
-    fn describer(&self) -> man::Result<DescriptorGraph> {
-        load_model(self.source(), GraphKind::Descriptors, self.pipeline.runtime, 1, None)?.into_descriptors()
-    }
-
-    /// The features of images under `images`, with this run's detector, resize and limits.
-    fn extractor<'a>(
-        &'a self,
-        describer: &'a DescriptorGraph,
-        images: &'a std::path::Path,
-        keypoint_files: Option<KeypointFiles>,
-        half: bool,
-    ) -> man::Result<Extractor<'a>> {
-        let pipeline = &self.pipeline;
-        Ok(Extractor {
-            describer,
-            images,
-            keypoints: pipeline.detector().resolve(&self.source(), pipeline.runtime, 1)?,
-            keypoint_files,
-            resize: pipeline.resize,
-            limits: pipeline.limits(),
-            half,
-        })
-    }
-
     /// One item per thread, each on a single-threaded runtime.
-    fn options(&self) -> RunOptions {
-        RunOptions { jobs: self.pipeline.threads, save_every: self.save_every }
+    fn options(&self) -> CollectionOptions<'_> {
+        let source = self.model.as_deref().map_or(ModelSource::Default, ModelSource::Dir);
+        let pipeline = &self.pipeline;
+        CollectionOptions {
+            model: pipeline.model(source),
+            detector: pipeline.detector,
+            max_keypoints: pipeline.max_keypoints,
+            resize: pipeline.resize,
+            jobs: pipeline.threads,
+            shard: self.shard,
+            save_every: self.save_every,
+        }
     }
 }
 
@@ -422,11 +340,11 @@ struct ImageList {
 }
 
 impl ImageList {
-    fn names(&self) -> man::Result<Vec<String>> {
+    fn names(&self) -> ImageNames<'_> {
         match (&self.image_list, &self.images) {
-            (Some(list), _) => man::sfm::pairs::read_image_list(list),
-            (None, Some(dir)) => man::sfm::pairs::list_images(dir),
-            (None, None) => Err(man::Error::Argument("give --image-list FILE or --images DIR".into())),
+            (Some(list), _) => ImageNames::List(list),
+            (None, Some(dir)) => ImageNames::Below(dir),
+            (None, None) => unreachable!("clap requires --image-list or --images"),
         }
     }
 }
@@ -487,6 +405,20 @@ struct EvalArgs {
     out: Option<PathBuf>,
 }
 
+impl EvalArgs {
+    fn evaluation(&self) -> Evaluation<'_> {
+        let source = self.model.as_deref().map_or(ModelSource::Default, ModelSource::Dir);
+        Evaluation {
+            matchers: &self.matcher,
+            model: self.pipeline.model(source),
+            keypoints: self.pipeline.detector(),
+            keypoints_from: self.keypoints_from.as_deref(),
+            resize: self.pipeline.resize,
+            match_files: &self.matches,
+        }
+    }
+}
+
 /// Detection, resizing and runtime, shared by `match` and the evaluations.
 #[derive(clap::Args)]
 struct PipelineArgs {
@@ -519,8 +451,10 @@ struct PipelineArgs {
 }
 
 impl PipelineArgs {
-    fn limits(&self) -> Limits {
-        Limits { max_megapixels: self.max_megapixels, max_memory_gb: self.max_memory_gb }
+    fn model<'a>(&self, source: ModelSource<'a>) -> LoadOptions<'a> {
+        let limits = Limits { max_megapixels: self.max_megapixels, max_memory_gb: self.max_memory_gb };
+        let runtime = RuntimeOptions::new(self.runtime, self.threads).with_limits(limits);
+        LoadOptions { match_threshold: self.match_threshold, ..LoadOptions::new(source, runtime) }
     }
 
     fn detector(&self) -> KeypointSource<'static> {
@@ -528,11 +462,80 @@ impl PipelineArgs {
     }
 }
 
+/// What `man bench` times, and how.
+#[derive(clap::Args)]
+struct BenchArgs {
+    /// Model presets to time (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "superglue-size,tiny")]
+    presets: Vec<String>,
+    /// Keypoints per image for the matcher graphs (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "512,1024,2048")]
+    keypoints: Vec<usize>,
+    /// Image sizes WxH for the full graph.
+    #[arg(long, value_delimiter = ',', default_value = "640x480,1600x1200", value_parser = man::bench::parse_image_size)]
+    images: Vec<(usize, usize)>,
+    /// Sinkhorn iterations of the timed graphs.
+    #[arg(long, default_value_t = 100)]
+    sinkhorn_iters: usize,
+    /// Timed runs per measurement (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+    /// Threads of the runtimes and of the sgemm reference (1 to 256).
+    #[arg(long, default_value_t = 2, value_parser = threads)]
+    threads: usize,
+    /// Runtimes to compare (comma-separated).
+    #[arg(long, value_parser = choice::<RuntimeKind>(), value_delimiter = ',', default_value = "tract,ort")]
+    runtimes: Vec<RuntimeKind>,
+    /// ALIKE variants whose backbones are timed beside the presets' (t, s, n, l; `none`
+    /// for none).
+    #[arg(long, value_delimiter = ',', default_value = "t,n")]
+    alike: Vec<String>,
+    /// Time only the backbone graphs (VGG of each preset, ALIKE variants).
+    #[arg(long)]
+    backbones_only: bool,
+    /// Print JSON instead of the table.
+    #[arg(long)]
+    json: bool,
+    /// Instead of timing, profile one tract run (after a first, untimed one) of each preset's multi-arm matcher graph
+    /// (per keypoint count), backbone graph and full graph (per image size, 1024
+    /// keypoints), and of each ALIKE variant's backbone and descriptors graph (1024
+    /// keypoints): node times by spec component, by operator, and the slowest nodes.
+    #[arg(long)]
+    profile: bool,
+    /// Instead, time the main job as `man match` runs it, stage by stage (decode, detect,
+    /// backbone x2, matcher, full graph, end to end, and the plan building a fresh process
+    /// pays), per runtime, on a generated pair of each `--images` size or on `--pair`.
+    #[arg(long)]
+    pipeline: bool,
+    /// With --pipeline: a real pair to time (comma-separated), at its own size.
+    #[arg(long, value_delimiter = ',', num_args = 1, requires = "pipeline")]
+    pair: Option<Vec<PathBuf>>,
+    /// With --pipeline: the model directory (default: the embedded model); with --profile:
+    /// profile this model's graphs instead of the presets'.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// With --pipeline: keypoints per image.
+    #[arg(long, default_value_t = 1024, requires = "pipeline")]
+    pipeline_keypoints: usize,
+    /// With --pipeline: the keypoint detector.
+    #[arg(long, value_parser = choice::<Detector>(), default_value_t = Detector::Harris, requires = "pipeline")]
+    detector: Detector,
+}
+
 /// The Sinkhorn form's name on the command line (its block size is its own flag).
 #[derive(Clone, Copy, clap::ValueEnum)]
 enum FormArg {
     Log,
     Scaling,
+}
+
+impl FormArg {
+    fn form(self, block: usize) -> SinkhornForm {
+        match self {
+            FormArg::Log => SinkhornForm::Log,
+            FormArg::Scaling => SinkhornForm::Scaling { block },
+        }
+    }
 }
 
 #[derive(clap::Args)]
@@ -594,6 +597,14 @@ fn choice<T: Choice>() -> impl TypedValueParser<Value = T> {
         .map(|name| *T::ALL.iter().find(|v| v.name() == name).expect("a listed value"))
 }
 
+/// A report as JSON, or as its table.
+fn print_report<T: Serialize>(report: &T, json: bool, table: impl Fn(&T) -> String) {
+    match json {
+        true => println!("{}", serde_json::to_string_pretty(report).expect("a report serialises")),
+        false => print!("{}", table(report)),
+    }
+}
+
 fn main() -> ExitCode {
     man::runtime::keep_freed_memory();
     match run(Cli::parse()) {
@@ -607,137 +618,37 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> man::Result<()> {
     match cli.command {
-        Command::Pairs(command) => {
-            let (images, out) = match &command {
-                PairsCommand::Exhaustive { images, out } | PairsCommand::Sequential { images, out, .. } => {
-                    (images, out)
-                }
-            };
-            let list: Vec<&std::path::Path> = images.image_list.iter().map(PathBuf::as_path).collect();
-            check_outputs(&list, &[("-o", out)])?;
-            let names = images.names()?;
-            let pairs = match &command {
-                PairsCommand::Exhaustive { .. } => man::sfm::pairs::exhaustive(&names),
-                PairsCommand::Sequential { window, loop_closure, .. } => {
-                    man::sfm::pairs::sequential(&names, *window, *loop_closure)?
-                }
-            };
-            man::sfm::pairs::write_pairs(out, &pairs)?;
-            println!("wrote {} pairs to {}", pairs.len(), out.display());
-        }
-        Command::Extract { collection, keypoints, half, run, out } => {
-            let mut inputs: Vec<&std::path::Path> = collection.image_list.iter().map(PathBuf::as_path).collect();
-            inputs.extend(run.model.as_deref());
-            check_outputs(&inputs, &[("-o", &out)])?;
-            let names = run.shard.select(&collection.names()?);
-            let describer = run.describer()?;
-            let extractor = run.extractor(&describer, &collection.images, keypoints.map(KeypointFiles), half)?;
-            let mut file = H5File::open(&out)?;
-            extractor.check_resumable(&file, &out)?;
-            let summary = jobs::run(
-                &names,
-                String::clone,
-                |n| extractor.extract(n),
-                &mut file,
-                Some(&out),
-                run.options(),
-                "images",
-            )?;
-            report_run(&summary, "images", &out);
-        }
-        Command::MatchPairs { pairs, features, images, run, out } => {
-            let mut inputs: Vec<&std::path::Path> = vec![&pairs];
-            inputs.extend(features.as_deref().into_iter().chain(run.model.as_deref()));
-            check_outputs(&inputs, &[("-o", &out)])?;
-            let list = run.shard.select(&man::sfm::pairs::read_pairs(&pairs)?);
-            let (source, pipeline) = (run.source(), &run.pipeline);
-            let matcher = load_model(source, GraphKind::Matcher, pipeline.runtime, 1, pipeline.match_threshold)?
-                .into_matcher()?;
-            let (stored, origin) = match (&features, &images) {
-                (Some(path), _) => (H5File::open(path)?, path.clone()),
-                (None, Some(dir)) => {
-                    let describer = run.describer()?;
-                    let extractor = run.extractor(&describer, dir, None, false)?;
-                    let names: Vec<String> = man::sfm::pairs::images_of(&list).into_iter().map(String::from).collect();
-                    let mut file = H5File::default();
-                    jobs::run(
-                        &names,
-                        String::clone,
-                        |n| extractor.extract(n),
-                        &mut file,
-                        None,
-                        run.options(),
-                        "images",
-                    )?;
-                    (file, dir.clone())
-                }
-                (None, None) => unreachable!("clap requires --features or --images"),
-            };
-            let pair_matcher = FeatureMatcher { matcher: &matcher, features: &stored, origin: &origin };
-            pair_matcher.check(&list)?;
-            let mut file = H5File::open(&out)?;
-            let key = |(a, b): &(String, String)| pair_key(a, b);
-            let work = |(a, b): &(String, String)| pair_matcher.match_pair(a, b);
-            let summary = jobs::run(&list, key, work, &mut file, Some(&out), run.options(), "pairs")?;
-            report_run(&summary, "pairs", &out);
-        }
-        Command::Merge { inputs, out } => {
-            let paths: Vec<&std::path::Path> = inputs.iter().map(PathBuf::as_path).collect();
-            check_outputs(&paths, &[("-o", &out)])?;
-            let merged = jobs::merge(&paths)?;
-            merged.save(&out)?;
-            println!("merged {} entries from {} files into {}", merged.entries.len(), paths.len(), out.display());
-        }
-        Command::Colmap { database, features, matches, pairs, camera_model, focal_factor, single_camera, verify } => {
-            check_outputs(&[&features, &matches, &pairs], &[("--database", &database)])?;
-            let list = man::sfm::pairs::read_pairs(&pairs)?;
-            let options = DatabaseOptions { camera_model, focal_factor, single_camera, verify };
-            let (f, m) = (H5File::open(&features)?, H5File::open(&matches)?);
-            let summary = write_database(&database, (&f, &features), (&m, &matches), &list, &options)?;
-            println!(
-                "wrote {}: {} images, {} matched pairs{}",
-                database.display(),
-                summary.images,
-                summary.pairs,
-                if verify { format!(", {} verified", summary.verified) } else { String::new() }
-            );
-        }
-        Command::Import(ImportCommand::Alike { pth, variant, preset, seed, matcher_from, license, force, out }) => {
-            check_new_model_dir(&out, force)?;
-            let preset_config = ModelConfig::preset(&preset)?;
-            let (matcher, described) = match &matcher_from {
-                Some(dir) => (MatcherSource::Model(dir), format!("copied from `{}`", dir.display())),
-                None => (
-                    MatcherSource::Init { config: &preset_config, seed },
-                    format!("`{preset}` initialised (seed {seed})"),
-                ),
-            };
-            let imported = alike::import(&pth, variant.as_deref(), matcher)?;
-            let license = license.unwrap_or_else(|| alike::license_beside(&pth));
-            alike::save(&imported, &out, &license, &alike::card(&imported, &pth, &described))?;
-            println!(
-                "wrote {} (ALIKE-{} backbone, matcher {described}, {} parameters)",
-                out.display(),
-                imported.variant.name,
-                imported.weights.parameter_count()
-            );
-        }
         Command::Init { preset, config, seed, force, out } => {
-            let (config, source) = match (preset, config) {
-                (Some(name), None) => (ModelConfig::preset(&name)?, format!("preset `{name}`")),
-                (None, Some(path)) => {
-                    let text = std::fs::read_to_string(&path).map_err(|e| man::Error::io(&path, e))?;
-                    let config = ModelConfig::from_json(&text)
-                        .map_err(|e| man::Error::config("", format!("{}: {e}", path.display())))?;
-                    (config, format!("config `{}`", path.display()))
-                }
+            let source = match (&preset, &config) {
+                (Some(name), None) => ConfigSource::Preset(name),
+                (None, Some(path)) => ConfigSource::File(path),
                 _ => return Err(man::Error::Argument("give --preset NAME or --config FILE".into())),
             };
-            check_new_model_dir(&out, force)?;
-            let weights = Weights::init(&config, seed)?;
-            let card = man::weights::random_init_card(&weights, &source, seed);
-            save_model_dir(&out, &weights, &card)?;
-            println!("wrote {} ({} parameters, {source}, seed {seed})", out.display(), weights.parameter_count());
+            let parameters = init_model_dir(&source, seed, force, &out)?;
+            println!("wrote {} ({parameters} parameters, {source}, seed {seed})", out.display());
+        }
+        Command::Pairs(command) => {
+            let (images, plan, out) = match &command {
+                PairsCommand::Exhaustive { images, out } => (images, PairPlan::Exhaustive, out),
+                PairsCommand::Sequential { images, window, loop_closure, out } => {
+                    (images, PairPlan::Sequential { window: *window, loop_closure: *loop_closure }, out)
+                }
+            };
+            let count = collection::write_pair_list(images.names(), plan, out)?;
+            println!("wrote {count} pairs to {}", out.display());
+        }
+        Command::Import(ImportCommand::Alike { pth, variant, preset, seed, matcher_from, license, force, out }) => {
+            let import = AlikeImport {
+                pth: &pth,
+                variant: variant.as_deref(),
+                preset: &preset,
+                seed,
+                matcher_from: matcher_from.as_deref(),
+                license: license.as_deref(),
+                force,
+            };
+            let imported = alike::import_model_dir(&import, &out)?;
+            println!("wrote {} ({imported})", out.display());
         }
         Command::Export {
             model,
@@ -751,334 +662,149 @@ fn run(cli: Cli) -> man::Result<()> {
             match_threshold,
             out,
         } => {
-            let model_files = [model.join(man::weights::WEIGHTS_FILE), model.join(man::weights::CONFIG_FILE)];
-            check_outputs(&[&model_files[0], &model_files[1]], &[("-o", &out)])?;
-            let mut weights = load_model_dir(&model)?;
-            if let Some(threshold) = match_threshold {
-                weights.set_match_threshold(threshold)?;
-            }
-            let sinkhorn_form = match sinkhorn_form {
-                FormArg::Log => SinkhornForm::Log,
-                FormArg::Scaling => SinkhornForm::Scaling { block: sinkhorn_block },
-            };
             let options = ExportOptions {
                 graph,
                 opset,
                 sinkhorn_iterations: sinkhorn_iters,
                 with_log_assignment,
                 with_aux,
-                sinkhorn_form,
+                sinkhorn_form: sinkhorn_form.form(sinkhorn_block),
             };
-            let bytes = encode(&build_graph(&weights, &options)?);
-            write_atomic(&out, &bytes)?;
-            println!("wrote {} ({graph} graph, opset {opset}, {} bytes)", out.display(), bytes.len());
+            let bytes = export_model_dir(&model, match_threshold, &options, &out)?;
+            println!("wrote {} ({graph} graph, opset {opset}, {bytes} bytes)", out.display());
         }
-        Command::Match(args) => match_images(args)?,
-        Command::Bench {
-            presets,
-            keypoints,
-            images,
-            sinkhorn_iters,
-            repeats,
-            threads,
-            runtimes,
-            alike,
-            backbones_only,
-            json,
-            profile,
-            pipeline,
-            pair,
-            model,
-            pipeline_keypoints,
-            detector,
-        } => {
-            let progress = |case: &str| eprintln!("bench: {case}");
-            if model.is_some() && !pipeline && !profile {
-                return Err(man::Error::Argument("--model goes with --pipeline or --profile".into()));
-            }
-            if pipeline {
-                let pair = match pair.as_deref() {
-                    None => None,
-                    Some([a, b]) => Some([a.clone(), b.clone()]),
-                    Some(_) => return Err(man::Error::Argument("--pair takes two images, A,B".into())),
-                };
-                let options = man::bench::pipeline::PipelineOptions {
-                    model,
-                    images,
-                    pair,
-                    keypoints: pipeline_keypoints,
-                    detector,
-                    repeats,
-                    threads,
-                    runtimes,
-                    memory: None,
-                };
-                let report = man::bench::pipeline::run(&options, &progress)?;
-                if json {
-                    println!("{}", serde_json::to_string_pretty(&report).expect("serialisable"));
-                } else {
-                    print!("{}", man::bench::pipeline::table(&report));
-                }
-                return Ok(());
-            }
-            let options = man::bench::BenchOptions {
-                presets,
-                keypoints,
-                images,
-                iterations: sinkhorn_iters,
-                repeats,
-                threads,
-                runtimes,
-                alike: alike.into_iter().filter(|v| v != "none").collect(),
-                backbones_only,
-                model,
-                memory: None,
+        Command::Extract { collection, keypoints, half, run, out } => {
+            let extraction = Extraction {
+                images: &collection.images,
+                names: collection.names(),
+                keypoint_files: keypoints.as_deref(),
+                half,
             };
-            if profile {
-                let profiles = man::bench::profile(&options, &progress)?;
-                if json {
-                    println!("{}", serde_json::to_string_pretty(&profiles).expect("serialisable"));
-                } else {
-                    print!("{}", man::bench::profile_table(&profiles));
-                }
-                return Ok(());
-            }
-            let report = man::bench::run(&options, &progress)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&report).expect("serialisable"));
-            } else {
-                print!("{}", man::bench::table(&report));
-            }
+            report_run(&collection::extract(&extraction, &run.options(), &out)?, "images", &out);
         }
-        Command::Eval { pairs, images, max_pairs, common } => {
-            let file = pairs;
-            let mut pairs = read_pairs(&file)?;
-            pairs.truncate(max_pairs.unwrap_or(usize::MAX));
-            if pairs.is_empty() {
-                return Err(man::Error::data(file.display(), "no pairs to evaluate (an empty file, or --max-pairs 0)"));
-            }
-            evaluate(&common, false, |report, matcher| {
-                let results = evaluate_pose(matcher, &pairs, &images)?;
-                report.add(summarize_pose(&matcher.name, &results), &results);
-                Ok(())
-            })?;
-        }
-        Command::EvalHomography { dirs, common } => {
-            evaluate(&common, true, |report, matcher| {
-                let results = evaluate_homography(matcher, &dirs)?;
-                report.add(summarize_homography(&matcher.name, &results), &results);
-                Ok(())
-            })?;
-        }
-        Command::Train { config, steps, out, resume, minutes } => {
-            train(&config, steps as usize, &out, resume, minutes)?
-        }
-        Command::Generate { config, pairs, views, homographic, wide, seed, out } => {
-            let path = config;
-            let config = TrainConfig::load(&path)?;
-            let params = SceneParams { width: config.image_width, height: config.image_height };
-            // A frozen-γ config trains on photographs, not scenes: its scenes are textured
-            // with its validation photographs, which training never sees.
-            let validation_photos = config.frozen.as_ref().map(man::train::frozen::validation_photos).transpose()?;
-            if homographic {
-                let photos = validation_photos.ok_or_else(|| {
-                    man::Error::config(path.display(), "--homographic draws from a frozen-γ config's photographs")
-                })?;
-                let params = PhotoPairParams::new(config.image_width, config.image_height);
-                write_homographic(&out, &photos, &params, seed, pairs)?;
-                println!("wrote {pairs} homographic pairs to {} (NNNN/img1, img2, H1to2p)", out.display());
-                return Ok(());
-            }
-            let textures = match validation_photos {
-                Some(photos) => {
-                    TexturePool::new(photos.iter().map(|p| p.gray().into_owned()).collect(), 0, config.seed)
-                }
-                None => config.texture_pool()?,
+        Command::MatchPairs { pairs, features, images, run, out } => {
+            let features = match (&features, &images) {
+                (Some(file), _) => FeatureSource::File(file),
+                (None, Some(dir)) => FeatureSource::Images(dir),
+                (None, None) => unreachable!("clap requires --features or --images"),
             };
-            match views {
-                Some(views) => {
-                    write_views(&out, &params, &textures, seed, views)?;
-                    println!("wrote {views} views of one scene to {} (images/, cameras.json)", out.display());
-                }
-                None => {
-                    let motion = if wide { Motion::Wide } else { Motion::Small };
-                    write_holdout(&out, &params, &textures, seed, pairs, motion)?;
-                    println!("wrote {pairs} pairs to {} (pairs.txt, images/)", out.display());
-                }
-            }
+            report_run(&collection::match_pairs(&pairs, features, &run.options(), &out)?, "pairs", &out);
+        }
+        Command::Merge { inputs, out } => {
+            let paths: Vec<&std::path::Path> = inputs.iter().map(PathBuf::as_path).collect();
+            let entries = collection::merge(&paths, &out)?;
+            println!("merged {entries} entries from {} files into {}", paths.len(), out.display());
+        }
+        Command::Colmap { database, features, matches, pairs, camera_model, focal_factor, single_camera, verify } => {
+            let inputs = DatabaseInputs { features: &features, matches: &matches, pairs: &pairs };
+            let options = DatabaseOptions { camera_model, focal_factor, single_camera, verify };
+            let summary = collection::colmap_database(&inputs, &options, &database)?;
+            let verified = if verify { format!(", {} verified", summary.verified) } else { String::new() };
+            println!(
+                "wrote {}: {} images, {} matched pairs{verified}",
+                database.display(),
+                summary.images,
+                summary.pairs
+            );
         }
         Command::Inspect { file } => {
             let bytes = std::fs::read(&file).map_err(|e| man::Error::io(&file, e))?;
             print!("{}", inspect::summarize(&bytes, &file.display().to_string())?);
         }
-    }
-    Ok(())
-}
-
-/// Pixels within which a match counts as correct under a ground-truth homography.
-const CORRECT_PX: f64 = 3.0;
-
-fn match_images(args: MatchArgs) -> man::Result<()> {
-    let source = match (&args.model, &args.onnx) {
-        (Some(dir), _) => ModelSource::Dir(dir),
-        (None, Some(file)) => ModelSource::Onnx(file),
-        (None, None) => ModelSource::Default,
-    };
-    // Every output is checked before the work: none may destroy an input or another output.
-    let model_files: Vec<PathBuf> = match (&args.model, &args.onnx) {
-        (Some(dir), _) => vec![dir.join(man::weights::WEIGHTS_FILE), dir.join(man::weights::CONFIG_FILE)],
-        (None, Some(file)) => vec![file.clone()],
-        (None, None) => Vec::new(),
-    };
-    let inputs: Vec<&std::path::Path> = [Some(&args.image0), Some(&args.image1)]
-        .into_iter()
-        .chain([&args.keypoints0, &args.keypoints1, &args.homography].map(Option::as_ref))
-        .flatten()
-        .chain(&model_files)
-        .map(PathBuf::as_path)
-        .collect();
-    let outputs: Vec<(&str, &std::path::Path)> =
-        [("-o", &args.out), ("--viz", &args.viz)].into_iter().filter_map(|(w, p)| Some((w, p.as_deref()?))).collect();
-    check_outputs(&inputs, &outputs)?;
-    if let Some(out) = &args.out {
-        man::pipeline::MatchReport::is_npz(out)?;
-    }
-    if let Some(viz) = &args.viz {
-        man::vision::viz::check_png_path(viz)?;
-    }
-    let p = &args.pipeline;
-    let mut model = load_pair_graphs(source, p.runtime, p.threads, p.match_threshold)?;
-    model.set_limits(p.limits());
-    let keypoints = match (&args.keypoints0, &args.keypoints1) {
-        (Some(k0), Some(k1)) => KeypointSource::Given([Given::File(k0), Given::File(k1)]),
-        _ => args.pipeline.detector().resolve(&source, p.runtime, p.threads)?,
-    };
-    let (report, images) = match_files(&model, [&args.image0, &args.image1], &keypoints, args.pipeline.resize)?;
-    let pairs: Vec<([f32; 2], [f32; 2])> =
-        report.matches.iter().map(|&[i, j]| (report.keypoints0[i], report.keypoints1[j])).collect();
-    let correct = match &args.homography {
-        Some(path) => Some(Homography::read(path)?.correct(&pairs, CORRECT_PX)),
-        None => None,
-    };
-    if let Some(out) = &args.out {
-        report.write(out)?;
-    }
-    if let Some(path) = &args.viz {
-        let matches: Vec<(usize, usize)> = report.matches.iter().map(|&[i, j]| (i, j)).collect();
-        let colouring = match &correct {
-            Some(c) => Colouring::Correctness(c),
-            None => Colouring::Confidence(&report.scores),
-        };
-        let kp = [report.keypoints0.as_slice(), report.keypoints1.as_slice()];
-        save_png(&render([&images[0], &images[1]], kp, &matches, colouring), path)?;
-    }
-    let t = &report.timings;
-    print!(
-        "{} keypoints / {} keypoints, {} matches",
-        report.keypoints0.len(),
-        report.keypoints1.len(),
-        report.matches.len()
-    );
-    if let Some(c) = &correct {
-        let good = c.iter().filter(|&&ok| ok).count();
-        print!(", {good} correct within {CORRECT_PX} px");
-    }
-    println!(
-        " ({}: load {:.0} ms, keypoints {:.0} ms, match {:.0} ms)",
-        args.pipeline.runtime, t.load_ms, t.keypoints_ms, t.match_ms
-    );
-    Ok(())
-}
-
-/// Steps between progress lines when no terminal shows the bar.
-const LOG_EVERY: usize = 25;
-
-fn train(
-    config: &std::path::Path,
-    steps: usize,
-    out: &std::path::Path,
-    resume: bool,
-    minutes: Option<f64>,
-) -> man::Result<()> {
-    let mut trainer = Trainer::open(TrainConfig::load(config)?, out, resume)?;
-    let started = std::time::Instant::now();
-    let bar = indicatif::ProgressBar::new(steps as u64).with_position(trainer.history.step as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {elapsed_precise} eta {eta} {msg}")
-            .expect("a valid template"),
-    );
-    trainer.run(steps, out, |event| match event {
-        Event::Step(r) => {
-            let aux = |name: &str, v: Option<f64>| v.map_or(String::new(), |v| format!(" {name} {v:.3}"));
-            let message = format!(
-                "loss {:.3} match {:.3}{}{}{} lr {:.1e} {:.2} pairs/s",
-                r.loss,
-                r.matching,
-                aux("ove", r.overlap),
-                aux("dee", r.depth),
-                aux("desc", r.descriptor),
-                r.learning_rate,
-                r.pairs_per_second
+        Command::Match(args) => {
+            let source = match (&args.model, &args.onnx) {
+                (Some(dir), _) => ModelSource::Dir(dir),
+                (None, Some(file)) => ModelSource::Onnx(file),
+                (None, None) => ModelSource::Default,
+            };
+            let keypoints = match (&args.keypoints0, &args.keypoints1) {
+                (Some(k0), Some(k1)) => KeypointSource::Given([Given::File(k0), Given::File(k1)]),
+                _ => args.pipeline.detector(),
+            };
+            let job = MatchJob {
+                images: [&args.image0, &args.image1],
+                keypoints,
+                resize: args.pipeline.resize,
+                homography: args.homography.as_deref(),
+                out: args.out.as_deref(),
+                viz: args.viz.as_deref(),
+            };
+            let outcome = job.run(&args.pipeline.model(source))?;
+            let (report, t) = (&outcome.report, &outcome.report.timings);
+            let (k0, k1, m) = (report.keypoints0.len(), report.keypoints1.len(), report.matches.len());
+            let correct = outcome.correct.map_or(String::new(), |c| format!(", {c} correct within {CORRECT_PX} px"));
+            println!(
+                "{k0} keypoints / {k1} keypoints, {m} matches{correct} ({}: load {:.0} ms, keypoints {:.0} ms, match {:.0} ms)",
+                args.pipeline.runtime, t.load_ms, t.keypoints_ms, t.match_ms
             );
-            // Without a terminal (a background run into a log) the bar is hidden: print lines.
-            if bar.is_hidden() && r.step % LOG_EVERY == 0 {
-                eprintln!("step {}/{}: {message}", r.step, r.total_steps);
-            }
-            bar.set_message(message);
-            bar.set_position(r.step as u64);
-            match minutes {
-                Some(limit) if started.elapsed().as_secs_f64() > 60.0 * limit => ControlFlow::Break(()),
-                _ => ControlFlow::Continue(()),
-            }
         }
-        Event::Validation(v) => {
-            bar.suspend(|| {
-                eprintln!(
-                    "step {}: validation loss {:.3} (L_match {:.3}), precision {:.3}, recall {:.3}",
-                    v.step, v.loss, v.matching, v.precision, v.recall
-                )
-            });
-            ControlFlow::Continue(())
+        Command::Eval { pairs, images, max_pairs, common } => {
+            let benchmark = Benchmark::pose(&pairs, &images, max_pairs)?;
+            common.evaluation().run_and_print(&benchmark, common.out.as_deref())?;
         }
-        Event::Checkpoint(path) => {
-            let step = bar.position(); // not inside `suspend`, which holds the bar's lock
-            bar.suspend(|| eprintln!("step {step}: checkpoint {}", path.display()));
-            ControlFlow::Continue(())
+        Command::EvalHomography { dirs, common } => {
+            let benchmark = Benchmark::Homography { sequences: &dirs };
+            common.evaluation().run_and_print(&benchmark, common.out.as_deref())?;
         }
-    })?;
-    bar.finish();
-    trainer.save_model(out)?;
-    println!("wrote {} (step {}, {:.0} s)", out.display(), trainer.history.step, trainer.history.elapsed_seconds);
+        Command::Bench(args) => bench(args)?,
+        Command::Train { config, steps, out, resume, minutes } => {
+            let trained = train(&config, &out, &TrainOptions { steps: steps as usize, resume, minutes })?;
+            println!("wrote {} (step {}, {:.0} s)", out.display(), trained.step, trained.elapsed_seconds);
+        }
+        Command::Generate { config, pairs, views, homographic, wide, seed, out } => {
+            let what = match (views, homographic) {
+                (Some(views), _) => HoldOut::Views(views),
+                (None, true) => HoldOut::Homographic(pairs),
+                (None, false) => HoldOut::ScenePairs(pairs, if wide { Motion::Wide } else { Motion::Small }),
+            };
+            println!("wrote {} to {}", generate(&config, what, seed, &out)?, out.display());
+        }
+    }
     Ok(())
 }
 
-/// Runs `run` once per matcher, prints the table and writes the JSON report.
-fn evaluate(
-    args: &EvalArgs,
-    homography: bool,
-    run: impl Fn(&mut Report, &PairMatcher) -> man::Result<()>,
-) -> man::Result<()> {
-    let mut report = Report::default();
-    for &kind in &args.matcher {
-        let source = match &args.model {
-            Some(dir) => ModelSource::Dir(dir),
-            None => ModelSource::Default,
+fn bench(args: BenchArgs) -> man::Result<()> {
+    let progress = |case: &str| eprintln!("bench: {case}");
+    if args.model.is_some() && !args.pipeline && !args.profile {
+        return Err(man::Error::Argument("--model goes with --pipeline or --profile".into()));
+    }
+    if args.pipeline {
+        let pair = match args.pair.as_deref() {
+            None => None,
+            Some([a, b]) => Some([a.clone(), b.clone()]),
+            Some(_) => return Err(man::Error::Argument("--pair takes two images, A,B".into())),
         };
-        let p = &args.pipeline;
-        let mut matcher =
-            PairMatcher::new(kind, source, p.runtime, p.threads, p.detector(), p.resize, p.match_threshold)?
-                .with_limits(p.limits());
-        if let Some(dir) = &args.keypoints_from {
-            matcher = matcher.with_keypoints_from(dir)?;
-        }
-        run(&mut report, &matcher)?;
+        let options = man::bench::pipeline::PipelineOptions {
+            model: args.model,
+            images: args.images,
+            pair,
+            keypoints: args.pipeline_keypoints,
+            detector: args.detector,
+            repeats: args.repeats,
+            threads: args.threads,
+            runtimes: args.runtimes,
+            memory: None,
+        };
+        let report = man::bench::pipeline::run(&options, &progress)?;
+        print_report(&report, args.json, man::bench::pipeline::table);
+        return Ok(());
     }
-    for dir in &args.matches {
-        run(&mut report, &PairMatcher::from_files(dir)?)?;
-    }
-    print!("{}", table(&report.summaries, homography));
-    if let Some(path) = &args.out {
-        report.write(path)?;
+    let options = man::bench::BenchOptions {
+        presets: args.presets,
+        keypoints: args.keypoints,
+        images: args.images,
+        iterations: args.sinkhorn_iters,
+        repeats: args.repeats,
+        threads: args.threads,
+        runtimes: args.runtimes,
+        alike: args.alike.into_iter().filter(|v| v != "none").collect(),
+        backbones_only: args.backbones_only,
+        model: args.model,
+        memory: None,
+    };
+    match args.profile {
+        true => print_report(&man::bench::profile(&options, &progress)?, args.json, |p| man::bench::profile_table(p)),
+        false => print_report(&man::bench::run(&options, &progress)?, args.json, man::bench::table),
     }
     Ok(())
 }

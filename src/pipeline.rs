@@ -8,15 +8,17 @@ use serde::Serialize;
 
 use crate::choice::Choice;
 use crate::error::{Error, Result};
+use crate::geometry::homography::Homography;
 use crate::graph::{build_graph, encode, ExportOptions, GraphKind};
 use crate::image::Image;
 use crate::limits::Limits;
-use crate::output::write_atomic;
-use crate::runtime::{BackboneGraph, Model, OrtOptimisation, PairGraphs, RuntimeKind};
+use crate::output::{check_outputs, write_atomic};
+use crate::runtime::{BackboneGraph, Model, PairGraphs, RuntimeKind, RuntimeOptions};
 use crate::vision::detect::{detect, score_map_keypoints, Detector};
 use crate::vision::keypoints::{check_inside, read_keypoints};
 use crate::vision::load::{load_image, resize_longest, resized_size, Resized};
-use crate::weights::{load_model_dir, Weights};
+use crate::vision::viz::{check_png_path, render, save_png, Colouring};
+use crate::weights::{load_model_dir, Weights, CONFIG_FILE, WEIGHTS_FILE};
 
 /// The model shipped in the binary: `model/man-default/`.
 pub const DEFAULT_WEIGHTS: &[u8] = include_bytes!("../model/man-default/weights.safetensors");
@@ -32,94 +34,95 @@ pub enum ModelSource<'a> {
     Onnx(&'a Path),
 }
 
-/// Loads one graph of a model source into a runtime (`man match` uses the descriptors and
-/// matcher graphs, or an exported full graph; the nearest-neighbour baselines the
-/// descriptors), with the model's match threshold or `threshold`.
-pub fn load_model(
-    source: ModelSource,
-    graph: GraphKind,
-    runtime: RuntimeKind,
-    threads: usize,
-    threshold: Option<f32>,
-) -> Result<Model> {
-    load_model_at(source, graph, runtime, threads, threshold, OrtOptimisation::All)
+/// What a run loads: where the model comes from, how its graphs run, and the match threshold
+/// (the model's when `None`).
+#[derive(Clone, Copy, Debug)]
+pub struct LoadOptions<'a> {
+    pub source: ModelSource<'a>,
+    pub runtime: RuntimeOptions,
+    pub match_threshold: Option<f32>,
 }
 
-/// As `load_model`, with onnxruntime at optimisation level `level` (for `man bench`).
-pub fn load_model_at(
-    source: ModelSource,
-    graph: GraphKind,
-    runtime: RuntimeKind,
-    threads: usize,
-    threshold: Option<f32>,
-    level: OrtOptimisation,
-) -> Result<Model> {
-    let mut weights = match source {
-        ModelSource::Onnx(path) if threshold.is_some() => {
-            return Err(Error::graph(
-                path.display(),
-                "an exported graph has its match threshold built in; re-export it with \
-                 `man export --match-threshold`, or pass the model directory",
-            ))
+impl<'a> LoadOptions<'a> {
+    /// `source` in `runtime` with the model's threshold.
+    pub fn new(source: ModelSource<'a>, runtime: RuntimeOptions) -> Self {
+        Self { source, runtime, match_threshold: None }
+    }
+
+    /// The same, with every graph's plans on the calling thread (one image or pair per thread).
+    pub fn single_threaded(self) -> Self {
+        Self { runtime: self.runtime.with_threads(1), ..self }
+    }
+
+    /// The model files these options read (none for the embedded model), so that a run can
+    /// check that no output overwrites them.
+    pub fn model_files(&self) -> Vec<PathBuf> {
+        match self.source {
+            ModelSource::Default => Vec::new(),
+            ModelSource::Dir(dir) => vec![dir.join(WEIGHTS_FILE), dir.join(CONFIG_FILE)],
+            ModelSource::Onnx(file) => vec![file.to_path_buf()],
         }
-        ModelSource::Onnx(path) => {
-            let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-            let model = Model::from_bytes_at(&bytes, &path.display().to_string(), runtime, threads, level)?;
-            if model.kind != graph {
+    }
+
+    /// Loads one graph of the model into its runtime (`man match` uses the descriptors and
+    /// matcher graphs, or an exported full graph; the nearest-neighbour baselines the
+    /// descriptors). The match threshold applies to the graphs that match.
+    pub fn graph(&self, graph: GraphKind) -> Result<Model> {
+        let threshold = match graph {
+            GraphKind::Full | GraphKind::Matcher => self.match_threshold,
+            GraphKind::Backbone | GraphKind::Descriptors => None,
+        };
+        let mut weights = match self.source {
+            ModelSource::Onnx(path) if threshold.is_some() => {
                 return Err(Error::graph(
                     path.display(),
-                    format!(
-                        "a {} graph; this needs a {} graph (man export --graph {})",
-                        model.kind.name(),
-                        graph.name(),
-                        graph.name()
-                    ),
-                ));
+                    "an exported graph has its match threshold built in; re-export it with \
+                     `man export --match-threshold`, or pass the model directory",
+                ))
             }
-            return Ok(model);
+            ModelSource::Onnx(path) => {
+                let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+                let model = Model::from_bytes(&bytes, &path.display().to_string(), &self.runtime)?;
+                if model.kind != graph {
+                    return Err(Error::graph(
+                        path.display(),
+                        format!(
+                            "a {} graph; this needs a {} graph (man export --graph {})",
+                            model.kind.name(),
+                            graph.name(),
+                            graph.name()
+                        ),
+                    ));
+                }
+                return Ok(model);
+            }
+            ModelSource::Dir(dir) => load_model_dir(dir)?,
+            ModelSource::Default => Weights::from_safetensors(DEFAULT_WEIGHTS, "the embedded default model")?,
+        };
+        if let Some(threshold) = threshold {
+            weights.set_match_threshold(threshold)?;
         }
-        ModelSource::Dir(dir) => load_model_dir(dir)?,
-        ModelSource::Default => Weights::from_safetensors(DEFAULT_WEIGHTS, "the embedded default model")?,
-    };
-    if let Some(threshold) = threshold {
-        weights.set_match_threshold(threshold)?;
+        let bytes = encode(&build_graph(&weights, &ExportOptions::new(graph))?);
+        Model::from_bytes(&bytes, &format!("the model's {} graph", graph.name()), &self.runtime)
     }
-    let bytes = encode(&build_graph(&weights, &ExportOptions::new(graph))?);
-    Model::from_bytes_at(&bytes, &format!("the model's {} graph", graph.name()), runtime, threads, level)
-}
 
-/// What `man match` runs on a pair: an exported file's full graph; for a model directory or
-/// the default, in tract the descriptors and matcher graphs (`PairGraphs` says why two), in
-/// onnxruntime the full graph, which it plans once for any size and runs faster than the two
-/// (`man bench --pipeline`: 181 against 219 ms at 640×480).
-pub fn load_pair_graphs(
-    source: ModelSource,
-    runtime: RuntimeKind,
-    threads: usize,
-    threshold: Option<f32>,
-) -> Result<PairGraphs> {
-    load_pair_graphs_at(source, runtime, threads, threshold, OrtOptimisation::All)
-}
-
-/// As `load_pair_graphs`, with onnxruntime at optimisation level `level` (for `man bench`).
-pub fn load_pair_graphs_at(
-    source: ModelSource,
-    runtime: RuntimeKind,
-    threads: usize,
-    threshold: Option<f32>,
-    level: OrtOptimisation,
-) -> Result<PairGraphs> {
-    let load = |graph, threshold| load_model_at(source, graph, runtime, threads, threshold, level);
-    Ok(match (source, runtime) {
-        (ModelSource::Default | ModelSource::Dir(_), RuntimeKind::Tract) => PairGraphs::Staged {
-            describer: load(GraphKind::Descriptors, None)?.into_descriptors()?,
-            matcher: load(GraphKind::Matcher, threshold)?.into_matcher()?,
-        },
-        _ => PairGraphs::Full(load(GraphKind::Full, threshold)?.into_full()?),
-    })
+    /// What `man match` runs on a pair: an exported file's full graph; for a model directory
+    /// or the default, in tract the descriptors and matcher graphs (`PairGraphs` says why
+    /// two), in onnxruntime the full graph, which it plans once for any size and runs faster
+    /// than the two.
+    pub fn pair_graphs(&self) -> Result<PairGraphs> {
+        Ok(match (self.source, self.runtime.runtime) {
+            (ModelSource::Default | ModelSource::Dir(_), RuntimeKind::Tract) => PairGraphs::Staged {
+                describer: self.graph(GraphKind::Descriptors)?.into_descriptors()?,
+                matcher: self.graph(GraphKind::Matcher)?.into_matcher()?,
+            },
+            _ => PairGraphs::Full(self.graph(GraphKind::Full)?.into_full()?),
+        })
+    }
 }
 
 /// Where keypoints come from.
+#[derive(Clone)]
 pub enum KeypointSource<'a> {
     /// Each image's keypoints given: keypoint files, or points another detector found (`man
     /// eval --keypoints-from`).
@@ -137,11 +140,11 @@ pub enum KeypointSource<'a> {
 }
 
 impl KeypointSource<'_> {
-    /// Turns `Detector::Alike` into the score map of `source`'s backbone; every other
+    /// Turns `Detector::Alike` into the score map of the model's backbone; every other
     /// source stays as it is.
-    pub fn resolve(self, source: &ModelSource, runtime: RuntimeKind, threads: usize) -> Result<Self> {
+    pub fn resolve(self, model: &LoadOptions) -> Result<Self> {
         let KeypointSource::Detector { detector: Detector::Alike, max_keypoints } = self else { return Ok(self) };
-        let backbone = load_model(*source, GraphKind::Backbone, runtime, threads, None)?.into_backbone()?;
+        let backbone = model.graph(GraphKind::Backbone)?.into_backbone()?;
         if !backbone.layout.backbone.has_score() {
             return Err(Error::Argument(format!(
                 "the alike detector reads the backbone's score map, and this model's backbone ({}) has none",
@@ -352,6 +355,79 @@ pub fn match_files(
     Ok((report, pair.originals))
 }
 
+/// Pixels within which a match counts as correct under a ground-truth homography.
+pub const CORRECT_PX: f64 = 3.0;
+
+/// One `man match` run: two images, where their keypoints come from, and what to write.
+pub struct MatchJob<'a> {
+    pub images: [&'a Path; 2],
+    /// Where the keypoints come from: files (`KeypointSource::Given`) or a detector.
+    pub keypoints: KeypointSource<'a>,
+    /// Resize so that the longest side is this many pixels.
+    pub resize: Option<usize>,
+    /// A ground-truth homography (3×3 text) from image 0 to image 1: counts the correct matches
+    /// and colours the drawing by them.
+    pub homography: Option<&'a Path>,
+    /// The report: `.json`, or SuperGlue's `.npz`.
+    pub out: Option<&'a Path>,
+    /// The matches drawn side by side, a `.png`.
+    pub viz: Option<&'a Path>,
+}
+
+/// What a `man match` run found.
+pub struct MatchOutcome {
+    pub report: MatchReport,
+    /// Matches within `CORRECT_PX` of the ground truth, with a homography.
+    pub correct: Option<usize>,
+}
+
+impl MatchJob<'_> {
+    /// Checks every output before the work (none may destroy an input or another output),
+    /// matches the pair, and writes the report and the drawing.
+    pub fn run(&self, model: &LoadOptions) -> Result<MatchOutcome> {
+        let model_files = model.model_files();
+        let mut inputs: Vec<&Path> = self.images.to_vec();
+        if let KeypointSource::Given(given) = &self.keypoints {
+            inputs.extend(given.iter().filter_map(|g| match g {
+                Given::File(path) => Some(*path),
+                Given::Points(_) => None,
+            }));
+        }
+        inputs.extend(self.homography);
+        inputs.extend(model_files.iter().map(PathBuf::as_path));
+        let outputs: Vec<(&str, &Path)> =
+            [("-o", self.out), ("--viz", self.viz)].into_iter().filter_map(|(flag, p)| Some((flag, p?))).collect();
+        check_outputs(&inputs, &outputs)?;
+        if let Some(out) = self.out {
+            MatchReport::is_npz(out)?;
+        }
+        if let Some(viz) = self.viz {
+            check_png_path(viz)?;
+        }
+        let homography = self.homography.map(Homography::read).transpose()?;
+        let graphs = model.pair_graphs()?;
+        let keypoints = self.keypoints.clone().resolve(model)?;
+        let (report, images) = match_files(&graphs, self.images, &keypoints, self.resize)?;
+        let pairs: Vec<([f32; 2], [f32; 2])> =
+            report.matches.iter().map(|&[i, j]| (report.keypoints0[i], report.keypoints1[j])).collect();
+        let correct = homography.map(|h| h.correct(&pairs, CORRECT_PX));
+        if let Some(out) = self.out {
+            report.write(out)?;
+        }
+        if let Some(path) = self.viz {
+            let matches: Vec<(usize, usize)> = report.matches.iter().map(|&[i, j]| (i, j)).collect();
+            let colouring = match &correct {
+                Some(c) => Colouring::Correctness(c),
+                None => Colouring::Confidence(&report.scores),
+            };
+            let kp = [report.keypoints0.as_slice(), report.keypoints1.as_slice()];
+            save_png(&render([&images[0], &images[1]], kp, &matches, colouring), path)?;
+        }
+        let correct = correct.map(|c| c.iter().filter(|&&ok| ok).count());
+        Ok(MatchOutcome { report, correct })
+    }
+}
+
 impl MatchReport {
     /// Writes JSON, or SuperGlue's `.npz` (keypoints0, keypoints1, matches, match_confidence)
     /// when the path ends in `.npz`. Atomic either way.
@@ -378,7 +454,8 @@ impl MatchReport {
         let points = |kp: &[[f32; 2]]| {
             ndarray::Array2::from_shape_vec((kp.len(), 2), kp.iter().flatten().copied().collect()).expect("K×2")
         };
-        let fail = |e: ndarray_npy::WriteNpzError| Error::output("", "cannot encode the npz").caused_by(e);
+        let fail =
+            |e: ndarray_npy::WriteNpzError| Error::output("the match report", "cannot encode the npz").caused_by(e);
         let mut npz = ndarray_npy::NpzWriter::new(std::io::Cursor::new(Vec::new()));
         npz.add_array("keypoints0", &points(&self.keypoints0)).map_err(fail)?;
         npz.add_array("keypoints1", &points(&self.keypoints1)).map_err(fail)?;

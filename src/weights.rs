@@ -1,4 +1,4 @@
-//! Weights: one f32 tensor per parameter with the names of SPEC §5, stored as safetensors with
+//! Weights: one f32 tensor per parameter with the names of design §5, stored as safetensors with
 //! the model config in the metadata. The list of expected tensors is derived from the config,
 //! so loading checks names and shapes before any model code sees them.
 
@@ -79,12 +79,18 @@ impl SpecList {
     }
 }
 
-/// The parameters a layout implies, in SPEC order (backbone, kenc, gnn, final_proj, arms,
+/// The parameters a layout implies, in the design's order (backbone, kenc, gnn, final_proj, arms,
 /// sinkhorn, aux).
 fn parameter_specs(layout: &Layout, d: usize) -> Vec<ParamSpec> {
     let mut specs = SpecList::default();
     for (conv, _) in layout.backbone.convs() {
         specs.conv(conv);
+    }
+    if let Some(head) = layout.backbone.descriptor_head() {
+        for conv in [&head.patch_conv, &head.offset_conv, &head.sample_conv] {
+            specs.conv(conv);
+        }
+        specs.push(head.agg_weights.clone(), head.agg_shape().to_vec(), Init::Linear(1.0));
     }
     specs.mlp(&layout.kenc, Init::Linear(1.0));
     for layer in &layout.gnn {
@@ -166,9 +172,8 @@ impl Weights {
         let mut params = BTreeMap::new();
         let layout = Layout::new(&config);
         for spec in parameter_specs(&layout, config.descriptor_dim) {
-            let param = given
-                .remove(&spec.name)
-                .ok_or_else(|| Error::weights("", format!("missing tensor `{}`", spec.name)))?;
+            let param =
+                given.remove(&spec.name).ok_or_else(|| Error::weights(format!("tensor `{}`", spec.name), "missing"))?;
             if param.shape != spec.shape {
                 return Err(Error::weights(
                     "",
@@ -184,7 +189,7 @@ impl Weights {
             params.insert(spec.name, param);
         }
         if let Some(extra) = given.keys().next() {
-            return Err(Error::weights("", format!("unexpected tensor `{extra}`: the config has no such parameter")));
+            return Err(Error::weights(format!("unexpected tensor `{extra}`"), "the config has no such parameter"));
         }
         Ok(Self { config, layout, params })
     }
@@ -207,7 +212,7 @@ impl Weights {
 
     /// Parses safetensors bytes; `origin` names the source in errors.
     pub fn from_safetensors(bytes: &[u8], origin: &str) -> Result<Self> {
-        let bad = |what: String| Error::weights("", format!("{origin}: {what}"));
+        let bad = |what: String| Error::weights(origin, what);
         let (metadata, given) = read_f32_tensors(bytes, origin)?;
         let config_json = metadata
             .get(CONFIG_KEY)
@@ -243,14 +248,14 @@ pub fn write_f32_tensors(tensors: &BTreeMap<String, Param>, key: &str, value: St
         .iter()
         .map(|(name, raw, shape)| TensorView::new(Dtype::F32, shape.to_vec(), raw).map(|view| (*name, view)))
         .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| Error::weights("", format!("cannot serialise tensors: {e}")))?;
+        .map_err(|e| Error::weights("tensors", format!("cannot serialise them: {e}")))?;
     safetensors::serialize(views, Some(HashMap::from([(key.to_string(), value)])))
-        .map_err(|e| Error::weights("", format!("cannot serialise tensors: {e}")))
+        .map_err(|e| Error::weights("tensors", format!("cannot serialise them: {e}")))
 }
 
 /// The metadata and f32 tensors of safetensors bytes; `origin` names the source in errors.
 pub fn read_f32_tensors(bytes: &[u8], origin: &str) -> Result<(HashMap<String, String>, BTreeMap<String, Param>)> {
-    let bad = |what: String| Error::weights("", format!("{origin}: {what}"));
+    let bad = |what: String| Error::weights(origin, what);
     let (_, metadata) =
         SafeTensors::read_metadata(bytes).map_err(|e| bad(format!("not a valid safetensors file ({e})")))?;
     let metadata = metadata.metadata().clone().unwrap_or_default();
@@ -270,14 +275,13 @@ pub fn read_f32_tensors(bytes: &[u8], origin: &str) -> Result<(HashMap<String, S
 /// `config.json` copy and a `MODEL_CARD.md`.
 pub fn load_model_dir(dir: &Path) -> Result<Weights> {
     if !dir.is_dir() {
-        return Err(Error::weights("", format!("{}: not a model directory", dir.display())));
+        return Err(Error::weights(dir.display(), "not a model directory"));
     }
     let weights = Weights::load(&dir.join(WEIGHTS_FILE))?;
     let config_path = dir.join(CONFIG_FILE);
     if config_path.exists() {
         let text = std::fs::read_to_string(&config_path).map_err(|e| Error::io(&config_path, e))?;
-        let config =
-            ModelConfig::from_json(&text).map_err(|e| Error::config("", format!("{}: {e}", config_path.display())))?;
+        let config = ModelConfig::from_json(&text).map_err(|e| Error::config(config_path.display(), e.to_string()))?;
         if config != weights.config {
             return Err(Error::config(
                 "",
@@ -312,6 +316,40 @@ pub fn save_model_dir(dir: &Path, weights: &Weights, card: &str) -> Result<PathB
     write_atomic(&dir.join(CONFIG_FILE), weights.config.to_json().as_bytes())?;
     write_atomic(&dir.join("MODEL_CARD.md"), card.as_bytes())?;
     Ok(dir.to_path_buf())
+}
+
+/// Where a new model's config comes from.
+#[derive(Clone, Copy, Debug)]
+pub enum ConfigSource<'a> {
+    /// One of `config::PRESETS`.
+    Preset(&'a str),
+    /// A model config JSON file.
+    File(&'a Path),
+}
+
+impl std::fmt::Display for ConfigSource<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ConfigSource::Preset(name) => write!(f, "preset `{name}`"),
+            ConfigSource::File(path) => write!(f, "config `{}`", path.display()),
+        }
+    }
+}
+
+/// `man init`: a deterministic random-init model of `source`'s config in `dir` (a model
+/// already there is kept unless `force`); returns its parameter count.
+pub fn init_model_dir(source: &ConfigSource, seed: u64, force: bool, dir: &Path) -> Result<usize> {
+    let config = match source {
+        ConfigSource::Preset(name) => ModelConfig::preset(name)?,
+        ConfigSource::File(path) => {
+            let text = std::fs::read_to_string(path).map_err(|e| Error::io(*path, e))?;
+            ModelConfig::from_json(&text).map_err(|e| Error::config(path.display(), e.to_string()))?
+        }
+    };
+    check_new_model_dir(dir, force)?;
+    let weights = Weights::init(&config, seed)?;
+    save_model_dir(dir, &weights, &random_init_card(&weights, &source.to_string(), seed))?;
+    Ok(weights.parameter_count())
 }
 
 /// The model card of a freshly initialised model: it says plainly that it is untrained.
@@ -404,7 +442,7 @@ mod tests {
         let e = load_err(&edited(&w, &config, |p| {
             p.remove("gnn.1.k.bias");
         }));
-        assert!(e.contains("missing tensor `gnn.1.k.bias`"), "{e}");
+        assert!(e.contains("tensor `gnn.1.k.bias`: missing"), "{e}");
         let e = load_err(&edited(&w, &config, |p| {
             p.get_mut("final_proj.weight").unwrap().shape = vec![32, 128];
         }));
@@ -418,9 +456,9 @@ mod tests {
         }));
         assert!(e.contains("`kenc.0.bias` holds a non-finite value"), "{e}");
         let e = load_err(&edited(&w, &config.replace("\"heads\":4", "\"heads\":3"), |_| {}));
-        assert!(e.contains("heads = 3"), "{e}");
+        assert!(e.contains("heads: 3 must be positive"), "{e}");
         let e = load_err(&edited(&w, "{}", |_| {}));
-        assert!(e.contains("invalid model config JSON"), "{e}");
+        assert!(e.contains("model config: invalid JSON"), "{e}");
     }
 
     #[test]

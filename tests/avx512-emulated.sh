@@ -11,7 +11,7 @@
 # Installs what it needs from Debian's packages (Bochs, GRUB, xorriso, busybox) and fetches
 # Debian's cloud kernel with apt; everything it builds goes under target/avx512-emulated.
 # Exits 0 only when the emulated tests ran and passed. EMULATED_TIMEOUT (seconds, default
-# 300) bounds the emulator's run: the whole of man-simd's tests take under a minute of it.
+# 300) bounds the emulator's run, with a wide margin over what man-simd's tests take.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -41,8 +41,8 @@ fi
 
 command -v bochs-bin >/dev/null || { echo "no bochs-bin after installing Bochs" >&2; exit 1; }
 
-# Debian's cloud kernel: few drivers and LZ4-compressed, so it boots in seconds of emulation
-# (the generic kernel's XZ alone takes about 85 s in Bochs). It has the 8250 serial console.
+# Debian's cloud kernel: few drivers and LZ4-compressed, so it boots quickly under emulation
+# (decompressing the generic kernel's XZ alone is slow in Bochs). It has the 8250 serial console.
 kernel_package="$(apt-cache depends linux-image-cloud-amd64 | awk '/Depends: linux-image-[0-9]/ { print $2; exit }')"
 [ -n "$kernel_package" ] || { echo "apt knows no linux-image-cloud-amd64" >&2; exit 1; }
 kernel="$work/$kernel_package.vmlinuz"

@@ -84,7 +84,7 @@ fn init_is_deterministic_and_export_inspect_describe_the_graph() {
     let e = fails(&["export", s(&d1), "--opset", "12", "-o", s(&onnx)]);
     assert!(e.contains("opset 12 is not supported"), "{e}");
     let e = fails(&["init", "--preset", "enormous", "-o", s(&d3)]);
-    assert!(e.contains("unknown preset `enormous`"), "{e}");
+    assert!(e.contains("preset `enormous`: unknown"), "{e}");
     std::fs::write(dir.path().join("bad.json"), r#"{"descriptor_dim": 64}"#).unwrap();
     let e = fails(&["init", "--config", s(&dir.path().join("bad.json")), "-o", s(&d3)]);
     assert!(e.contains("bad.json") && e.contains("missing field"), "{e}");
@@ -234,28 +234,48 @@ fn onnxruntime_python_script_prints_what_man_match_prints() {
     }
     let onnx = dir.path().join("full.onnx");
     std::fs::write(&onnx, encode(&build_graph(&weights, &ExportOptions::new(GraphKind::Full)).unwrap())).unwrap();
-    let ours = dir.path().join("ours.json");
-    ok(&["match", s(&a), s(&b), "--onnx", s(&onnx), "--keypoints0", s(&k0), "--keypoints1", s(&k1), "-o", s(&ours)]);
-    let script = repo("export/run_onnxruntime.py");
-    let printed = common::run_python(&[
-        script.as_os_str(),
-        onnx.as_os_str(),
-        a.as_os_str(),
-        b.as_os_str(),
-        k0.as_os_str(),
-        k1.as_os_str(),
-    ]);
-    let theirs: serde_json::Value = serde_json::from_str(&printed).unwrap();
-    let ours: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&ours).unwrap()).unwrap();
-    assert!(ours["matches"].as_array().unwrap().len() >= 10, "too few matches to compare: {}", ours["matches"]);
-    for key in ["size0", "size1", "matches", "matches0"] {
-        assert_eq!(theirs[key], ours[key], "{key} differs");
-    }
-    let scores = |v: &serde_json::Value| -> Vec<f64> {
-        v["matching_scores0"].as_array().unwrap().iter().map(|s| s.as_f64().unwrap()).collect()
-    };
-    for (x, y) in scores(&theirs).iter().zip(scores(&ours)) {
-        assert!((x - y).abs() < 1e-5, "scores differ: {x} vs {y}");
+    // A grayscale graph (VGG γ) and the shipped default's RGB one (ALIKE γ).
+    for onnx in [onnx, repo("export/man-default-full.onnx")] {
+        let ours = dir.path().join("ours.json");
+        ok(&[
+            "match",
+            s(&a),
+            s(&b),
+            "--onnx",
+            s(&onnx),
+            "--keypoints0",
+            s(&k0),
+            "--keypoints1",
+            s(&k1),
+            "-o",
+            s(&ours),
+        ]);
+        let script = repo("export/run_onnxruntime.py");
+        let printed = common::run_python(&[
+            script.as_os_str(),
+            onnx.as_os_str(),
+            a.as_os_str(),
+            b.as_os_str(),
+            k0.as_os_str(),
+            k1.as_os_str(),
+        ]);
+        let theirs: serde_json::Value = serde_json::from_str(&printed).unwrap();
+        let ours: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&ours).unwrap()).unwrap();
+        let name = onnx.display();
+        assert!(
+            ours["matches"].as_array().unwrap().len() >= 10,
+            "{name}: too few matches to compare: {}",
+            ours["matches"]
+        );
+        for key in ["size0", "size1", "matches", "matches0"] {
+            assert_eq!(theirs[key], ours[key], "{name}: {key} differs");
+        }
+        let scores = |v: &serde_json::Value| -> Vec<f64> {
+            v["matching_scores0"].as_array().unwrap().iter().map(|s| s.as_f64().unwrap()).collect()
+        };
+        for (x, y) in scores(&theirs).iter().zip(scores(&ours)) {
+            assert!((x - y).abs() < 1e-5, "{name}: scores differ: {x} vs {y}");
+        }
     }
 }
 

@@ -12,7 +12,7 @@ use std::time::Instant;
 
 use man::config::{ModelConfig, PRESETS};
 use man::graph::{build_graph, encode, inspect, ExportOptions, GraphKind};
-use man::runtime::{Model, RuntimeKind};
+use man::runtime::{Model, RuntimeOptions};
 use man::weights::Weights;
 use proptest::prelude::*;
 use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
@@ -223,10 +223,10 @@ fn onnx_files() {
     let weights = Weights::init(&ModelConfig::preset("tiny").unwrap(), 0).unwrap();
     let options = ExportOptions { sinkhorn_iterations: Some(2), ..ExportOptions::new(GraphKind::Matcher) };
     seeds.push(("tiny-matcher.onnx".into(), encode(&build_graph(&weights, &options).unwrap())));
-    // Loading builds a tract plan (tens of milliseconds), so fewer cases than the text parsers.
+    // Loading builds a tract plan, so fewer cases than the text parsers.
     fuzz("onnx", seeds, 500, |_, bytes| {
         let summary = inspect::summarize(bytes, "fuzz").is_ok();
-        Model::from_bytes(bytes, "fuzz", RuntimeKind::Tract, 1).is_ok() || summary
+        Model::from_bytes(bytes, "fuzz", &RuntimeOptions::tract(1)).is_ok() || summary
     });
 }
 

@@ -77,8 +77,8 @@ fn relative_pose_agrees_with_opencv() {
     {
         let r_true = rotation(axis, degrees);
         // Low noise and 5% outliers: OpenCV refines nothing after its minimal samples, so with
-        // more noise or outliers leaking into its inlier set its own error (0.2° at 0.02 px)
-        // would dominate the comparison.
+        // more noise or outliers leaking into its inlier set its own error would dominate the
+        // comparison.
         let (p0, p1) = scene(&r_true, &t, 0.002, 20, seed as u64);
         let (n0, n1) = (normalised(&p0), normalised(&p1));
         let est = ransac_essential(&n0, &n1, 1.0 / FOCAL, 0.99999, 10_000, 0).unwrap();

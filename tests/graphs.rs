@@ -1,5 +1,5 @@
 //! The exported graphs: valid ONNX (official checker, strict shape inference), runnable in
-//! tract, and equal to the eager model of SPEC §3.
+//! tract, and equal to the eager model of design §3.
 
 mod common;
 
@@ -12,7 +12,7 @@ use man::graph::sinkhorn::SinkhornForm;
 use man::graph::{build_graph, encode, ExportOptions, GraphKind};
 use man::image::Image;
 use man::layout::Feature;
-use man::runtime::{GraphOutputs, Model, RuntimeKind};
+use man::runtime::{GraphOutputs, Model, RuntimeKind, RuntimeOptions};
 use man::Weights;
 
 fn export(weights: &Weights, graph: GraphKind, opset: i64, extras: bool, iterations: usize) -> Vec<u8> {
@@ -39,7 +39,12 @@ fn export_form(
 }
 
 fn tract(bytes: &[u8]) -> Model {
-    Model::from_bytes(bytes, "test graph", RuntimeKind::Tract, 2).unwrap()
+    Model::from_bytes(bytes, "test graph", &RuntimeOptions::tract(2)).unwrap()
+}
+
+/// In tract, with or without our kernels.
+fn tract_with(bytes: &[u8], kernels: bool) -> Model {
+    Model::from_bytes(bytes, "test graph", &RuntimeOptions::tract(2).with_tract_kernels(kernels)).unwrap()
 }
 
 fn check_matches_in_range(out: &GraphOutputs, m: usize, n: usize) {
@@ -372,15 +377,15 @@ fn bench_times_every_case_at_every_size() {
 }
 
 /// Graphs run from several threads at once on the process's shared pool give each thread
-/// the outputs it gets alone. (A pool thread waiting inside one plan's matmul took another
-/// thread's whole plan as its next job, and that plan's matmul found tract's thread-local
-/// scratch space borrowed: a panic inside rayon, which aborted the test binary.)
+/// the outputs it gets alone. (A pool thread waiting inside one plan's matmul can take another
+/// thread's whole plan as its next job, and that plan's matmul would find tract's thread-local
+/// scratch space borrowed: a panic inside rayon, which aborts the test binary.)
 #[test]
 fn graphs_run_from_several_threads_at_once() {
     let weights = Weights::init(&man::ModelConfig::preset("tiny").unwrap(), 3).unwrap();
     let image = common::image(64, 48, 5);
     let kp = [common::keypoints(30, 64, 48, 6), common::keypoints(25, 64, 48, 7)];
-    let full = |kernels: bool| tract(&export(&weights, GraphKind::Full, 17, false, 20)).with_tract_kernels(kernels);
+    let full = |kernels: bool| tract_with(&export(&weights, GraphKind::Full, 17, false, 20), kernels);
     let graphs = [full(false).into_full().unwrap(), full(true).into_full().unwrap()];
     let alone: Vec<GraphOutputs> =
         graphs.iter().map(|g| g.match_images([&image, &image], [&kp[0], &kp[1]]).unwrap()).collect();
@@ -472,7 +477,7 @@ fn bad_graph_requests_and_inputs_are_named() {
     assert!(e.contains("image0") && e.contains("7x32"), "{e}");
     let e = tract(&export(&weights, GraphKind::Full, 17, false, 3)).into_backbone().err().unwrap().to_string();
     assert!(e.contains("this is a full graph") && e.contains("needs a backbone graph"), "{e}");
-    let e = Model::from_bytes(b"not onnx at all", "junk.onnx", RuntimeKind::Tract, 1).err().unwrap().to_string();
+    let e = Model::from_bytes(b"not onnx at all", "junk.onnx", &RuntimeOptions::tract(1)).err().unwrap().to_string();
     assert!(e.contains("junk.onnx"), "{e}");
 }
 
@@ -557,7 +562,7 @@ fn tract_kernels_on_and_off_agree() {
         let weights = common::weights(preset, 6);
         let d = weights.config.descriptor_dim;
         let bytes = export(&weights, GraphKind::Matcher, 17, true, 20);
-        let [on, off] = [true, false].map(|k| tract(&bytes).with_tract_kernels(k).into_matcher().unwrap());
+        let [on, off] = [true, false].map(|k| tract_with(&bytes, k).into_matcher().unwrap());
         for (m, n) in [(1, 7), (37, 53), (130, 64)] {
             let kp = [common::keypoints(m, 100, 80, 1), common::keypoints(n, 80, 100, 2)];
             let desc = [common::image(d, m, 3).data, common::image(d, n, 4).data];
@@ -598,7 +603,7 @@ fn tract_kernels_on_and_off_agree() {
     for preset in ["tiny", "superglue-size"] {
         let weights = common::weights(preset, 5);
         let bytes = export(&weights, GraphKind::Backbone, 17, false, 20);
-        let [on, off] = [true, false].map(|k| tract(&bytes).with_tract_kernels(k).into_backbone().unwrap());
+        let [on, off] = [true, false].map(|k| tract_with(&bytes, k).into_backbone().unwrap());
         for (w, h) in [(67, 45), (33, 70)] {
             let image = common::image(w, h, 9);
             let (a, b) = (on.dense(&image).unwrap(), off.dense(&image).unwrap());
@@ -645,7 +650,7 @@ fn tract_kernels_on_and_off_agree() {
     }
     let weights = common::weights("tiny", 7);
     let bytes = export(&weights, GraphKind::Full, 17, true, 20);
-    let [on, off] = [true, false].map(|k| tract(&bytes).with_tract_kernels(k).into_full().unwrap());
+    let [on, off] = [true, false].map(|k| tract_with(&bytes, k).into_full().unwrap());
     let images = [common::image(67, 45, 1), common::image(45, 67, 2)];
     let kp = [common::keypoints(33, 67, 45, 3), common::keypoints(17, 45, 67, 4)];
     let run = |g: &man::runtime::FullGraph| g.match_images([&images[0], &images[1]], [&kp[0], &kp[1]]).unwrap();

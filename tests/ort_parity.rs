@@ -6,7 +6,7 @@ mod common;
 
 use man::graph::sinkhorn::SinkhornForm;
 use man::graph::{build_graph, encode, ExportOptions, GraphKind};
-use man::runtime::{FullGraph, GraphOutputs, MatcherGraph, Model, RuntimeKind};
+use man::runtime::{FullGraph, GraphOutputs, MatcherGraph, Model, RuntimeKind, RuntimeOptions};
 use man::Weights;
 
 fn both(weights: &Weights, graph: GraphKind, iterations: usize) -> [Model; 2] {
@@ -14,6 +14,17 @@ fn both(weights: &Weights, graph: GraphKind, iterations: usize) -> [Model; 2] {
 }
 
 fn both_form(weights: &Weights, graph: GraphKind, iterations: usize, sinkhorn_form: SinkhornForm) -> [Model; 2] {
+    both_in(weights, graph, iterations, sinkhorn_form, RuntimeOptions::tract(2))
+}
+
+/// The graph in tract as `tract` says and in onnxruntime.
+fn both_in(
+    weights: &Weights,
+    graph: GraphKind,
+    iterations: usize,
+    sinkhorn_form: SinkhornForm,
+    tract: RuntimeOptions,
+) -> [Model; 2] {
     let options = ExportOptions {
         sinkhorn_form,
         graph,
@@ -23,7 +34,7 @@ fn both_form(weights: &Weights, graph: GraphKind, iterations: usize, sinkhorn_fo
         with_aux: false,
     };
     let bytes = encode(&build_graph(weights, &options).unwrap());
-    [RuntimeKind::Tract, RuntimeKind::Ort].map(|r| Model::from_bytes(&bytes, "parity graph", r, 2).unwrap())
+    [tract, RuntimeOptions::new(RuntimeKind::Ort, 2)].map(|r| Model::from_bytes(&bytes, "parity graph", &r).unwrap())
 }
 
 fn assert_same(tract: &GraphOutputs, ort: &GraphOutputs, case: &str) {
@@ -103,7 +114,10 @@ fn a_missing_onnxruntime_library_says_how_to_install_it() {
     if std::env::var_os("MAN_ORT_PROBE").is_some() {
         let weights = common::weights("tiny", 1);
         let bytes = encode(&build_graph(&weights, &ExportOptions::new(GraphKind::Backbone)).unwrap());
-        let err = Model::from_bytes(&bytes, "probe", RuntimeKind::Ort, 1).err().expect("no library").to_string();
+        let err = Model::from_bytes(&bytes, "probe", &RuntimeOptions::new(RuntimeKind::Ort, 1))
+            .err()
+            .expect("no library")
+            .to_string();
         println!("PROBE {err}");
         return;
     }
@@ -124,8 +138,10 @@ fn a_missing_onnxruntime_library_says_how_to_install_it() {
 fn superglue_size_matcher_with_tract_kernels_agrees_with_onnxruntime() {
     let weights = common::weights("superglue-size", 8);
     let d = weights.config.descriptor_dim;
-    let [tract, ort] =
-        both(&weights, GraphKind::Matcher, 20).map(|m| m.with_tract_kernels(true).into_matcher().unwrap());
+    // Our kernels whatever MAN_TRACT_KERNELS says.
+    let kernels = RuntimeOptions::tract(2).with_tract_kernels(true);
+    let form = ExportOptions::new(GraphKind::Matcher).sinkhorn_form;
+    let [tract, ort] = both_in(&weights, GraphKind::Matcher, 20, form, kernels).map(|m| m.into_matcher().unwrap());
     for (m, n) in [(1, 7), (37, 53), (130, 64)] {
         let kp = [common::keypoints(m, 100, 80, 1), common::keypoints(n, 80, 100, 2)];
         let desc = [common::image(d, m, 3).data, common::image(d, n, 4).data];

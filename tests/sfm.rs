@@ -112,7 +112,7 @@ fn hloc_reads_and_colmap_reconstructs_what_the_collection_commands_write() {
     ]));
     eprintln!("COLMAP on 10 generated views: {result}");
     assert_eq!(result["registered"], 10, "{result}");
-    // Seeds 13-16 gave 0.6 % to 4 % of the cameras' extent: the bound is 5 %.
+    // The bound, 5 % of the cameras' extent, leaves a margin over what seeds 13-16 gave.
     assert!(result["max_centre_error"].as_f64().unwrap() < 0.05, "{result}");
     assert!(result["mean_reprojection_error_px"].as_f64().unwrap() < 1.5, "{result}");
 }
@@ -244,4 +244,48 @@ fn collection_commands_refuse_bad_input_by_name() {
         assert!(!err.contains("panicked"), "{err}");
     }
     assert!(!matches.exists() && !db.exists(), "a failed run left an output behind");
+}
+
+/// The library's collection functions, called without the CLI, write what the commands write.
+#[test]
+fn the_library_runs_a_collection_as_the_commands_do() {
+    use man::pipeline::{LoadOptions, ModelSource};
+    use man::runtime::RuntimeOptions;
+    use man::sfm::collection::{self, CollectionOptions, Extraction, FeatureSource, ImageNames, PairPlan};
+    use man::sfm::h5::H5File;
+
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    scene(d, 4, 5);
+    let images = d.join("images");
+    let pairs = d.join("pairs.txt");
+    assert_eq!(collection::write_pair_list(ImageNames::Below(&images), PairPlan::Exhaustive, &pairs).unwrap(), 6);
+    // A pairs file must not replace one of the images it lists.
+    let e = collection::write_pair_list(ImageNames::Below(&images), PairPlan::Exhaustive, &images.join("001.png"))
+        .unwrap_err();
+    assert!(e.to_string().contains("is also an input"), "{e}");
+    assert!(man::vision::load::load_gray(&images.join("001.png")).is_ok(), "the image is intact");
+
+    let options = CollectionOptions {
+        model: LoadOptions::new(ModelSource::Default, RuntimeOptions::tract(1)),
+        detector: man::vision::detect::Detector::Harris,
+        max_keypoints: 256,
+        resize: None,
+        jobs: 2,
+        shard: "1/1".parse().unwrap(),
+        save_every: 50,
+    };
+    let extraction =
+        Extraction { images: &images, names: ImageNames::Below(&images), keypoint_files: None, half: false };
+    let (features, matches) = (d.join("features.h5"), d.join("matches.h5"));
+    let summary = collection::extract(&extraction, &options, &features).unwrap();
+    assert_eq!((summary.done, summary.skipped), (4, 0));
+    let summary = collection::match_pairs(&pairs, FeatureSource::File(&features), &options, &matches).unwrap();
+    assert_eq!((summary.done, summary.skipped), (6, 0));
+
+    let (cli_features, cli_matches) = (d.join("cli-features.h5"), d.join("cli-matches.h5"));
+    ok(&["extract", "--images", s(&images), "--max-keypoints", "256", "-o", s(&cli_features)]);
+    ok(&["match-pairs", "--pairs", s(&pairs), "--features", s(&cli_features), "-o", s(&cli_matches)]);
+    assert_eq!(H5File::open(&features).unwrap(), H5File::open(&cli_features).unwrap());
+    assert_eq!(H5File::open(&matches).unwrap(), H5File::open(&cli_matches).unwrap());
 }

@@ -18,7 +18,7 @@ use crate::graph::sinkhorn::SinkhornForm;
 use crate::graph::{build_graph, encode, flops, ExportOptions, GraphKind};
 use crate::image::Image;
 use crate::layout::Layout;
-use crate::runtime::{Model, NodeTime, OrtOptimisation, RuntimeKind};
+use crate::runtime::{Model, NodeTime, OrtOptimisation, RuntimeKind, RuntimeOptions};
 use crate::weights::Weights;
 use rounds::{in_rounds, Budget, Timed};
 
@@ -84,9 +84,8 @@ pub struct Ratio {
     pub name: String,
     /// Of the cases' median times.
     pub value: f64,
-    /// Of their fastest runs: this machine's noise only ever slows a run down (the same
-    /// unchanged matcher took 582 ms in one bench and 793 in the next), so the fastest runs
-    /// are the steadier estimate of what the code costs, the medians of what a user meets.
+    /// Of their fastest runs: a machine's noise only ever slows a run down, so the fastest
+    /// runs are the steadier estimate of what the code costs, the medians of what a user meets.
     pub fastest: f64,
 }
 
@@ -216,8 +215,12 @@ impl<'a> Case<'a> {
         options.sinkhorn_iterations = Some(self.iterations);
         options.sinkhorn_form = self.form;
         let bytes = encode(&build_graph(self.weights, &options)?);
-        Ok(Model::from_bytes_at(&bytes, "bench graph", self.runtime, threads, self.ort)?
-            .with_tract_kernels(self.kernels))
+        let runtime = RuntimeOptions {
+            ort_optimisation: self.ort,
+            tract_kernels: self.kernels,
+            ..RuntimeOptions::new(self.runtime, threads)
+        };
+        Model::from_bytes(&bytes, "bench graph", &runtime)
     }
 
     fn row(&self, graph: GraphKind, keypoints: usize, image: Option<[usize; 2]>, time: Timing, flop: u64) -> Row {

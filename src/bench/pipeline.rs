@@ -11,11 +11,9 @@ use super::{time, Timing};
 use crate::error::{Error, Result};
 use crate::graph::GraphKind;
 use crate::image::Image;
-use crate::pipeline::{
-    load_model, load_model_at, load_pair_graphs_at, match_files, prepare_image, KeypointSource, ModelSource,
-};
+use crate::pipeline::{match_files, prepare_image, KeypointSource, LoadOptions, ModelSource};
 use crate::runtime::{
-    BackboneGraph, DescriptorGraph, FullGraph, MatcherGraph, OrtOptimisation, PairGraphs, RuntimeKind,
+    BackboneGraph, DescriptorGraph, FullGraph, MatcherGraph, OrtOptimisation, PairGraphs, RuntimeKind, RuntimeOptions,
 };
 use crate::train::holdout::write_png;
 use crate::train::scene::{ScenePair, SceneParams, TexturePool};
@@ -46,6 +44,18 @@ struct Flavour {
     runtime: RuntimeKind,
     kernels: bool,
     ort: OrtOptimisation,
+}
+
+impl Flavour {
+    /// The model of `source` in this flavour's runtime.
+    fn options<'a>(&self, source: ModelSource<'a>, threads: usize) -> LoadOptions<'a> {
+        let runtime = RuntimeOptions {
+            ort_optimisation: self.ort,
+            tract_kernels: self.kernels,
+            ..RuntimeOptions::new(self.runtime, threads)
+        };
+        LoadOptions::new(source, runtime)
+    }
 }
 
 impl std::fmt::Display for Flavour {
@@ -102,14 +112,12 @@ pub fn run(options: &PipelineOptions, progress: &dyn Fn(&str)) -> Result<Pipelin
         .iter()
         .flat_map(|&runtime| super::variants(runtime).map(|(kernels, ort)| Flavour { runtime, kernels, ort }))
         .collect();
-    let keypoints = KeypointSource::Detector { detector: options.detector, max_keypoints: options.keypoints }.resolve(
-        &source,
-        RuntimeKind::Tract,
-        options.threads,
-    )?;
+    let in_tract = LoadOptions::new(source, RuntimeOptions::tract(options.threads));
+    let keypoints =
+        KeypointSource::Detector { detector: options.detector, max_keypoints: options.keypoints }.resolve(&in_tract)?;
     // What the runtime-free stages need of the model: its input channels and limits (from the
     // descriptors graph, the cheapest to load).
-    let reference = load_model(source, GraphKind::Descriptors, RuntimeKind::Tract, options.threads, None)?;
+    let reference = in_tract.graph(GraphKind::Descriptors)?;
     let (channels, limits) = (reference.layout.backbone.input_channels(), &reference.limits);
     let memory = Budget::new(options.memory);
     let (mut rows, mut notes) = (Vec::new(), Vec::new());
@@ -201,10 +209,7 @@ impl Loaded {
         images: [&Image; 2],
         kp: [&[[f32; 2]]; 2],
     ) -> Result<Self> {
-        let load = |graph| -> Result<crate::runtime::Model> {
-            let model = load_model_at(source, graph, flavour.runtime, threads, None, flavour.ort)?;
-            Ok(model.with_tract_kernels(flavour.kernels))
-        };
+        let load = |graph| flavour.options(source, threads).graph(graph);
         let describer = load(GraphKind::Descriptors)?.into_descriptors()?;
         let [d0, d1] = [0, 1].map(|i| describer.describe(images[i], kp[i]));
         Ok(Self {
@@ -220,8 +225,7 @@ impl Loaded {
 
     /// What a `man match` process loads and plans: the descriptors and matcher graphs.
     fn load_pair(source: ModelSource, flavour: Flavour, threads: usize) -> Result<PairGraphs> {
-        let pair = load_pair_graphs_at(source, flavour.runtime, threads, None, flavour.ort)?;
-        Ok(pair.with_tract_kernels(flavour.kernels))
+        flavour.options(source, threads).pair_graphs()
     }
 
     /// Runs STAGES[stage] once.

@@ -1,15 +1,15 @@
 //! Timing in rounds, so that a ratio compares cases timed under the same conditions. Each case
 //! is loaded and run once (its first run, which pays for plans and first touches), then round
 //! by round every loaded case runs once in turn: a slow spell of this (shared, noisy) machine
-//! then falls on all of them alike, where timing each case's repeats back to back put it on
-//! the one whose turn it was (the same unchanged matcher measured 582 ms in one `man bench`
-//! and 793 ms in the next).
+//! then falls on all of them alike, where timing each case's repeats back to back would put it
+//! on the one whose turn it was (an unchanged case can differ by a third from one run of the
+//! bench to the next on a shared machine).
 //!
 //! Cases are loaded in groups whose engines fit in memory together (all of them in one,
 //! unless they are large): a group ends before the next case's engines might not fit, judged
 //! by the most memory one case's engines took so far, and its engines are dropped before the
 //! next group's are loaded. (onnxruntime's sessions keep their arenas: with all four runtimes
-//! of the pipeline side by side, 1600×1200 ran out of 24 GiB, 10 GB a runtime.)
+//! of the pipeline side by side at the larger image sizes, they would not fit together.)
 
 use std::fmt::Display;
 use std::time::{Duration, Instant};

@@ -1,4 +1,4 @@
-//! final_proj and the three feature arms (SPEC §3), and the score matrices they give.
+//! final_proj and the three feature arms (design §3), and the score matrices they give.
 
 use candle_core::{Module, Tensor};
 

@@ -1,4 +1,4 @@
-//! The auxiliary heads (SPEC §3): φ overlap on the match-arm features, ψ_A depth region on
+//! The auxiliary heads (design §3): φ overlap on the match-arm features, ψ_A depth region on
 //! the alpha features, ψ_B on the beta features. Logits per keypoint; the sigmoid is applied
 //! where probabilities are wanted (the losses take logits).
 

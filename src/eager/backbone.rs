@@ -1,9 +1,12 @@
-//! γ, the dense description network (SPEC §3): `vgg` (SuperPoint-style, stride 8) and
-//! `alike` (ALIKE's ALNet, stride 1, SPEC §3a), as `layout::BackboneLayout` describes them.
+//! γ, the dense description network (design §3): `vgg` (SuperPoint-style, stride 8),
+//! `alike` (ALIKE's ALNet, stride 1, design §3a) and `aliked` (ALIKED, design §3b, in
+//! `super::aliked`), as `layout::BackboneLayout` describes them.
 
 use candle_core::{Device, Module, Tensor};
 
+use super::aliked::Aliked;
 use super::layers::{l2_normalize, Conv2d, Params};
+use super::sampler::sample_descriptors;
 use crate::error::Result;
 use crate::layout::{self, BackboneLayout};
 
@@ -17,6 +20,7 @@ pub struct BackboneOutputs {
 pub enum Backbone {
     Vgg(Vec<(Conv2d, bool)>),
     Alike(Alike),
+    Aliked(Box<Aliked>),
 }
 
 pub struct Alike {
@@ -46,6 +50,7 @@ impl Backbone {
                 head: a.head.iter().map(conv).collect::<Result<_>>()?,
                 pad_multiple: a.pad_multiple,
             }),
+            BackboneLayout::Aliked(a) => Backbone::Aliked(Box::new(Aliked::load(params, a)?)),
         })
     }
 
@@ -63,6 +68,16 @@ impl Backbone {
                 Ok(BackboneOutputs { dense: l2_normalize(&x, 1)?, score: None })
             }
             Backbone::Alike(alike) => alike.forward(image),
+            Backbone::Aliked(aliked) => aliked.forward(image),
+        }
+    }
+
+    /// γ's descriptors [M, D] at keypoints (image pixels), L2-normalised: the dense map of
+    /// stride `stride` sampled (design §2), or for `aliked` its SDDH head (design §3b).
+    pub fn describe(&self, image: &Tensor, keypoints: &[[f32; 2]], stride: usize) -> Result<Tensor> {
+        match self {
+            Backbone::Aliked(aliked) => aliked.describe(image, keypoints),
+            _ => sample_descriptors(&self.forward(image)?.dense, keypoints, stride),
         }
     }
 }
@@ -108,7 +123,7 @@ pub fn max_pool(x: &Tensor, k: usize) -> candle_core::Result<Tensor> {
 
 /// Bilinear upsampling of x [1, C, h, w] to H × W with align_corners, as two interpolation
 /// matrices (R_y · x · R_xᵀ): differentiable, unlike candle's `upsample_bilinear2d`.
-fn upsample_align_corners(x: &Tensor, height: usize, width: usize) -> Result<Tensor> {
+pub(super) fn upsample_align_corners(x: &Tensor, height: usize, width: usize) -> Result<Tensor> {
     let (_, _, h, w) = x.dims4()?;
     if (h, w) == (height, width) {
         return Ok(x.clone());

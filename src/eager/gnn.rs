@@ -1,4 +1,4 @@
-//! The attentional graph network (SPEC §3): self and cross layers with multi-head attention
+//! The attentional graph network (design §3): self and cross layers with multi-head attention
 //! and a residual MLP update. Heads are contiguous channel blocks.
 
 use candle_core::{Module, Tensor, D};

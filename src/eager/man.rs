@@ -1,4 +1,4 @@
-//! The whole model, eagerly, in the order of SPEC §3: the oracle the exported graphs are
+//! The whole model, eagerly, in the order of design §3: the oracle the exported graphs are
 //! held to, and the model that training differentiates.
 
 use std::collections::BTreeMap;
@@ -12,7 +12,7 @@ use super::gnn::Gnn;
 use super::kenc::{normalize_keypoints, KeypointEncoder};
 use super::layers::Params;
 use super::matcher::{intersect, mutual_matches};
-use super::sampler::{keypoint_tensor, sample_descriptors};
+use super::sampler::keypoint_tensor;
 use super::sinkhorn::{log_sinkhorn, Sinkhorn};
 use crate::config::ModelConfig;
 use crate::error::{Error, Result};
@@ -90,16 +90,16 @@ impl Man {
         self.backbone.forward(image)
     }
 
-    /// Descriptors of the keypoints in an image: backbone, then sampling.
+    /// Descriptors of the keypoints in an image: backbone, then sampling (for `aliked`, its
+    /// SDDH head).
     pub fn describe(&self, image: &Tensor, keypoints: &[[f32; 2]]) -> Result<Tensor> {
-        let dense = self.backbone(image)?.dense;
-        sample_descriptors(&dense, keypoints, self.layout.backbone.stride())
+        self.backbone.describe(image, keypoints, self.layout.backbone.stride())
     }
 
     /// descriptors [M, D], [N, D] → everything after them (the matcher graph's work).
     pub fn forward_matcher(&self, sides: [Side; 2], descriptors: [&Tensor; 2], iterations: usize) -> Result<Forward> {
         if sides.iter().any(|s| s.keypoints.is_empty()) {
-            return Err(Error::keypoints("", "the eager forward needs at least one keypoint per image"));
+            return Err(Error::keypoints("keypoints", "the eager forward needs at least one per image"));
         }
         let device = descriptors[0].device();
         let mut x = Vec::new();

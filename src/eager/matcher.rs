@@ -1,5 +1,5 @@
 //! Match extraction per arm (mutual argmax + threshold) and the intersection of the arms
-//! (SPEC §3), on the log assignment copied to the host.
+//! (design §3), on the log assignment copied to the host.
 
 use crate::matches::Matches;
 

@@ -2,6 +2,7 @@
 
 pub mod layers;
 
+pub mod aliked;
 pub mod arms;
 pub mod aux;
 pub mod backbone;

@@ -1,4 +1,4 @@
-//! Bilinear descriptor sampling at the keypoints (SPEC §2).
+//! Bilinear descriptor sampling at the keypoints (design §2).
 
 use candle_core::{Device, Tensor};
 
@@ -23,12 +23,19 @@ pub fn sample_descriptors(dense: &Tensor, keypoints: &[[f32; 2]], stride: usize)
 
 /// The four bilinear taps of every keypoint on a w×h map: flat map indices and weights,
 /// corner-major ((x0, y0), (x0, y1), (x1, y0), (x1, y1)), weight 0 where a corner is outside.
-pub fn bilinear_taps(keypoints: &[[f32; 2]], (w, h): (usize, usize), stride: usize) -> (Vec<u32>, Vec<f32>) {
-    let mut indices = Vec::with_capacity(4 * keypoints.len());
-    let mut weights = Vec::with_capacity(4 * keypoints.len());
+pub fn bilinear_taps(keypoints: &[[f32; 2]], size: (usize, usize), stride: usize) -> (Vec<u32>, Vec<f32>) {
+    let s = stride as f32;
+    let positions: Vec<[f32; 2]> = keypoints.iter().map(|&[x, y]| [(x + 0.5) / s - 0.5, (y + 0.5) / s - 0.5]).collect();
+    bilinear_at(&positions, size)
+}
+
+/// The four bilinear taps of map positions (u, v) on a w×h map, as `bilinear_taps` orders
+/// and weighs them.
+pub fn bilinear_at(positions: &[[f32; 2]], (w, h): (usize, usize)) -> (Vec<u32>, Vec<f32>) {
+    let mut indices = Vec::with_capacity(4 * positions.len());
+    let mut weights = Vec::with_capacity(4 * positions.len());
     for corner in 0..4 {
-        for &[x, y] in keypoints {
-            let (u, v) = ((x + 0.5) / stride as f32 - 0.5, (y + 0.5) / stride as f32 - 0.5);
+        for &[u, v] in positions {
             let (x0, y0) = (u.floor(), v.floor());
             let (cx, cy) = (x0 + (corner / 2) as f32, y0 + (corner % 2) as f32);
             let wx = if corner / 2 == 0 { 1.0 - (u - x0) } else { u - x0 };

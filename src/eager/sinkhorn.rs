@@ -1,4 +1,4 @@
-//! Dustbins and the log-domain Sinkhorn (SPEC §3), all arms at once on [arms, M+1, N+1].
+//! Dustbins and the log-domain Sinkhorn (design §3), all arms at once on [arms, M+1, N+1].
 
 use candle_core::{Tensor, D};
 
@@ -89,7 +89,7 @@ mod tests {
 
     use super::*;
 
-    /// Rows of exp(P) / (M + N) sum to μ and columns to ν (SPEC §3).
+    /// Rows of exp(P) / (M + N) sum to μ and columns to ν (design §3).
     #[test]
     fn assignments_have_the_spec_marginals() {
         let (m, n) = (3usize, 4usize);

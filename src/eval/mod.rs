@@ -1,4 +1,4 @@
-//! The paper's evaluation protocol (SPEC §7): relative pose on pairs files, homography
+//! The paper's evaluation protocol (design §7): relative pose on pairs files, homography
 //! accuracy on Oxford/HPatches folders, for MAN and the nearest-neighbour baselines.
 
 pub mod baselines;

@@ -21,7 +21,7 @@ pub fn read_pairs(path: &Path) -> Result<Vec<PosePair>> {
     text.lines()
         .enumerate()
         .filter(|(_, line)| !line.trim().is_empty() && !line.trim_start().starts_with('#'))
-        .map(|(i, line)| parse_line(line).map_err(|e| Error::data("", format!("{}:{}: {e}", path.display(), i + 1))))
+        .map(|(i, line)| parse_line(line).map_err(|e| Error::data(format!("{}:{}", path.display(), i + 1), e)))
         .collect()
 }
 

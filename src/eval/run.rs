@@ -1,4 +1,4 @@
-//! Running an evaluation: every pair through one matcher, then the geometry of SPEC §7.
+//! Running an evaluation: every pair through one matcher, then the geometry of design §7.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -6,8 +6,8 @@ use std::time::Instant;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::baselines::{nn_mutual, nn_ratio, Descriptors};
-use super::pairs::PosePair;
-use super::report::{HomographyResult, PoseResult};
+use super::pairs::{read_pairs, PosePair};
+use super::report::{summarize_homography, summarize_pose, table, HomographyResult, PoseResult, Report};
 use super::MatcherKind;
 use crate::error::{Error, Result};
 use crate::geometry::essential::{pose_error, ransac_essential, recover_pose, symmetric_epipolar_distance};
@@ -15,9 +15,8 @@ use crate::geometry::homography::{mean_corner_error, ransac_homography, transfer
 use crate::geometry::metrics::EPIPOLAR_THRESHOLD;
 use crate::geometry::Mat3;
 use crate::graph::GraphKind;
-use crate::limits::Limits;
-use crate::pipeline::{load_model, load_pair_graphs, prepare_pair, Given, KeypointSource, ModelSource, PreparedPair};
-use crate::runtime::{DescriptorGraph, Model, PairGraphs, RuntimeKind};
+use crate::pipeline::{prepare_pair, Given, KeypointSource, LoadOptions, PreparedPair};
+use crate::runtime::{DescriptorGraph, Model, PairGraphs};
 
 /// Lowe's ratio for `nn-ratio`.
 pub const NN_RATIO: f32 = 0.8;
@@ -68,34 +67,21 @@ pub struct PairMatches {
 }
 
 impl PairMatcher {
+    /// A model's matcher (`kind`: MAN, or nearest neighbours on its γ's descriptors) on the
+    /// keypoints of `keypoints`, each image resized to `resize`.
     pub fn new(
         kind: MatcherKind,
-        source: ModelSource,
-        runtime: RuntimeKind,
-        threads: usize,
+        model: &LoadOptions,
         keypoints: KeypointSource<'static>,
         resize: Option<usize>,
-        threshold: Option<f32>,
     ) -> Result<Self> {
-        let keypoints = keypoints.resolve(&source, runtime, threads)?;
-        let load = |graph| load_model(source, graph, runtime, threads, threshold);
+        let keypoints = keypoints.resolve(model)?;
         let model = match kind {
-            MatcherKind::Man => ModelMatcher::Man(load_pair_graphs(source, runtime, threads, threshold)?),
-            nn => ModelMatcher::Nn(nn, load(GraphKind::Descriptors)?.into_descriptors()?),
+            MatcherKind::Man => ModelMatcher::Man(model.pair_graphs()?),
+            nn => ModelMatcher::Nn(nn, model.graph(GraphKind::Descriptors)?.into_descriptors()?),
         };
         let matching = Matching::Model { model: Box::new(model), keypoints, keypoints_from: None, resize };
         Ok(Self { name: kind.to_string(), matching })
-    }
-
-    /// The same matcher under other resource limits.
-    pub fn with_limits(mut self, limits: Limits) -> Self {
-        if let Matching::Model { model, .. } = &mut self.matching {
-            match model.as_mut() {
-                ModelMatcher::Man(graphs) => graphs.set_limits(limits),
-                ModelMatcher::Nn(_, graph) => graph.limits = limits,
-            }
-        }
-        self
     }
 
     /// The same matcher on every pair's keypoints from its match file in `dir` (in SuperGlue's
@@ -254,7 +240,86 @@ fn essential_from_pose(r: &Mat3, t: &[f64; 3]) -> Mat3 {
     e
 }
 
-/// Relative pose on pairs with ground truth (SPEC §7).
+/// What an evaluation scores: relative pose on a pairs file, or homographies on sequences.
+pub enum Benchmark<'a> {
+    Pose { pairs: Vec<PosePair>, images: &'a Path },
+    Homography { sequences: &'a [PathBuf] },
+}
+
+impl<'a> Benchmark<'a> {
+    /// The first `max_pairs` pairs of a SuperGlue pairs file, images relative to `images`.
+    pub fn pose(pairs_file: &Path, images: &'a Path, max_pairs: Option<usize>) -> Result<Self> {
+        let mut pairs = read_pairs(pairs_file)?;
+        pairs.truncate(max_pairs.unwrap_or(usize::MAX));
+        if pairs.is_empty() {
+            return Err(Error::data(pairs_file.display(), "no pairs to evaluate (an empty file, or --max-pairs 0)"));
+        }
+        Ok(Benchmark::Pose { pairs, images })
+    }
+
+    fn is_homography(&self) -> bool {
+        matches!(self, Benchmark::Homography { .. })
+    }
+
+    /// Scores one matcher into `report`.
+    fn score(&self, matcher: &PairMatcher, report: &mut Report) -> Result<()> {
+        match self {
+            Benchmark::Pose { pairs, images } => {
+                let results = evaluate_pose(matcher, pairs, images)?;
+                report.add(summarize_pose(&matcher.name, &results), &results);
+            }
+            Benchmark::Homography { sequences } => {
+                let results = evaluate_homography(matcher, sequences)?;
+                report.add(summarize_homography(&matcher.name, &results), &results);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The matchers an evaluation compares, each a row of its table.
+pub struct Evaluation<'a> {
+    /// The model's matchers.
+    pub matchers: &'a [MatcherKind],
+    pub model: LoadOptions<'a>,
+    /// A detector's keypoints, unless `keypoints_from` gives each pair's.
+    pub keypoints: KeypointSource<'static>,
+    /// Each pair's keypoints from its match file in this folder instead (e.g. SIFT's).
+    pub keypoints_from: Option<&'a Path>,
+    pub resize: Option<usize>,
+    /// Other matchers' results: folders of per-pair `.npz` files.
+    pub match_files: &'a [PathBuf],
+}
+
+impl Evaluation<'_> {
+    /// Every matcher on `benchmark`; the report's table is `table(&report.summaries, …)`.
+    pub fn run(&self, benchmark: &Benchmark) -> Result<Report> {
+        let mut report = Report::default();
+        for &kind in self.matchers {
+            let mut matcher = PairMatcher::new(kind, &self.model, self.keypoints.clone(), self.resize)?;
+            if let Some(dir) = self.keypoints_from {
+                matcher = matcher.with_keypoints_from(dir)?;
+            }
+            benchmark.score(&matcher, &mut report)?;
+        }
+        for dir in self.match_files {
+            benchmark.score(&PairMatcher::from_files(dir)?, &mut report)?;
+        }
+        Ok(report)
+    }
+
+    /// `run`, printed as a table (and written as JSON to `out`).
+    pub fn run_and_print(&self, benchmark: &Benchmark, out: Option<&Path>) -> Result<()> {
+        let report = self.run(benchmark)?;
+        print!("{}", table(&report.summaries, benchmark.is_homography()));
+        match out {
+            Some(path) => report.write(path),
+            None => Ok(()),
+        }
+    }
+}
+
+/// Relative pose on pairs with ground truth (design §7).
 pub fn evaluate_pose(matcher: &PairMatcher, pairs: &[PosePair], images: &Path) -> Result<Vec<PoseResult>> {
     let bar = progress(pairs.len(), "pose");
     let mut results = Vec::new();
@@ -295,7 +360,7 @@ pub fn sequence_pairs(dir: &Path) -> Result<Vec<(PathBuf, PathBuf, PathBuf)>> {
     if !dir.is_dir() {
         return Err(Error::data(dir.display(), "no such folder (a sequence is a folder of img1…imgK and H1toKp)"));
     }
-    let first = find_image(1).ok_or_else(|| Error::data("", format!("{}: no img1.* in the folder", dir.display())))?;
+    let first = find_image(1).ok_or_else(|| Error::data(dir.display(), "no img1.* in the folder"))?;
     let mut pairs = Vec::new();
     for k in 2.. {
         let h = dir.join(format!("H1to{k}p"));
@@ -303,22 +368,22 @@ pub fn sequence_pairs(dir: &Path) -> Result<Vec<(PathBuf, PathBuf, PathBuf)>> {
             // The sequence ends at the first missing image; a homography or image beyond it
             // means a file is missing, not that the sequence is over.
             if h.exists() || find_image(k + 1).is_some() {
-                return Err(Error::data("", format!("{}: img{k}.* is missing", dir.display())));
+                return Err(Error::data(dir.display(), format!("img{k}.* is missing")));
             }
             break;
         };
         if !h.exists() {
-            return Err(Error::data("", format!("{}: img{k} has no H1to{k}p", dir.display())));
+            return Err(Error::data(dir.display(), format!("img{k} has no H1to{k}p")));
         }
         pairs.push((first.clone(), image, h));
     }
     if pairs.is_empty() {
-        return Err(Error::data("", format!("{}: no img2.* with H1to2p", dir.display())));
+        return Err(Error::data(dir.display(), "no img2.* with H1to2p"));
     }
     Ok(pairs)
 }
 
-/// Homography estimation on sequences (SPEC §7): mean corner error of the estimate.
+/// Homography estimation on sequences (design §7): mean corner error of the estimate.
 pub fn evaluate_homography(matcher: &PairMatcher, dirs: &[PathBuf]) -> Result<Vec<HomographyResult>> {
     let mut pairs = Vec::new();
     for dir in dirs {

@@ -135,7 +135,7 @@ impl Homography {
             .split_whitespace()
             .map(|t| t.parse::<f64>())
             .collect::<std::result::Result<_, _>>()
-            .map_err(|e| crate::Error::data("", format!("{}: not a 3x3 homography ({e})", path.display())))?;
+            .map_err(|e| crate::Error::data(path.display(), format!("not a 3x3 homography ({e})")))?;
         if values.len() != 9 {
             return Err(crate::Error::data(
                 path.display(),

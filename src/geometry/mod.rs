@@ -1,5 +1,5 @@
 //! Two-view geometry on faer: essential matrix and homography estimation (minimal solvers +
-//! RANSAC), relative pose recovery and the evaluation metrics of SPEC §7. It knows nothing of
+//! RANSAC), relative pose recovery and the evaluation metrics of design §7. It knows nothing of
 //! the model: it takes points and matches.
 
 pub mod error;

@@ -1,4 +1,4 @@
-//! The auxiliary heads (SPEC §3; training targets, optional graph outputs): φ overlap on the
+//! The auxiliary heads (design §3; training targets, optional graph outputs): φ overlap on the
 //! match-arm features, ψ_A depth region on the alpha features, ψ_B on the beta features.
 
 use super::builder::{GraphBuilder, Value};

@@ -1,5 +1,6 @@
-//! γ, the dense description network (SPEC §3): `vgg` (SuperPoint-style, stride 8) and
-//! `alike` (ALIKE's ALNet, stride 1, SPEC §3a), as `layout::BackboneLayout` describes them.
+//! γ, the dense description network (design §3): `vgg` (SuperPoint-style, stride 8),
+//! `alike` (ALIKE's ALNet, stride 1, design §3a) and `aliked` (ALIKED, design §3b, in
+//! `super::aliked`), as `layout::BackboneLayout` describes them.
 
 use super::builder::{Attr, Elem, GraphBuilder, Value};
 use super::sampler::{sample_descriptors, taps, Tap};
@@ -18,6 +19,7 @@ pub fn backbone(g: &mut GraphBuilder, image: &Value) -> BackboneOutputs {
     g.scoped("backbone", |g| match &layout {
         BackboneLayout::Vgg(layers) => BackboneOutputs { dense: vgg(g, image, layers), score: None },
         BackboneLayout::Alike(alike_layout) => alike(g, image, alike_layout),
+        BackboneLayout::Aliked(aliked_layout) => super::aliked::aliked(g, image, aliked_layout),
     })
 }
 
@@ -33,10 +35,11 @@ fn vgg(g: &mut GraphBuilder, image: &Value, layers: &[VggLayer]) -> Value {
 }
 
 /// γ's descriptors [M, D] at keypoints [M, 2] (image pixels), L2-normalised: the dense map
-/// sampled as SPEC §2 says. For `alike` the 1×1 head runs at the keypoints' four sampling taps
+/// sampled as design §2 says. For `alike` the 1×1 head runs at the keypoints' four sampling taps
 /// instead of at every pixel (each tap's upsampled features gathered from the maps before
 /// upsampling): the same numbers, without the full-resolution head, its upsampling and its
-/// normalisation, which are most of ALIKE's cost (`man bench --profile --alike n`).
+/// normalisation, which are most of ALIKE's cost (`man bench --profile --alike n`). For
+/// `aliked` they are its SDDH head's (design §3b), not samples of the dense map.
 pub fn descriptors_at(g: &mut GraphBuilder, image: &Value, keypoints: &Value) -> Value {
     match g.weights().layout.backbone.clone() {
         BackboneLayout::Vgg(_) => {
@@ -47,6 +50,9 @@ pub fn descriptors_at(g: &mut GraphBuilder, image: &Value, keypoints: &Value) ->
             let features = alike_features(g, image, &layout);
             g.scoped("head_at_keypoints", |g| head_at_keypoints(g, &features, &layout, keypoints))
         }),
+        BackboneLayout::Aliked(layout) => {
+            g.scoped("backbone", |g| super::aliked::descriptors_at(g, image, keypoints, &layout))
+        }
     }
 }
 
@@ -87,7 +93,7 @@ fn alike(g: &mut GraphBuilder, image: &Value, layout: &AlikeLayout) -> BackboneO
             .map(|(x, agg)| {
                 let y = conv(g, x, &agg.conv);
                 let y = if agg.upsample == 1 { y } else { upsample_align_corners(g, &y, &padded_size) };
-                // Cropped back to the image here rather than after the head (SPEC §3a), which
+                // Cropped back to the image here rather than after the head (design §3a), which
                 // is per pixel: the same numbers, the head computed on the image's pixels
                 // only, and its normalisation right after it.
                 g.op("Slice", &[&y, &starts, &size, &axes], vec![])
@@ -184,7 +190,7 @@ fn head_at_keypoints(g: &mut GraphBuilder, f: &AlikeFeatures, layout: &AlikeLayo
 }
 
 /// A 1×1 convolution applied to rows x [M, in] → [M, out], then ReLU if asked.
-fn pointwise_conv(g: &mut GraphBuilder, x: &Value, c: &Conv) -> Value {
+pub(super) fn pointwise_conv(g: &mut GraphBuilder, x: &Value, c: &Conv) -> Value {
     let weight = g.param(&format!("{}.weight", c.name));
     let weight = g.reshape(&weight, &[c.out as i64, c.inp as i64]);
     let weight = g.transpose(&weight, &[1, 0]);
@@ -221,7 +227,7 @@ fn pad_to_multiple(g: &mut GraphBuilder, x: &Value, multiple: i64) -> (Value, Va
 }
 
 /// Bilinear upsampling of x [1, C, h, w] to `size` (H, W), align_corners (ONNX Resize).
-fn upsample_align_corners(g: &mut GraphBuilder, x: &Value, size: &Value) -> Value {
+pub(super) fn upsample_align_corners(g: &mut GraphBuilder, x: &Value, size: &Value) -> Value {
     let batch_channels = g.dims(x, 0, 2);
     let sizes = g.concat(&[&batch_channels, size], 0);
     let none = Value(String::new());
@@ -233,7 +239,7 @@ fn upsample_align_corners(g: &mut GraphBuilder, x: &Value, size: &Value) -> Valu
 }
 
 /// A convolution as the layout gives it: "same" zero padding, stride 1, then ReLU if asked.
-fn conv(g: &mut GraphBuilder, x: &Value, c: &Conv) -> Value {
+pub(super) fn conv(g: &mut GraphBuilder, x: &Value, c: &Conv) -> Value {
     let name = c.name.trim_start_matches("backbone.").to_string();
     g.scoped(name, |g| {
         let mut inputs = vec![x.clone(), g.param(&format!("{}.weight", c.name))];

@@ -31,6 +31,8 @@ pub enum Dim {
 pub enum Elem {
     F32,
     I64,
+    /// For the few divisions that must round as f32 division does (see `aliked`).
+    F64,
 }
 
 impl Elem {
@@ -38,6 +40,7 @@ impl Elem {
         match self {
             Elem::F32 => DataType::Float as i32,
             Elem::I64 => DataType::Int64 as i32,
+            Elem::F64 => DataType::Double as i32,
         }
     }
 }
@@ -45,6 +48,7 @@ impl Elem {
 /// A node attribute.
 pub enum Attr {
     Int(i64),
+    Float(f32),
     Ints(Vec<i64>),
     Str(&'static str),
 }
@@ -117,7 +121,7 @@ impl<'w> GraphBuilder<'w> {
         self.weights
     }
 
-    /// The model's structure (SPEC §3), as `layout` derives it from the config.
+    /// The model's structure (design §3), as `layout` derives it from the config.
     pub fn layout(&self) -> &'w Layout {
         &self.weights.layout
     }
@@ -216,6 +220,7 @@ impl<'w> GraphBuilder<'w> {
                 let mut a = pb::AttributeProto { name: key.to_string(), ..Default::default() };
                 match attr {
                     Attr::Int(i) => (a.r#type, a.i) = (AttributeType::Int as i32, i),
+                    Attr::Float(f) => (a.r#type, a.f) = (AttributeType::Float as i32, f),
                     Attr::Ints(v) => (a.r#type, a.ints) = (AttributeType::Ints as i32, v),
                     Attr::Str(s) => (a.r#type, a.s) = (AttributeType::String as i32, s.as_bytes().to_vec()),
                 }

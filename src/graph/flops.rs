@@ -1,9 +1,9 @@
-//! Floating-point operation counts of the graphs, component by component in SPEC order, for
+//! Floating-point operation counts of the graphs, component by component in the design's order, for
 //! the benchmark's achieved GFLOP/s. Matmuls and convolutions count 2 per multiply-add;
 //! elementwise ops (exp and log included) count 1 per element.
 
 use super::sinkhorn::SinkhornForm;
-use crate::layout::{BackboneLayout, Layout, Mlp};
+use crate::layout::{Layout, Mlp};
 
 fn mlp(mlp: &Mlp, rows: usize) -> u64 {
     mlp.layers().map(|(_, inp, out)| 2 * (rows * inp * out) as u64).sum()
@@ -11,10 +11,7 @@ fn mlp(mlp: &Mlp, rows: usize) -> u64 {
 
 /// The backbone's convolutions on an H×W image (on the padded size for `alike`).
 pub fn backbone(layout: &Layout, height: usize, width: usize) -> u64 {
-    let (h, w) = match &layout.backbone {
-        BackboneLayout::Vgg(_) => (height, width),
-        BackboneLayout::Alike(a) => (height.next_multiple_of(a.pad_multiple), width.next_multiple_of(a.pad_multiple)),
-    };
+    let (w, h) = layout.backbone.padded_size((width, height));
     // Floor rounding at each 2×2 pool composes to one floor division by the total factor.
     layout
         .backbone

@@ -1,4 +1,4 @@
-//! The attentional graph network (SPEC §3): self and cross layers with multi-head attention
+//! The attentional graph network (design §3): self and cross layers with multi-head attention
 //! and a residual MLP update. Heads are contiguous channel blocks.
 
 use super::builder::{Attr, GraphBuilder, Value};
@@ -75,7 +75,7 @@ fn attention(g: &mut GraphBuilder, layer: &GnnLayer, q: &Value, source: &Project
     let logits = g.matmul(q, &source.k); // already scaled by 1/√dh through Wq
     let prob = g.op("Softmax", &[&logits], vec![("axis", Attr::Int(-1))]);
     // vᵀ·probᵀ rather than prob·v: tract then packs the [h, M, N] probabilities as the
-    // right-hand operand, which it reads contiguously (~25% faster on this product alone).
+    // right-hand operand, which it reads contiguously (faster on this product).
     let prob_t = g.transpose(&prob, &[0, 2, 1]);
     let heads_t = g.matmul(&source.vt, &prob_t); // [h, dh, M]
     let heads = g.transpose(&heads_t, &[2, 0, 1]); // [M, h, dh]

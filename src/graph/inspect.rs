@@ -42,8 +42,7 @@ fn type_string(info: &pb::ValueInfoProto) -> String {
 }
 
 pub fn summarize(bytes: &[u8], origin: &str) -> Result<Summary> {
-    let model =
-        pb::ModelProto::decode(bytes).map_err(|e| Error::graph("", format!("{origin}: not an ONNX file ({e})")))?;
+    let model = pb::ModelProto::decode(bytes).map_err(|e| Error::graph(origin, format!("not an ONNX file ({e})")))?;
     // An empty file decodes as an empty message: it is no model.
     let graph = model.graph.ok_or_else(|| Error::graph(origin, "not an ONNX model (no graph in it)"))?;
     let mut op_counts = BTreeMap::new();

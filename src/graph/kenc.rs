@@ -1,4 +1,4 @@
-//! Keypoint normalisation and the keypoint encoder (SPEC §2, §3).
+//! Keypoint normalisation and the keypoint encoder (design §2, §3).
 
 use super::builder::{GraphBuilder, Value};
 

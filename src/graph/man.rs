@@ -1,5 +1,5 @@
-//! Assembles the three graphs of SPEC §4 (full, matcher, backbone) from the components, in
-//! the order of SPEC §3.
+//! Assembles the three graphs of design §4 (full, matcher, backbone) from the components, in
+//! the order of design §3.
 
 use tract_onnx::pb;
 
@@ -12,7 +12,7 @@ use crate::error::{Error, Result};
 use crate::layout::io;
 use crate::weights::{Weights, CONFIG_KEY};
 
-/// Which graph of SPEC §4 to emit.
+/// Which graph of design §4 to emit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum GraphKind {
     /// Images and keypoints in, matches out.
@@ -23,7 +23,7 @@ pub enum GraphKind {
     Backbone,
     /// Image and keypoints in, γ's descriptors there out: what the nearest-neighbour
     /// baselines, feature extraction and the frozen-γ pool need, without the dense map
-    /// (for `alike`, whose full-resolution head is most of its cost, several times cheaper).
+    /// (for `alike`, whose full-resolution head is most of its cost, much cheaper).
     Descriptors,
 }
 
@@ -78,7 +78,7 @@ pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::Mod
         ));
     }
     if options.with_aux && weights.layout.aux.is_empty() {
-        return Err(Error::graph("", "--with-aux: this model has no auxiliary heads"));
+        return Err(Error::graph("--with-aux", "this model has no auxiliary heads"));
     }
     let mut g = GraphBuilder::new(weights, options.opset)?;
     let d = config.descriptor_dim as i64;

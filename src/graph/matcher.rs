@@ -1,5 +1,5 @@
 //! Match extraction per arm (mutual argmax + threshold) and the intersection of the arms
-//! (SPEC §3).
+//! (design §3).
 
 use super::builder::{Attr, Elem, GraphBuilder, Value};
 

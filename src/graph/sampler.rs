@@ -1,4 +1,4 @@
-//! Bilinear descriptor sampling at the keypoints (SPEC §2). Built from Gather, since
+//! Bilinear descriptor sampling at the keypoints (design §2). Built from Gather, since
 //! GridSample is slow in tract (RUNTIME-NOTES); index arithmetic is done in float.
 
 use super::backbone::l2_normalize;

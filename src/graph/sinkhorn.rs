@@ -1,4 +1,4 @@
-//! Dustbins and the unrolled Sinkhorn (SPEC §3), all arms at once on the stacked
+//! Dustbins and the unrolled Sinkhorn (design §3), all arms at once on the stacked
 //! [arms, M+1, N+1] tensor, in one of two equal forms:
 //! - log form, as the spec writes it; both half-steps reduce over the last axis (one on Z,
 //!   one on Zᵀ), since tract is much slower on other axes (RUNTIME-NOTES);
@@ -99,7 +99,7 @@ impl SinkhornForm {
     /// In the eager-parity cases of tests/graphs.rs (logits up to 120, 100 iterations) blocks
     /// of 10 to 100 all stayed within 6e-5 of eager; 25 keeps three absorptions per 100
     /// iterations as a margin while paying the block start (a row-broadcast add, a max, an exp
-    /// and two packings of the kernel, ~27 ms at 1024 keypoints in tract) 4 times, not 10.
+    /// and two packings of the kernel) 4 times, not 10.
     pub const DEFAULT_BLOCK: usize = 25;
 }
 
@@ -238,7 +238,7 @@ mod tests {
     use crate::graph::builder::testing::{close, run};
     use crate::weights::Weights;
 
-    /// Rows of exp(P) / (M + N) sum to μ and columns to ν (SPEC §3): 1/(M+N) for keypoints,
+    /// Rows of exp(P) / (M + N) sum to μ and columns to ν (design §3): 1/(M+N) for keypoints,
     /// N/(M+N) and M/(M+N) for the dustbins.
     #[test]
     fn assignments_have_the_spec_marginals_in_both_forms() {

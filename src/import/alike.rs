@@ -1,19 +1,17 @@
 //! ALIKE (Zhao et al., 2022; BSD-3-Clause weights): its ALNet checkpoints as the `alike`
-//! backbone (SPEC §3a). Every BatchNorm is folded into the convolution before it (eval mode,
+//! backbone (design §3a). Every BatchNorm is folded into the convolution before it (eval mode,
 //! ε = 1e-5); the rest of the model is initialised or taken from another model.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use super::pth::{read_pth, PthTensor, Values};
+use super::backbone::{license_beside, save_with_license, with_matcher, StateDict};
+pub use super::backbone::{MatcherSource, BN_EPS};
+use super::pth::{read_pth, PthTensor};
 use crate::config::{BackboneConfig, BackboneKind, ModelConfig};
 use crate::error::{Error, Result};
 use crate::layout::{BackboneLayout, Conv};
-use crate::output::write_atomic;
-use crate::weights::{load_model_dir, save_model_dir, Param, Weights};
-
-/// BatchNorm's ε in ALIKE (torch's default).
-pub const BN_EPS: f32 = 1e-5;
+use crate::weights::{check_new_model_dir, Param, Weights};
 
 /// The published ALIKE variants: block widths c1..c4, descriptor width, and whether the head
 /// has its hidden layer `convhead1`.
@@ -47,6 +45,7 @@ impl Variant {
             kind: BackboneKind::Alike,
             widths: self.widths,
             head_width: if self.head_hidden { self.dim } else { 0 },
+            sddh: None,
         }
     }
 
@@ -69,14 +68,6 @@ impl Variant {
     }
 }
 
-/// Where the matcher (everything after γ) of an imported model comes from.
-pub enum MatcherSource<'a> {
-    /// A fresh deterministic initialisation of this config's matcher, with D = the variant's.
-    Init { config: &'a ModelConfig, seed: u64 },
-    /// The matcher of an existing model of the same descriptor width.
-    Model(&'a Path),
-}
-
 /// The imported model, and the variant it came from.
 pub struct Imported {
     pub weights: Weights,
@@ -94,33 +85,9 @@ pub fn import(pth: &Path, variant: Option<&str>, matcher: MatcherSource) -> Resu
             return Err(bad(format!("asked for ALIKE-{name}, but the shapes are those of ALIKE-{}", inferred.name)));
         }
     }
-    let (mut config, matcher_params) = match matcher {
-        MatcherSource::Init { config, seed } => {
-            let mut config = config.clone();
-            config.backbone = inferred.backbone();
-            config.descriptor_dim = inferred.dim;
-            let init = Weights::init(&config, seed)?;
-            (config, init.params().map(|(k, v)| (k.to_string(), v.clone())).collect::<BTreeMap<_, _>>())
-        }
-        MatcherSource::Model(dir) => {
-            let other = load_model_dir(dir)?;
-            if other.config.descriptor_dim != inferred.dim {
-                return Err(Error::config(
-                    dir.display(),
-                    format!(
-                        "descriptor_dim = {}, but ALIKE-{} gives {}: the matcher cannot be reused",
-                        other.config.descriptor_dim, inferred.name, inferred.dim
-                    ),
-                ));
-            }
-            let params = other.params().map(|(k, v)| (k.to_string(), v.clone())).collect();
-            (other.config.clone(), params)
-        }
-    };
-    config.backbone = inferred.backbone();
+    let network = format!("ALIKE-{}", inferred.name);
+    let (config, mut params) = with_matcher(matcher, inferred.backbone(), inferred.dim, &network)?;
     let layout = BackboneLayout::new(&config);
-    let mut params: BTreeMap<String, Param> =
-        matcher_params.into_iter().filter(|(name, _)| !name.starts_with("backbone.")).collect();
     params.extend(fold_backbone(&tensors, &layout).map_err(bad)?);
     Ok(Imported { weights: Weights::from_params(config, params)?, variant: inferred })
 }
@@ -133,113 +100,82 @@ fn alike_names(conv: &Conv) -> (String, Option<String>) {
     (name, bn)
 }
 
-/// The backbone's parameters with SPEC §5 names, every BN folded into its conv. Errors name
+/// The backbone's parameters with design §5 names, every BN folded into its conv. Errors name
 /// the first missing, unexpected or mis-shaped tensor.
 pub fn fold_backbone(
     tensors: &BTreeMap<String, PthTensor>,
     layout: &BackboneLayout,
 ) -> std::result::Result<BTreeMap<String, Param>, String> {
-    let mut used = std::collections::BTreeSet::new();
-    let mut take = |name: String, shape: &[usize]| -> std::result::Result<Vec<f32>, String> {
-        let t = tensors.get(&name).ok_or_else(|| format!("missing tensor `{name}`"))?;
-        if t.shape != shape {
-            return Err(format!("tensor `{name}` has shape {:?}, ALIKE's layout needs {shape:?}", t.shape));
-        }
-        used.insert(name.clone());
-        match &t.values {
-            Values::F32(v) => Ok(v.clone()),
-            Values::I64(_) => Err(format!("tensor `{name}` holds integers, not floats")),
-        }
-    };
+    let mut dict = StateDict::new(tensors, "ALIKE");
     let mut out = BTreeMap::new();
     for (conv, _) in layout.convs() {
         let (name, bn) = alike_names(conv);
-        let shape = [conv.out, conv.inp, conv.kernel, conv.kernel];
-        let mut weight = take(format!("{name}.weight"), &shape)?;
-        let bias = match (&bn, conv.bias) {
-            (Some(bn), true) => {
-                let c = [conv.out];
-                let gamma = take(format!("{bn}.weight"), &c)?;
-                let beta = take(format!("{bn}.bias"), &c)?;
-                let mean = take(format!("{bn}.running_mean"), &c)?;
-                let var = take(format!("{bn}.running_var"), &c)?;
-                Some(fold_batch_norm(&mut weight, &gamma, &beta, &mean, &var))
-            }
-            (None, true) => Some(take(format!("{name}.bias"), &[conv.out])?),
-            (_, false) => None,
-        };
-        out.insert(conv.name.clone() + ".weight", Param { shape: shape.to_vec(), data: weight });
-        if let Some(bias) = bias {
-            out.insert(conv.name.clone() + ".bias", Param { shape: vec![conv.out], data: bias });
-        }
+        out.extend(dict.conv(conv, &name, bn.as_deref())?);
     }
-    // num_batches_tracked is a training counter that every torch BatchNorm carries.
-    let counter_of_used_bn =
-        |k: &str| k.strip_suffix(".num_batches_tracked").is_some_and(|bn| used.contains(&format!("{bn}.running_var")));
-    if let Some(extra) = tensors.keys().find(|k| !used.contains(*k) && !counter_of_used_bn(k)) {
-        return Err(format!("unexpected tensor `{extra}`: not part of ALIKE's network"));
-    }
+    dict.finish()?;
     Ok(out)
-}
-
-/// Folds an eval-mode BatchNorm into the conv before it: W'[o] = W[o]·s[o] and
-/// b'[o] = β[o] − μ[o]·s[o], with s = γ / √(σ² + ε). Returns b'.
-pub fn fold_batch_norm(weight: &mut [f32], gamma: &[f32], beta: &[f32], mean: &[f32], var: &[f32]) -> Vec<f32> {
-    let per_out = weight.len() / gamma.len();
-    let scale: Vec<f32> = gamma.iter().zip(var).map(|(g, v)| g / (v + BN_EPS).sqrt()).collect();
-    for (o, row) in weight.chunks_mut(per_out).enumerate() {
-        row.iter_mut().for_each(|w| *w *= scale[o]);
-    }
-    (0..gamma.len()).map(|o| beta[o] - mean[o] * scale[o]).collect()
-}
-
-/// The LICENSE beside a checkpoint, which ALIKE's BSD-3 terms require to travel with it.
-pub fn license_beside(pth: &Path) -> PathBuf {
-    pth.with_file_name("LICENSE")
 }
 
 /// Writes the imported model into `dir` with ALIKE's license text beside the weights.
 pub fn save(imported: &Imported, dir: &Path, license: &Path, card: &str) -> Result<()> {
-    let text = std::fs::read(license).map_err(|e| {
-        Error::data(license.display(), "ALIKE's license must travel with its weights (BSD-3 clause 2)").caused_by(e)
-    })?;
-    save_model_dir(dir, &imported.weights, card)?;
-    write_atomic(&dir.join("LICENSE"), &text)
+    save_with_license(&imported.weights, dir, license, card, "ALIKE")
+}
+
+/// What `man import alike` makes a model of.
+#[derive(Clone, Copy, Debug)]
+pub struct AlikeImport<'a> {
+    /// ALIKE's PyTorch checkpoint.
+    pub pth: &'a Path,
+    /// t, s, n or l; inferred from the shapes when `None`, checked against them otherwise.
+    pub variant: Option<&'a str>,
+    /// The matcher's structure, initialised as `man init` does with `seed`, unless
+    /// `matcher_from` gives a model to copy it from.
+    pub preset: &'a str,
+    pub seed: u64,
+    pub matcher_from: Option<&'a Path>,
+    /// ALIKE's license text (default: the LICENSE beside the checkpoint).
+    pub license: Option<&'a Path>,
+    /// Replace a model already in the output directory.
+    pub force: bool,
+}
+
+/// `man import alike`: the imported model, its license and its card in `dir`; returns a
+/// one-line description of what was made.
+pub fn import_model_dir(import: &AlikeImport, dir: &Path) -> Result<String> {
+    check_new_model_dir(dir, import.force)?;
+    let preset = ModelConfig::preset(import.preset)?;
+    let (matcher, described) = MatcherSource::for_import(&preset, import.preset, import.seed, import.matcher_from);
+    let imported = self::import(import.pth, import.variant, matcher)?;
+    let license = import.license.map_or_else(|| license_beside(import.pth), Path::to_path_buf);
+    save(&imported, dir, &license, &card(&imported, import.pth, &described))?;
+    Ok(format!(
+        "ALIKE-{} backbone, matcher {described}, {} parameters",
+        imported.variant.name,
+        imported.weights.parameter_count()
+    ))
 }
 
 /// The model card of an imported model.
 pub fn card(imported: &Imported, pth: &Path, matcher: &str) -> String {
-    format!(
-        "# Model card: ALIKE-{v} backbone, {matcher} matcher\n\n\
-         - **γ:** ALIKE-{v} (Zhao et al., \"ALIKE: Accurate and Lightweight Keypoint Detection and \
-         Descriptor Extraction\", IEEE TMM 2022), imported from `{pth}` with every BatchNorm folded \
-         into its convolution. ALIKE's weights are under the BSD-3-Clause license; its text is in \
-         `LICENSE` beside these weights, as its clause 2 requires for redistribution.\n\
-         - **Matcher:** {matcher}; untrained unless said otherwise below.\n\
-         - **Config:** {} parameters, D = {}; the full config is in `config.json`.\n\
-         - **Made by:** `man import alike` (man {}).\n",
-        imported.weights.parameter_count(),
-        imported.variant.dim,
-        env!("CARGO_PKG_VERSION"),
+    let gamma = format!(
+        "ALIKE-{v} (Zhao et al., \"ALIKE: Accurate and Lightweight Keypoint Detection and Descriptor \
+         Extraction\", IEEE TMM 2022), imported from `{pth}` with every BatchNorm folded into its \
+         convolution.",
         v = imported.variant.name,
         pth = pth.display(),
+    );
+    super::backbone::card(
+        &format!("ALIKE-{}", imported.variant.name),
+        &gamma,
+        matcher,
+        &imported.weights,
+        "man import alike",
     )
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn folding_reproduces_conv_then_batch_norm() {
-        // One output channel of a 1×1 conv on one input: y = w·x, then BN.
-        let (w, x) = (0.5f32, 3.0f32);
-        let (gamma, beta, mean, var) = (2.0f32, 0.25f32, 1.0f32, 3.0f32);
-        let expected = (w * x - mean) / (var + BN_EPS).sqrt() * gamma + beta;
-        let mut weight = vec![w];
-        let bias = fold_batch_norm(&mut weight, &[gamma], &[beta], &[mean], &[var]);
-        assert!((weight[0] * x + bias[0] - expected).abs() < 1e-6);
-    }
 
     #[test]
     fn layout_convs_map_to_alikes_names() {

@@ -91,6 +91,52 @@ pub enum OrtOptimisation {
     All,
 }
 
+/// How a graph runs: the runtime, its threads, onnxruntime's optimisation level, whether tract
+/// uses our kernels, and the limits every run is checked against.
+#[derive(Clone, Copy, Debug)]
+pub struct RuntimeOptions {
+    pub runtime: RuntimeKind,
+    /// Threads of the runtime's pool (1: the caller's thread).
+    pub threads: usize,
+    /// onnxruntime's graph optimisation level (tract ignores it).
+    pub ort_optimisation: OrtOptimisation,
+    /// tract's plans with our kernels (`kernels`); onnxruntime ignores it.
+    pub tract_kernels: bool,
+    /// What one run may take.
+    pub limits: Limits,
+}
+
+impl RuntimeOptions {
+    /// `runtime` on `threads` threads, onnxruntime fully optimised, tract with our kernels
+    /// (unless `MAN_TRACT_KERNELS=off`), the default limits.
+    pub fn new(runtime: RuntimeKind, threads: usize) -> Self {
+        Self {
+            runtime,
+            threads,
+            ort_optimisation: OrtOptimisation::All,
+            tract_kernels: kernels::enabled(),
+            limits: Limits::default(),
+        }
+    }
+
+    /// tract on `threads` threads.
+    pub fn tract(threads: usize) -> Self {
+        Self::new(RuntimeKind::Tract, threads)
+    }
+
+    pub fn with_threads(self, threads: usize) -> Self {
+        Self { threads, ..self }
+    }
+
+    pub fn with_tract_kernels(self, tract_kernels: bool) -> Self {
+        Self { tract_kernels, ..self }
+    }
+
+    pub fn with_limits(self, limits: Limits) -> Self {
+        Self { limits, ..self }
+    }
+}
+
 /// What a graph run returns beyond the matches, when the graph was exported with it.
 #[derive(Clone, Debug, Default)]
 pub struct GraphOutputs {
@@ -169,12 +215,12 @@ fn describe(proto: &pb::ModelProto, origin: &str) -> Result<(GraphKind, ModelCon
             .iter()
             .find(|p| p.key == key)
             .map(|p| p.value.clone())
-            .ok_or_else(|| Error::graph("", format!("{origin}: no `{key}` in the ONNX metadata: not a MAN graph")))
+            .ok_or_else(|| Error::graph(origin, format!("no `{key}` in the ONNX metadata: not a MAN graph")))
     };
     let kind: GraphKind = meta(GRAPH_KEY)?.parse().map_err(|e: Error| Error::graph(origin, e.to_string()))?;
     let config = ModelConfig::from_json(&meta(CONFIG_KEY)?)
-        .map_err(|e| Error::graph("", format!("{origin}: embedded config: {e}")))?;
-    let graph = proto.graph.as_ref().ok_or_else(|| Error::graph("", format!("{origin}: no graph")))?;
+        .map_err(|e| Error::graph(origin, format!("embedded config: {e}")))?;
+    let graph = proto.graph.as_ref().ok_or_else(|| Error::graph(origin, "no graph"))?;
     // Every graph output must be some value of the graph (tract panics on one that is not).
     let values: std::collections::HashSet<&str> = graph
         .node
@@ -191,43 +237,20 @@ fn describe(proto: &pb::ModelProto, origin: &str) -> Result<(GraphKind, ModelCon
 }
 
 impl Model {
-    /// With tract, builds plans with (the default, unless `MAN_TRACT_KERNELS=off`) or without
-    /// our faer kernels; other runtimes are unaffected.
-    pub fn with_tract_kernels(mut self, on: bool) -> Self {
-        self.set_tract_kernels(on);
-        self
-    }
-
-    /// `with_tract_kernels` in place.
-    pub fn set_tract_kernels(&mut self, on: bool) {
-        #[allow(irrefutable_let_patterns)] // tract is the only backend without `--features ort`
-        if let Backend::Tract(engine) = &mut self.engine {
-            engine.set_kernels(on);
-        }
-    }
-
     /// Loads ONNX bytes into a runtime; `origin` names the source in errors.
-    pub fn from_bytes(bytes: &[u8], origin: &str, runtime: RuntimeKind, threads: usize) -> Result<Self> {
-        Self::from_bytes_at(bytes, origin, runtime, threads, OrtOptimisation::All)
-    }
-
-    /// As `from_bytes`, with onnxruntime at optimisation level `level`.
-    pub fn from_bytes_at(
-        bytes: &[u8],
-        origin: &str,
-        runtime: RuntimeKind,
-        threads: usize,
-        level: OrtOptimisation,
-    ) -> Result<Self> {
+    pub fn from_bytes(bytes: &[u8], origin: &str, options: &RuntimeOptions) -> Result<Self> {
         let proto =
-            pb::ModelProto::decode(bytes).map_err(|e| Error::graph("", format!("{origin}: not an ONNX file ({e})")))?;
+            pb::ModelProto::decode(bytes).map_err(|e| Error::graph(origin, format!("not an ONNX file ({e})")))?;
         let (kind, config, output_names) = describe(&proto, origin)?;
-        let engine = match runtime {
-            RuntimeKind::Tract => Backend::Tract(Box::new(tract::TractEngine::new(&proto, origin, threads)?)),
-            RuntimeKind::Ort => ort_engine(bytes, origin, threads, level)?,
+        let engine = match options.runtime {
+            RuntimeKind::Tract => {
+                let engine = tract::TractEngine::new(&proto, origin, options.threads, options.tract_kernels)?;
+                Backend::Tract(Box::new(engine))
+            }
+            RuntimeKind::Ort => ort_engine(bytes, origin, options.threads, options.ort_optimisation)?,
         };
         let layout = Layout::new(&config);
-        Ok(Self { kind, config, layout, limits: Limits::default(), output_names, engine })
+        Ok(Self { kind, config, layout, limits: options.limits, output_names, engine })
     }
 
     fn expect_kind(&self, kind: GraphKind) -> Result<()> {
@@ -303,29 +326,6 @@ impl PairGraphs {
         match self {
             Self::Full(full) => full,
             Self::Staged { matcher, .. } => matcher,
-        }
-    }
-
-    /// With tract, plans with or without our kernels, for every graph it runs.
-    pub fn with_tract_kernels(mut self, on: bool) -> Self {
-        match &mut self {
-            Self::Full(full) => full.set_tract_kernels(on),
-            Self::Staged { describer, matcher } => {
-                describer.set_tract_kernels(on);
-                matcher.set_tract_kernels(on);
-            }
-        }
-        self
-    }
-
-    /// What one run may take, for every graph it runs.
-    pub fn set_limits(&mut self, limits: Limits) {
-        match self {
-            Self::Full(full) => full.limits = limits,
-            Self::Staged { describer, matcher } => {
-                describer.limits = limits;
-                matcher.limits = limits;
-            }
         }
     }
 
@@ -420,7 +420,7 @@ impl BackboneGraph {
         };
         match outputs.remove(io::DENSE) {
             Some(Output::F32(shape, dense)) => Ok(DenseMaps { shape, dense, score }),
-            _ => Err(Error::runtime("", format!("the backbone graph gave no f32 `{}` output", io::DENSE))),
+            _ => Err(Error::runtime("the backbone graph", format!("gave no f32 `{}` output", io::DENSE))),
         }
     }
 
@@ -432,7 +432,7 @@ impl BackboneGraph {
 }
 
 impl DescriptorGraph {
-    /// γ's descriptors [K·D] row-major at the keypoints, sampled as SPEC §2 says.
+    /// γ's descriptors [K·D] row-major at the keypoints, sampled as design §2 says.
     pub fn describe(&self, image: &Image, keypoints: &[[f32; 2]]) -> Result<Vec<f32>> {
         self.describe_as(image, keypoints, [io::IMAGE, io::KEYPOINT_SET])
     }
@@ -443,7 +443,7 @@ impl DescriptorGraph {
         let Some(inputs) = self.inputs(image, keypoints, names)? else { return Ok(Vec::new()) };
         match self.engine.run(inputs)?.remove(io::DESCRIPTOR_SET) {
             Some(Output::F32(_, values)) => Ok(values),
-            _ => Err(Error::runtime("", format!("the descriptors graph gave no f32 `{}` output", io::DESCRIPTOR_SET))),
+            _ => Err(Error::runtime("the descriptors graph", format!("gave no f32 `{}` output", io::DESCRIPTOR_SET))),
         }
     }
 
@@ -494,16 +494,17 @@ impl Model {
     }
 
     fn collect(&self, mut outputs: BTreeMap<String, Output>) -> Result<GraphOutputs> {
+        let culprit = |name: &str| format!("graph output `{name}`");
         let mut take = |name: &str| {
-            outputs.remove(name).ok_or_else(|| Error::runtime("", format!("the graph has no output `{name}`")))
+            outputs.remove(name).map(|o| (name.to_string(), o)).ok_or_else(|| Error::runtime(culprit(name), "missing"))
         };
-        let ints = |o: Output| match o {
+        let ints = |(name, o): (String, Output)| match o {
             Output::I64(_, v) => Ok(v),
-            Output::F32(..) => Err(Error::runtime("", "expected an i64 output")),
+            Output::F32(..) => Err(Error::runtime(culprit(&name), "f32, where i64 was expected")),
         };
-        let floats = |o: Output| match o {
+        let floats = |(name, o): (String, Output)| match o {
             Output::F32(shape, v) => Ok((shape, v)),
-            Output::I64(..) => Err(Error::runtime("", "expected an f32 output")),
+            Output::I64(..) => Err(Error::runtime(culprit(&name), "i64, where f32 was expected")),
         };
         let matches = Matches {
             matches0: ints(take(io::MATCHES[0])?)?,
@@ -511,8 +512,8 @@ impl Model {
             scores0: floats(take(io::MATCHING_SCORES[0])?)?.1,
             scores1: floats(take(io::MATCHING_SCORES[1])?)?.1,
         };
-        let log_assignment = outputs.remove(io::LOG_ASSIGNMENT).map(floats).transpose()?;
-        let aux = outputs.into_iter().map(|(k, o)| Ok((k, floats(o)?.1))).collect::<Result<_>>()?;
+        let log_assignment = take(io::LOG_ASSIGNMENT).ok().map(floats).transpose()?;
+        let aux = outputs.into_iter().map(|(k, o)| Ok((k.clone(), floats((k, o))?.1))).collect::<Result<_>>()?;
         Ok(GraphOutputs { matches, log_assignment, aux })
     }
 }
@@ -529,19 +530,17 @@ fn ort_engine(_: &[u8], _: &str, _: usize, _: OrtOptimisation) -> Result<Backend
 
 #[cfg(not(feature = "ort"))]
 fn without_ort() -> Error {
-    Error::runtime("", "this man was built without onnxruntime: rebuild with `cargo build --features ort`")
+    Error::runtime("onnxruntime", "not in this build of man: rebuild with `cargo build --features ort`")
 }
 
 /// Keeps memory freed in this process for its next allocations instead of returning it to the
-/// system. A tract plan allocates a fresh tensor for each op's output, and at 2048 keypoints
-/// many are 50 MB, above glibc's largest mmap threshold (32 MB): each was mapped, faulted in
-/// page by page and unmapped again, 50–65 ms per tensor in the profile and a tenth of the
-/// matcher's time (onnxruntime reuses an arena of its own). With glibc's mmap off and its trim
-/// threshold at 1 GiB, they come from the heap and stay there. One arena for every thread:
-/// the pool threads that run the ops allocated in arenas of their own, whose heaps glibc
-/// handed back page by page as they shrank (the backbone benchmark's 2.3 million page faults
-/// became 0.4–0.5 million; the medians of VGG's 640×480 backbone 186–191 ms instead of
-/// 209–229, and of ALIKE-n's 241–264 instead of 274–292).
+/// system. A tract plan allocates a fresh tensor for each op's output, and at thousands of
+/// keypoints many are above glibc's largest mmap threshold: each would be mapped, faulted in
+/// page by page and unmapped again, a visible share of the matcher's time (onnxruntime reuses
+/// an arena of its own). With glibc's mmap off and its trim threshold at 1 GiB, they come from
+/// the heap and stay there. One arena for every thread: the pool threads that run the ops
+/// would otherwise allocate in arenas of their own, whose heaps glibc hands back page by page
+/// as they shrink.
 /// The process keeps its peak memory until it exits, which suits a command-line run: the
 /// `man` binary calls this first; a program using the library decides for its own process.
 /// Elsewhere than on glibc it does nothing.

@@ -18,21 +18,24 @@ const INSTALL_HINT: &str = "set ORT_DYLIB_PATH to libonnxruntime.so.1.32.0 from 
 
 /// One environment per process (ort allows no more).
 fn environment() -> Result<&'static Environment> {
-    static ENV: OnceLock<std::result::Result<Environment, String>> = OnceLock::new();
+    // The culprit (the library, or the variable that names none) and what is wrong with it.
+    static ENV: OnceLock<std::result::Result<Environment, (String, String)>> = OnceLock::new();
     ENV.get_or_init(|| {
-        let path = std::env::var_os("ORT_DYLIB_PATH")
-            .ok_or_else(|| format!("onnxruntime library not configured: {INSTALL_HINT}"))?;
+        let path = std::env::var_os("ORT_DYLIB_PATH").ok_or_else(|| {
+            ("ORT_DYLIB_PATH".to_string(), format!("not set, so onnxruntime's library is not found: {INSTALL_HINT}"))
+        })?;
+        let library = format!("onnxruntime library {}", path.to_string_lossy());
         if !std::path::Path::new(&path).exists() {
-            return Err(format!("onnxruntime library {} does not exist: {INSTALL_HINT}", path.to_string_lossy()));
+            return Err((library, format!("does not exist: {INSTALL_HINT}")));
         }
         ort::init_from(&path)
-            .map_err(|e| format!("cannot load onnxruntime from {}: {e} ({INSTALL_HINT})", path.to_string_lossy()))?
+            .map_err(|e| (library.clone(), format!("cannot be loaded: {e} ({INSTALL_HINT})")))?
             .with_name("man")
             .build()
-            .map_err(|e| format!("cannot start onnxruntime: {e}"))
+            .map_err(|e| (library.clone(), format!("loaded, but onnxruntime cannot start: {e}")))
     })
     .as_ref()
-    .map_err(|e| Error::runtime("", e.clone()))
+    .map_err(|(culprit, message)| Error::runtime(culprit, message.clone()))
 }
 
 /// Whether the onnxruntime library loads.
@@ -42,6 +45,8 @@ pub fn check_available() -> Result<()> {
 
 pub struct OrtEngine {
     session: Mutex<Session>,
+    /// Names the graph in errors.
+    origin: String,
 }
 
 impl OrtEngine {
@@ -60,13 +65,13 @@ impl OrtEngine {
             .map_err(|e| fail(e.into()))?
             .commit_from_memory(bytes)
             .map_err(fail)?;
-        Ok(Self { session: Mutex::new(session) })
+        Ok(Self { session: Mutex::new(session), origin: origin.to_string() })
     }
 }
 
 impl OrtEngine {
     pub fn run(&self, inputs: Vec<Input>) -> Result<BTreeMap<String, Output>> {
-        let fail = |e: ort::Error| Error::runtime("", "onnxruntime").caused_by(e);
+        let fail = |e: ort::Error| Error::runtime(&self.origin, "onnxruntime").caused_by(e);
         let values = inputs
             .into_iter()
             .map(|i| {

@@ -45,7 +45,8 @@ fn tract_err(context: &str) -> impl Fn(TractError) -> Error + '_ {
 }
 
 impl TractEngine {
-    pub fn new(proto: &pb::ModelProto, origin: &str, threads: usize) -> Result<Self> {
+    /// Loads `proto`; its plans run on `threads` threads, with our kernels when `kernels`.
+    pub fn new(proto: &pb::ModelProto, origin: &str, threads: usize, kernels: bool) -> Result<Self> {
         // A damaged file can still panic inside tract's loader (an upstream bug, not a
         // property of the file): that becomes this file's error, not a crash.
         let load = || -> Result<Loaded> {
@@ -78,7 +79,7 @@ impl TractEngine {
                 0 | 1 => Threads::Caller,
                 threads => Threads::Pool(shared_pool(threads)?),
             },
-            kernels: super::kernels::enabled(),
+            kernels,
             plans: Mutex::new(HashMap::new()),
         })
     }
@@ -86,7 +87,7 @@ impl TractEngine {
     /// The plan for the shapes of these inputs, optimised once per shape: every symbolic dim
     /// (image sizes, keypoint counts) is made concrete, because tract picks its matmul kernels
     /// and packing by cost only for concrete sizes, and a symbolic plan falls back to generic
-    /// ones (several times slower, measured in `man bench`).
+    /// ones (much slower, as `man bench` shows).
     fn plan(&self, inputs: &[Input]) -> Result<Plan> {
         let key: Vec<usize> = inputs.iter().flat_map(|i| i.shape.iter().copied()).collect();
         if let Some(plan) = self.plans.lock().expect("plan cache").get(&key) {
@@ -147,12 +148,6 @@ impl TractEngine {
 }
 
 impl TractEngine {
-    /// Builds plans with or without the faer kernels from now on.
-    pub fn set_kernels(&mut self, on: bool) {
-        self.kernels = on;
-        self.plans.lock().expect("plan cache").clear();
-    }
-
     /// The inputs in the graph's order, each found by its name.
     fn bind(&self, mut inputs: Vec<Input>) -> Result<Vec<Input>> {
         let bound = self
@@ -210,9 +205,9 @@ impl TractEngine {
 }
 
 /// Runs `run` on this pool thread while the pool's other threads look for its ops' tasks
-/// instead of going to sleep between ops: waking a sleeping thread took 27 µs (median) and up
-/// to hundreds, a [512 × 256] · [256 × 256] product's tasks often all ran on the plan's
-/// thread, and the GNN's products kept both threads busy 89 % of their time (93 % awake).
+/// instead of going to sleep between ops: waking a sleeping thread is slow next to an op's
+/// tasks: a [512 × 256] · [256 × 256] product's tasks would often all run on the plan's
+/// thread, and the GNN's products would leave the other thread idle.
 fn awake<R: Send>(run: impl FnOnce() -> R + Send) -> R {
     let done = AtomicBool::new(false);
     // A thread that is already busy returns at once: the plan's own thread, waiting inside
@@ -285,9 +280,9 @@ impl Threads {
 
 /// A pool of threads with the turn its plans take: one plan at a time. A pool thread that
 /// waits inside one plan's op runs whatever job the pool has, another caller's whole plan
-/// included, and tract's matmul holds a thread-local scratch space for the whole op: the
-/// second plan's matmul on that thread found it borrowed and panicked (inside rayon, an
-/// abort), when plans were run from several threads at once.
+/// included, and tract's matmul holds a thread-local scratch space for the whole op: with
+/// plans run from several threads at once, the second plan's matmul on that thread would find
+/// it borrowed and panic (inside rayon, an abort).
 struct SharedPool {
     threads: Arc<rayon::ThreadPool>,
     turn: Mutex<()>,
@@ -304,9 +299,9 @@ impl SharedPool {
 
 /// The process's pool of `threads` threads, built on first use. A plan runs inside it, not
 /// beside it: each multithreaded op then starts on the thread already running the plan,
-/// instead of handing its work to sleeping pool threads and waiting for them (that hand-off
-/// took 0.2–0.25 ms per op here, a [256 × 256] · [256 × 256] product's worth). One pool for
-/// every graph, so that a process's graphs do not keep pools of their own on the same cores.
+/// instead of handing its work to sleeping pool threads and waiting for them (a hand-off that
+/// costs as much as a small product, per op). One pool for every graph, so that a process's
+/// graphs do not keep pools of their own on the same cores.
 fn shared_pool(threads: usize) -> Result<Arc<SharedPool>> {
     static POOLS: Mutex<BTreeMap<usize, Arc<SharedPool>>> = Mutex::new(BTreeMap::new());
     let mut pools = POOLS.lock().expect("thread pools");
@@ -336,8 +331,8 @@ fn output(t: &Tensor, is_i64: bool) -> Result<Output> {
 }
 
 /// A tensor's values as `T`, in order, its memory copied at once: ndarray's iteration over a
-/// view of dynamic rank, value by value, took about 130 ms of ALIKE-n's 640×480 dense map (39
-/// million values), about as long as the backbone's own ops.
+/// view of dynamic rank, value by value, took about as long on ALIKE-n's dense map as the
+/// backbone's own ops.
 fn values<T: Datum + Copy>(t: &Tensor) -> Result<Vec<T>> {
     let read = tract_err("reading an output");
     let cast = t.cast_to::<T>().map_err(&read)?;

@@ -82,7 +82,7 @@ fn augment(mut image: Image, rng: &mut ChaCha8Rng) -> Image {
 pub fn load_photos(dir: &Path) -> Result<Vec<Image>> {
     let paths = photo_files(dir, "bash model/fetch-textures.sh")?;
     if paths.is_empty() {
-        return Err(Error::data("", format!("texture folder {}: no png or jpg images in it", dir.display())));
+        return Err(Error::data(format!("texture folder {}", dir.display()), "no png or jpg images in it"));
     }
     paths.iter().map(|p| load_gray(p).map(|image| centre_crop(&image, 512))).collect()
 }
@@ -91,7 +91,7 @@ pub fn load_photos(dir: &Path) -> Result<Vec<Image>> {
 /// the folder, named when it is missing.
 pub fn photo_files(dir: &Path, fetch: &str) -> Result<Vec<std::path::PathBuf>> {
     let entries = std::fs::read_dir(dir).map_err(|e| {
-        Error::data("", format!("photo folder {}: {e} (run `{fetch}` to fetch the photos)", dir.display()))
+        Error::data(format!("photo folder {}", dir.display()), format!("{e} (run `{fetch}` to fetch the photos)"))
     })?;
     let mut paths: Vec<_> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))

@@ -22,7 +22,7 @@ use crate::graph::{build_graph, encode, ExportOptions, GraphKind};
 use crate::image::Image;
 use crate::layout::Layout;
 use crate::output::write_atomic;
-use crate::runtime::{Model, RuntimeKind};
+use crate::runtime::{Model, RuntimeOptions};
 use crate::vision::detect::{detect, Detector};
 use crate::vision::load::{load_image, resize_longest};
 use crate::weights::{load_model_dir, read_f32_tensors, write_f32_tensors, Param, Weights};
@@ -282,7 +282,7 @@ impl DescriptorPool {
             return Ok(pool);
         }
         let bytes = encode(&build_graph(weights, &ExportOptions::new(GraphKind::Descriptors))?);
-        let gamma = Model::from_bytes(&bytes, "the frozen γ", RuntimeKind::Tract, 2)?.into_descriptors()?;
+        let gamma = Model::from_bytes(&bytes, "the frozen γ", &RuntimeOptions::tract(2))?.into_descriptors()?;
         let counts = [frozen.pool_pairs + frozen.scene_pairs, validation_pairs + validation_scenes];
         let bar = indicatif::ProgressBar::new((counts[0] + counts[1]) as u64);
         bar.set_style(
@@ -496,7 +496,7 @@ mod tests {
         let keypoints = |n: usize| (0..n).map(|i| [3.0 + i as f32, 5.0]).collect::<Vec<_>>();
         let (kp0, kp1) = (keypoints(m), keypoints(m + extra));
         let bytes = encode(&build_graph(&weights, &ExportOptions::new(GraphKind::Matcher)).unwrap());
-        let matcher = Model::from_bytes(&bytes, "test", RuntimeKind::Tract, 1).unwrap().into_matcher().unwrap();
+        let matcher = Model::from_bytes(&bytes, "test", &RuntimeOptions::tract(1)).unwrap().into_matcher().unwrap();
         let flat = |v: &[Vec<f32>]| v.concat();
         let out = matcher.match_descriptors([&kp0, &kp1], [&flat(&desc0), &flat(&desc1)], [(64.0, 48.0); 2]).unwrap();
         // Image-1 slot j holds image-0 descriptor order[j]: i ↔ the j with order[j] = i.

@@ -4,8 +4,10 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
+use super::frozen::validation_photos;
 use super::homographic::{PhotoPair, PhotoPairParams};
 use super::scene::{relative_pose, Motion, ScenePair, SceneParams, SceneViews, TexturePool, View};
+use super::trainer::TrainConfig;
 use crate::error::{Error, Result};
 use crate::image::Image;
 use crate::output::write_atomic;
@@ -92,6 +94,50 @@ pub fn write_holdout(
         lines += &(line + " 0 0 0 1\n");
     }
     write_atomic(&dir.join("pairs.txt"), lines.as_bytes())
+}
+
+/// What `man generate` writes.
+#[derive(Clone, Copy, Debug)]
+pub enum HoldOut {
+    /// Scene pairs with this camera motion, a SuperGlue pairs file.
+    ScenePairs(usize, Motion),
+    /// Views of one scene, for structure from motion.
+    Views(usize),
+    /// Homographic pairs of a frozen-γ config's validation photographs, as Oxford-style sequences.
+    Homographic(usize),
+}
+
+/// `man generate`: the hold-out `what` of the training config at `config`, stream `seed`,
+/// into `dir`; returns what was written, in words.
+pub fn generate(config: &Path, what: HoldOut, seed: u64, dir: &Path) -> Result<String> {
+    let train = TrainConfig::load(config)?;
+    let params = SceneParams { width: train.image_width, height: train.image_height };
+    // A frozen-γ config trains on photographs, not scenes: its scenes are textured with its
+    // validation photographs, which training never sees.
+    let validation_photos = train.frozen.as_ref().map(validation_photos).transpose()?;
+    if let HoldOut::Homographic(count) = what {
+        let photos = validation_photos.ok_or_else(|| {
+            Error::config(config.display(), "--homographic draws from a frozen-γ config's photographs")
+        })?;
+        let params = PhotoPairParams::new(train.image_width, train.image_height);
+        write_homographic(dir, &photos, &params, seed, count)?;
+        return Ok(format!("{count} homographic pairs (NNNN/img1, img2, H1to2p)"));
+    }
+    let textures = match validation_photos {
+        Some(photos) => TexturePool::new(photos.iter().map(|p| p.gray().into_owned()).collect(), 0, train.seed),
+        None => train.texture_pool()?,
+    };
+    match what {
+        HoldOut::Views(count) => {
+            write_views(dir, &params, &textures, seed, count)?;
+            Ok(format!("{count} views of one scene (images/, cameras.json)"))
+        }
+        HoldOut::ScenePairs(count, motion) => {
+            write_holdout(dir, &params, &textures, seed, count, motion)?;
+            Ok(format!("{count} pairs (pairs.txt, images/)"))
+        }
+        HoldOut::Homographic(_) => unreachable!("written above"),
+    }
 }
 
 #[cfg(test)]

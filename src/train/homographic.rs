@@ -81,7 +81,7 @@ impl PhotoPair {
         Self { images, h01, occluded }
     }
 
-    /// The ground truth of keypoints in both views (SPEC §6 on the exact homography).
+    /// The ground truth of keypoints in both views (design §6 on the exact homography).
     pub fn truth(&self, keypoints: [&[[f32; 2]]; 2]) -> PairTruth {
         let h10 = self.h01.inverse().expect("invertible");
         let (w, h) = (self.images[0].width, self.images[0].height);

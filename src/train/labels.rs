@@ -1,15 +1,15 @@
-//! Ground truth of a generated pair (SPEC §6): for every keypoint its correspondence in the
+//! Ground truth of a generated pair (design §6): for every keypoint its correspondence in the
 //! other view, its visibility there (the overlap label), its depth region, and the match
 //! targets built from them.
 
 use super::scene::{Camera, ScenePair, World};
 
-/// SPEC §6: a positive needs mutual nearest reprojections within this distance (pixels) …
+/// design §6: a positive needs mutual nearest reprojections within this distance (pixels) …
 pub const POSITIVE_RADIUS: f64 = 3.0;
 /// … and a keypoint goes to the dustbin when nothing lies within this one.
 pub const DUSTBIN_RADIUS: f64 = 5.0;
 
-/// Depth regions of SPEC §6, as the ψ heads see them: 0 near, 1 far (invalid is never a
+/// Depth regions of design §6, as the ψ heads see them: 0 near, 1 far (invalid is never a
 /// target, since L_dee uses only keypoints with valid depth in both images).
 pub type Region = f32;
 
@@ -72,7 +72,7 @@ impl PairTruth {
         Self { keypoints, thresholds: None, targets }
     }
 
-    /// ψ targets of SPEC §6 for the keypoints of `image` (0 or 1): the region in the
+    /// ψ targets of design §6 for the keypoints of `image` (0 or 1): the region in the
     /// keypoint's own view (`own`) and the region of its correspondence in the other view
     /// (`cross`), with the keypoint indices they apply to (in the overlap, valid depth in both).
     pub fn depth_targets(&self, image: usize) -> DepthTargets {
@@ -122,7 +122,7 @@ fn truths(world: &World, own: &Camera, other: &Camera, keypoints: &[[f32; 2]]) -
         .collect()
 }
 
-/// SuperGlue's rule (SPEC §6) on symmetric reprojection distances: i↔j is positive when each
+/// SuperGlue's rule (design §6) on symmetric reprojection distances: i↔j is positive when each
 /// is the other's nearest within 3 px, where the distance of i and j is the larger of
 /// |proj(i) − j| (in view 1) and |i − proj(j)| (in view 0). A keypoint with no reprojection
 /// (unseen or on the sky) only counts as dustbin when it has depth: a sky point could match.

@@ -1,4 +1,4 @@
-//! The multi-task objective of SPEC §6: L = L_match + L_ove + L_dee.
+//! The multi-task objective of design §6: L = L_match + L_ove + L_dee.
 
 use candle_core::{Device, Tensor};
 

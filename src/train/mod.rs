@@ -1,4 +1,4 @@
-//! Training MAN with the paper's multi-task objective (SPEC §6) on generated scenes: the
+//! Training MAN with the paper's multi-task objective (design §6) on generated scenes: the
 //! world and its rendering, the ground truth, the samples, the losses, the optimiser and the
 //! training loop, in the order data flows through them.
 
@@ -9,5 +9,6 @@ pub mod homographic;
 pub mod labels;
 pub mod loss;
 pub mod optim;
+pub mod progress;
 pub mod scene;
 pub mod trainer;

@@ -12,7 +12,7 @@ use crate::eager::layers::Params;
 use crate::error::{Error, Result};
 use crate::weights::{Param, Weights};
 
-/// The model's parameters as candle variables, by SPEC §5 name.
+/// The model's parameters as candle variables, by design §5 name.
 pub struct VarParams {
     pub vars: BTreeMap<String, Var>,
 }
@@ -36,7 +36,7 @@ impl Params for VarParams {
         self.vars
             .get(name)
             .map(|v| v.as_tensor().clone())
-            .ok_or_else(|| Error::weights("", format!("no trainable tensor `{name}`")))
+            .ok_or_else(|| Error::weights(format!("tensor `{name}`"), "not a trainable tensor"))
     }
 }
 

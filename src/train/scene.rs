@@ -1,4 +1,4 @@
-//! Piecewise-planar worlds with exact geometry, the training data of MAN (SPEC §6).
+//! Piecewise-planar worlds with exact geometry, the training data of MAN (design §6).
 //!
 //! A world is a few textured rectangles: a far background wall (with sky above it, the region
 //! without depth), often a ground plane, and near pieces that occlude the background. Two

@@ -82,9 +82,8 @@ pub struct TrainConfig {
 impl TrainConfig {
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        let config: Self =
-            serde_json::from_str(&text).map_err(|e| Error::config("", format!("{}: {e}", path.display())))?;
-        config.model.validate().map_err(|e| Error::config("", format!("{}: model: {e}", path.display())))?;
+        let config: Self = serde_json::from_str(&text).map_err(|e| Error::config(path.display(), e.to_string()))?;
+        config.model.validate().map_err(|e| Error::config(path.display(), format!("model: {e}")))?;
         config.detector()?;
         let pixels = config.image_width as f64 * config.image_height as f64;
         if pixels > Limits::default().max_megapixels * 1e6 {
@@ -101,10 +100,10 @@ impl TrainConfig {
         let positive =
             [("image_width", config.image_width.min(config.image_height) >= 32), ("keypoints", config.keypoints >= 2)];
         if let Some((field, _)) = positive.iter().find(|(_, ok)| !ok) {
-            return Err(Error::config("", format!("{}: `{field}` is too small", path.display())));
+            return Err(Error::config(path.display(), format!("`{field}` is too small")));
         }
         if !(0.0..1.0).contains(&config.random_fraction) {
-            return Err(Error::config("", format!("{}: `random_fraction` must be in [0, 1)", path.display())));
+            return Err(Error::config(path.display(), "`random_fraction` must be in [0, 1)"));
         }
         Ok(config)
     }
@@ -134,7 +133,7 @@ impl TrainConfig {
             None => Vec::new(),
         };
         if photos.is_empty() && self.procedural_textures == 0 {
-            return Err(Error::config("", "the training config gives no textures at all"));
+            return Err(Error::config("textures", "the training config gives none at all"));
         }
         Ok(TexturePool::new(photos, self.procedural_textures, self.seed))
     }
@@ -296,10 +295,10 @@ impl Trainer {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         let origin = path.display().to_string();
         let (metadata, mut tensors) = read_f32_tensors(&bytes, &origin)?;
-        let history: History =
-            metadata.get(CHECKPOINT_KEY).and_then(|h| serde_json::from_str(h).ok()).ok_or_else(|| {
-                Error::weights("", format!("{origin}: not a training checkpoint (no `{CHECKPOINT_KEY}`)"))
-            })?;
+        let history: History = metadata
+            .get(CHECKPOINT_KEY)
+            .and_then(|h| serde_json::from_str(h).ok())
+            .ok_or_else(|| Error::weights(&origin, format!("not a training checkpoint (no `{CHECKPOINT_KEY}`)")))?;
         if history.config != config {
             return Err(Error::config(
                 "",
@@ -316,7 +315,7 @@ impl Trainer {
                     tensors
                         .remove(&key)
                         .map(|p| (name.clone(), p))
-                        .ok_or_else(|| Error::weights("", format!("{origin}: missing `{key}`")))
+                        .ok_or_else(|| Error::weights(&origin, format!("missing `{key}`")))
                 })
                 .collect()
         };

@@ -14,7 +14,7 @@ pub fn read_keypoints(path: &Path, image_size: (usize, usize)) -> Result<Vec<[f3
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let name = path.display();
     if bytes.is_empty() {
-        return Err(Error::keypoints("", format!("{name}: empty keypoint file")));
+        return Err(Error::keypoints(&name, "empty keypoint file"));
     }
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
     // The content decides (a JSON file named .txt is still JSON); the extension only has to
@@ -32,8 +32,8 @@ pub fn read_keypoints(path: &Path, image_size: (usize, usize)) -> Result<Vec<[f3
     } else {
         parse_csv(&bytes)
     }
-    .map_err(|e| Error::keypoints("", format!("{name}: {e}")))?;
-    check_inside(&points, image_size).map_err(|e| Error::keypoints("", format!("{name}: {e}")))?;
+    .map_err(|e| Error::keypoints(&name, e))?;
+    check_inside(&points, image_size).map_err(|e| Error::keypoints(&name, e))?;
     Ok(points)
 }
 

@@ -1,6 +1,7 @@
 //! Images in and pictures out: loading and resizing, detectors, keypoint files, visualisation.
 
 pub mod detect;
+pub mod dkd;
 pub mod keypoints;
 pub mod load;
 pub mod synthetic;

@@ -1,13 +1,12 @@
 //! ArgMax of f32 tensors, the first of equal maxima (tract's `ArgMax(false)`), as i64 with
 //! the axis kept at 1: the matcher's argmaxes over each arm's assignment [A, M, N].
 //! - `ColumnArgMax`, over an axis that is not the last (→ [A, 1, N]). tract walks each output
-//!   element's strided column on its own, 50 MB of scattered reads at 2048 keypoints (about
-//!   90 ms, the costliest op after the GNN's and the Sinkhorn's); here the rows are read in
-//!   order, each updating the best of every column it crosses, and the columns are split over
-//!   tract's pool.
+//!   element's strided column on its own, 50 MB of scattered reads at 2048 keypoints (the
+//!   costliest op after the GNN's and the Sinkhorn's); here the rows are read in order, each
+//!   updating the best of every column it crosses, and the columns are split over tract's
+//!   pool.
 //! - `RowArgMax`, over the last axis (→ [A, M, 1]): tract's reduction there runs on one
-//!   thread at about 1.4 ns a value (4.4 ms for three arms at 1024 keypoints); here rows by
-//!   `man_simd::row_argmax`, split over the pool.
+//!   thread; here rows by `man_simd::row_argmax`, split over the pool.
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;

@@ -83,7 +83,7 @@ pub fn rule(
 
 /// Inputs that are one index of an axis of another tensor (q, k and v sliced out of the
 /// GNN's stacked projection [K, 3, h, dh]) are read where they lie in it: the Slice copied
-/// each out (0.05 ms each, three per layer and image at 512 keypoints).
+/// each out (three per layer and image).
 pub fn slice_rule(
     _: &(),
     model: &TypedModel,

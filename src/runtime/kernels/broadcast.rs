@@ -1,11 +1,10 @@
 //! `RowBroadcast`: x + y or x · y where y holds whole rows broadcast over some of x's leading
 //! axes, e.g. [A, M, N] + [A, 1, N] (the Sinkhorn's z + v, once per block and at the end) or
-//! [1, C, H, W] · [1, 1, H, W] (a map times a per-pixel factor; ALIKE's normalisation was one
-//! until `L2Normalize` took it in whole). tract takes a generic, single-threaded path for these
-//! when an axis that is not broadcast comes before the one that is (about 4 ns an element for
-//! that product); here each
-//! output row is one vectorisable loop and the rows are split over tract's pool. Broadcasts
-//! along the last axis (a column, [A, M, 1]) stay tract's: it has a fast kernel for them.
+//! [1, C, H, W] · [1, 1, H, W] (a map times a per-pixel factor). tract takes a generic,
+//! single-threaded path for these when an axis that is not broadcast comes before the one that
+//! is; here each output row is one vectorisable loop and the rows are split over tract's pool.
+//! Broadcasts along the last axis (a column, [A, M, 1]) stay tract's: it has a fast kernel for
+//! them.
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;

@@ -2,11 +2,10 @@
 //! 3×3 convolutions, computed directly (`man_simd::conv_row`: four output channels by 16
 //! pixels in registers, each input value loaded once for the four). tract gathers the patches
 //! of such a convolution lazily inside its matrix kernel after padding the whole input; a
-//! patch matrix on faer's GEMM (this kernel's first form) spent more on writing and packing
-//! the patches than on the products when there are few output channels (ALIKE's 16 and 32:
-//! its full-resolution 16→16 convolution ran at a quarter of sgemm's rate) and was level with
-//! the direct form at VGG's 64. Blocks of output rows are independent and run on tract's
-//! pool, each with its input rows zero-padded into a buffer small enough to stay in cache.
+//! patch matrix on faer's GEMM spends more on writing and packing the patches than on the
+//! products when there are few output channels (ALIKE's 16 and 32) and is only level with the
+//! direct form at VGG's 64. Blocks of output rows are independent and run on tract's pool,
+//! each with its input rows zero-padded into a buffer small enough to stay in cache.
 //! `Conv2dPair` is two such convolutions one after the other (ALIKE's block1), the first's
 //! output computed block by block straight into the second's padded window: it never goes
 //! to memory, and the second packs nothing.
@@ -24,13 +23,12 @@ use super::{fused_patch, on_tract_pool, relu_after, sole_consumer, Prepared};
 
 /// Values of the transformed inputs and products of one run of Winograd blocks (36 positions
 /// × (c_in + c_out) × tiles), 768 KB, with the filters in a core's L2 (VGG's 64 → 64: 590 KB).
-/// With F(2×2, 3×3), runs half this long were 4–30 % slower at 64 and 128 channels.
+/// Runs half this long were slower at 64 and 128 channels.
 const WINOGRAD_ENTRIES: usize = 192 * 1024;
 
 /// Tiles of a Winograd run at least: 128 → 128's transformed filters (2.4 MB) do not stay in
-/// L2 and are read again by every run (one core, F(4×4, 3×3) at 160×120: runs of 16 tiles 182
-/// GFLOP/s of the direct form's operations, 32 216, 48 236, 96 235; 64 → 64 at 320×240: 32
-/// 208, 48 212, 96 193).
+/// L2 and are read again by every run, so longer runs read them less often; of the lengths
+/// tried (16 to 96 tiles, 128 → 128 and 64 → 64), 48 ran fastest.
 const WINOGRAD_RUN: usize = 48;
 
 /// `WINOGRAD_ENTRIES`, or `WINOGRAD_RUN` tiles' values where that is more.
@@ -41,8 +39,8 @@ fn winograd_entries(c_in: usize, c_out: usize) -> usize {
 /// Whether a 3×3 convolution of `c_in` → `c_out` channels goes through Winograd's F(4×4, 3×3)
 /// rather than the direct form: the products it saves grow as c_in · c_out, its transforms as
 /// c_in + c_out (one per input and per output value), and it pays from c_in · c_out / (c_in +
-/// c_out) = 10 on. Timed side by side on 2 threads, with F(2×2, 3×3): 16 → 32 1.08–1.11×
-/// faster, 32 → 32 1.12–1.25×, 64 → 64 1.5–1.7×; 16 → 16 0.84–1.01× and 8 → 16 0.8×.
+/// c_out) = 10 on: timed side by side, 16 → 32 (10.7) and wider were faster by Winograd,
+/// 16 → 16 (8) and 8 → 16 (5.3) were not.
 fn by_winograd(c_in: usize, c_out: usize) -> bool {
     c_in * c_out >= 10 * (c_in + c_out)
 }
@@ -68,8 +66,8 @@ pub struct Conv2d {
 }
 
 /// A convolution's filters transformed for Winograd's F(4×4, 3×3) when the plan is built
-/// (they are the model's constants): transformed on every run, they took about 9 ms of a
-/// `man match` run's CPU time (ALIKE-n, two images).
+/// (they are the model's constants): transforming them on every run cost a visible share of
+/// a `man match` run's CPU time.
 type Transformed = Prepared<man_simd::WinogradFilters>;
 
 impl std::fmt::Debug for Transformed {
@@ -288,8 +286,8 @@ impl Conv2d {
         let tiles = out_w.div_ceil(side);
         let longest =
             (entries(c_in, c_out) / (positions * (c_in + c_out)) / 16 * 16).clamp(16, tiles.next_multiple_of(16));
-        // Runs of about equal length rather than a short last one (F(2×2, 3×3) on 425 columns
-        // of 32 → 32: 112 + 101 tiles rather than 192 + 21, 4–7 % faster).
+        // Runs of about equal length rather than a short last one (e.g. 112 + 101 tiles rather
+        // than 192 + 21), which measured faster.
         let run = tiles.div_ceil(tiles.div_ceil(longest)).next_multiple_of(16);
         let (tile_rows, runs) = (out_h.div_ceil(side), tiles.div_ceil(run));
         let [top, _, left, _] = self.padding;
@@ -334,8 +332,8 @@ const PAIR_ROWS: usize = 8;
 /// A convolution's output in blocks of `rows` output rows by `columns` output columns (the
 /// last ones shorter), whose padded input (`channels` of it) fills about `entries` floats: all
 /// the columns, unless a window of `aim` output rows of them would not fit (VGG's 64 channels
-/// at 640 columns: then one row, whose window of three input rows left L2 and was read from
-/// memory); then columns in multiples of the row kernel's 16 for `aim` rows.
+/// at 640 columns: then one row, whose window of three input rows would leave L2 and be read
+/// from memory); then columns in multiples of the row kernel's 16 for `aim` rows.
 #[derive(Debug, Clone, Copy)]
 struct BlockGrid {
     rows: usize,

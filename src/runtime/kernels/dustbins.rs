@@ -1,10 +1,9 @@
 //! `Dustbins`: the scores [A, M, N] with the dustbins' column [A, M, C] beside them and row
-//! [A, R, N + C] below, [A, M + R, N + C] (SPEC §3's Z, C = R = 1), in one pass. The graph
+//! [A, R, N + C] below, [A, M + R, N + C] (design §3's Z, C = R = 1), in one pass. The graph
 //! writes it as two Concats, along the last axis and then along the rows; tract runs each as a
 //! copy of its own, so Z was written twice and read once more (at 1024 keypoints, three arms:
-//! 12.6 MB each time, 10 ms per Concat in the default model's matcher profile). Here each
-//! output row is its score row then its column values, copied once, rows split over tract's
-//! pool.
+//! 12.6 MB each time). Here each output row is its score row then its column values, copied
+//! once, rows split over tract's pool.
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;

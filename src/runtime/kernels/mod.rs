@@ -91,7 +91,7 @@ pub use sinkhorn::SinkhornSweep;
 /// What an op prepares from the model's constants when the plan is built (packed or
 /// transformed weights), shared by the op's copies and compared by identity, not by value:
 /// tract compares and hashes ops while it optimises a plan, and comparing every value of
-/// every product's weights took most of a second at the superglue size.
+/// every product's weights made that slow at the superglue size.
 #[derive(Clone)]
 struct Prepared<T>(std::sync::Arc<T>);
 

@@ -2,14 +2,13 @@
 //! tensor by a constant weight matrix, `[p…, k, s…] · W[o, k] → [p…, o, s…]`: the 1×1
 //! convolutions of the backbones (`p` the batch, `s` the pixels) and the matcher's linear
 //! layers (`p` the keypoints, no `s`). tract packs the run-time operand of such a product on
-//! every call (for a 1×1 convolution at full resolution that packing costs twice the
+//! every call (for a 1×1 convolution at full resolution that packing costs more than the
 //! product). Here both common layouts go to `man_simd::multiply`: a channel-major image by
 //! strips of pixels, each packed once for all the output channels (from the parts of a Concat
 //! that only the product reads, where they lie), and a point-major one with Wᵀ packed once
-//! when the plan is built; the mixed layouts go to faer's GEMM. A constant bias added to the product (a
-//! convolution's, which tract's declutter leaves as an Add after the EinSum, and which it then
-//! adds plane by plane at about 4 ns an element) is taken in. It runs on tract's own thread
-//! pool.
+//! when the plan is built; the mixed layouts go to faer's GEMM. A constant bias added to the
+//! product (a convolution's, which tract's declutter leaves as an Add after the EinSum, and
+//! which it then adds plane by plane) is taken in. It runs on tract's own thread pool.
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
@@ -49,8 +48,8 @@ pub struct Pointwise {
     residual: bool,
 }
 
-/// Wᵀ [k, o] as `man_simd::multiply` reads it. Packing it on every call cost 6–8 % of the
-/// superglue-size GNN's products at 512 keypoints, on one thread while the other waited.
+/// Wᵀ [k, o] as `man_simd::multiply` reads it, packed once: packing it on every call was a
+/// measurable share of the GNN's products, on one thread while the other waited.
 type PackedWeights = Prepared<man_simd::Panels>;
 
 impl PackedWeights {
@@ -482,7 +481,7 @@ impl Pointwise {
 
     /// Whether `multiply_points` does this product: a point-major output, from a point-major
     /// input or a channel-major one of one batch element (the GNN's projections of the
-    /// channel-major descriptors, which faer ran at about 150 GFLOP/s on 2 threads).
+    /// channel-major descriptors).
     fn by_points(&self) -> bool {
         point_major(self.output_strides) && (point_major(self.input_strides) || self.batch() == 1)
     }
@@ -621,8 +620,7 @@ impl Pointwise {
 impl Pointwise {
     /// The channel-major product (a 1×1 convolution), Y [o, s] = W [o, k] · X [k, s] + bias,
     /// by `man_simd::multiply` on strips of pixels, each packed once for all the output
-    /// channels. faer's GEMM ran these at 15 (16 → 32 channels) to 66 GFLOP/s (ALIKE's
-    /// dense head, 128 → 129) on 2 threads.
+    /// channels: faer's GEMM was slower on them, the narrow ones (16 → 32 channels) most.
     fn multiply_planes(&self, xs: &[&[f32]], w: &[f32], bias: Option<&Tensor>) -> TractResult<TVec<Tensor>> {
         let [s, k, o] = self.sizes;
         let w = man_simd::Strided { data: w, strides: if self.transposed { [1, o] } else { [k, 1] }, shape: [o, k] };

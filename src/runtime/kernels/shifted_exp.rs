@@ -3,8 +3,7 @@
 //! start (K = exp(Z + v − c), then the first iteration's K·1), and the first half of a
 //! log-sum-exp. tract runs it as up to five passes over the tensor (the add, the max, the
 //! subtraction, the exp, the sum; 50 MB each at 2048 keypoints, beyond any cache); here each
-//! row is read once, made in L1 (`man_simd::shifted_exp`: 3–4× the rate of tract's own
-//! softmax kernels, 1.2 ms on one thread for 3 × 513 rows of 513), and written once.
+//! row is read once, made in L1 (`man_simd::shifted_exp`), and written once.
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;

@@ -24,7 +24,7 @@ use super::{for_each_task, fused_patch, is_binary, is_unary, sole_consumer};
 const TASK_ROWS: usize = 256;
 
 /// A K of more bytes than this is swept arm by arm: about half a server CPU's last-level
-/// cache (32 MB on the AMD EPYC this was measured on), so that one arm's part stays there.
+/// cache (32 MB on an AMD EPYC), so that one arm's part stays there.
 /// Below it all arms are swept at once, in more tasks per pass than one arm gives.
 const ARM_BY_ARM_BYTES: usize = 16 << 20;
 

@@ -1,9 +1,8 @@
 //! `ColumnSum`: ReduceSum of an f32 tensor over an axis that is not the last, with the axis
 //! kept at 1: ALIKE's descriptors graph adds up the four corners and the four taps of every
 //! keypoint so ([4, rows, C] over the first axis, six of them). tract walks each output
-//! element's strided column on its own (3–4 ms for the six at 1024 keypoints, `man bench
-//! --profile`); here the rows are added in order into strips of the output, the strips split
-//! over tract's pool, as `argmax::ColumnArgMax` does.
+//! element's strided column on its own; here the rows are added in order into strips of the
+//! output, the strips split over tract's pool, as `argmax::ColumnArgMax` does.
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;

@@ -1,0 +1,393 @@
+//! γ of kind `aliked` (ALIKED, design §3b): the dense and score maps, and the SDDH descriptors
+//! at the keypoints. The deformable convolutions and SDDH's patches and samples are Gathers on
+//! flattened maps at computed indices with bilinear weights (no DeformConv or GridSample, which
+//! not every runtime has); the few divisions whose f32 rounding decides a patch position run
+//! in f64 (`exact_div`).
+
+use super::backbone::{conv, l2_normalize, pointwise_conv, upsample_align_corners, BackboneOutputs};
+use super::builder::{Attr, Elem, GraphBuilder, Value};
+use super::sampler::taps;
+use crate::layout::{AlikedConv, AlikedLayout, Conv, SddhLayout, SELU_ALPHA, SELU_SCALE};
+
+/// image [1, 3, H, W] → the dense map [1, dim, H, W] and the score map [1, 1, H, W].
+pub fn aliked(g: &mut GraphBuilder, image: &Value, layout: &AlikedLayout) -> BackboneOutputs {
+    let maps = features(g, image, layout);
+    let score = g.scoped("score_head", |g| {
+        let [hidden @ .., last] = &layout.score_head;
+        let x = hidden.iter().fold(maps.features.clone(), |x, c| {
+            let y = conv(g, &x, c);
+            selu(g, &y)
+        });
+        let logit = conv(g, &x, last);
+        g.unary("Sigmoid", &logit)
+    });
+    let score = maps.crop(g, &score);
+    BackboneOutputs { dense: dense_map(g, &maps), score: Some(score) }
+}
+
+/// SDDH's descriptors [K, dim] at keypoints [K, 2] (pixels), L2-normalised.
+pub fn descriptors_at(g: &mut GraphBuilder, image: &Value, keypoints: &Value, layout: &AlikedLayout) -> Value {
+    let maps = features(g, image, layout);
+    let dense = dense_map(g, &maps);
+    g.scoped("desc_head", |g| sddh(g, &dense, keypoints, &layout.descriptor_head))
+}
+
+/// The concatenated aggregation [1, dim, Hp, Wp] on the padded image, and where the image
+/// lies in it.
+struct Maps {
+    features: Value,
+    /// i64 [2]: the image's first row and column in the padded map, and one past its last.
+    starts: Value,
+    ends: Value,
+}
+
+impl Maps {
+    fn crop(&self, g: &mut GraphBuilder, x: &Value) -> Value {
+        let axes = g.const_i64(&[2, 3]);
+        g.op("Slice", &[x, &self.starts, &self.ends, &axes], vec![])
+    }
+}
+
+fn features(g: &mut GraphBuilder, image: &Value, layout: &AlikedLayout) -> Maps {
+    let (padded, starts, ends) = pad_edges(g, image, layout.pad_multiple);
+    let padded_size = g.dims(&padded, 2, 4);
+    let x1 = g.scoped("block1", |g| {
+        layout.block1.iter().fold(padded, |x, c| {
+            let y = conv(g, &x, c);
+            selu(g, &y)
+        })
+    });
+    let mut outputs = vec![x1];
+    for (k, block) in layout.blocks.iter().enumerate() {
+        let input = outputs.last().expect("block1").clone();
+        let x = g.scoped(format!("block{}", k + 2), |g| {
+            let p = block.pool as i64;
+            let pooled = g.op(
+                "AveragePool",
+                &[&input],
+                vec![("kernel_shape", Attr::Ints(vec![p, p])), ("strides", Attr::Ints(vec![p, p]))],
+            );
+            let h = aliked_conv(g, &pooled, &block.conv1);
+            let h = selu(g, &h);
+            let h = aliked_conv(g, &h, &block.conv2);
+            let skip = conv(g, &pooled, &block.downsample);
+            let sum = g.add(&h, &skip);
+            selu(g, &sum)
+        });
+        outputs.push(x);
+    }
+    let parts: Vec<Value> = g.scoped("aggregation", |g| {
+        outputs
+            .iter()
+            .zip(&layout.aggregation)
+            .map(|(x, agg)| {
+                let y = conv(g, x, &agg.conv);
+                let y = selu(g, &y);
+                if agg.upsample == 1 {
+                    y
+                } else {
+                    upsample_align_corners(g, &y, &padded_size)
+                }
+            })
+            .collect()
+    });
+    let features = g.concat(&parts.iter().collect::<Vec<_>>(), 1);
+    Maps { features, starts, ends }
+}
+
+/// The aggregation cropped to the image and L2-normalised per pixel.
+fn dense_map(g: &mut GraphBuilder, maps: &Maps) -> Value {
+    let cropped = maps.crop(g, &maps.features);
+    l2_normalize(g, &cropped, 1)
+}
+
+fn selu(g: &mut GraphBuilder, x: &Value) -> Value {
+    g.op("Selu", &[x], vec![("alpha", Attr::Float(SELU_ALPHA)), ("gamma", Attr::Float(SELU_SCALE))])
+}
+
+/// Pads x [1, C, H, W] by edge replication to multiples of `multiple`: ⌊pad/2⌋ before and
+/// the rest after, on each axis. Returns the padded value and the image's (row, column)
+/// starts and ends in it (i64 [2]). Size arithmetic in float, as tract wants for shape values.
+fn pad_edges(g: &mut GraphBuilder, x: &Value, multiple: usize) -> (Value, Value, Value) {
+    g.scoped("pad", |g| {
+        let shape = g.shape_f32(x);
+        let size = g.slice(&shape, &[2], &[4], &[0]);
+        let by = g.scalar(multiple as f32);
+        let blocks = g.div(&size, &by);
+        let blocks = g.unary("Ceil", &blocks);
+        let padded_size = g.mul(&blocks, &by);
+        let extra = g.sub(&padded_size, &size);
+        let half = g.scalar(0.5);
+        let before = g.mul(&extra, &half);
+        let before = g.unary("Floor", &before);
+        let after = g.sub(&extra, &before);
+        let none = g.const_f32(&[2], &[0.0; 2]);
+        let pads = g.concat(&[&none, &before, &none, &after], 0);
+        let pads = g.cast(&pads, Elem::I64);
+        let padded = g.op("Pad", &[x, &pads], vec![("mode", Attr::Str("edge"))]);
+        let ends = g.add(&before, &size);
+        (padded, g.cast(&before, Elem::I64), g.cast(&ends, Elem::I64))
+    })
+}
+
+fn aliked_conv(g: &mut GraphBuilder, x: &Value, c: &AlikedConv) -> Value {
+    match &c.offset {
+        None => conv(g, x, &c.conv),
+        Some(offset) => {
+            let name = c.conv.name.trim_start_matches("backbone.").trim_end_matches(".regular_conv").to_string();
+            g.scoped(name, |g| deformable_conv(g, x, &c.conv, offset))
+        }
+    }
+}
+
+/// torchvision's deform_conv2d, 3×3, padding 1, no mask, on x [1, C, h, w]: tap k = 3i + j
+/// of pixel (y, x) reads x bilinearly at (y + i − 1 + dy_k, x + j − 1 + dx_k), zeros outside,
+/// with (dy_k, dx_k) channels 2k and 2k + 1 of `offset_conv`(x), clamped to ±max(h, w)/4;
+/// the 3×3 weights then apply to the taps as one product [out, 9C] · [9C, h·w].
+fn deformable_conv(g: &mut GraphBuilder, x: &Value, c: &Conv, offset_conv: &Conv) -> Value {
+    let offsets = conv(g, x, offset_conv);
+    let shape = g.shape_f32(x);
+    let (two, three) = (g.scalar_i64(2), g.scalar_i64(3));
+    let h = g.gather(&shape, &two, 0);
+    let w = g.gather(&shape, &three, 0);
+    let largest = g.op("Max", &[&h, &w], vec![]);
+    let quarter = g.scalar(0.25);
+    let limit = g.mul(&largest, &quarter);
+    let offsets = clamp_symmetric(g, &offsets, &limit);
+    let offsets = g.reshape(&offsets, &[9, 2, -1]);
+    let dy = g.slice(&offsets, &[0], &[1], &[1]);
+    let dy = g.reshape(&dy, &[9, -1]);
+    let dx = g.slice(&offsets, &[1], &[2], &[1]);
+    let dx = g.reshape(&dx, &[9, -1]);
+    // Every pixel's row and column [1, h·w], row-major, and each tap's shift [9, 1].
+    let (zero, one) = (g.scalar(0.0), g.scalar(1.0));
+    let rows = g.op("Range", &[&zero, &h, &one], vec![]);
+    let rows = g.unsqueeze(&rows, &[1]);
+    let columns = g.op("Range", &[&zero, &w, &one], vec![]);
+    let columns = g.unsqueeze(&columns, &[0]);
+    let hw = g.dims(x, 2, 4);
+    let [rows, columns] = [rows, columns].map(|v| {
+        let grid = g.expand(&v, &hw);
+        g.reshape(&grid, &[1, -1])
+    });
+    let shift_rows = g.const_f32(&[9, 1], &[-1.0, -1.0, -1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0]);
+    let shift_columns = g.const_f32(&[9, 1], &[-1.0, 0.0, 1.0, -1.0, 0.0, 1.0, -1.0, 0.0, 1.0]);
+    let py = g.add(&rows, &shift_rows);
+    let py = g.add(&py, &dy);
+    let px = g.add(&columns, &shift_columns);
+    let px = g.add(&px, &dx);
+    let (max_x, max_y) = (g.sub(&w, &one), g.sub(&h, &one));
+    let map = g.reshape(x, &[c.inp as i64, -1]);
+    let mut sum: Option<Value> = None;
+    for tap in taps(g, &px, &py, &max_x, &max_y) {
+        let index = tap.index(g, &w);
+        let corner = g.gather(&map, &index, 1);
+        let weight = g.reshape(&tap.weight, &[1, -1]);
+        let term = g.mul(&corner, &weight);
+        sum = Some(match sum {
+            None => term,
+            Some(acc) => g.add(&acc, &term),
+        });
+    }
+    // [C, 9·h·w] as [C·9, h·w]: row c·9 + k, as the weights [out, C, 3, 3] flatten.
+    let columns = g.reshape(&sum.expect("four corners"), &[9 * c.inp as i64, -1]);
+    let weight = g.param(&format!("{}.weight", c.name));
+    let weight = g.reshape(&weight, &[c.out as i64, 9 * c.inp as i64]);
+    let y = g.matmul(&weight, &columns);
+    let bias = g.param(&format!("{}.bias", c.name));
+    let bias = g.reshape(&bias, &[c.out as i64, 1]);
+    let y = g.add(&y, &bias);
+    let out = g.const_i64(&[1, c.out as i64]);
+    let size = g.dims(x, 2, 4);
+    let out_shape = g.concat(&[&out, &size], 0);
+    g.op("Reshape", &[&y, &out_shape], vec![])
+}
+
+/// x clamped to [−limit, limit].
+fn clamp_symmetric(g: &mut GraphBuilder, x: &Value, limit: &Value) -> Value {
+    let low = g.unary("Neg", limit);
+    let x = g.op("Max", &[x, &low], vec![]);
+    g.op("Min", &[&x, limit], vec![])
+}
+
+/// a / b rounded as f32 division rounds it: tract computes every float division as a
+/// product with the reciprocal, which can be one ulp off, and SDDH's patch is chosen by
+/// truncating a position computed with such divisions. The f64 quotient rounds to the
+/// correctly rounded f32 one (53 bits ≥ 2·24 + 2, even with the reciprocal's error).
+fn exact_div(g: &mut GraphBuilder, a: &Value, b: &Value) -> Value {
+    let (a, b) = (g.cast(a, Elem::F64), g.cast(b, Elem::F64));
+    let q = g.div(&a, &b);
+    g.cast(&q, Elem::F32)
+}
+
+/// Rounds towards zero (torch's `.long()` of a float).
+fn trunc(g: &mut GraphBuilder, x: &Value) -> Value {
+    let zero = g.scalar(0.0);
+    let negative = g.op("Less", &[x, &zero], vec![]);
+    let up = g.unary("Ceil", x);
+    let down = g.unary("Floor", x);
+    g.op("Where", &[&negative, &up, &down], vec![])
+}
+
+/// ALIKED's keypoint normalisation and back, in f32 as it does it: kn = kp / wh · 2 − 1,
+/// kp' = (kn / 2 + 0.5) · wh, wh = (W − 1, H − 1).
+fn round_trip(g: &mut GraphBuilder, kp: &Value, wh: &Value) -> Value {
+    let (one, two, half) = (g.scalar(1.0), g.scalar(2.0), g.scalar(0.5));
+    let unit = exact_div(g, kp, wh);
+    let unit = g.mul(&unit, &two);
+    let normalised = g.sub(&unit, &one);
+    let halved = g.mul(&normalised, &half);
+    let shifted = g.add(&halved, &half);
+    g.mul(&shifted, wh)
+}
+
+/// grid_sample's view of a pixel position p (align_corners): g = 2p / last − 1, then the
+/// source index (g + 1) / 2 · last, in f32 as torch does it.
+fn grid_position(g: &mut GraphBuilder, p: &Value, last: &Value) -> Value {
+    let (one, two, half) = (g.scalar(1.0), g.scalar(2.0), g.scalar(0.5));
+    let doubled = g.mul(p, &two);
+    let unit = exact_div(g, &doubled, last);
+    let normalised = g.sub(&unit, &one);
+    let shifted = g.add(&normalised, &one);
+    let halved = g.mul(&shifted, &half);
+    g.mul(&halved, last)
+}
+
+/// SDDH on the dense map [1, dim, H, W] (cropped, normalised) at keypoints [N, 2] → [N, dim].
+/// The patch is LightGlue's fallback extraction: its top-left corner trunc(p − K/2 + 1), p the
+/// truncated round-tripped keypoint, clamped to [0, W − 1 − K] × [0, H − 1 − K].
+fn sddh(g: &mut GraphBuilder, dense: &Value, keypoints: &Value, head: &SddhLayout) -> Value {
+    let (dim, k, m) = (head.dim as i64, head.kernel, head.samples as i64);
+    let shape = g.shape_f32(dense);
+    let (two, three) = (g.const_i64(&[2]), g.const_i64(&[3]));
+    let h = g.gather(&shape, &two, 0);
+    let w = g.gather(&shape, &three, 0);
+    let one = g.scalar(1.0);
+    let (last_x, last_y) = (g.sub(&w, &one), g.sub(&h, &one));
+    let wh = g.concat(&[&last_x, &last_y], 0);
+    let kp = round_trip(g, keypoints, &wh);
+
+    let truncated = trunc(g, &kp);
+    let centre = g.scalar(k as f32 / 2.0);
+    let corner = g.sub(&truncated, &centre);
+    let corner = g.add(&corner, &one);
+    let corner = trunc(g, &corner);
+    let zero = g.scalar(0.0);
+    let side = g.scalar(k as f32);
+    let highest = g.sub(&wh, &side);
+    let corner = g.op("Max", &[&corner, &zero], vec![]);
+    let corner = g.op("Min", &[&corner, &highest], vec![]);
+    let cx = g.slice(&corner, &[0], &[1], &[1]);
+    let cy = g.slice(&corner, &[1], &[2], &[1]);
+    // The patch's pixels [N, K·K] (row a, column b at a·K + b), gathered as rows of the map.
+    let steps: Vec<(f32, f32)> = (0..k * k).map(|t| ((t / k) as f32, (t % k) as f32)).collect();
+    let patch_rows = g.const_f32(&[1, k * k], &steps.iter().map(|s| s.0).collect::<Vec<_>>());
+    let patch_columns = g.const_f32(&[1, k * k], &steps.iter().map(|s| s.1).collect::<Vec<_>>());
+    let y = g.add(&cy, &patch_rows);
+    let x = g.add(&cx, &patch_columns);
+    let row = g.mul(&y, &w);
+    let index = g.add(&row, &x);
+    let index = g.cast(&index, Elem::I64);
+    let index = g.reshape(&index, &[-1]);
+    let flat = g.reshape(dense, &[dim, -1]);
+    let rows = g.transpose(&flat, &[1, 0]);
+    let patch = g.gather(&rows, &index, 0);
+    let patch = g.reshape(&patch, &[-1, (k * k) as i64 * dim]);
+    let offsets = patch_offsets(g, &patch, head);
+    let largest = g.op("Max", &[&h, &w], vec![]);
+    let quarter = g.scalar(0.25);
+    let limit = g.mul(&largest, &quarter);
+    let offsets = clamp_symmetric(g, &offsets, &limit);
+
+    // The M samples [N, M] at the keypoint plus its offsets, bilinear, zeros outside.
+    let dx = g.slice(&offsets, &[0], &[m], &[1]);
+    let dy = g.slice(&offsets, &[m], &[2 * m], &[1]);
+    let kx = g.slice(&kp, &[0], &[1], &[1]);
+    let ky = g.slice(&kp, &[1], &[2], &[1]);
+    let px = g.add(&kx, &dx);
+    let py = g.add(&ky, &dy);
+    let px = grid_position(g, &px, &last_x);
+    let py = grid_position(g, &py, &last_y);
+    let mut sum: Option<Value> = None;
+    for tap in taps(g, &px, &py, &last_x, &last_y) {
+        let corner = tap.gather(g, &rows, &w);
+        let weight = g.reshape(&tap.weight, &[-1, 1]);
+        let term = g.mul(&corner, &weight);
+        sum = Some(match sum {
+            None => term,
+            Some(acc) => g.add(&acc, &term),
+        });
+    }
+    // [N·M, dim] (sample-minor) → sf_conv, SELU → [N, M·dim] · agg [M·dim, dim].
+    let features = pointwise_conv(g, &sum.expect("four corners"), &head.sample_conv);
+    let features = selu(g, &features);
+    let features = g.reshape(&features, &[-1, m * dim]);
+    let agg = g.param(&head.agg_weights);
+    let agg = g.reshape(&agg, &[m * dim, dim]);
+    let descriptors = g.matmul(&features, &agg);
+    l2_normalize(g, &descriptors, -1)
+}
+
+/// The patches [N, K·K·dim] (pixel-major) → `offset_conv.0` (K×K, valid), SELU,
+/// `offset_conv.2` → [N, 2M]: all dx, then all dy.
+fn patch_offsets(g: &mut GraphBuilder, patch: &Value, head: &SddhLayout) -> Value {
+    let c = &head.patch_conv;
+    let name = format!("{}.weight", c.name);
+    let param = g.weights().get(&name);
+    // [2M, dim, K, K] → [2M, K, K, dim], the patch's order.
+    let (k, inp) = (c.kernel, c.inp);
+    let mut pixel_major = vec![0f32; param.data.len()];
+    for o in 0..c.out {
+        for ch in 0..inp {
+            for t in 0..k * k {
+                pixel_major[(o * k * k + t) * inp + ch] = param.data[(o * inp + ch) * k * k + t];
+            }
+        }
+    }
+    let weight = g.derived(&format!("{name}.pixel_major"), &[c.out, k * k * inp], &pixel_major);
+    let bias = g.param(&format!("{}.bias", c.name));
+    let hidden = g.op("Gemm", &[patch, &weight, &bias], vec![("transB", Attr::Int(1))]);
+    let hidden = selu(g, &hidden);
+    pointwise_conv(g, &hidden, &head.offset_conv)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{BackboneConfig, BackboneKind, ModelConfig, SddhConfig};
+    use crate::graph::builder::testing::run;
+    use crate::layout::BackboneLayout;
+    use crate::weights::Weights;
+
+    /// As the eager test: offsets of +1 column on every tap shift the map one column left
+    /// (column 0 aside), offsets 0 give the plain conv.
+    #[test]
+    fn a_deformable_conv_with_constant_offsets_is_a_shifted_conv() {
+        let mut config = ModelConfig::preset("tiny").unwrap();
+        let sddh = Some(SddhConfig { kernel: 3, samples: 16 });
+        config.backbone = BackboneConfig { kind: BackboneKind::Aliked, widths: [8, 16, 32, 64], head_width: 0, sddh };
+        let mut weights = Weights::init(&config, 2).unwrap();
+        let BackboneLayout::Aliked(layout) = weights.layout.backbone.clone() else { panic!("an aliked layout") };
+        let c = &layout.blocks[2].conv2;
+        let offset = c.offset.as_ref().expect("block4 is deformable");
+        let (inp, h, w) = (c.conv.inp, 4, 7);
+        let x: Vec<f32> = (0..inp * h * w).map(|i| ((i * 104_729) % 97) as f32 / 97.0 - 0.5).collect();
+        let shifted: Vec<f32> = (0..inp * h * w).map(|i| if i % w + 1 < w { x[i + 1] } else { 0.0 }).collect();
+        for shift in [0.0, 1.0] {
+            weights.get_mut(&format!("{}.weight", offset.name)).data.fill(0.0);
+            weights.get_mut(&format!("{}.bias", offset.name)).data =
+                (0..18).map(|ch| if ch % 2 == 1 { shift } else { 0.0 }).collect();
+            let source = if shift == 0.0 { &x } else { &shifted };
+            let shape = [1, inp, h, w];
+            let out = run(&weights, &[("x", &shape, &x), ("source", &shape, source)], |g, v| {
+                vec![(aliked_conv(g, &v[0], c), 4), (conv(g, &v[1], &c.conv), 4)]
+            });
+            let first_column = if shift == 0.0 { 0 } else { 1 };
+            for (i, (a, b)) in out[0].1.iter().zip(&out[1].1).enumerate() {
+                if i % w >= first_column {
+                    assert!((a - b).abs() < 1e-5, "shift {shift}, value {i}: {a} vs {b}");
+                }
+            }
+        }
+    }
+}

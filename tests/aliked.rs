@@ -1,0 +1,310 @@
+//! The `aliked` backbone on the real ALIKED checkpoints (t16, n16, n16rot, n32): the eager
+//! model and the exported backbone and descriptors graphs in tract (and onnxruntime with
+//! `--features ort`), held to each other and to an independent numpy implementation of
+//! design §3b (tests/python/aliked_reference.py, which runs the unfolded BatchNorms); DKD
+//! against the reference's; BN folding; the import's variant naming and files.
+
+mod common;
+
+use std::path::PathBuf;
+
+use candle_core::{Device, Tensor};
+use man::eager::man::image_tensor;
+use man::eager::Man;
+use man::graph::{build_graph, encode, ExportOptions, GraphKind};
+use man::image::Image;
+use man::import::aliked::{self, AlikedImport};
+use man::import::backbone::{MatcherSource, BN_EPS};
+use man::import::pth::{read_pth, Values};
+use man::runtime::{Model, RuntimeKind, RuntimeOptions};
+use man::vision::dkd::{dkd_keypoints, ScoredKeypoint};
+use man::{ModelConfig, Weights};
+
+const VARIANTS: [&str; 4] = ["t16", "n16", "n16rot", "n32"];
+/// Sides that are not multiples of 32 (padded to 128 × 128, 32 before and 23 … after).
+const SIZE: (usize, usize) = (123, 97);
+/// DKD's top-k in the comparisons.
+const TOP_K: usize = 60;
+
+fn checkpoint(variant: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("weights/aliked").join(format!("aliked-{variant}.pth"))
+}
+
+fn import(variant: &str) -> Weights {
+    let tiny = ModelConfig::preset("tiny").unwrap();
+    let matcher = MatcherSource::Init { config: &tiny, seed: 0 };
+    aliked::import(&checkpoint(variant), Some(variant), matcher).unwrap().weights
+}
+
+/// An RGB test image: three differently textured planes.
+fn rgb(width: usize, height: usize, seed: u64) -> Image {
+    let planes: Vec<f32> = (0..3).flat_map(|c| common::image(width, height, seed + c).data).collect();
+    Image::with_channels(width, height, 3, planes).unwrap()
+}
+
+/// Keypoints on every corner and edge, at integer positions (where SDDH's truncation of the
+/// round-tripped keypoint can drop by one) and at random sub-pixel ones.
+fn test_keypoints(w: usize, h: usize) -> Vec<[f32; 2]> {
+    let (right, bottom) = ((w - 1) as f32, (h - 1) as f32);
+    let mut keypoints = vec![[0.0, 0.0], [right, bottom], [right, 0.0], [0.0, bottom], [0.4, bottom - 1.5]];
+    keypoints.extend([[1.0, 1.0], [right - 1.0, 2.0], [right - 0.3, 5.5], [2.0, bottom - 0.6]]);
+    keypoints.extend((0..w).step_by(7).map(|x| [x as f32, (x % h) as f32]));
+    keypoints.extend(common::keypoints(30, w, h, 5));
+    keypoints
+}
+
+/// What the numpy reference gives for one image.
+struct Reference {
+    /// [D, H, W], [H, W], [N, D].
+    dense: Vec<f32>,
+    score: Vec<f32>,
+    descriptors: Vec<f32>,
+    /// DKD's, top-k.
+    keypoints: Vec<ScoredKeypoint>,
+}
+
+fn write_npy<D: ndarray::Dimension>(path: &std::path::Path, shape: D, data: Vec<f32>) {
+    ndarray_npy::write_npy(path, &ndarray::Array::from_shape_vec(shape, data).unwrap()).unwrap();
+}
+
+/// The reference on the unfolded checkpoint of `variant`, its DKD on `score_map` if given
+/// (else on its own score map).
+fn reference(variant: &str, image: &Image, keypoints: &[[f32; 2]], score_map: Option<&[f32]>) -> Reference {
+    let dir = tempfile::tempdir().unwrap();
+    let (w, h) = (image.width, image.height);
+    let (image_npy, keypoints_npy) = (dir.path().join("image.npy"), dir.path().join("keypoints.npy"));
+    write_npy(&image_npy, ndarray::IxDyn(&[1, 3, h, w]), image.data.clone());
+    let flat: Vec<f32> = keypoints.iter().flatten().copied().collect();
+    write_npy(&keypoints_npy, ndarray::IxDyn(&[keypoints.len(), 2]), flat);
+    let output = dir.path().join("out.npz");
+    let (pth, top_k, script) = (checkpoint(variant), TOP_K.to_string(), common::script("aliked_reference.py"));
+    let mut args: Vec<std::ffi::OsString> = vec![script.into(), "--pth".into(), pth.into(), "--image".into()];
+    args.extend([image_npy.into(), "--keypoints".into(), keypoints_npy.into(), "--out".into()]);
+    args.extend([output.clone().into(), "--top-k".into(), top_k.into()]);
+    if let Some(score) = score_map {
+        let map = dir.path().join("score.npy");
+        write_npy(&map, ndarray::IxDyn(&[h, w]), score.to_vec());
+        args.extend(["--score-map".into(), map.into()]);
+    }
+    common::run_python(&args.iter().map(|a| a.as_os_str()).collect::<Vec<_>>());
+    let mut npz = ndarray_npy::NpzReader::new(std::fs::File::open(&output).unwrap()).unwrap();
+    let mut array = |name: &str| -> Vec<f32> {
+        let a: ndarray::ArrayD<f32> = npz.by_name(name).unwrap();
+        a.into_raw_vec_and_offset().0
+    };
+    let (positions, scores) = (array("keypoints"), array("scores"));
+    let keypoints = positions
+        .chunks_exact(2)
+        .zip(scores)
+        .map(|(p, score)| ScoredKeypoint { position: [p[0], p[1]], score })
+        .collect();
+    Reference { dense: array("dense"), score: array("score"), descriptors: array("descriptors"), keypoints }
+}
+
+/// The largest position and score differences of two DKD results, which must hold the
+/// same keypoints in the same order.
+fn dkd_differences(got: &[ScoredKeypoint], expected: &[ScoredKeypoint], what: &str) -> (f32, f32) {
+    assert_eq!(got.len(), expected.len(), "{what}: keypoint counts");
+    let mut worst = (0f32, 0f32);
+    for (i, (a, b)) in got.iter().zip(expected).enumerate() {
+        let dp = (a.position[0] - b.position[0]).abs().max((a.position[1] - b.position[1]).abs());
+        assert!(dp <= 1e-3, "{what}: keypoint {i} at {:?}, the reference's at {:?}", a.position, b.position);
+        worst = (worst.0.max(dp), worst.1.max((a.score - b.score).abs()));
+    }
+    worst
+}
+
+#[test]
+fn aliked_matches_an_independent_numpy_implementation_in_every_runtime() {
+    let (w, h) = SIZE;
+    let keypoints = test_keypoints(w, h);
+    let mut runtimes = vec![RuntimeKind::Tract];
+    if cfg!(feature = "ort") {
+        runtimes.push(RuntimeKind::Ort);
+    }
+    for (case, variant) in VARIANTS.into_iter().enumerate() {
+        let weights = import(variant);
+        let d = weights.config.descriptor_dim;
+        let image = rgb(w, h, 10 * case as u64);
+        let eager = Man::from_weights(&weights).unwrap();
+        let tensor = image_tensor(&image, 3).unwrap();
+        let out = eager.backbone(&tensor).unwrap();
+        let flat = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+        let (eager_dense, eager_score) = (flat(&out.dense), flat(&out.score.unwrap()));
+        let eager_descriptors = flat(&eager.describe(&tensor, &keypoints).unwrap());
+        let eager_dkd = dkd_keypoints(&eager_score, (w, h), TOP_K, None).unwrap();
+
+        let numpy = reference(variant, &image, &keypoints, None);
+        let on_our_map = reference(variant, &image, &keypoints, Some(&eager_score));
+        let diff = common::max_abs_diff;
+        let (dd, ds, dk) = (
+            diff(&eager_dense, &numpy.dense),
+            diff(&eager_score, &numpy.score),
+            diff(&eager_descriptors, &numpy.descriptors),
+        );
+        eprintln!("aliked-{variant} eager vs numpy: dense {dd:.2e}, score {ds:.2e}, descriptors {dk:.2e}");
+        assert!(dd <= 1e-4 && ds <= 1e-4 && dk <= 1e-4, "aliked-{variant} eager vs numpy: {dd}, {ds}, {dk}");
+        // DKD on the same map as the reference's: the same keypoints; on the reference's own
+        // map (float64): the same keypoints too, within the maps' difference.
+        let (dp, dsc) = dkd_differences(&eager_dkd, &on_our_map.keypoints, "DKD on our map");
+        assert!(dsc <= 1e-5, "aliked-{variant} DKD scores on our map: {dsc}");
+        let (rp, rsc) = dkd_differences(&eager_dkd, &numpy.keypoints, "DKD vs the reference's map");
+        eprintln!(
+            "aliked-{variant} DKD ({TOP_K}): on our map |Δ position| {dp:.2e}, |Δ score| {dsc:.2e}; \
+             vs the reference's map {rp:.2e}, {rsc:.2e}"
+        );
+        assert!(rsc <= 1e-4, "aliked-{variant} DKD scores: {rsc}");
+
+        let backbone_bytes = encode(&build_graph(&weights, &ExportOptions::new(GraphKind::Backbone)).unwrap());
+        let describe_bytes = encode(&build_graph(&weights, &ExportOptions::new(GraphKind::Descriptors)).unwrap());
+        for &runtime in &runtimes {
+            let options = RuntimeOptions::new(runtime, 2);
+            let backbone = Model::from_bytes(&backbone_bytes, "aliked backbone", &options).unwrap();
+            let maps = backbone.into_backbone().unwrap().dense(&image).unwrap();
+            assert_eq!(maps.shape, vec![1, d, h, w]);
+            let score = maps.score.unwrap();
+            let describer = Model::from_bytes(&describe_bytes, "aliked descriptors", &options).unwrap();
+            let descriptors = describer.into_descriptors().unwrap().describe(&image, &keypoints).unwrap();
+            let against = |expected: [&[f32]; 3]| {
+                [diff(&maps.dense, expected[0]), diff(&score, expected[1]), diff(&descriptors, expected[2])]
+            };
+            let [ed, es, ek] = against([&eager_dense, &eager_score, &eager_descriptors]);
+            let [nd, ns, nk] = against([&numpy.dense, &numpy.score, &numpy.descriptors]);
+            eprintln!(
+                "aliked-{variant} {runtime}: vs eager dense {ed:.2e}, score {es:.2e}, descriptors {ek:.2e}; \
+                 vs numpy {nd:.2e}, {ns:.2e}, {nk:.2e}"
+            );
+            assert!(ed <= 1e-5 && es <= 1e-5 && ek <= 1e-5, "aliked-{variant} {runtime} vs eager: {ed}, {es}, {ek}");
+            assert!(nd <= 1e-4 && ns <= 1e-4 && nk <= 1e-4, "aliked-{variant} {runtime} vs numpy: {nd}, {ns}, {nk}");
+            let dkd = dkd_keypoints(&score, (w, h), TOP_K, None).unwrap();
+            let (p, s) = dkd_differences(&dkd, &eager_dkd, "DKD on the graph's map");
+            assert!(s <= 1e-5, "aliked-{variant} {runtime} DKD scores: {s} (positions {p})");
+        }
+    }
+}
+
+/// Every folded conv (block1 … block4, the deformable ones' regular_conv included) against
+/// conv-then-BatchNorm in candle, on a random input.
+#[test]
+fn batch_norm_folding_is_exact() {
+    let tensors = read_pth(&checkpoint("n16")).unwrap();
+    let weights = import("n16");
+    let f32s = |name: &str| match &tensors[name].values {
+        Values::F32(v) => v.clone(),
+        Values::I64(_) => panic!("{name} is not f32"),
+    };
+    let cpu = &Device::Cpu;
+    let mut checked = 0;
+    for block in 1..=4 {
+        for j in 1..=2 {
+            let conv = match block {
+                1 | 2 => format!("block{block}.conv{j}"),
+                _ => format!("block{block}.conv{j}.regular_conv"),
+            };
+            let bn = format!("block{block}.bn{j}");
+            let shape = tensors[&format!("{conv}.weight")].shape.clone();
+            let (out, inp) = (shape[0], shape[1]);
+            let raw = Tensor::from_vec(f32s(&format!("{conv}.weight")), shape.as_slice(), cpu).unwrap();
+            let x = Tensor::randn(0f32, 1.0, (1, inp, 12, 10), cpu).unwrap();
+            let per_channel =
+                |name: &str| Tensor::from_vec(f32s(&format!("{bn}.{name}")), (1, out, 1, 1), cpu).unwrap();
+            let y = x.conv2d(&raw, 1, 1, 1, 1).unwrap();
+            let explicit = y
+                .broadcast_sub(&per_channel("running_mean"))
+                .unwrap()
+                .broadcast_div(&(per_channel("running_var") + BN_EPS as f64).unwrap().sqrt().unwrap())
+                .unwrap()
+                .broadcast_mul(&per_channel("weight"))
+                .unwrap()
+                .broadcast_add(&per_channel("bias"))
+                .unwrap();
+            let folded_w = weights.get(&format!("backbone.{conv}.weight"));
+            let folded_b = weights.get(&format!("backbone.{conv}.bias"));
+            let w = Tensor::from_vec(folded_w.data.clone(), folded_w.shape.as_slice(), cpu).unwrap();
+            let b = Tensor::from_vec(folded_b.data.clone(), (1, out, 1, 1), cpu).unwrap();
+            let folded = x.conv2d(&w, 1, 1, 1, 1).unwrap().broadcast_add(&b).unwrap();
+            let scale = explicit.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1.0);
+            let diff = (explicit - folded).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff <= 1e-5 * scale, "{conv}: folded differs by {diff} (scale {scale})");
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 8, "block1..4 × conv1, conv2");
+}
+
+/// Shapes name the variant, except n16rot, which has n16's and is only ever asked for; a
+/// variant of other shapes is refused; the model directory holds ALIKED's license and a card
+/// that names it.
+#[test]
+fn the_import_names_its_variant_and_writes_license_and_card() {
+    let tiny = ModelConfig::preset("tiny").unwrap();
+    let init = || MatcherSource::Init { config: &tiny, seed: 0 };
+    for (file, inferred) in [("t16", "t16"), ("n16", "n16"), ("n16rot", "n16"), ("n32", "n32")] {
+        let imported = aliked::import(&checkpoint(file), None, init()).unwrap();
+        assert_eq!(imported.variant.name, inferred, "aliked-{file}.pth");
+    }
+    let imported = aliked::import(&checkpoint("n16rot"), Some("n16rot"), init()).unwrap();
+    assert_eq!(imported.variant.name, "n16rot");
+    let e = man::error::report(&aliked::import(&checkpoint("n16"), Some("n32"), init()).err().unwrap());
+    assert!(e.contains("asked for ALIKED-n32, but the shapes are those of ALIKED-n16"), "{e}");
+    let e = man::error::report(&aliked::import(&common::alike_file("alike-t.pth"), None, init()).err().unwrap());
+    assert!(e.contains("not an ALIKED checkpoint"), "{e}");
+
+    let dir = tempfile::tempdir().unwrap();
+    let pth = checkpoint("n16rot");
+    let import = AlikedImport {
+        pth: &pth,
+        variant: Some("n16rot"),
+        preset: "tiny",
+        seed: 3,
+        matcher_from: None,
+        license: None,
+        force: false,
+    };
+    let made = aliked::import_model_dir(&import, dir.path()).unwrap();
+    assert!(made.starts_with("ALIKED-n16rot backbone, matcher `tiny` initialised (seed 3)"), "{made}");
+    let license = std::fs::read(dir.path().join("LICENSE")).unwrap();
+    assert_eq!(license, std::fs::read(pth.with_file_name("LICENSE")).unwrap());
+    let card = std::fs::read_to_string(dir.path().join("MODEL_CARD.md")).unwrap();
+    assert!(card.contains("ALIKED-n16rot") && card.contains("IEEE TIM 2023"), "{card}");
+    let loaded = man::weights::load_model_dir(dir.path()).unwrap();
+    assert_eq!(loaded.config.backbone, aliked::Variant::by_name("n16rot").unwrap().backbone());
+    assert!(aliked::import_model_dir(&import, dir.path()).is_err(), "a model already there is kept");
+}
+
+/// The full graph (SDDH inside it, on each image's DKD keypoints) against the eager model's
+/// forward pass, in every runtime.
+#[test]
+fn the_full_graph_agrees_with_eager_on_dkd_keypoints() {
+    let weights = import("t16");
+    let eager = Man::from_weights(&weights).unwrap();
+    let images = [rgb(123, 97, 1), rgb(70, 50, 2)];
+    let keypoints: Vec<Vec<[f32; 2]>> = images
+        .iter()
+        .map(|image| {
+            let score = eager.backbone(&image_tensor(image, 3).unwrap()).unwrap().score.unwrap();
+            let score: Vec<f32> = score.flatten_all().unwrap().to_vec1().unwrap();
+            dkd_keypoints(&score, (image.width, image.height), 40, None).unwrap().iter().map(|k| k.position).collect()
+        })
+        .collect();
+    let kp = [keypoints[0].as_slice(), keypoints[1].as_slice()];
+    let iterations = 20;
+    let (_, forward, _) = eager.match_images([&images[0], &images[1]], kp, iterations).unwrap();
+    let expected: Vec<f32> = forward.log_assignment.flatten_all().unwrap().to_vec1().unwrap();
+    let mut options = ExportOptions::new(GraphKind::Full);
+    (options.sinkhorn_iterations, options.with_log_assignment) = (Some(iterations), true);
+    let bytes = encode(&build_graph(&weights, &options).unwrap());
+    let mut runtimes = vec![RuntimeKind::Tract];
+    if cfg!(feature = "ort") {
+        runtimes.push(RuntimeKind::Ort);
+    }
+    for runtime in runtimes {
+        let model = Model::from_bytes(&bytes, "aliked full", &RuntimeOptions::new(runtime, 2)).unwrap();
+        let out = model.into_full().unwrap().match_images([&images[0], &images[1]], kp).unwrap();
+        let (shape, got) = out.log_assignment.unwrap();
+        assert_eq!(shape[1..], forward.log_assignment.dims()[..]);
+        let worst = common::max_abs_diff(&got, &expected);
+        eprintln!("aliked-t16 full graph {runtime} vs eager: max |Δ log assignment| {worst:.2e}");
+        assert!(worst <= 1e-4, "{runtime}: log assignment differs by {worst}");
+    }
+}
