@@ -225,8 +225,8 @@ impl ModelConfig {
                     return fail(
                         "backbone.sddh",
                         format!(
-                            "an aliked backbone needs backbone.sddh.kernel and .samples positive and \
-                         backbone.head_width = 0 (got {sddh:?}, head_width {})",
+                            "an aliked backbone needs kernel and samples positive and backbone.head_width = 0 \
+                             (got {sddh:?}, head_width {})",
                             b.head_width
                         ),
                     );
@@ -314,15 +314,18 @@ mod tests {
         let mut c = ModelConfig::preset("tiny").unwrap();
         c.backbone.kind = BackboneKind::Aliked;
         c.backbone.head_width = 0;
-        assert!(c.validate().unwrap_err().to_string().contains("needs backbone.sddh"));
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("backbone.sddh") && e.contains("needs it"), "{e}");
         c.backbone.sddh = Some(SddhConfig { kernel: 3, samples: 0 });
-        assert!(c.validate().unwrap_err().to_string().contains("positive"));
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("backbone.sddh") && e.contains("positive"), "{e}");
         c.backbone.sddh = Some(SddhConfig { kernel: 3, samples: 16 });
         c.validate().unwrap();
         assert_eq!(ModelConfig::from_json(&c.to_json()).unwrap(), c);
         c.backbone.kind = BackboneKind::Vgg;
         c.backbone.head_width = 128;
-        assert!(c.validate().unwrap_err().to_string().contains("backbone.sddh is for aliked"));
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("backbone.sddh: is for aliked backbones, not vgg"), "{e}");
         // The other kinds' JSON has no `sddh`.
         assert!(!ModelConfig::preset("tiny").unwrap().to_json().contains("sddh"));
     }

@@ -323,6 +323,7 @@ impl RunArgs {
             jobs: pipeline.threads,
             shard: self.shard,
             save_every: self.save_every,
+            rotation_search: pipeline.rotation_search,
         }
     }
 }
@@ -415,6 +416,7 @@ impl EvalArgs {
             keypoints_from: self.keypoints_from.as_deref(),
             resize: self.pipeline.resize,
             match_files: &self.matches,
+            rotation_search: self.pipeline.rotation_search,
         }
     }
 }
@@ -448,6 +450,13 @@ struct PipelineArgs {
     /// decide it).
     #[arg(long, default_value_t = Limits::default().max_memory_gb)]
     max_memory_gb: f64,
+    /// Also match image 1 turned by 90°, 180° and 270° (exact pixel turns) and keep the turn
+    /// whose matches one relative pose explains best: for pairs turned beyond what the
+    /// descriptors survive. Image 1 is described four times and matched four times, so the
+    /// match stage takes about four times as long. `extract` stores the turned descriptors
+    /// too (`descriptors_turned`), which `match-pairs --rotation-search` needs.
+    #[arg(long)]
+    rotation_search: bool,
 }
 
 impl PipelineArgs {
@@ -728,6 +737,7 @@ fn run(cli: Cli) -> man::Result<()> {
                 homography: args.homography.as_deref(),
                 out: args.out.as_deref(),
                 viz: args.viz.as_deref(),
+                rotation_search: args.pipeline.rotation_search,
             };
             let outcome = job.run(&args.pipeline.model(source))?;
             let (report, t) = (&outcome.report, &outcome.report.timings);

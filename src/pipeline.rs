@@ -13,10 +13,12 @@ use crate::graph::{build_graph, encode, ExportOptions, GraphKind};
 use crate::image::Image;
 use crate::limits::Limits;
 use crate::output::{check_outputs, write_atomic};
-use crate::runtime::{BackboneGraph, Model, PairGraphs, RuntimeKind, RuntimeOptions};
+use crate::geometry::essential::consistent_matches;
+use crate::runtime::{BackboneGraph, GraphOutputs, Model, PairGraphs, RuntimeKind, RuntimeOptions};
 use crate::vision::detect::{detect, score_map_keypoints, Detector};
 use crate::vision::keypoints::{check_inside, read_keypoints};
 use crate::vision::load::{load_image, resize_longest, resized_size, Resized};
+use crate::vision::rotation::Turn;
 use crate::vision::viz::{check_png_path, render, save_png, Colouring};
 use crate::weights::{load_model_dir, Weights, CONFIG_FILE, WEIGHTS_FILE};
 
@@ -204,6 +206,9 @@ pub struct MatchReport {
     /// Per keypoint of image 0: its match in image 1 or −1 (SuperGlue's `matches`).
     pub matches0: Vec<i64>,
     pub matching_scores0: Vec<f32>,
+    /// Degrees image 1 was turned clockwise for the matches (the rotation search's winner; 0
+    /// without the search).
+    pub rotation: u32,
     pub timings: Timings,
 }
 
@@ -323,18 +328,64 @@ pub fn prepare_pair(
     })
 }
 
-/// Matches two image files. Returns the report and the original images (for drawing).
+/// Pixels within which a match counts as consistent in the rotation search.
+const TURN_INLIER_PX: f64 = 4.0;
+
+/// The matches of image 0 with image 1 as given or, with `rotation_search`, also turned by
+/// 90°, 180° and 270° (exact pixel turns): the turn whose matches one relative pose explains
+/// best wins (`consistent_matches`), the given orientation on a tie. The matches index the
+/// keypoints as given either way.
+pub fn match_turns(
+    graphs: &PairGraphs,
+    images: [&Image; 2],
+    keypoints: [&[[f32; 2]]; 2],
+    rotation_search: bool,
+) -> Result<(GraphOutputs, Turn)> {
+    if !rotation_search {
+        return Ok((graphs.match_images(images, keypoints)?, Turn::NONE));
+    }
+    let size1 = (images[1].width, images[1].height);
+    let turned: Vec<(Image, Vec<[f32; 2]>)> = Turn::ALL
+        .iter()
+        .map(|turn| (turn.image(images[1]), keypoints[1].iter().map(|&p| turn.point(p, size1)).collect()))
+        .collect();
+    let outputs = graphs.match_alternatives((images[0], keypoints[0]), &turned)?;
+    Ok(best_turn(outputs, keypoints, [(images[0].width, images[0].height), size1]))
+}
+
+/// Of the matches of image 0 with image 1 in each turn of `Turn::ALL` (indexing the keypoints
+/// as given, in images of `sizes`), those one relative pose explains best; the first on a tie.
+pub fn best_turn(
+    outputs: Vec<GraphOutputs>,
+    keypoints: [&[[f32; 2]]; 2],
+    sizes: [(usize, usize); 2],
+) -> (GraphOutputs, Turn) {
+    let consistent = |out: &GraphOutputs| {
+        let (p0, p1): (Vec<_>, Vec<_>) =
+            out.matches.pairs().iter().map(|&(i, j, _)| (keypoints[0][i], keypoints[1][j])).unzip();
+        consistent_matches(&p0, &p1, sizes, TURN_INLIER_PX)
+    };
+    let counts: Vec<usize> = outputs.iter().map(consistent).collect();
+    let best = (0..counts.len()).fold(0, |best, k| if counts[k] > counts[best] { k } else { best });
+    let out = outputs.into_iter().nth(best).expect("one output per turn");
+    (out, Turn::ALL[best])
+}
+
+/// Matches two image files, with the rotation search when asked (`match_turns`). Returns the
+/// report and the original images (for drawing).
 pub fn match_files(
     model: &PairGraphs,
     images: [&Path; 2],
     keypoints: &KeypointSource,
     resize: Option<usize>,
+    rotation_search: bool,
 ) -> Result<(MatchReport, [Image; 2])> {
     let reference = model.model();
     let pair = prepare_pair(images, reference.layout.backbone.input_channels(), keypoints, resize, &reference.limits)?;
     let start = Instant::now();
     let model_kp = &pair.model_keypoints;
-    let out = model.match_images([&pair.resized[0].image, &pair.resized[1].image], [&model_kp[0], &model_kp[1]])?;
+    let resized = [&pair.resized[0].image, &pair.resized[1].image];
+    let (out, turn) = match_turns(model, resized, [&model_kp[0], &model_kp[1]], rotation_search)?;
     let timings = Timings { match_ms: ms(start), ..pair.timings };
 
     let pairs = out.matches.pairs();
@@ -350,6 +401,7 @@ pub fn match_files(
         scores: pairs.iter().map(|&(_, _, s)| s).collect(),
         matches0: out.matches.matches0,
         matching_scores0: out.matches.scores0,
+        rotation: turn.degrees(),
         timings,
     };
     Ok((report, pair.originals))
@@ -372,6 +424,8 @@ pub struct MatchJob<'a> {
     pub out: Option<&'a Path>,
     /// The matches drawn side by side, a `.png`.
     pub viz: Option<&'a Path>,
+    /// Also match image 1 turned by 90°, 180° and 270°, and keep the best turn.
+    pub rotation_search: bool,
 }
 
 /// What a `man match` run found.
@@ -407,7 +461,7 @@ impl MatchJob<'_> {
         let homography = self.homography.map(Homography::read).transpose()?;
         let graphs = model.pair_graphs()?;
         let keypoints = self.keypoints.clone().resolve(model)?;
-        let (report, images) = match_files(&graphs, self.images, &keypoints, self.resize)?;
+        let (report, images) = match_files(&graphs, self.images, &keypoints, self.resize, self.rotation_search)?;
         let pairs: Vec<([f32; 2], [f32; 2])> =
             report.matches.iter().map(|&[i, j]| (report.keypoints0[i], report.keypoints1[j])).collect();
         let correct = homography.map(|h| h.correct(&pairs, CORRECT_PX));

@@ -330,8 +330,9 @@ fn train_generate_and_eval_from_the_command_line() {
     std::fs::remove_dir_all(dir).unwrap();
 }
 
-/// The hostile and careless inputs of the reliability issue, as a table: each gets a clear
-/// error naming the culprit (and the flag that changes it), no panic, and no file is lost.
+/// A table of hostile and careless inputs (broken files, absurd sizes, non-finite numbers,
+/// outputs that would overwrite inputs), each with the message it must produce: a clear error
+/// naming the culprit (and the flag that changes it), no panic, and no file is lost.
 #[test]
 fn hostile_and_careless_inputs_fail_clearly_and_lose_nothing() {
     let dir = tempfile::tempdir().unwrap();
@@ -504,4 +505,50 @@ fn bench_pipeline_times_every_stage_for_every_runtime() {
     assert!(ratios.iter().all(|r| finite(r, "value") && finite(r, "fastest")), "{ratios:?}");
     let ratio = ratios.iter().find(|r| r["name"] == "96x64 matcher: tract/ort");
     assert!(ratio.unwrap()["value"].as_f64().unwrap() > 0.0);
+}
+
+/// `--rotation-search` recovers a pair whose second image is turned by a quarter: without it
+/// the descriptors do not survive the turn; with it the matches are those of the upright
+/// pair, reported in the turned image's own pixels.
+#[test]
+fn rotation_search_finds_a_quarter_turned_pair() {
+    let dir = tempfile::tempdir().unwrap();
+    let example = repo("examples/pair");
+    let b = image::open(example.join("b.png")).unwrap().to_luma8();
+    let (w, h) = (b.width() as f64, b.height() as f64);
+    let turned = dir.path().join("b-turned.png");
+    image::imageops::rotate90(&b).save(&turned).unwrap();
+    let homography = Homography::read(&example.join("H.txt")).unwrap();
+    // A point of the upright b at (x, y) lies at (h − 1 − y, x) in b turned clockwise.
+    let correct = |report: &serde_json::Value| {
+        let point = |v: &serde_json::Value| [v[0].as_f64().unwrap(), v[1].as_f64().unwrap()];
+        let matches = report["matches"].as_array().unwrap();
+        let good = matches
+            .iter()
+            .filter(|m| {
+                let p = point(&report["keypoints0"][m[0].as_u64().unwrap() as usize]);
+                let q = point(&report["keypoints1"][m[1].as_u64().unwrap() as usize]);
+                let [x, y] = homography.map(p).unwrap();
+                ((h - 1.0 - y) - q[0]).hypot(x - q[1]) < 3.0
+            })
+            .count();
+        (good, matches.len())
+    };
+    let run = |search: bool| -> serde_json::Value {
+        let out = dir.path().join(format!("search-{search}.json"));
+        let a = example.join("a.png");
+        let mut args = vec!["match", s(&a), s(&turned), "-o", s(&out)];
+        if search {
+            args.push("--rotation-search");
+        }
+        ok(&args);
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap()
+    };
+    let (plain, searched) = (run(false), run(true));
+    assert_eq!(searched["rotation"], 270, "b is turned by 90°, so it is matched turned by 270° more");
+    assert_eq!(plain["rotation"], 0);
+    assert_eq!(searched["size1"], serde_json::json!([h as u64, w as u64]), "reported in the turned image's pixels");
+    let ((good, all), (plain_good, _)) = (correct(&searched), correct(&plain));
+    assert!(good >= 100 && good * 10 >= all * 9, "with the search: {good} of {all} correct");
+    assert!(plain_good * 4 < good, "without the search: {plain_good} correct, with it {good}");
 }

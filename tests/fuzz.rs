@@ -1,6 +1,7 @@
 //! Fuzzing of every parser that reads a user's file, on the stable toolchain: proptest draws
-//! inputs from the committed seed corpus (`tests/fuzz-corpus/<target>/`, every bad file the
-//! hostile-input issue found among them) and from valid files made here, mutated (bit flips,
+//! inputs from the committed seed corpus (`tests/fuzz-corpus/<target>/`: some valid files and
+//! malformed ones that a parser must refuse cleanly, such as truncated files, NaNs, absurd
+//! shapes and hostile pickles) and from valid files made here, mutated (bit flips,
 //! truncations, insertions, spliced chunks, hostile number tokens), or plain random bytes.
 //! A parser may refuse any input, but it must return: a panic is a failure that proptest
 //! shrinks to a minimal input. The stream is deterministic (`MAN_FUZZ_SEED` changes it),

@@ -274,6 +274,7 @@ fn the_library_runs_a_collection_as_the_commands_do() {
         jobs: 2,
         shard: "1/1".parse().unwrap(),
         save_every: 50,
+        rotation_search: false,
     };
     let extraction =
         Extraction { images: &images, names: ImageNames::Below(&images), keypoint_files: None, half: false };

@@ -247,7 +247,7 @@ impl Loaded {
                 self.matcher.match_descriptors(kp, [d0, d1], sizes).map(|_| ())
             }
             FULL => self.full.match_images(images, kp).map(|_| ()),
-            END_TO_END => match_files(&self.pair, paths, keypoints, None).map(|_| ()),
+            END_TO_END => match_files(&self.pair, paths, keypoints, None, false).map(|_| ()),
             other => unreachable!("{other} is not one of STAGES"),
         }
     }

@@ -285,10 +285,8 @@ mod tests {
     use candle_core::Device;
 
     use super::*;
-    use crate::config::{BackboneConfig, BackboneKind, ModelConfig, SddhConfig};
     use crate::eager::WeightParams;
-    use crate::layout::BackboneLayout;
-    use crate::weights::Weights;
+    use crate::testing::ConstantOffsets;
 
     #[test]
     fn the_patch_corner_follows_lightglues_fallback() {
@@ -300,40 +298,23 @@ mod tests {
         assert_eq!(corner(round_trip(7.0, 122.0)), 5);
     }
 
-    /// With a constant offset of +1 column on every tap, block3's first (deformable) conv is
-    /// the plain conv of its input shifted one column left, but in column 0, whose left taps
-    /// read column 0 where the shifted map's padding holds 0; with offset 0, the plain conv.
+    /// Offsets of +1 column on every tap shift the map one column left (column 0 aside),
+    /// offsets 0 give the plain conv.
     #[test]
     fn a_deformable_conv_with_constant_offsets_is_a_shifted_conv() {
-        let mut config = ModelConfig::preset("tiny").unwrap();
-        let sddh = Some(SddhConfig { kernel: 3, samples: 16 });
-        config.backbone = BackboneConfig { kind: BackboneKind::Aliked, widths: [8, 16, 32, 64], head_width: 0, sddh };
-        let mut weights = Weights::init(&config, 1).unwrap();
-        let BackboneLayout::Aliked(layout) = weights.layout.backbone.clone() else { panic!("an aliked layout") };
-        let c = &layout.blocks[1].conv1;
-        let offset = c.offset.as_ref().expect("block3 is deformable");
-        let (inp, h, w) = (c.conv.inp, 5, 6);
-        let x: Vec<f32> = (0..inp * h * w).map(|i| ((i * 7919) % 101) as f32 / 101.0 - 0.5).collect();
-        let shifted: Vec<f32> = (0..inp * h * w).map(|i| if i % w + 1 < w { x[i + 1] } else { 0.0 }).collect();
         let cpu = Device::Cpu;
         for shift in [0.0, 1.0] {
-            weights.get_mut(&format!("{}.weight", offset.name)).data.fill(0.0);
-            let bias = (0..18).map(|ch| if ch % 2 == 1 { shift } else { 0.0 }).collect();
-            weights.get_mut(&format!("{}.bias", offset.name)).data = bias;
-            let params = WeightParams { weights: &weights, device: cpu.clone() };
-            let deformable = AlikedConv::load(&params, c).unwrap();
-            let input = Tensor::from_slice(&x, (1, inp, h, w), &cpu).unwrap();
-            let got: Vec<f32> = deformable.forward(&input).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-            let source = if shift == 0.0 { &x } else { &shifted };
-            let plain = Conv2d::load(&params, &c.conv).unwrap();
-            let source = Tensor::from_slice(source, (1, inp, h, w), &cpu).unwrap();
-            let expected: Vec<f32> = plain.forward(&source).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-            let first_column = if shift == 0.0 { 0 } else { 1 };
-            for (i, (a, b)) in got.iter().zip(&expected).enumerate() {
-                if i % w >= first_column {
-                    assert!((a - b).abs() < 1e-5, "shift {shift}, value {i}: {a} vs {b}");
-                }
-            }
+            let case = ConstantOffsets::new(shift, (5, 6));
+            let params = WeightParams { weights: &case.weights, device: cpu.clone() };
+            let run = |conv: &dyn Fn(&Tensor) -> Result<Tensor>, x: &[f32]| -> Vec<f32> {
+                let x = Tensor::from_slice(x, case.shape.as_slice(), &cpu).unwrap();
+                conv(&x).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+            };
+            let deformable = AlikedConv::load(&params, &case.conv).unwrap();
+            let plain = Conv2d::load(&params, &case.conv.conv).unwrap();
+            let got = run(&|x| deformable.forward(x), &case.input);
+            let expected = run(&|x| Ok(plain.forward(x)?), case.plain_input(shift));
+            case.assert_agree(&got, &expected, shift);
         }
     }
 }

@@ -15,7 +15,7 @@ use crate::geometry::homography::{mean_corner_error, ransac_homography, transfer
 use crate::geometry::metrics::EPIPOLAR_THRESHOLD;
 use crate::geometry::Mat3;
 use crate::graph::GraphKind;
-use crate::pipeline::{prepare_pair, Given, KeypointSource, LoadOptions, PreparedPair};
+use crate::pipeline::{match_turns, prepare_pair, Given, KeypointSource, LoadOptions, PreparedPair};
 use crate::runtime::{DescriptorGraph, Model, PairGraphs};
 
 /// Lowe's ratio for `nn-ratio`.
@@ -42,6 +42,8 @@ enum Matching {
         /// Instead of `keypoints`, each pair's keypoints from its match file in this folder.
         keypoints_from: Option<PathBuf>,
         resize: Option<usize>,
+        /// MAN also on image 1 turned by 90°, 180° and 270° (`pipeline::match_turns`).
+        rotation_search: bool,
     },
     /// Per-pair `.npz` files in SuperGlue's format (keypoints0, keypoints1, matches,
     /// match_confidence) in this folder: `{stem0}_{stem1}_matches.npz`, in a subfolder named
@@ -80,8 +82,18 @@ impl PairMatcher {
             MatcherKind::Man => ModelMatcher::Man(model.pair_graphs()?),
             nn => ModelMatcher::Nn(nn, model.graph(GraphKind::Descriptors)?.into_descriptors()?),
         };
-        let matching = Matching::Model { model: Box::new(model), keypoints, keypoints_from: None, resize };
+        let matching =
+            Matching::Model { model: Box::new(model), keypoints, keypoints_from: None, resize, rotation_search: false };
         Ok(Self { name: kind.to_string(), matching })
+    }
+
+    /// The same matcher with the rotation search on or off (MAN only; the nearest-neighbour
+    /// baselines match as they are).
+    pub fn with_rotation_search(mut self, on: bool) -> Self {
+        if let Matching::Model { rotation_search, .. } = &mut self.matching {
+            *rotation_search = on;
+        }
+        self
     }
 
     /// The same matcher on every pair's keypoints from its match file in `dir` (in SuperGlue's
@@ -109,10 +121,10 @@ impl PairMatcher {
     /// folder in front for sequences).
     pub fn match_pair(&self, images: [&Path; 2], key: &str) -> Result<PairMatches> {
         let match_file = |dir: &Path| dir.join(format!("{key}_matches.npz"));
-        let (model, keypoints, keypoints_from, resize) = match &self.matching {
+        let (model, keypoints, keypoints_from, resize, rotation_search) = match &self.matching {
             Matching::Files(dir) => return read_matches(&match_file(dir), images[0]),
-            Matching::Model { model, keypoints, keypoints_from, resize } => {
-                (model.as_ref(), keypoints, keypoints_from, *resize)
+            Matching::Model { model, keypoints, keypoints_from, resize, rotation_search } => {
+                (model.as_ref(), keypoints, keypoints_from, *resize, *rotation_search)
             }
         };
         let points = match keypoints_from {
@@ -133,7 +145,9 @@ impl PairMatcher {
         let [i0, i1] = [&prepared.resized[0].image, &prepared.resized[1].image];
         let kp = &prepared.model_keypoints;
         let matches = match model {
-            ModelMatcher::Man(graphs) => graphs.match_images([i0, i1], [&kp[0], &kp[1]])?.matches.pairs(),
+            ModelMatcher::Man(graphs) => {
+                match_turns(graphs, [i0, i1], [&kp[0], &kp[1]], rotation_search)?.0.matches.pairs()
+            }
             ModelMatcher::Nn(kind, describer) => {
                 let d = describer.config.descriptor_dim;
                 let (d0, d1) = (describer.describe(i0, &kp[0])?, describer.describe(i1, &kp[1])?);
@@ -289,6 +303,8 @@ pub struct Evaluation<'a> {
     pub resize: Option<usize>,
     /// Other matchers' results: folders of per-pair `.npz` files.
     pub match_files: &'a [PathBuf],
+    /// MAN also on image 1 turned by 90°, 180° and 270°.
+    pub rotation_search: bool,
 }
 
 impl Evaluation<'_> {
@@ -296,7 +312,8 @@ impl Evaluation<'_> {
     pub fn run(&self, benchmark: &Benchmark) -> Result<Report> {
         let mut report = Report::default();
         for &kind in self.matchers {
-            let mut matcher = PairMatcher::new(kind, &self.model, self.keypoints.clone(), self.resize)?;
+            let mut matcher = PairMatcher::new(kind, &self.model, self.keypoints.clone(), self.resize)?
+                .with_rotation_search(self.rotation_search);
             if let Some(dir) = self.keypoints_from {
                 matcher = matcher.with_keypoints_from(dir)?;
             }

@@ -4,7 +4,7 @@
 //! not every runtime has); the few divisions whose f32 rounding decides a patch position run
 //! in f64 (`exact_div`).
 
-use super::backbone::{conv, l2_normalize, pointwise_conv, upsample_align_corners, BackboneOutputs};
+use super::backbone::{conv, l2_normalize, pointwise_conv, size_and_padded, upsample_align_corners, BackboneOutputs};
 use super::builder::{Attr, Elem, GraphBuilder, Value};
 use super::sampler::taps;
 use crate::layout::{AlikedConv, AlikedLayout, Conv, SddhLayout, SELU_ALPHA, SELU_SCALE};
@@ -110,12 +110,7 @@ fn selu(g: &mut GraphBuilder, x: &Value) -> Value {
 /// starts and ends in it (i64 [2]). Size arithmetic in float, as tract wants for shape values.
 fn pad_edges(g: &mut GraphBuilder, x: &Value, multiple: usize) -> (Value, Value, Value) {
     g.scoped("pad", |g| {
-        let shape = g.shape_f32(x);
-        let size = g.slice(&shape, &[2], &[4], &[0]);
-        let by = g.scalar(multiple as f32);
-        let blocks = g.div(&size, &by);
-        let blocks = g.unary("Ceil", &blocks);
-        let padded_size = g.mul(&blocks, &by);
+        let (size, padded_size) = size_and_padded(g, x, multiple);
         let extra = g.sub(&padded_size, &size);
         let half = g.scalar(0.5);
         let before = g.mul(&extra, &half);
@@ -354,40 +349,21 @@ fn patch_offsets(g: &mut GraphBuilder, patch: &Value, head: &SddhLayout) -> Valu
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::{BackboneConfig, BackboneKind, ModelConfig, SddhConfig};
     use crate::graph::builder::testing::run;
-    use crate::layout::BackboneLayout;
-    use crate::weights::Weights;
+    use crate::testing::ConstantOffsets;
 
     /// As the eager test: offsets of +1 column on every tap shift the map one column left
     /// (column 0 aside), offsets 0 give the plain conv.
     #[test]
     fn a_deformable_conv_with_constant_offsets_is_a_shifted_conv() {
-        let mut config = ModelConfig::preset("tiny").unwrap();
-        let sddh = Some(SddhConfig { kernel: 3, samples: 16 });
-        config.backbone = BackboneConfig { kind: BackboneKind::Aliked, widths: [8, 16, 32, 64], head_width: 0, sddh };
-        let mut weights = Weights::init(&config, 2).unwrap();
-        let BackboneLayout::Aliked(layout) = weights.layout.backbone.clone() else { panic!("an aliked layout") };
-        let c = &layout.blocks[2].conv2;
-        let offset = c.offset.as_ref().expect("block4 is deformable");
-        let (inp, h, w) = (c.conv.inp, 4, 7);
-        let x: Vec<f32> = (0..inp * h * w).map(|i| ((i * 104_729) % 97) as f32 / 97.0 - 0.5).collect();
-        let shifted: Vec<f32> = (0..inp * h * w).map(|i| if i % w + 1 < w { x[i + 1] } else { 0.0 }).collect();
         for shift in [0.0, 1.0] {
-            weights.get_mut(&format!("{}.weight", offset.name)).data.fill(0.0);
-            weights.get_mut(&format!("{}.bias", offset.name)).data =
-                (0..18).map(|ch| if ch % 2 == 1 { shift } else { 0.0 }).collect();
-            let source = if shift == 0.0 { &x } else { &shifted };
-            let shape = [1, inp, h, w];
-            let out = run(&weights, &[("x", &shape, &x), ("source", &shape, source)], |g, v| {
-                vec![(aliked_conv(g, &v[0], c), 4), (conv(g, &v[1], &c.conv), 4)]
+            let case = ConstantOffsets::new(shift, (4, 7));
+            let inputs =
+                [("x", case.shape.as_slice(), case.input.as_slice()), ("plain", &case.shape, case.plain_input(shift))];
+            let out = run(&case.weights, &inputs, |g, v| {
+                vec![(aliked_conv(g, &v[0], &case.conv), 4), (conv(g, &v[1], &case.conv.conv), 4)]
             });
-            let first_column = if shift == 0.0 { 0 } else { 1 };
-            for (i, (a, b)) in out[0].1.iter().zip(&out[1].1).enumerate() {
-                if i % w >= first_column {
-                    assert!((a - b).abs() < 1e-5, "shift {shift}, value {i}: {a} vs {b}");
-                }
-            }
+            case.assert_agree(&out[0].1, &out[1].1, shift);
         }
     }
 }

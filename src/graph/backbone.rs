@@ -211,12 +211,7 @@ pub(super) fn pointwise_conv(g: &mut GraphBuilder, x: &Value, c: &Conv) -> Value
 /// float, as tract wants for shape values (RUNTIME-NOTES).
 fn pad_to_multiple(g: &mut GraphBuilder, x: &Value, multiple: i64) -> (Value, Value, Value) {
     g.scoped("pad", |g| {
-        let shape = g.shape_f32(x);
-        let size = g.slice(&shape, &[2], &[4], &[0]);
-        let by = g.scalar(multiple as f32);
-        let blocks = g.div(&size, &by);
-        let blocks = g.unary("Ceil", &blocks);
-        let padded_size = g.mul(&blocks, &by);
+        let (size, padded_size) = size_and_padded(g, x, multiple as usize);
         let extra = g.sub(&padded_size, &size);
         let before = g.const_f32(&[6], &[0.0; 6]);
         let pads = g.concat(&[&before, &extra], 0);
@@ -224,6 +219,17 @@ fn pad_to_multiple(g: &mut GraphBuilder, x: &Value, multiple: i64) -> (Value, Va
         let padded = g.op("Pad", &[x, &pads], vec![]);
         (padded, g.cast(&size, Elem::I64), g.cast(&padded_size, Elem::I64))
     })
+}
+
+/// (H, W) of x [1, C, H, W] and the next multiples of `multiple`, both f32 [2].
+pub(super) fn size_and_padded(g: &mut GraphBuilder, x: &Value, multiple: usize) -> (Value, Value) {
+    let shape = g.shape_f32(x);
+    let size = g.slice(&shape, &[2], &[4], &[0]);
+    let by = g.scalar(multiple as f32);
+    let blocks = g.div(&size, &by);
+    let blocks = g.unary("Ceil", &blocks);
+    let padded_size = g.mul(&blocks, &by);
+    (size, padded_size)
 }
 
 /// Bilinear upsampling of x [1, C, h, w] to `size` (H, W), align_corners (ONNX Resize).

@@ -5,13 +5,13 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use super::backbone::{license_beside, save_with_license, with_matcher, StateDict};
+use super::backbone::{with_matcher, ImportOptions, ImportedModel, StateDict};
 pub use super::backbone::{MatcherSource, BN_EPS};
 use super::pth::{read_pth, PthTensor};
-use crate::config::{BackboneConfig, BackboneKind, ModelConfig};
+use crate::config::{BackboneConfig, BackboneKind};
 use crate::error::{Error, Result};
 use crate::layout::{BackboneLayout, Conv};
-use crate::weights::{check_new_model_dir, Param, Weights};
+use crate::weights::{Param, Weights};
 
 /// The published ALIKE variants: block widths c1..c4, descriptor width, and whether the head
 /// has its hidden layer `convhead1`.
@@ -116,43 +116,17 @@ pub fn fold_backbone(
     Ok(out)
 }
 
-/// Writes the imported model into `dir` with ALIKE's license text beside the weights.
-pub fn save(imported: &Imported, dir: &Path, license: &Path, card: &str) -> Result<()> {
-    save_with_license(&imported.weights, dir, license, card, "ALIKE")
-}
-
-/// What `man import alike` makes a model of.
-#[derive(Clone, Copy, Debug)]
-pub struct AlikeImport<'a> {
-    /// ALIKE's PyTorch checkpoint.
-    pub pth: &'a Path,
-    /// t, s, n or l; inferred from the shapes when `None`, checked against them otherwise.
-    pub variant: Option<&'a str>,
-    /// The matcher's structure, initialised as `man init` does with `seed`, unless
-    /// `matcher_from` gives a model to copy it from.
-    pub preset: &'a str,
-    pub seed: u64,
-    pub matcher_from: Option<&'a Path>,
-    /// ALIKE's license text (default: the LICENSE beside the checkpoint).
-    pub license: Option<&'a Path>,
-    /// Replace a model already in the output directory.
-    pub force: bool,
-}
+/// What `man import alike` makes a model of (`variant`: t, s, n or l).
+pub type AlikeImport<'a> = ImportOptions<'a>;
 
 /// `man import alike`: the imported model, its license and its card in `dir`; returns a
 /// one-line description of what was made.
 pub fn import_model_dir(import: &AlikeImport, dir: &Path) -> Result<String> {
-    check_new_model_dir(dir, import.force)?;
-    let preset = ModelConfig::preset(import.preset)?;
-    let (matcher, described) = MatcherSource::for_import(&preset, import.preset, import.seed, import.matcher_from);
-    let imported = self::import(import.pth, import.variant, matcher)?;
-    let license = import.license.map_or_else(|| license_beside(import.pth), Path::to_path_buf);
-    save(&imported, dir, &license, &card(&imported, import.pth, &described))?;
-    Ok(format!(
-        "ALIKE-{} backbone, matcher {described}, {} parameters",
-        imported.variant.name,
-        imported.weights.parameter_count()
-    ))
+    import.write_model_dir(dir, "ALIKE", |matcher, described| {
+        let imported = self::import(import.pth, import.variant, matcher)?;
+        let card = card(&imported, import.pth, described);
+        Ok(ImportedModel { name: format!("ALIKE-{}", imported.variant.name), card, weights: imported.weights })
+    })
 }
 
 /// The model card of an imported model.

@@ -6,12 +6,13 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use super::backbone::{license_beside, save_with_license, with_matcher, MatcherSource, StateDict};
+pub use super::backbone::MatcherSource;
+use super::backbone::{with_matcher, ImportOptions, ImportedModel, StateDict};
 use super::pth::{read_pth, PthTensor};
-use crate::config::{BackboneConfig, BackboneKind, ModelConfig, SddhConfig};
+use crate::config::{BackboneConfig, BackboneKind, SddhConfig};
 use crate::error::{Error, Result};
 use crate::layout::{BackboneLayout, Conv};
-use crate::weights::{check_new_model_dir, Param, Weights};
+use crate::weights::{Param, Weights};
 
 /// The published ALIKED variants: block widths c1..c4, descriptor width, and SDDH's patch
 /// side K and samples M.
@@ -150,44 +151,17 @@ pub fn fold_backbone(
     Ok(out)
 }
 
-/// Writes the imported model into `dir` with ALIKED's license text beside the weights.
-pub fn save(imported: &Imported, dir: &Path, license: &Path, card: &str) -> Result<()> {
-    save_with_license(&imported.weights, dir, license, card, "ALIKED")
-}
-
-/// What `man import aliked` makes a model of.
-#[derive(Clone, Copy, Debug)]
-pub struct AlikedImport<'a> {
-    /// ALIKED's PyTorch checkpoint.
-    pub pth: &'a Path,
-    /// t16, n16, n16rot or n32; inferred from the shapes when `None` (n16rot then reads as
-    /// n16), checked against them otherwise.
-    pub variant: Option<&'a str>,
-    /// The matcher's structure, initialised as `man init` does with `seed`, unless
-    /// `matcher_from` gives a model to copy it from.
-    pub preset: &'a str,
-    pub seed: u64,
-    pub matcher_from: Option<&'a Path>,
-    /// ALIKED's license text (default: the LICENSE beside the checkpoint).
-    pub license: Option<&'a Path>,
-    /// Replace a model already in the output directory.
-    pub force: bool,
-}
+/// What `man import aliked` makes a model of (`variant`: t16, n16, n16rot or n32; n16rot, whose shapes are n16's, only when asked for).
+pub type AlikedImport<'a> = ImportOptions<'a>;
 
 /// `man import aliked`: the imported model, its license and its card in `dir`; returns a
 /// one-line description of what was made.
 pub fn import_model_dir(import: &AlikedImport, dir: &Path) -> Result<String> {
-    check_new_model_dir(dir, import.force)?;
-    let preset = ModelConfig::preset(import.preset)?;
-    let (matcher, described) = MatcherSource::for_import(&preset, import.preset, import.seed, import.matcher_from);
-    let imported = self::import(import.pth, import.variant, matcher)?;
-    let license = import.license.map_or_else(|| license_beside(import.pth), Path::to_path_buf);
-    save(&imported, dir, &license, &card(&imported, import.pth, &described))?;
-    Ok(format!(
-        "ALIKED-{} backbone, matcher {described}, {} parameters",
-        imported.variant.name,
-        imported.weights.parameter_count()
-    ))
+    import.write_model_dir(dir, "ALIKED", |matcher, described| {
+        let imported = self::import(import.pth, import.variant, matcher)?;
+        let card = card(&imported, import.pth, described);
+        Ok(ImportedModel { name: format!("ALIKED-{}", imported.variant.name), card, weights: imported.weights })
+    })
 }
 
 /// The model card of an imported model.
@@ -207,6 +181,7 @@ pub fn card(imported: &Imported, pth: &Path, matcher: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::ModelConfig;
 
     #[test]
     fn layout_convs_map_to_alikeds_names() {

@@ -10,7 +10,7 @@ use crate::config::{BackboneConfig, ModelConfig};
 use crate::error::{Error, Result};
 use crate::layout::Conv;
 use crate::output::write_atomic;
-use crate::weights::{load_model_dir, save_model_dir, Param, Weights};
+use crate::weights::{check_new_model_dir, load_model_dir, save_model_dir, Param, Weights};
 
 /// BatchNorm's ε in ALIKE and ALIKED (torch's default).
 pub const BN_EPS: f32 = 1e-5;
@@ -26,7 +26,7 @@ pub enum MatcherSource<'a> {
 impl<'a> MatcherSource<'a> {
     /// What `man import` asks for: the matcher of `matcher_from`, or else `preset` (named
     /// `preset_name`) initialised with `seed`; with the words that describe it.
-    pub fn for_import(
+    fn for_import(
         preset: &'a ModelConfig,
         preset_name: &str,
         seed: u64,
@@ -156,14 +156,61 @@ pub fn fold_batch_norm(weight: &mut [f32], gamma: &[f32], beta: &[f32], mean: &[
     (0..gamma.len()).map(|o| beta[o] - mean[o] * scale[o]).collect()
 }
 
+/// What `man import alike` or `man import aliked` makes a model of.
+#[derive(Clone, Copy, Debug)]
+pub struct ImportOptions<'a> {
+    /// The PyTorch checkpoint.
+    pub pth: &'a Path,
+    /// The variant's name; inferred from the shapes when `None`, checked against them otherwise.
+    pub variant: Option<&'a str>,
+    /// The matcher's structure, initialised as `man init` does with `seed`, unless
+    /// `matcher_from` gives a model to copy it from.
+    pub preset: &'a str,
+    pub seed: u64,
+    pub matcher_from: Option<&'a Path>,
+    /// The weights' license text (default: the LICENSE beside the checkpoint).
+    pub license: Option<&'a Path>,
+    /// Replace a model already in the output directory.
+    pub force: bool,
+}
+
+/// An imported model, ready to be written.
+pub struct ImportedModel {
+    pub weights: Weights,
+    /// γ's name, e.g. `ALIKE-n`.
+    pub name: String,
+    /// Its MODEL_CARD.md.
+    pub card: String,
+}
+
+impl ImportOptions<'_> {
+    /// `man import`: the model `import` makes (of the matcher source and the words that
+    /// describe it) written into `dir`, with the license of its γ (`network`) and its card;
+    /// returns a one-line description of what was made.
+    pub fn write_model_dir(
+        &self,
+        dir: &Path,
+        network: &str,
+        import: impl FnOnce(MatcherSource, &str) -> Result<ImportedModel>,
+    ) -> Result<String> {
+        check_new_model_dir(dir, self.force)?;
+        let preset = ModelConfig::preset(self.preset)?;
+        let (matcher, described) = MatcherSource::for_import(&preset, self.preset, self.seed, self.matcher_from);
+        let model = import(matcher, &described)?;
+        let license = self.license.map_or_else(|| license_beside(self.pth), Path::to_path_buf);
+        save_with_license(&model.weights, dir, &license, &model.card, network)?;
+        Ok(format!("{} backbone, matcher {described}, {} parameters", model.name, model.weights.parameter_count()))
+    }
+}
+
 /// The LICENSE beside a checkpoint, which the BSD-3 terms of ALIKE's and ALIKED's weights
 /// require to travel with them.
-pub fn license_beside(pth: &Path) -> PathBuf {
+fn license_beside(pth: &Path) -> PathBuf {
     pth.with_file_name("LICENSE")
 }
 
 /// Writes a model into `dir` with the license text of its γ (`network`) beside the weights.
-pub fn save_with_license(weights: &Weights, dir: &Path, license: &Path, card: &str, network: &str) -> Result<()> {
+fn save_with_license(weights: &Weights, dir: &Path, license: &Path, card: &str, network: &str) -> Result<()> {
     let text = std::fs::read(license).map_err(|e| {
         Error::data(license.display(), format!("{network}'s license must travel with its weights (BSD-3 clause 2)"))
             .caused_by(e)

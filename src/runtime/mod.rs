@@ -344,6 +344,32 @@ impl PairGraphs {
     }
 }
 
+impl PairGraphs {
+    /// Image 0 against each of `alternatives` of image 1 (an image and its keypoints), image 0
+    /// described once where the graphs are two.
+    pub fn match_alternatives(
+        &self,
+        image0: (&Image, &[[f32; 2]]),
+        alternatives: &[(Image, Vec<[f32; 2]>)],
+    ) -> Result<Vec<GraphOutputs>> {
+        match self {
+            Self::Full(_) => alternatives.iter().map(|(image, kp)| self.match_images([image0.0, image], [image0.1, kp])).collect(),
+            Self::Staged { describer, matcher } => {
+                let d0 = describer.describe_as(image0.0, image0.1, [io::IMAGES[0], io::KEYPOINTS[0]])?;
+                let size0 = (image0.0.width as f32, image0.0.height as f32);
+                alternatives
+                    .iter()
+                    .map(|(image, kp)| {
+                        let d1 = describer.describe_as(image, kp, [io::IMAGES[1], io::KEYPOINTS[1]])?;
+                        let size1 = (image.width as f32, image.height as f32);
+                        matcher.match_descriptors([image0.1, kp], [&d0, &d1], [size0, size1])
+                    })
+                    .collect()
+            }
+        }
+    }
+}
+
 impl MatcherGraph {
     /// Keypoints, descriptors [K·D] row-major and image sizes (W, H) → matches.
     pub fn match_descriptors(

@@ -84,6 +84,8 @@ pub struct CollectionOptions<'a> {
     pub shard: Shard,
     /// Save the output after this many new results.
     pub save_every: usize,
+    /// Extract the turned descriptors too, and match each pair in its best turn.
+    pub rotation_search: bool,
 }
 
 impl CollectionOptions<'_> {
@@ -109,6 +111,7 @@ impl CollectionOptions<'_> {
             resize: self.resize,
             limits: self.model.runtime.limits,
             half,
+            rotation_search: self.rotation_search,
         })
     }
 
@@ -185,7 +188,7 @@ pub fn match_pairs(
             (file, dir)
         }
     };
-    let pair_matcher = FeatureMatcher { matcher: &matcher, features: &stored, origin };
+    let pair_matcher = FeatureMatcher { matcher: &matcher, features: &stored, origin, rotation_search: options.rotation_search };
     pair_matcher.check(&list)?;
     let mut file = H5File::open(out)?;
     let key = |(a, b): &(String, String)| pair_key(a, b);

@@ -10,6 +10,7 @@ use crate::error::{Error, Result};
 use crate::limits::Limits;
 use crate::pipeline::{prepare_image, Given, KeypointSource};
 use crate::runtime::DescriptorGraph;
+use crate::vision::rotation::Turn;
 
 /// Where an image's keypoints come from besides a detector: `DIR/<image name>.{json,csv,npy}`.
 #[derive(Clone, Debug)]
@@ -37,11 +38,21 @@ pub struct Extractor<'a> {
     pub limits: Limits,
     /// hloc's `as_half`: every float dataset in float16.
     pub half: bool,
+    /// Also the descriptors of the image turned by 90°, 180° and 270° at the turned keypoints
+    /// (`descriptors_turned`, (3, D, N)), for `match-pairs --rotation-search`.
+    pub rotation_search: bool,
 }
 
 impl Extractor<'_> {
     /// An output to complete must hold features of this model's width.
     pub fn check_resumable(&self, file: &super::h5::H5File, origin: &Path) -> Result<()> {
+        if let Some((name, _)) = file.entries.iter().find(|(_, e)| e.contains_key(TURNED) != self.rotation_search) {
+            let (made, asked) = if self.rotation_search { ("without", "with") } else { ("with", "without") };
+            return Err(Error::data(
+                origin.display(),
+                format!("`{name}` was extracted {made} --rotation-search, this run is {asked} it; write elsewhere"),
+            ));
+        }
         let d = self.describer.config.descriptor_dim;
         match file.entries.iter().find(|(_, e)| e.get("descriptors").and_then(|a| a.shape.first()) != Some(&d)) {
             Some((name, _)) => Err(Error::data(
@@ -70,26 +81,58 @@ impl Extractor<'_> {
         )?;
         let n = image.keypoints.len();
         let d = self.describer.config.descriptor_dim;
-        let rows =
-            if n == 0 { Vec::new() } else { self.describer.describe(&image.resized.image, &image.model_keypoints)? };
-        // hloc stores descriptors as (D, N).
-        let mut columns = vec![0.0; n * d];
-        for (k, row) in rows.chunks_exact(d).enumerate() {
-            for (c, &v) in row.iter().enumerate() {
-                columns[c * n + k] = v;
+        let describe = |turn: Turn| -> Result<Vec<f32>> {
+            if n == 0 {
+                return Ok(Vec::new());
             }
-        }
+            let resized = &image.resized.image;
+            let size = (resized.width, resized.height);
+            let keypoints: Vec<[f32; 2]> = image.model_keypoints.iter().map(|&p| turn.point(p, size)).collect();
+            Ok(columns(&self.describer.describe(&turn.image(resized), &keypoints)?, d))
+        };
         let keypoints: Vec<f32> = image.keypoints.iter().flatten().copied().collect();
-        let scores = image.scores.unwrap_or_else(|| vec![1.0; n]);
+        let scores = image.scores.clone().unwrap_or_else(|| vec![1.0; n]);
         let size = [image.original.width as i64, image.original.height as i64];
-        Ok([
+        let mut entry: Entry = [
             ("keypoints".to_string(), Array::f32(vec![n, 2], &keypoints, self.half)),
-            ("descriptors".to_string(), Array::f32(vec![d, n], &columns, self.half)),
+            ("descriptors".to_string(), Array::f32(vec![d, n], &describe(Turn::NONE)?, self.half)),
             ("scores".to_string(), Array::f32(vec![n], &scores, self.half)),
             ("image_size".to_string(), Array::i64(&size)),
         ]
-        .into())
+        .into();
+        if self.rotation_search {
+            let turned: Vec<f32> = Turn::ALL[1..].iter().map(|&t| describe(t)).collect::<Result<Vec<_>>>()?.concat();
+            entry.insert(TURNED.to_string(), Array::f32(vec![3, d, n], &turned, self.half));
+        }
+        Ok(entry)
     }
+}
+
+/// The dataset of the descriptors of the image turned by 90°, 180° and 270°, (3, D, N).
+pub const TURNED: &str = "descriptors_turned";
+
+/// hloc's (D, N) layout of descriptors given as rows [N · D].
+fn columns(rows: &[f32], d: usize) -> Vec<f32> {
+    let n = rows.len() / d;
+    let mut columns = vec![0.0; n * d];
+    for (k, row) in rows.chunks_exact(d).enumerate() {
+        for (c, &v) in row.iter().enumerate() {
+            columns[c * n + k] = v;
+        }
+    }
+    columns
+}
+
+/// Rows [N · D] of descriptors stored in hloc's (D, N) layout.
+fn rows(columns: &[f32], d: usize) -> Vec<f32> {
+    let n = columns.len() / d;
+    let mut rows = vec![0.0; n * d];
+    for c in 0..d {
+        for k in 0..n {
+            rows[k * d + c] = columns[c * n + k];
+        }
+    }
+    rows
 }
 
 /// One image's features as the matcher takes them.
@@ -97,6 +140,9 @@ pub struct Features {
     pub keypoints: Vec<[f32; 2]>,
     /// [N · D], row-major.
     pub descriptors: Vec<f32>,
+    /// The descriptors of the image turned by 90°, 180° and 270° at the turned keypoints, each
+    /// [N · D], when it was extracted with them.
+    pub turned: Option<[Vec<f32>; 3]>,
     pub image_size: (f32, f32),
 }
 
@@ -118,13 +164,15 @@ impl Features {
         }
         let floats = |a: &Array, field: &str| a.to_f32().ok_or_else(|| bad(format!("`{field}` is not float data")));
         let keypoints: Vec<[f32; 2]> = floats(kp, "keypoints")?.chunks_exact(2).map(|p| [p[0], p[1]]).collect();
-        let columns = floats(desc, "descriptors")?;
-        let mut descriptors = vec![0.0; n * d];
-        for c in 0..d {
-            for k in 0..n {
-                descriptors[k * d + c] = columns[c * n + k];
+        let descriptors = rows(&floats(desc, "descriptors")?, d);
+        let turned = match entry.get(TURNED) {
+            None => None,
+            Some(a) if a.shape == [3, d, n] => {
+                let values = floats(a, TURNED)?;
+                Some(std::array::from_fn(|t| rows(&values[t * d * n..(t + 1) * d * n], d)))
             }
-        }
+            Some(a) => return Err(bad(format!("{TURNED} of shape {:?}, not (3, {d}, {n})", a.shape))),
+        };
         let size: Vec<f64> = match size.to_i64() {
             Some(v) => v.into_iter().map(|x| x as f64).collect(),
             None => floats(size, "image_size")?.into_iter().map(f64::from).collect(),
@@ -133,6 +181,6 @@ impl Features {
         if !(w >= 1.0 && h >= 1.0) {
             return Err(bad(format!("image_size ({w}, {h}) is not an image size")));
         }
-        Ok(Self { keypoints, descriptors, image_size: (w as f32, h as f32) })
+        Ok(Self { keypoints, descriptors, turned, image_size: (w as f32, h as f32) })
     }
 }

@@ -1,5 +1,5 @@
 //! `man train`: the whole MAN (backbone and matcher) trained end to end on generated pairs
-//! with AdamW, checkpointed so a run can span sessions.
+//! with AdamW, checkpointed so that a run can stop and resume.
 
 use std::collections::BTreeMap;
 use std::ops::ControlFlow;

@@ -4,5 +4,6 @@ pub mod detect;
 pub mod dkd;
 pub mod keypoints;
 pub mod load;
+pub mod rotation;
 pub mod synthetic;
 pub mod viz;
