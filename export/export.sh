@@ -3,6 +3,6 @@
 # files drift from model/man-default.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-for graph in full matcher backbone descriptors; do
+for graph in full matcher backbone descriptors colmap; do
   cargo run --quiet -- export model/man-default --graph "$graph" -o "export/man-default-$graph.onnx"
 done

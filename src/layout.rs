@@ -21,6 +21,14 @@ pub mod io {
     pub const MATCHES: [&str; 2] = ["matches0", "matches1"];
     pub const MATCHING_SCORES: [&str; 2] = ["matching_scores0", "matching_scores1"];
     pub const LOG_ASSIGNMENT: &str = "log_assignment";
+    /// The matcher as COLMAP 4's ONNX LightGlue slot runs it (`onnx_matchers.cc`).
+    pub mod colmap {
+        pub const KEYPOINTS: [&str; 2] = ["kpts0", "kpts1"];
+        pub const DESCRIPTORS: [&str; 2] = ["desc0", "desc1"];
+        pub const IMAGE_SIZES: [&str; 2] = ["image_size0", "image_size1"];
+        pub const MATCHES: &str = "matches0";
+        pub const SCORES: &str = "mscores0";
+    }
 }
 
 /// A 2D convolution, stride 1, "same" zero padding (kernel / 2).
@@ -271,27 +279,15 @@ impl BackboneLayout {
                 out
             }
             BackboneLayout::Alike(a) => {
-                let mut out: Vec<(&Conv, usize)> = a.block1.iter().map(|c| (c, 1)).collect();
-                let mut scale = 1;
-                for block in &a.blocks {
-                    scale *= block.pool;
-                    out.extend([(&block.conv1, scale), (&block.conv2, scale), (&block.downsample, scale)]);
-                }
-                out.extend(a.aggregation.iter().map(|agg| (&agg.conv, agg.upsample)));
-                out.extend(a.head.iter().map(|c| (c, 1)));
-                out
+                let blocks = a.blocks.iter().map(|b| (b.pool, vec![&b.conv1, &b.conv2, &b.downsample]));
+                four_blocks(&a.block1, blocks, &a.aggregation, &a.head)
             }
             BackboneLayout::Aliked(a) => {
-                let mut out: Vec<(&Conv, usize)> = a.block1.iter().map(|c| (c, 1)).collect();
-                let mut scale = 1;
-                for block in &a.blocks {
-                    scale *= block.pool;
-                    out.extend(block.conv1.convs().chain(block.conv2.convs()).map(|c| (c, scale)));
-                    out.push((&block.downsample, scale));
-                }
-                out.extend(a.aggregation.iter().map(|agg| (&agg.conv, agg.upsample)));
-                out.extend(a.score_head.iter().map(|c| (c, 1)));
-                out
+                let blocks = a
+                    .blocks
+                    .iter()
+                    .map(|b| (b.pool, b.conv1.convs().chain(b.conv2.convs()).chain([&b.downsample]).collect()));
+                four_blocks(&a.block1, blocks, &a.aggregation, &a.score_head)
             }
         }
     }
@@ -334,6 +330,26 @@ impl BackboneLayout {
             BackboneLayout::Aliked(a) => (w.next_multiple_of(a.pad_multiple), h.next_multiple_of(a.pad_multiple)),
         }
     }
+}
+
+/// The convs of ALIKE's and ALIKED's structure with their scales: block1's at 1, each later
+/// block's (its pool, its convs) at the product of the pools so far, the aggregation's at
+/// their upsampling factors, the head's at 1.
+fn four_blocks<'a>(
+    block1: &'a [Conv],
+    blocks: impl Iterator<Item = (usize, Vec<&'a Conv>)>,
+    aggregation: &'a [Aggregation],
+    head: &'a [Conv],
+) -> Vec<(&'a Conv, usize)> {
+    let mut out: Vec<(&Conv, usize)> = block1.iter().map(|c| (c, 1)).collect();
+    let mut scale = 1;
+    for (pool, convs) in blocks {
+        scale *= pool;
+        out.extend(convs.into_iter().map(|c| (c, scale)));
+    }
+    out.extend(aggregation.iter().map(|agg| (&agg.conv, agg.upsample)));
+    out.extend(head.iter().map(|c| (c, 1)));
+    out
 }
 
 impl AlikedLayout {

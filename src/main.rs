@@ -167,6 +167,10 @@ enum Command {
         /// two_view_geometries.
         #[arg(long)]
         verify: bool,
+        /// Also store the descriptors as COLMAP 4 stores ALIKED's (float32, type
+        /// ALIKED_N16ROT), for COLMAP's ONNX matcher slot running `man export --graph colmap`.
+        #[arg(long)]
+        descriptors: bool,
     },
     /// Summarise an ONNX file: inputs, outputs, opset, nodes, parameters, embedded config.
     Inspect {
@@ -704,9 +708,19 @@ fn run(cli: Cli) -> man::Result<()> {
             let entries = collection::merge(&paths, &out)?;
             println!("merged {entries} entries from {} files into {}", paths.len(), out.display());
         }
-        Command::Colmap { database, features, matches, pairs, camera_model, focal_factor, single_camera, verify } => {
+        Command::Colmap {
+            database,
+            features,
+            matches,
+            pairs,
+            camera_model,
+            focal_factor,
+            single_camera,
+            verify,
+            descriptors,
+        } => {
             let inputs = DatabaseInputs { features: &features, matches: &matches, pairs: &pairs };
-            let options = DatabaseOptions { camera_model, focal_factor, single_camera, verify };
+            let options = DatabaseOptions { camera_model, focal_factor, single_camera, verify, descriptors };
             let summary = collection::colmap_database(&inputs, &options, &database)?;
             let verified = if verify { format!(", {} verified", summary.verified) } else { String::new() };
             println!(

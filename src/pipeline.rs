@@ -8,12 +8,12 @@ use serde::Serialize;
 
 use crate::choice::Choice;
 use crate::error::{Error, Result};
+use crate::geometry::essential::consistent_matches;
 use crate::geometry::homography::Homography;
 use crate::graph::{build_graph, encode, ExportOptions, GraphKind};
 use crate::image::Image;
 use crate::limits::Limits;
 use crate::output::{check_outputs, write_atomic};
-use crate::geometry::essential::consistent_matches;
 use crate::runtime::{BackboneGraph, GraphOutputs, Model, PairGraphs, RuntimeKind, RuntimeOptions};
 use crate::vision::detect::{detect, score_map_keypoints, Detector};
 use crate::vision::keypoints::{check_inside, read_keypoints};
@@ -71,7 +71,7 @@ impl<'a> LoadOptions<'a> {
     /// descriptors). The match threshold applies to the graphs that match.
     pub fn graph(&self, graph: GraphKind) -> Result<Model> {
         let threshold = match graph {
-            GraphKind::Full | GraphKind::Matcher => self.match_threshold,
+            GraphKind::Full | GraphKind::Matcher | GraphKind::Colmap => self.match_threshold,
             GraphKind::Backbone | GraphKind::Descriptors => None,
         };
         let mut weights = match self.source {

@@ -5,13 +5,12 @@
 
 mod common;
 
-use candle_core::{Device, Tensor};
 use man::eager::man::image_tensor;
 use man::eager::Man;
 use man::graph::{build_graph, encode, ExportOptions, GraphKind};
 use man::image::Image;
-use man::import::alike::{self, MatcherSource, BN_EPS};
-use man::import::pth::{read_pth, Values};
+use man::import::alike::{self, MatcherSource};
+use man::import::pth::read_pth;
 use man::runtime::{BackboneGraph, DescriptorGraph, Model, RuntimeKind, RuntimeOptions};
 use man::{ModelConfig, Weights};
 
@@ -173,39 +172,15 @@ fn batch_norm_folding_is_exact() {
     let pth = common::alike_file("alike-n.pth");
     let tensors = read_pth(&pth).unwrap();
     let weights = import("n");
-    let f32s = |name: &str| match &tensors[name].values {
-        Values::F32(v) => v.clone(),
-        Values::I64(_) => panic!("{name} is not f32"),
-    };
-    let cpu = &Device::Cpu;
     let mut checked = 0;
     for block in 1..=4 {
         for j in 1..=2 {
-            let (conv, bn) = (format!("block{block}.conv{j}"), format!("block{block}.bn{j}"));
-            let shape = tensors[&format!("{conv}.weight")].shape.clone();
-            let (out, inp) = (shape[0], shape[1]);
-            let raw = Tensor::from_vec(f32s(&format!("{conv}.weight")), shape.as_slice(), cpu).unwrap();
-            let x = Tensor::randn(0f32, 1.0, (1, inp, 12, 10), cpu).unwrap();
-            let per_channel =
-                |name: &str| Tensor::from_vec(f32s(&format!("{bn}.{name}")), (1, out, 1, 1), cpu).unwrap();
-            let y = x.conv2d(&raw, 1, 1, 1, 1).unwrap();
-            let explicit = y
-                .broadcast_sub(&per_channel("running_mean"))
-                .unwrap()
-                .broadcast_div(&(per_channel("running_var") + BN_EPS as f64).unwrap().sqrt().unwrap())
-                .unwrap()
-                .broadcast_mul(&per_channel("weight"))
-                .unwrap()
-                .broadcast_add(&per_channel("bias"))
-                .unwrap();
-            let folded_w = weights.get(&format!("backbone.{conv}.weight"));
-            let folded_b = weights.get(&format!("backbone.{conv}.bias"));
-            let w = Tensor::from_vec(folded_w.data.clone(), folded_w.shape.as_slice(), cpu).unwrap();
-            let b = Tensor::from_vec(folded_b.data.clone(), (1, out, 1, 1), cpu).unwrap();
-            let folded = x.conv2d(&w, 1, 1, 1, 1).unwrap().broadcast_add(&b).unwrap();
-            let scale = explicit.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1.0);
-            let diff = (explicit - folded).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-            assert!(diff <= 1e-5 * scale, "{conv}: folded differs by {diff} (scale {scale})");
+            common::assert_batch_norm_folded(
+                &tensors,
+                &weights,
+                &format!("block{block}.conv{j}"),
+                &format!("block{block}.bn{j}"),
+            );
             checked += 1;
         }
     }

@@ -8,14 +8,13 @@ mod common;
 
 use std::path::PathBuf;
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use man::eager::man::image_tensor;
 use man::eager::Man;
 use man::graph::{build_graph, encode, ExportOptions, GraphKind};
 use man::image::Image;
-use man::import::aliked::{self, AlikedImport};
-use man::import::backbone::{MatcherSource, BN_EPS};
-use man::import::pth::{read_pth, Values};
+use man::import::aliked::{self, AlikedImport, MatcherSource};
+use man::import::pth::read_pth;
 use man::runtime::{Model, RuntimeKind, RuntimeOptions};
 use man::vision::dkd::{dkd_keypoints, ScoredKeypoint};
 use man::{ModelConfig, Weights};
@@ -67,9 +66,8 @@ fn write_npy<D: ndarray::Dimension>(path: &std::path::Path, shape: D, data: Vec<
     ndarray_npy::write_npy(path, &ndarray::Array::from_shape_vec(shape, data).unwrap()).unwrap();
 }
 
-/// The reference on the unfolded checkpoint of `variant`, its DKD on `score_map` if given
-/// (else on its own score map).
-fn reference(variant: &str, image: &Image, keypoints: &[[f32; 2]], score_map: Option<&[f32]>) -> Reference {
+/// The reference on the unfolded checkpoint of `variant`.
+fn reference(variant: &str, image: &Image, keypoints: &[[f32; 2]]) -> Reference {
     let dir = tempfile::tempdir().unwrap();
     let (w, h) = (image.width, image.height);
     let (image_npy, keypoints_npy) = (dir.path().join("image.npy"), dir.path().join("keypoints.npy"));
@@ -81,24 +79,41 @@ fn reference(variant: &str, image: &Image, keypoints: &[[f32; 2]], score_map: Op
     let mut args: Vec<std::ffi::OsString> = vec![script.into(), "--pth".into(), pth.into(), "--image".into()];
     args.extend([image_npy.into(), "--keypoints".into(), keypoints_npy.into(), "--out".into()]);
     args.extend([output.clone().into(), "--top-k".into(), top_k.into()]);
-    if let Some(score) = score_map {
-        let map = dir.path().join("score.npy");
-        write_npy(&map, ndarray::IxDyn(&[h, w]), score.to_vec());
-        args.extend(["--score-map".into(), map.into()]);
-    }
     common::run_python(&args.iter().map(|a| a.as_os_str()).collect::<Vec<_>>());
     let mut npz = ndarray_npy::NpzReader::new(std::fs::File::open(&output).unwrap()).unwrap();
-    let mut array = |name: &str| -> Vec<f32> {
-        let a: ndarray::ArrayD<f32> = npz.by_name(name).unwrap();
-        a.into_raw_vec_and_offset().0
-    };
-    let (positions, scores) = (array("keypoints"), array("scores"));
-    let keypoints = positions
-        .chunks_exact(2)
-        .zip(scores)
-        .map(|(p, score)| ScoredKeypoint { position: [p[0], p[1]], score })
-        .collect();
+    let keypoints = scored_keypoints(&mut npz);
+    let mut array = |name: &str| npz_array(&mut npz, name);
     Reference { dense: array("dense"), score: array("score"), descriptors: array("descriptors"), keypoints }
+}
+
+/// The reference's DKD alone on `score` [H, W]: top-k (`threshold` None) or threshold mode,
+/// at most `TOP_K`.
+fn reference_dkd(score: &[f32], (w, h): (usize, usize), threshold: Option<f32>) -> Vec<ScoredKeypoint> {
+    let dir = tempfile::tempdir().unwrap();
+    let (map, output) = (dir.path().join("score.npy"), dir.path().join("out.npz"));
+    write_npy(&map, ndarray::IxDyn(&[h, w]), score.to_vec());
+    let script = common::script("aliked_reference.py");
+    let mut args: Vec<std::ffi::OsString> = vec![script.into(), "--score-map".into(), map.into()];
+    args.extend(["--out".into(), output.clone().into()]);
+    match threshold {
+        None => args.extend(["--top-k".into(), TOP_K.to_string().into()]),
+        Some(t) => {
+            args.extend(["--threshold".into(), t.to_string().into(), "--n-limit".into(), TOP_K.to_string().into()])
+        }
+    }
+    common::run_python(&args.iter().map(|a| a.as_os_str()).collect::<Vec<_>>());
+    scored_keypoints(&mut ndarray_npy::NpzReader::new(std::fs::File::open(&output).unwrap()).unwrap())
+}
+
+fn npz_array(npz: &mut ndarray_npy::NpzReader<std::fs::File>, name: &str) -> Vec<f32> {
+    let a: ndarray::ArrayD<f32> = npz.by_name(name).unwrap();
+    a.into_raw_vec_and_offset().0
+}
+
+/// The DKD keypoints and scores of a reference output.
+fn scored_keypoints(npz: &mut ndarray_npy::NpzReader<std::fs::File>) -> Vec<ScoredKeypoint> {
+    let (positions, scores) = (npz_array(npz, "keypoints"), npz_array(npz, "scores"));
+    positions.chunks_exact(2).zip(scores).map(|(p, score)| ScoredKeypoint { position: [p[0], p[1]], score }).collect()
 }
 
 /// The largest position and score differences of two DKD results, which must hold the
@@ -134,8 +149,7 @@ fn aliked_matches_an_independent_numpy_implementation_in_every_runtime() {
         let eager_descriptors = flat(&eager.describe(&tensor, &keypoints).unwrap());
         let eager_dkd = dkd_keypoints(&eager_score, (w, h), TOP_K, None).unwrap();
 
-        let numpy = reference(variant, &image, &keypoints, None);
-        let on_our_map = reference(variant, &image, &keypoints, Some(&eager_score));
+        let numpy = reference(variant, &image, &keypoints);
         let diff = common::max_abs_diff;
         let (dd, ds, dk) = (
             diff(&eager_dense, &numpy.dense),
@@ -146,8 +160,18 @@ fn aliked_matches_an_independent_numpy_implementation_in_every_runtime() {
         assert!(dd <= 1e-4 && ds <= 1e-4 && dk <= 1e-4, "aliked-{variant} eager vs numpy: {dd}, {ds}, {dk}");
         // DKD on the same map as the reference's: the same keypoints; on the reference's own
         // map (float64): the same keypoints too, within the maps' difference.
-        let (dp, dsc) = dkd_differences(&eager_dkd, &on_our_map.keypoints, "DKD on our map");
+        let (dp, dsc) = dkd_differences(&eager_dkd, &reference_dkd(&eager_score, (w, h), None), "DKD on our map");
         assert!(dsc <= 1e-5, "aliked-{variant} DKD scores on our map: {dsc}");
+        for threshold in [0.2, 0.0] {
+            let ours = dkd_keypoints(&eager_score, (w, h), TOP_K, Some(threshold)).unwrap();
+            let theirs = reference_dkd(&eager_score, (w, h), Some(threshold));
+            let (p, sc) = dkd_differences(&ours, &theirs, &format!("DKD above {threshold} on our map"));
+            eprintln!(
+                "aliked-{variant} DKD above {threshold}: {} keypoints, |Δ position| {p:.2e}, |Δ score| {sc:.2e}",
+                ours.len()
+            );
+            assert!(sc <= 1e-5, "aliked-{variant} DKD above {threshold}: scores {sc}");
+        }
         let (rp, rsc) = dkd_differences(&eager_dkd, &numpy.keypoints, "DKD vs the reference's map");
         eprintln!(
             "aliked-{variant} DKD ({TOP_K}): on our map |Δ position| {dp:.2e}, |Δ score| {dsc:.2e}; \
@@ -189,11 +213,6 @@ fn aliked_matches_an_independent_numpy_implementation_in_every_runtime() {
 fn batch_norm_folding_is_exact() {
     let tensors = read_pth(&checkpoint("n16")).unwrap();
     let weights = import("n16");
-    let f32s = |name: &str| match &tensors[name].values {
-        Values::F32(v) => v.clone(),
-        Values::I64(_) => panic!("{name} is not f32"),
-    };
-    let cpu = &Device::Cpu;
     let mut checked = 0;
     for block in 1..=4 {
         for j in 1..=2 {
@@ -201,31 +220,7 @@ fn batch_norm_folding_is_exact() {
                 1 | 2 => format!("block{block}.conv{j}"),
                 _ => format!("block{block}.conv{j}.regular_conv"),
             };
-            let bn = format!("block{block}.bn{j}");
-            let shape = tensors[&format!("{conv}.weight")].shape.clone();
-            let (out, inp) = (shape[0], shape[1]);
-            let raw = Tensor::from_vec(f32s(&format!("{conv}.weight")), shape.as_slice(), cpu).unwrap();
-            let x = Tensor::randn(0f32, 1.0, (1, inp, 12, 10), cpu).unwrap();
-            let per_channel =
-                |name: &str| Tensor::from_vec(f32s(&format!("{bn}.{name}")), (1, out, 1, 1), cpu).unwrap();
-            let y = x.conv2d(&raw, 1, 1, 1, 1).unwrap();
-            let explicit = y
-                .broadcast_sub(&per_channel("running_mean"))
-                .unwrap()
-                .broadcast_div(&(per_channel("running_var") + BN_EPS as f64).unwrap().sqrt().unwrap())
-                .unwrap()
-                .broadcast_mul(&per_channel("weight"))
-                .unwrap()
-                .broadcast_add(&per_channel("bias"))
-                .unwrap();
-            let folded_w = weights.get(&format!("backbone.{conv}.weight"));
-            let folded_b = weights.get(&format!("backbone.{conv}.bias"));
-            let w = Tensor::from_vec(folded_w.data.clone(), folded_w.shape.as_slice(), cpu).unwrap();
-            let b = Tensor::from_vec(folded_b.data.clone(), (1, out, 1, 1), cpu).unwrap();
-            let folded = x.conv2d(&w, 1, 1, 1, 1).unwrap().broadcast_add(&b).unwrap();
-            let scale = explicit.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1.0);
-            let diff = (explicit - folded).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-            assert!(diff <= 1e-5 * scale, "{conv}: folded differs by {diff} (scale {scale})");
+            common::assert_batch_norm_folded(&tensors, &weights, &conv, &format!("block{block}.bn{j}"));
             checked += 1;
         }
     }

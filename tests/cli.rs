@@ -551,4 +551,37 @@ fn rotation_search_finds_a_quarter_turned_pair() {
     let ((good, all), (plain_good, _)) = (correct(&searched), correct(&plain));
     assert!(good >= 100 && good * 10 >= all * 9, "with the search: {good} of {all} correct");
     assert!(plain_good * 4 < good, "without the search: {plain_good} correct, with it {good}");
+
+    // A collection: extract stores the turned descriptors, match-pairs searches the turns and
+    // finds what `man match` finds.
+    let images = dir.path().join("images");
+    std::fs::create_dir(&images).unwrap();
+    std::fs::copy(example.join("a.png"), images.join("a.png")).unwrap();
+    std::fs::copy(&turned, images.join("b.png")).unwrap();
+    let (pairs, features, matches) =
+        (dir.path().join("pairs.txt"), dir.path().join("features.h5"), dir.path().join("matches.h5"));
+    std::fs::write(&pairs, "a.png b.png\n").unwrap();
+    ok(&["extract", "--images", s(&images), "--rotation-search", "-o", s(&features)]);
+    let text =
+        man(&["match-pairs", "--pairs", s(&pairs), "--features", s(&features), "--rotation-search", "-o", s(&matches)]);
+    assert!(text.status.success(), "{}", String::from_utf8_lossy(&text.stderr));
+    let stored = man::sfm::h5::H5File::open(&matches).unwrap();
+    let matches0 = stored.entries["a.png/b.png"]["matches0"].to_i64().unwrap();
+    let expected: Vec<i64> = searched["matches0"].as_array().unwrap().iter().map(|v| v.as_i64().unwrap()).collect();
+    assert_eq!(matches0, expected, "match-pairs --rotation-search and match --rotation-search differ");
+    // Features without the turned descriptors are refused by name.
+    let plain_features = dir.path().join("plain.h5");
+    ok(&["extract", "--images", s(&images), "-o", s(&plain_features)]);
+    let refused = man(&[
+        "match-pairs",
+        "--pairs",
+        s(&pairs),
+        "--features",
+        s(&plain_features),
+        "--rotation-search",
+        "-o",
+        s(&dir.path().join("m2.h5")),
+    ]);
+    let e = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success() && e.contains("descriptors_turned") && e.contains("b.png"), "{e}");
 }

@@ -75,7 +75,7 @@ fn every_graph_passes_the_onnx_checker_and_runs_in_tract() {
         for &graph in GraphKind::ALL {
             for opset in [17, 20] {
                 for extras in [false, true] {
-                    if matches!(graph, GraphKind::Backbone | GraphKind::Descriptors) && extras {
+                    if matches!(graph, GraphKind::Backbone | GraphKind::Descriptors | GraphKind::Colmap) && extras {
                         continue;
                     }
                     let bytes = export(&weights, graph, opset, extras, 3);
@@ -110,6 +110,10 @@ fn every_graph_passes_the_onnx_checker_and_runs_in_tract() {
                                 .match_descriptors([&kp0, &kp1], [&d0, &d1], sizes)
                                 .unwrap();
                             check_matches_in_range(&out, 20, 30);
+                        }
+                        GraphKind::Colmap => {
+                            // COLMAP runs it (tests/sfm.rs runs it as COLMAP does); man runs the matcher graph.
+                            assert!(model.into_matcher().is_err(), "a colmap graph is not a matcher graph");
                         }
                         GraphKind::Backbone => {
                             let maps = model.into_backbone().unwrap().dense(&images[0]).unwrap();

@@ -290,3 +290,55 @@ fn the_library_runs_a_collection_as_the_commands_do() {
     assert_eq!(H5File::open(&features).unwrap(), H5File::open(&cli_features).unwrap());
     assert_eq!(H5File::open(&matches).unwrap(), H5File::open(&cli_matches).unwrap());
 }
+
+/// `man export --graph colmap`, run as COLMAP 4's ONNX matcher slot runs it (names, order and
+/// ranks checked, keypoints − 0.5, the length check, min_score) in onnxruntime on a database
+/// `man colmap --descriptors` wrote, keeps the matches `man match-pairs` finds.
+#[test]
+fn colmaps_matcher_slot_runs_the_exported_graph_as_man_matches() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    scene(d, 4, 21);
+    let (images, pairs, features, matches, database, graph) = (
+        d.join("images"),
+        d.join("pairs.txt"),
+        d.join("features.h5"),
+        d.join("matches.h5"),
+        d.join("database.db"),
+        d.join("colmap.onnx"),
+    );
+    ok(&["pairs", "exhaustive", "--images", s(&images), "-o", s(&pairs)]);
+    ok(&["extract", "--images", s(&images), "--max-keypoints", "512", "-o", s(&features)]);
+    ok(&["match-pairs", "--pairs", s(&pairs), "--features", s(&features), "-o", s(&matches)]);
+    let args = ["--features", s(&features), "--matches", s(&matches), "--pairs", s(&pairs), "--descriptors"];
+    ok(&[&["colmap", "--database", s(&database)][..], &args[..]].concat());
+    ok(&["export", "model/man-default", "--graph", "colmap", "-o", s(&graph)]);
+    let printed = common::run_python(&[
+        common::script("colmap_matcher_check.py").as_os_str(),
+        graph.as_os_str(),
+        database.as_os_str(),
+        pairs.as_os_str(),
+    ]);
+    let colmap = last_json_line(&printed);
+    let ours = man::sfm::h5::H5File::open(&matches).unwrap();
+    let mut compared = 0;
+    for (pair, kept) in colmap.as_object().unwrap() {
+        let (a, b) = pair.split_once(' ').unwrap();
+        let entry = &ours.entries[&man::sfm::matching::pair_key(a, b)];
+        let matches0 = entry["matches0"].to_i64().unwrap();
+        let scores0 = entry["matching_scores0"].to_f32().unwrap();
+        let theirs: Vec<(i64, i64)> =
+            kept.as_array().unwrap().iter().map(|m| (m[0].as_i64().unwrap(), m[1].as_i64().unwrap())).collect();
+        let mine: Vec<(i64, i64)> =
+            matches0.iter().enumerate().filter(|(_, &j)| j >= 0).map(|(i, &j)| (i as i64, j)).collect();
+        assert_eq!(theirs, mine, "{pair}: COLMAP's slot keeps other matches");
+        for m in kept.as_array().unwrap() {
+            let i = m[0].as_u64().unwrap() as usize;
+            // matches.h5 stores scores in float16, as hloc does.
+            assert!((m[2].as_f64().unwrap() as f32 - scores0[i]).abs() < 1e-3, "{pair}: score of {i}");
+        }
+        compared += mine.len();
+    }
+    assert_eq!(colmap.as_object().unwrap().len(), 6);
+    assert!(compared > 100, "only {compared} matches compared");
+}

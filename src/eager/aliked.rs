@@ -214,10 +214,11 @@ impl Maps {
 
 /// The first row or column of SDDH's K×K patch around the round-tripped keypoint coordinate
 /// p, on an axis whose last pixel is `last`: LightGlue's fallback extraction, trunc(trunc(p) −
-/// K/2 + 1) clamped to [0, last − K] (so a patch never holds the last row or column).
+/// K/2 + 1) clamped to [0, last − K] (so a patch never holds the last row or column), and to
+/// 0 on an axis of only K pixels.
 fn patch_corner(p: f32, last: f32, k: usize) -> usize {
     let corner = (p.trunc() - k as f32 / 2.0 + 1.0).trunc();
-    corner.max(0.0).min(last - k as f32) as usize
+    corner.min(last - k as f32).max(0.0) as usize
 }
 
 impl Sddh {
@@ -296,6 +297,8 @@ mod tests {
         // 7 comes back from the round trip just below 7, and its patch starts one earlier.
         assert!(round_trip(7.0, 122.0) < 7.0);
         assert_eq!(corner(round_trip(7.0, 122.0)), 5);
+        // An axis of only K pixels: the patch is the whole axis.
+        assert_eq!(patch_corner(2.0, 2.0, 3), 0);
     }
 
     /// Offsets of +1 column on every tap shift the map one column left (column 0 aside),

@@ -494,12 +494,7 @@ pub fn ransac_essential(
 /// one relative pose explains: the inliers of an essential matrix at `max_error_px` on
 /// COLMAP's focal prior (1.2 × the longest side, the principal point at the centre); 0 when
 /// there are too few matches for one.
-pub fn consistent_matches(
-    p0: &[[f32; 2]],
-    p1: &[[f32; 2]],
-    sizes: [(usize, usize); 2],
-    max_error_px: f64,
-) -> usize {
+pub fn consistent_matches(p0: &[[f32; 2]], p1: &[[f32; 2]], sizes: [(usize, usize); 2], max_error_px: f64) -> usize {
     let prior = |(w, h): (usize, usize)| (1.2 * w.max(h) as f64, (w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
     let normalise = |points: &[[f32; 2]], (f, cx, cy): (f64, f64, f64)| -> Vec<[f64; 2]> {
         points.iter().map(|p| [(p[0] as f64 - cx) / f, (p[1] as f64 - cy) / f]).collect()

@@ -270,8 +270,9 @@ fn sddh(g: &mut GraphBuilder, dense: &Value, keypoints: &Value, head: &SddhLayou
     let zero = g.scalar(0.0);
     let side = g.scalar(k as f32);
     let highest = g.sub(&wh, &side);
-    let corner = g.op("Max", &[&corner, &zero], vec![]);
+    // Min first: on a map of only K columns (rows) the patch starts at 0, not at −1.
     let corner = g.op("Min", &[&corner, &highest], vec![]);
+    let corner = g.op("Max", &[&corner, &zero], vec![]);
     let cx = g.slice(&corner, &[0], &[1], &[1]);
     let cy = g.slice(&corner, &[1], &[2], &[1]);
     // The patch's pixels [N, K·K] (row a, column b at a·K + b), gathered as rows of the map.

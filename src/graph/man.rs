@@ -9,7 +9,7 @@ use super::{arms, aux, backbone, gnn, kenc, matcher, sinkhorn};
 use crate::choice::{named_choices, Choice};
 use crate::config::ArmMode;
 use crate::error::{Error, Result};
-use crate::layout::io;
+use crate::layout::{io, ArmFeatures};
 use crate::weights::{Weights, CONFIG_KEY};
 
 /// Which graph of design §4 to emit.
@@ -25,10 +25,14 @@ pub enum GraphKind {
     /// baselines, feature extraction and the frozen-γ pool need, without the dense map
     /// (for `alike`, whose full-resolution head is most of its cost, much cheaper).
     Descriptors,
+    /// The matcher graph with the signature of COLMAP 4's ONNX matcher slot (LightGlue's):
+    /// `kpts0`, `kpts1` [1, N, 2], `desc0`, `desc1` [1, N, D], `image_size0`, `image_size1`
+    /// [1, 2] in, `matches0` [M] and `mscores0` [M] out.
+    Colmap,
 }
 
 named_choices!(GraphKind, "graph kind", {
-    Full => "full", Matcher => "matcher", Backbone => "backbone", Descriptors => "descriptors"
+    Full => "full", Matcher => "matcher", Backbone => "backbone", Descriptors => "descriptors", Colmap => "colmap"
 });
 
 #[derive(Clone, Debug)]
@@ -70,8 +74,8 @@ pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::Mod
             crate::limits::MAX_SINKHORN_ITERATIONS
         )));
     }
-    let matches_out = matches!(options.graph, GraphKind::Full | GraphKind::Matcher);
-    if !matches_out && (options.with_aux || options.with_log_assignment) {
+    let extra_outputs = matches!(options.graph, GraphKind::Full | GraphKind::Matcher);
+    if !extra_outputs && (options.with_aux || options.with_log_assignment) {
         return Err(Error::graph(
             "",
             format!("the {} graph has no log_assignment or auxiliary outputs", options.graph.name()),
@@ -137,22 +141,42 @@ pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::Mod
             )
         }
         GraphKind::Matcher => {
-            let kp0 = keypoints_input(&mut g, io::KEYPOINTS[0], "M", keypoint_doc);
-            let kp1 = keypoints_input(&mut g, io::KEYPOINTS[1], "N", keypoint_doc);
-            let desc_doc = "descriptors sampled from the backbone's dense map, L2-normalised";
-            let desc_dims = |k| [Dim::Fixed(1), Dim::Named(k), Dim::Fixed(d)];
-            let desc0 = g.input(io::DESCRIPTORS[0], Elem::F32, &desc_dims("M"), desc_doc);
-            let desc1 = g.input(io::DESCRIPTORS[1], Elem::F32, &desc_dims("N"), desc_doc);
-            let size_dims = [Dim::Fixed(1), Dim::Fixed(2)];
-            let size0 = g.input(io::IMAGE_SIZES[0], Elem::F32, &size_dims, "(W, H) of image 0");
-            let size1 = g.input(io::IMAGE_SIZES[1], Elem::F32, &size_dims, "(W, H) of image 1");
-            let desc0 = g.reshape(&desc0, &[-1, d]);
-            let desc1 = g.reshape(&desc1, &[-1, d]);
+            let names =
+                MatcherInputs { keypoints: io::KEYPOINTS, descriptors: io::DESCRIPTORS, sizes: io::IMAGE_SIZES };
+            let [kp0, kp1, desc0, desc1, size0, size1] = matcher_inputs(&mut g, &names, keypoint_doc);
             matcher_core(&mut g, [&kp0, &kp1], [&desc0, &desc1], [&size0, &size1], iterations, options);
             format!(
                 "MAN matcher graph ({iterations} Sinkhorn iterations): keypoints and descriptors \
                  in, matches out. Needs M >= 1 and N >= 1 keypoints (ArgMax over an empty axis \
                  fails in ONNX runtimes; the man runtime answers M = 0 or N = 0 itself)."
+            )
+        }
+        GraphKind::Colmap => {
+            use io::colmap;
+            let names = MatcherInputs {
+                keypoints: colmap::KEYPOINTS,
+                descriptors: colmap::DESCRIPTORS,
+                sizes: colmap::IMAGE_SIZES,
+            };
+            let [kp0, kp1, desc0, desc1, size0, size1] = matcher_inputs(&mut g, &names, keypoint_doc);
+            let matches = match_values(&mut g, [&kp0, &kp1], [&desc0, &desc1], [&size0, &size1], iterations, options);
+            let m = [Dim::Named("M")];
+            let matches0 = g.reshape(&matches.matches.matches0, &[-1]);
+            let scores0 = g.reshape(&matches.matches.scores0, &[-1]);
+            g.output(&matches0, colmap::MATCHES, Elem::I64, &m, "index of the match in image 1, -1 if unmatched");
+            g.output(
+                &scores0,
+                colmap::SCORES,
+                Elem::F32,
+                &m,
+                "match confidence (minimum over the arms), 0 if unmatched",
+            );
+            format!(
+                "MAN matcher graph ({iterations} Sinkhorn iterations) for COLMAP 4's ONNX matcher slot \
+                 (--FeatureMatching.type ALIKED_LIGHTGLUE --AlikedMatching.lightglue_model_path FILE): \
+                 kpts [1, K, 2] with (0, 0) the centre of the top-left pixel, desc [1, K, D], \
+                 image_size [1, 2] as (W, H) in; matches0 [M] (-1 for none) and mscores0 [M] out. \
+                 Needs M >= 1 and N >= 1 keypoints."
             )
         }
     };
@@ -179,15 +203,48 @@ fn image_size(g: &mut GraphBuilder, image: &Value) -> Value {
     g.reshape(&wh, &[1, 2])
 }
 
+/// The input names of a matcher graph.
+struct MatcherInputs {
+    keypoints: [&'static str; 2],
+    descriptors: [&'static str; 2],
+    sizes: [&'static str; 2],
+}
+
+/// A matcher graph's inputs, in their order: keypoints [K, 2], descriptors [K, D] and image
+/// sizes [1, 2] of both images.
+fn matcher_inputs(g: &mut GraphBuilder, names: &MatcherInputs, keypoint_doc: &str) -> [Value; 6] {
+    let d = g.weights().config.descriptor_dim as i64;
+    let kp0 = keypoints_input(g, names.keypoints[0], "M", keypoint_doc);
+    let kp1 = keypoints_input(g, names.keypoints[1], "N", keypoint_doc);
+    let desc_doc = "descriptors sampled from the backbone's dense map, L2-normalised";
+    let desc_dims = |k| [Dim::Fixed(1), Dim::Named(k), Dim::Fixed(d)];
+    let desc0 = g.input(names.descriptors[0], Elem::F32, &desc_dims("M"), desc_doc);
+    let desc1 = g.input(names.descriptors[1], Elem::F32, &desc_dims("N"), desc_doc);
+    let size_dims = [Dim::Fixed(1), Dim::Fixed(2)];
+    let size0 = g.input(names.sizes[0], Elem::F32, &size_dims, "(W, H) of image 0");
+    let size1 = g.input(names.sizes[1], Elem::F32, &size_dims, "(W, H) of image 1");
+    let desc0 = g.reshape(&desc0, &[-1, d]);
+    let desc1 = g.reshape(&desc1, &[-1, d]);
+    [kp0, kp1, desc0, desc1, size0, size1]
+}
+
+/// What the matcher computes that its outputs are made of.
+struct MatchValues {
+    matches: matcher::Matches,
+    transport: sinkhorn::Transport,
+    potentials: sinkhorn::Potentials,
+    features: ArmFeatures<Value>,
+}
+
 /// Everything after the descriptors: kenc, GNN, final_proj, arms, Sinkhorn, matches.
-fn matcher_core(
+fn match_values(
     g: &mut GraphBuilder,
     keypoints: [&Value; 2],
     descriptors: [&Value; 2],
     image_sizes: [&Value; 2],
     iterations: usize,
     options: &ExportOptions,
-) {
+) -> MatchValues {
     let config = &g.weights().config;
     let [x0, x1] = [0, 1].map(|i| {
         let pn = kenc::normalize_keypoints(g, keypoints[i], image_sizes[i]);
@@ -207,7 +264,21 @@ fn matcher_core(
         ArmMode::Single => per_arm,
         ArmMode::Multi => matcher::intersect(g, &per_arm),
     };
+    MatchValues { matches, transport, potentials, features }
+}
 
+/// The matcher and the outputs of design §4: matches and scores of both images, and the log
+/// assignment and auxiliary heads when asked.
+fn matcher_core(
+    g: &mut GraphBuilder,
+    keypoints: [&Value; 2],
+    descriptors: [&Value; 2],
+    image_sizes: [&Value; 2],
+    iterations: usize,
+    options: &ExportOptions,
+) {
+    let MatchValues { matches, transport, potentials, features } =
+        match_values(g, keypoints, descriptors, image_sizes, iterations, options);
     let m = |count| [Dim::Fixed(1), Dim::Named(count)];
     let index_doc = "index of the match in the other image, -1 if unmatched";
     let score_doc = "match confidence (minimum over the arms), 0 if unmatched";

@@ -5,8 +5,8 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use super::backbone::{with_matcher, ImportOptions, ImportedModel, StateDict};
-pub use super::backbone::{MatcherSource, BN_EPS};
+pub use super::backbone::MatcherSource;
+use super::backbone::{with_matcher, ImportOptions, Network, StateDict};
 use super::pth::{read_pth, PthTensor};
 use crate::config::{BackboneConfig, BackboneKind};
 use crate::error::{Error, Result};
@@ -32,12 +32,7 @@ pub const VARIANTS: [Variant; 4] = [
 
 impl Variant {
     pub fn by_name(name: &str) -> Result<Self> {
-        let known: Vec<&str> = VARIANTS.iter().map(|v| v.name).collect();
-        VARIANTS
-            .iter()
-            .copied()
-            .find(|v| v.name == name)
-            .ok_or_else(|| Error::Argument(format!("unknown ALIKE variant `{name}` (known: {})", known.join(", "))))
+        super::backbone::variant_by_name(&VARIANTS, "ALIKE", name)
     }
 
     pub fn backbone(&self) -> BackboneConfig {
@@ -69,9 +64,12 @@ impl Variant {
 }
 
 /// The imported model, and the variant it came from.
-pub struct Imported {
-    pub weights: Weights,
-    pub variant: Variant,
+pub type Imported = super::backbone::Imported<Variant>;
+
+impl super::backbone::Variant for Variant {
+    fn name(&self) -> &'static str {
+        self.name
+    }
 }
 
 /// Reads an ALIKE checkpoint and builds a MAN model with it as γ.
@@ -107,11 +105,7 @@ pub fn fold_backbone(
     layout: &BackboneLayout,
 ) -> std::result::Result<BTreeMap<String, Param>, String> {
     let mut dict = StateDict::new(tensors, "ALIKE");
-    let mut out = BTreeMap::new();
-    for (conv, _) in layout.convs() {
-        let (name, bn) = alike_names(conv);
-        out.extend(dict.conv(conv, &name, bn.as_deref())?);
-    }
+    let out = dict.convs(layout.convs().into_iter().map(|(conv, _)| conv), alike_names)?;
     dict.finish()?;
     Ok(out)
 }
@@ -119,32 +113,17 @@ pub fn fold_backbone(
 /// What `man import alike` makes a model of (`variant`: t, s, n or l).
 pub type AlikeImport<'a> = ImportOptions<'a>;
 
+const ALIKE: Network = Network {
+    name: "ALIKE",
+    citation: "Zhao et al., \"ALIKE: Accurate and Lightweight Keypoint Detection and Descriptor Extraction\", \
+               IEEE TMM 2022",
+    note: "",
+};
+
 /// `man import alike`: the imported model, its license and its card in `dir`; returns a
 /// one-line description of what was made.
 pub fn import_model_dir(import: &AlikeImport, dir: &Path) -> Result<String> {
-    import.write_model_dir(dir, "ALIKE", |matcher, described| {
-        let imported = self::import(import.pth, import.variant, matcher)?;
-        let card = card(&imported, import.pth, described);
-        Ok(ImportedModel { name: format!("ALIKE-{}", imported.variant.name), card, weights: imported.weights })
-    })
-}
-
-/// The model card of an imported model.
-pub fn card(imported: &Imported, pth: &Path, matcher: &str) -> String {
-    let gamma = format!(
-        "ALIKE-{v} (Zhao et al., \"ALIKE: Accurate and Lightweight Keypoint Detection and Descriptor \
-         Extraction\", IEEE TMM 2022), imported from `{pth}` with every BatchNorm folded into its \
-         convolution.",
-        v = imported.variant.name,
-        pth = pth.display(),
-    );
-    super::backbone::card(
-        &format!("ALIKE-{}", imported.variant.name),
-        &gamma,
-        matcher,
-        &imported.weights,
-        "man import alike",
-    )
+    import.write_model_dir(dir, &ALIKE, self::import)
 }
 
 #[cfg(test)]

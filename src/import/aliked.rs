@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 pub use super::backbone::MatcherSource;
-use super::backbone::{with_matcher, ImportOptions, ImportedModel, StateDict};
+use super::backbone::{with_matcher, ImportOptions, Network, StateDict};
 use super::pth::{read_pth, PthTensor};
 use crate::config::{BackboneConfig, BackboneKind, SddhConfig};
 use crate::error::{Error, Result};
@@ -35,12 +35,7 @@ pub const VARIANTS: [Variant; 4] = [
 
 impl Variant {
     pub fn by_name(name: &str) -> Result<Self> {
-        let known: Vec<&str> = VARIANTS.iter().map(|v| v.name).collect();
-        VARIANTS
-            .iter()
-            .copied()
-            .find(|v| v.name == name)
-            .ok_or_else(|| Error::Argument(format!("unknown ALIKED variant `{name}` (known: {})", known.join(", "))))
+        super::backbone::variant_by_name(&VARIANTS, "ALIKED", name)
     }
 
     pub fn backbone(&self) -> BackboneConfig {
@@ -83,10 +78,13 @@ impl Variant {
     }
 }
 
-/// The imported model, and the variant it came from (as asked for, or inferred).
-pub struct Imported {
-    pub weights: Weights,
-    pub variant: Variant,
+/// The imported model, and the variant it came from.
+pub type Imported = super::backbone::Imported<Variant>;
+
+impl super::backbone::Variant for Variant {
+    fn name(&self) -> &'static str {
+        self.name
+    }
 }
 
 /// Reads an ALIKED checkpoint and builds a MAN model with it as γ. `variant` is checked
@@ -138,12 +136,8 @@ pub fn fold_backbone(
 ) -> std::result::Result<BTreeMap<String, Param>, String> {
     let head = layout.descriptor_head().ok_or("not an aliked layout")?;
     let mut dict = StateDict::new(tensors, "ALIKED");
-    let mut out = BTreeMap::new();
     let dense = layout.convs().into_iter().map(|(conv, _)| conv);
-    for conv in dense.chain([&head.patch_conv, &head.offset_conv, &head.sample_conv]) {
-        let (name, bn) = aliked_names(conv);
-        out.extend(dict.conv(conv, &name, bn.as_deref())?);
-    }
+    let mut out = dict.convs(dense.chain([&head.patch_conv, &head.offset_conv, &head.sample_conv]), aliked_names)?;
     let shape = head.agg_shape();
     let agg = dict.take(head.agg_weights.trim_start_matches("backbone."), &shape)?;
     out.insert(head.agg_weights.clone(), Param { shape: shape.to_vec(), data: agg });
@@ -151,31 +145,22 @@ pub fn fold_backbone(
     Ok(out)
 }
 
-/// What `man import aliked` makes a model of (`variant`: t16, n16, n16rot or n32; n16rot, whose shapes are n16's, only when asked for).
+/// What `man import aliked` makes a model of (`variant`: t16, n16, n16rot or n32; n16rot,
+/// whose shapes are n16's, only when asked for).
 pub type AlikedImport<'a> = ImportOptions<'a>;
+
+const ALIKED: Network = Network {
+    name: "ALIKED",
+    citation: "Zhao et al., \"ALIKED: A Lighter Keypoint and Descriptor Extraction Network via Deformable \
+               Transformation\", IEEE TIM 2023",
+    note: "; its SDDH head gives the descriptors at the keypoints, and its score map the keypoints of \
+           `--detector aliked` (DKD)",
+};
 
 /// `man import aliked`: the imported model, its license and its card in `dir`; returns a
 /// one-line description of what was made.
 pub fn import_model_dir(import: &AlikedImport, dir: &Path) -> Result<String> {
-    import.write_model_dir(dir, "ALIKED", |matcher, described| {
-        let imported = self::import(import.pth, import.variant, matcher)?;
-        let card = card(&imported, import.pth, described);
-        Ok(ImportedModel { name: format!("ALIKED-{}", imported.variant.name), card, weights: imported.weights })
-    })
-}
-
-/// The model card of an imported model.
-pub fn card(imported: &Imported, pth: &Path, matcher: &str) -> String {
-    let gamma = format!(
-        "ALIKED-{v} (Zhao et al., \"ALIKED: A Lighter Keypoint and Descriptor Extraction Network via \
-         Deformable Transformation\", IEEE TIM 2023), imported from `{pth}` with every BatchNorm folded \
-         into its convolution; its SDDH head gives the descriptors at the keypoints, and its score map \
-         the keypoints of `--detector aliked` (DKD).",
-        v = imported.variant.name,
-        pth = pth.display(),
-    );
-    let title = format!("ALIKED-{}", imported.variant.name);
-    super::backbone::card(&title, &gamma, matcher, &imported.weights, "man import aliked")
+    import.write_model_dir(dir, &ALIKED, self::import)
 }
 
 #[cfg(test)]

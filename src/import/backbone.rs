@@ -105,12 +105,7 @@ impl<'a> StateDict<'a> {
 
     /// The parameters of layout conv `conv` from the checkpoint's conv `name`, with the
     /// BatchNorm `bn` after it folded in (which gives it its bias), if it has one.
-    pub fn conv(
-        &mut self,
-        conv: &Conv,
-        name: &str,
-        bn: Option<&str>,
-    ) -> std::result::Result<Vec<(String, Param)>, String> {
+    fn conv(&mut self, conv: &Conv, name: &str, bn: Option<&str>) -> std::result::Result<Vec<(String, Param)>, String> {
         let shape = [conv.out, conv.inp, conv.kernel, conv.kernel];
         let mut weight = self.take(&format!("{name}.weight"), &shape)?;
         let bias = match (bn, conv.bias) {
@@ -128,6 +123,21 @@ impl<'a> StateDict<'a> {
         let mut out = vec![(conv.name.clone() + ".weight", Param { shape: shape.to_vec(), data: weight })];
         if let Some(bias) = bias {
             out.push((conv.name.clone() + ".bias", Param { shape: vec![conv.out], data: bias }));
+        }
+        Ok(out)
+    }
+
+    /// The parameters of every layout conv of `convs`, from the checkpoint's tensors that
+    /// `names` gives for it (its conv's, and its BatchNorm's if any).
+    pub fn convs<'c>(
+        &mut self,
+        convs: impl IntoIterator<Item = &'c Conv>,
+        names: fn(&Conv) -> (String, Option<String>),
+    ) -> std::result::Result<BTreeMap<String, Param>, String> {
+        let mut out = BTreeMap::new();
+        for conv in convs {
+            let (name, bn) = names(conv);
+            out.extend(self.conv(conv, &name, bn.as_deref())?);
         }
         Ok(out)
     }
@@ -174,32 +184,52 @@ pub struct ImportOptions<'a> {
     pub force: bool,
 }
 
-/// An imported model, ready to be written.
-pub struct ImportedModel {
-    pub weights: Weights,
-    /// γ's name, e.g. `ALIKE-n`.
-    pub name: String,
-    /// Its MODEL_CARD.md.
-    pub card: String,
+/// A network whose checkpoints `man import <name in lower case>` reads, as its model cards
+/// name it.
+pub struct Network {
+    /// E.g. `ALIKE`; a variant is named `ALIKE-<variant>`.
+    pub name: &'static str,
+    /// Its paper.
+    pub citation: &'static str,
+    /// What the card says besides the folded BatchNorms (empty, or a clause of its own).
+    pub note: &'static str,
 }
 
+/// A published variant of a network.
+pub trait Variant {
+    fn name(&self) -> &'static str;
+}
+
+/// The variant of `network` (e.g. `ALIKE`) called `name`, among `variants`.
+pub fn variant_by_name<V: Variant + Copy>(variants: &[V], network: &str, name: &str) -> Result<V> {
+    variants.iter().copied().find(|v| v.name() == name).ok_or_else(|| {
+        let known: Vec<&str> = variants.iter().map(|v| v.name()).collect();
+        Error::Argument(format!("unknown {network} variant `{name}` (known: {})", known.join(", ")))
+    })
+}
+
+/// An imported model, and the variant its γ came from.
+pub struct Imported<V> {
+    pub weights: Weights,
+    pub variant: V,
+}
+
+/// A network's importer: checkpoint, variant asked for (if any) and matcher source → model.
+pub type Importer<V> = fn(&Path, Option<&str>, MatcherSource) -> Result<Imported<V>>;
+
 impl ImportOptions<'_> {
-    /// `man import`: the model `import` makes (of the matcher source and the words that
-    /// describe it) written into `dir`, with the license of its γ (`network`) and its card;
-    /// returns a one-line description of what was made.
-    pub fn write_model_dir(
-        &self,
-        dir: &Path,
-        network: &str,
-        import: impl FnOnce(MatcherSource, &str) -> Result<ImportedModel>,
-    ) -> Result<String> {
+    /// `man import`: the model `import` makes written into `dir`, with the license of its γ
+    /// and a model card; returns a one-line description of what was made.
+    pub fn write_model_dir<V: Variant>(&self, dir: &Path, network: &Network, import: Importer<V>) -> Result<String> {
         check_new_model_dir(dir, self.force)?;
         let preset = ModelConfig::preset(self.preset)?;
         let (matcher, described) = MatcherSource::for_import(&preset, self.preset, self.seed, self.matcher_from);
-        let model = import(matcher, &described)?;
+        let Imported { weights, variant } = import(self.pth, self.variant, matcher)?;
+        let name = format!("{}-{}", network.name, variant.name());
         let license = self.license.map_or_else(|| license_beside(self.pth), Path::to_path_buf);
-        save_with_license(&model.weights, dir, &license, &model.card, network)?;
-        Ok(format!("{} backbone, matcher {described}, {} parameters", model.name, model.weights.parameter_count()))
+        let card = card(network, &name, self.pth, &described, &weights);
+        save_with_license(&weights, dir, &license, &card, network.name)?;
+        Ok(format!("{name} backbone, matcher {described}, {} parameters", weights.parameter_count()))
     }
 }
 
@@ -219,18 +249,22 @@ fn save_with_license(weights: &Weights, dir: &Path, license: &Path, card: &str, 
     write_atomic(&dir.join("LICENSE"), &text)
 }
 
-/// The model card of a model whose γ was imported: `gamma` says what γ is (a sentence), and
-/// `command` what made it.
-pub fn card(title: &str, gamma: &str, matcher: &str, weights: &Weights, command: &str) -> String {
+/// The model card of a model whose γ, `name` of `network`, was imported from `pth`.
+fn card(network: &Network, name: &str, pth: &Path, matcher: &str, weights: &Weights) -> String {
     format!(
-        "# Model card: {title} backbone, {matcher} matcher\n\n\
-         - **γ:** {gamma} Its weights are under the BSD-3-Clause license; its text is in \
+        "# Model card: {name} backbone, {matcher} matcher\n\n\
+         - **γ:** {name} ({}), imported from `{}` with every BatchNorm folded into its \
+         convolution{}. Its weights are under the BSD-3-Clause license; its text is in \
          `LICENSE` beside these weights, as its clause 2 requires for redistribution.\n\
          - **Matcher:** {matcher}; untrained unless said otherwise below.\n\
          - **Config:** {} parameters, D = {}; the full config is in `config.json`.\n\
-         - **Made by:** `{command}` (man {}).\n",
+         - **Made by:** `man import {}` (man {}).\n",
+        network.citation,
+        pth.display(),
+        network.note,
         weights.parameter_count(),
         weights.config.descriptor_dim,
+        network.name.to_lowercase(),
         env!("CARGO_PKG_VERSION"),
     )
 }

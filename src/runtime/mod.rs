@@ -353,7 +353,9 @@ impl PairGraphs {
         alternatives: &[(Image, Vec<[f32; 2]>)],
     ) -> Result<Vec<GraphOutputs>> {
         match self {
-            Self::Full(_) => alternatives.iter().map(|(image, kp)| self.match_images([image0.0, image], [image0.1, kp])).collect(),
+            Self::Full(_) => {
+                alternatives.iter().map(|(image, kp)| self.match_images([image0.0, image], [image0.1, kp])).collect()
+            }
             Self::Staged { describer, matcher } => {
                 let d0 = describer.describe_as(image0.0, image0.1, [io::IMAGES[0], io::KEYPOINTS[0]])?;
                 let size0 = (image0.0.width as f32, image0.0.height as f32);

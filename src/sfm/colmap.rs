@@ -70,6 +70,10 @@ pub struct DatabaseOptions {
     pub single_camera: bool,
     /// Fill `two_view_geometries` with verified inliers.
     pub verify: bool,
+    /// Also store every image's descriptors as COLMAP 4 stores ALIKED's (`descriptors`: float32
+    /// rows, `cols` in bytes, type `ALIKED_N16ROT`), which its ONNX LightGlue matcher slot
+    /// reads, so that `man export --graph colmap` runs there.
+    pub descriptors: bool,
 }
 
 /// What went into the database.
@@ -128,6 +132,9 @@ CREATE TABLE IF NOT EXISTS two_view_geometries (pair_id INTEGER PRIMARY KEY NOT 
     rows INTEGER NOT NULL, cols INTEGER NOT NULL, data BLOB, config INTEGER NOT NULL,
     F BLOB, E BLOB, H BLOB, qvec BLOB, tvec BLOB, camera1 BLOB, camera2 BLOB);
 ";
+
+/// COLMAP 4's `FeatureExtractorType` of descriptors that its ALIKED LightGlue slot accepts.
+const ALIKED_N16ROT: i64 = 1;
 
 /// COLMAP's two-view configurations we give.
 const DEGENERATE: i64 = 1;
@@ -254,6 +261,16 @@ pub fn write_database(
                 params![image_id, f.keypoints.len() as i64, keypoint_blob(&f.keypoints)],
             )
             .map_err(sql(database))?;
+            if options.descriptors {
+                let n = f.keypoints.len();
+                let bytes: Vec<u8> = f.descriptors.iter().flat_map(|v| v.to_le_bytes()).collect();
+                let cols = bytes.len().checked_div(n).unwrap_or(0);
+                tx.execute(
+                    "INSERT INTO descriptors (image_id, type, rows, cols, data) VALUES (?1, ?2, ?3, ?4, ?5)",
+                    params![image_id, ALIKED_N16ROT, n as i64, cols as i64, bytes],
+                )
+                .map_err(sql(database))?;
+            }
         }
         let mut summary = DatabaseSummary { images: names.len(), ..Default::default() };
         let bar = indicatif::ProgressBar::new(pairs.len() as u64);

@@ -81,3 +81,43 @@ pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     // Not f32::max, which drops a NaN: NaN fails every bound put on the result.
     a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, |m, d| if m.is_nan() || d <= m { m } else { d })
 }
+
+/// Holds the folded conv `backbone.<conv>` of `weights` to the checkpoint's `conv` followed
+/// by its BatchNorm `bn` (eval mode), in candle on a random input.
+pub fn assert_batch_norm_folded(
+    tensors: &std::collections::BTreeMap<String, man::import::pth::PthTensor>,
+    weights: &Weights,
+    conv: &str,
+    bn: &str,
+) {
+    use candle_core::{Device, Tensor};
+    let f32s = |name: &str| match &tensors[name].values {
+        man::import::pth::Values::F32(v) => v.clone(),
+        man::import::pth::Values::I64(_) => panic!("{name} is not f32"),
+    };
+    let cpu = &Device::Cpu;
+    let shape = tensors[&format!("{conv}.weight")].shape.clone();
+    let (out, inp) = (shape[0], shape[1]);
+    let raw = Tensor::from_vec(f32s(&format!("{conv}.weight")), shape.as_slice(), cpu).unwrap();
+    let x = Tensor::randn(0f32, 1.0, (1, inp, 12, 10), cpu).unwrap();
+    let per_channel = |name: &str| Tensor::from_vec(f32s(&format!("{bn}.{name}")), (1, out, 1, 1), cpu).unwrap();
+    let y = x.conv2d(&raw, 1, 1, 1, 1).unwrap();
+    let eps = man::import::backbone::BN_EPS as f64;
+    let explicit = y
+        .broadcast_sub(&per_channel("running_mean"))
+        .unwrap()
+        .broadcast_div(&(per_channel("running_var") + eps).unwrap().sqrt().unwrap())
+        .unwrap()
+        .broadcast_mul(&per_channel("weight"))
+        .unwrap()
+        .broadcast_add(&per_channel("bias"))
+        .unwrap();
+    let folded_w = weights.get(&format!("backbone.{conv}.weight"));
+    let folded_b = weights.get(&format!("backbone.{conv}.bias"));
+    let w = Tensor::from_vec(folded_w.data.clone(), folded_w.shape.as_slice(), cpu).unwrap();
+    let b = Tensor::from_vec(folded_b.data.clone(), (1, out, 1, 1), cpu).unwrap();
+    let folded = x.conv2d(&w, 1, 1, 1, 1).unwrap().broadcast_add(&b).unwrap();
+    let scale = explicit.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1.0);
+    let diff = (explicit - folded).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    assert!(diff <= 1e-5 * scale, "{conv}: folded differs by {diff} (scale {scale})");
+}
