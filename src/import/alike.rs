@@ -32,7 +32,7 @@ pub const VARIANTS: [Variant; 4] = [
 
 impl Variant {
     pub fn by_name(name: &str) -> Result<Self> {
-        super::backbone::variant_by_name(&VARIANTS, "ALIKE", name)
+        super::backbone::variant_by_name(&VARIANTS, |v| v.name, "ALIKE", name)
     }
 
     pub fn backbone(&self) -> BackboneConfig {
@@ -65,12 +65,6 @@ impl Variant {
 
 /// The imported model, and the variant it came from.
 pub type Imported = super::backbone::Imported<Variant>;
-
-impl super::backbone::Variant for Variant {
-    fn name(&self) -> &'static str {
-        self.name
-    }
-}
 
 /// Reads an ALIKE checkpoint and builds a MAN model with it as γ.
 pub fn import(pth: &Path, variant: Option<&str>, matcher: MatcherSource) -> Result<Imported> {
@@ -123,7 +117,7 @@ const ALIKE: Network = Network {
 /// `man import alike`: the imported model, its license and its card in `dir`; returns a
 /// one-line description of what was made.
 pub fn import_model_dir(import: &AlikeImport, dir: &Path) -> Result<String> {
-    import.write_model_dir(dir, &ALIKE, self::import)
+    import.write_model_dir(dir, &ALIKE, self::import, |v| v.name)
 }
 
 #[cfg(test)]

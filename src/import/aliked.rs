@@ -35,7 +35,7 @@ pub const VARIANTS: [Variant; 4] = [
 
 impl Variant {
     pub fn by_name(name: &str) -> Result<Self> {
-        super::backbone::variant_by_name(&VARIANTS, "ALIKED", name)
+        super::backbone::variant_by_name(&VARIANTS, |v| v.name, "ALIKED", name)
     }
 
     pub fn backbone(&self) -> BackboneConfig {
@@ -80,12 +80,6 @@ impl Variant {
 
 /// The imported model, and the variant it came from.
 pub type Imported = super::backbone::Imported<Variant>;
-
-impl super::backbone::Variant for Variant {
-    fn name(&self) -> &'static str {
-        self.name
-    }
-}
 
 /// Reads an ALIKED checkpoint and builds a MAN model with it as γ. `variant` is checked
 /// against the shapes; n16rot, which shapes cannot tell from n16, is only ever asked for.
@@ -160,7 +154,7 @@ const ALIKED: Network = Network {
 /// `man import aliked`: the imported model, its license and its card in `dir`; returns a
 /// one-line description of what was made.
 pub fn import_model_dir(import: &AlikedImport, dir: &Path) -> Result<String> {
-    import.write_model_dir(dir, &ALIKED, self::import)
+    import.write_model_dir(dir, &ALIKED, self::import, |v| v.name)
 }
 
 #[cfg(test)]

@@ -195,15 +195,11 @@ pub struct Network {
     pub note: &'static str,
 }
 
-/// A published variant of a network.
-pub trait Variant {
-    fn name(&self) -> &'static str;
-}
-
-/// The variant of `network` (e.g. `ALIKE`) called `name`, among `variants`.
-pub fn variant_by_name<V: Variant + Copy>(variants: &[V], network: &str, name: &str) -> Result<V> {
-    variants.iter().copied().find(|v| v.name() == name).ok_or_else(|| {
-        let known: Vec<&str> = variants.iter().map(|v| v.name()).collect();
+/// The variant of `network` (e.g. `ALIKE`) called `name`, among `variants`, which `name_of`
+/// names.
+pub fn variant_by_name<V: Copy>(variants: &[V], name_of: fn(&V) -> &str, network: &str, name: &str) -> Result<V> {
+    variants.iter().copied().find(|v| name_of(v) == name).ok_or_else(|| {
+        let known: Vec<&str> = variants.iter().map(name_of).collect();
         Error::Argument(format!("unknown {network} variant `{name}` (known: {})", known.join(", ")))
     })
 }
@@ -219,13 +215,20 @@ pub type Importer<V> = fn(&Path, Option<&str>, MatcherSource) -> Result<Imported
 
 impl ImportOptions<'_> {
     /// `man import`: the model `import` makes written into `dir`, with the license of its γ
-    /// and a model card; returns a one-line description of what was made.
-    pub fn write_model_dir<V: Variant>(&self, dir: &Path, network: &Network, import: Importer<V>) -> Result<String> {
+    /// and a model card (the variant named by `name_of`); returns a one-line description of
+    /// what was made.
+    pub fn write_model_dir<V>(
+        &self,
+        dir: &Path,
+        network: &Network,
+        import: Importer<V>,
+        name_of: fn(&V) -> &str,
+    ) -> Result<String> {
         check_new_model_dir(dir, self.force)?;
         let preset = ModelConfig::preset(self.preset)?;
         let (matcher, described) = MatcherSource::for_import(&preset, self.preset, self.seed, self.matcher_from);
         let Imported { weights, variant } = import(self.pth, self.variant, matcher)?;
-        let name = format!("{}-{}", network.name, variant.name());
+        let name = format!("{}-{}", network.name, name_of(&variant));
         let license = self.license.map_or_else(|| license_beside(self.pth), Path::to_path_buf);
         let card = card(network, &name, self.pth, &described, &weights);
         save_with_license(&weights, dir, &license, &card, network.name)?;
