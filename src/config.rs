@@ -264,6 +264,49 @@ impl ModelConfig {
         if !(self.match_threshold.is_finite() && (0.0..1.0).contains(&self.match_threshold)) {
             return fail("match_threshold", format!("must be in [0, 1), got {}", self.match_threshold));
         }
+        self.check_size()
+    }
+
+    /// Every width and depth within `limits`' caps, and the parameters they imply (counted
+    /// from the layout, before any is allocated) within `MAX_PARAMETERS`: a config asking for
+    /// more would abort on allocation, or run for minutes, instead of being refused.
+    fn check_size(&self) -> Result<()> {
+        use crate::limits::{MAX_LAYERS, MAX_MLP_LAYERS, MAX_PARAMETERS, MAX_WIDTH};
+        let b = &self.backbone;
+        let sddh =
+            b.sddh.map_or(vec![], |s| vec![("backbone.sddh.kernel", s.kernel), ("backbone.sddh.samples", s.samples)]);
+        let widths = [("descriptor_dim", self.descriptor_dim), ("backbone.head_width", b.head_width)]
+            .into_iter()
+            .chain(b.widths.iter().map(|&w| ("backbone.widths", w)))
+            .chain(self.kenc_widths.iter().map(|&w| ("kenc_widths", w)))
+            .chain(self.arm_widths.iter().map(|&w| ("arm_widths", w)))
+            .chain(sddh);
+        for (field, width) in widths {
+            if width > MAX_WIDTH {
+                return Err(Error::config(
+                    field,
+                    format!("{width} is more than {MAX_WIDTH}, the widest a model may be"),
+                ));
+            }
+        }
+        let depths =
+            [("layers", self.layers.len(), MAX_LAYERS), ("kenc_widths", self.kenc_widths.len(), MAX_MLP_LAYERS)];
+        let depths = depths.into_iter().chain([("arm_widths", self.arm_widths.len(), MAX_MLP_LAYERS)]);
+        for (field, depth, most) in depths {
+            if depth > most {
+                return Err(Error::config(field, format!("{depth} layers, more than the {most} a model may have")));
+            }
+        }
+        let parameters = crate::weights::parameter_count_of(self);
+        if parameters > MAX_PARAMETERS {
+            return Err(Error::config(
+                "model config",
+                format!(
+                    "{parameters} parameters, more than the {MAX_PARAMETERS} a model may have: narrow descriptor_dim, \
+                     the widths, or use fewer layers"
+                ),
+            ));
+        }
         Ok(())
     }
 }
@@ -328,5 +371,33 @@ mod tests {
         assert!(e.contains("backbone.sddh: is for aliked backbones, not vgg"), "{e}");
         // The other kinds' JSON has no `sddh`.
         assert!(!ModelConfig::preset("tiny").unwrap().to_json().contains("sddh"));
+    }
+
+    /// Sizes that would abort on allocation are refused, each by its field, before anything
+    /// is allocated; the presets stay well inside.
+    #[test]
+    fn absurd_sizes_are_refused_by_field() {
+        let refused = |change: &dyn Fn(&mut ModelConfig)| {
+            let mut c = ModelConfig::preset("tiny").unwrap();
+            change(&mut c);
+            c.validate().unwrap_err().to_string()
+        };
+        let e = refused(&|c| c.descriptor_dim = 1_000_000);
+        assert!(e.starts_with("descriptor_dim: 1000000 is more than 4096"), "{e}");
+        let e = refused(&|c| c.kenc_widths[1] = 1 << 31);
+        assert!(e.starts_with("kenc_widths: 2147483648"), "{e}");
+        let e = refused(&|c| c.layers = alternating_layers(5_000));
+        assert!(e.starts_with("layers: 10000 layers"), "{e}");
+        let e = refused(&|c| c.arm_widths = vec![8; 100]);
+        assert!(e.starts_with("arm_widths: 100 layers"), "{e}");
+        let e = refused(&|c| {
+            c.descriptor_dim = 4096;
+            c.layers = alternating_layers(32);
+        });
+        assert!(e.contains("parameters, more than the 268435456"), "{e}");
+        for name in PRESETS {
+            let c = ModelConfig::preset(name).unwrap();
+            assert!(crate::weights::parameter_count_of(&c) < crate::limits::MAX_PARAMETERS / 10, "{name}");
+        }
     }
 }

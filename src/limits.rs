@@ -11,6 +11,15 @@ use crate::layout::Layout;
 pub const MAX_SINKHORN_ITERATIONS: usize = 10_000;
 /// Largest thread count a runtime accepts.
 pub const MAX_THREADS: usize = 256;
+/// Widest layer (descriptor width, channel width, hidden width) and largest SDDH kernel side
+/// or sample count a model config accepts.
+pub const MAX_WIDTH: usize = 4096;
+/// Most GNN layers a model config accepts.
+pub const MAX_LAYERS: usize = 128;
+/// Most hidden layers of one MLP (the keypoint encoder, an arm).
+pub const MAX_MLP_LAYERS: usize = 16;
+/// Most parameters a model config accepts: 2²⁸, a GiB of float32.
+pub const MAX_PARAMETERS: u128 = 1 << 28;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Limits {
@@ -39,6 +48,23 @@ impl Limits {
                     "{width}x{height} is {megapixels:.1} megapixels, more than the limit of {} (--max-megapixels); \
                      scale it down with --resize LONG_SIDE",
                     self.max_megapixels
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Decoding image file `name` of `width`×`height` pixels, which takes `bytes` before any
+    /// `--resize` shrinks it.
+    pub fn check_decode(&self, name: &str, (width, height): (usize, usize), bytes: u64) -> Result<()> {
+        if bytes as f64 > self.max_memory_gb * GIB {
+            return Err(Error::image(
+                name,
+                format!(
+                    "decoding its {width}x{height} pixels would take about {:.1} GiB, more than the limit of {} GiB \
+                     (--max-memory-gb), before any --resize; raise the limit, or scale the file down first",
+                    bytes as f64 / GIB,
+                    self.max_memory_gb
                 ),
             ));
         }
@@ -116,6 +142,9 @@ mod tests {
         assert!(e.contains("100000") && e.contains("GiB") && e.contains("--max-memory-gb"), "{e}");
         let e = limits.check_image("big.png", 12_000, 12_000).unwrap_err().to_string();
         assert!(e.contains("144.0 megapixels") && e.contains("--resize"), "{e}");
+        let e = limits.check_decode("big.png", (20_000, 20_000), 10 << 30).unwrap_err().to_string();
+        assert!(e.contains("big.png") && e.contains("20000x20000") && e.contains("--max-memory-gb"), "{e}");
+        assert!(limits.check_decode("small.png", (640, 480), 640 * 480 * 28).is_ok());
         // 100k × 100k Sinkhorn matrices of 3 arms: at least 3·4·10¹⁰ f32.
         assert!(estimate_bytes(&layout, 64, 4, &[], 100_000, 100_000) > 1e11);
     }

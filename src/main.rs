@@ -15,7 +15,8 @@ use man::eval::MatcherKind;
 use man::graph::builder::DEFAULT_OPSET;
 use man::graph::sinkhorn::SinkhornForm;
 use man::graph::{export_model_dir, inspect, ExportOptions, GraphKind};
-use man::import::alike::{self, AlikeImport};
+use man::import::backbone::ImportOptions;
+use man::import::{alike, aliked};
 use man::limits::{Limits, MAX_THREADS};
 use man::pipeline::{Given, KeypointSource, LoadOptions, MatchJob, ModelSource, CORRECT_PX};
 use man::runtime::{RuntimeKind, RuntimeOptions};
@@ -135,6 +136,9 @@ enum Command {
         /// The shard outputs.
         #[arg(required = true)]
         inputs: Vec<PathBuf>,
+        /// Replace OUT if it exists (merge writes a new file).
+        #[arg(long)]
+        force: bool,
         /// The merged file.
         #[arg(short, long)]
         out: PathBuf,
@@ -212,7 +216,7 @@ enum Command {
         resume: bool,
         /// Stop after this many minutes of wall time (with a checkpoint and the model written),
         /// even before --steps; resume later to go on.
-        #[arg(long, value_parser = minutes)]
+        #[arg(long, value_parser = positive("minutes"))]
         minutes: Option<f64>,
     },
     /// Write held-out generated pairs (images + SuperGlue pairs file) for `man eval`.
@@ -358,32 +362,55 @@ impl ImageList {
 enum ImportCommand {
     /// ALIKE (Zhao et al., 2022; BSD-3) from its PyTorch checkpoint, read without executing
     /// it: every BatchNorm folded, the `alike` backbone, and a matcher initialised or copied.
-    Alike {
-        /// The checkpoint (`alike-t.pth`, `alike-n.pth`, …).
-        #[arg(long)]
-        pth: PathBuf,
-        /// t, s, n or l (default: inferred from the tensor shapes; given, it is checked).
-        #[arg(long)]
-        variant: Option<String>,
-        /// The matcher's structure, initialised as `man init` does.
-        #[arg(long, default_value = "tiny", conflicts_with = "matcher_from")]
-        preset: String,
-        /// Seed of the matcher's random initialisation.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Copy the matcher from this model instead (same descriptor width).
-        #[arg(long)]
-        matcher_from: Option<PathBuf>,
-        /// ALIKE's license text (default: LICENSE beside the checkpoint).
-        #[arg(long)]
-        license: Option<PathBuf>,
-        /// Replace a model already in OUT.
-        #[arg(long)]
-        force: bool,
-        /// Output model directory.
-        #[arg(short, long)]
-        out: PathBuf,
-    },
+    Alike(ImportArgs),
+    /// ALIKED (Zhao et al., 2023; BSD-3) from its PyTorch checkpoint, read without executing
+    /// it: every BatchNorm folded, the `aliked` backbone (deformable blocks, the SDDH head),
+    /// and a matcher initialised or copied.
+    Aliked(ImportArgs),
+}
+
+/// A pretrained network's checkpoint and the model made of it.
+#[derive(clap::Args)]
+struct ImportArgs {
+    /// The checkpoint (`alike-n.pth`, `aliked-n16rot.pth`, … in weights/).
+    #[arg(long)]
+    pth: PathBuf,
+    /// The variant: t, s, n or l for ALIKE, t16, n16, n16rot or n32 for ALIKED (default:
+    /// inferred from the tensor shapes; given, it is checked).
+    #[arg(long)]
+    variant: Option<String>,
+    /// The matcher's structure, initialised as `man init` does.
+    #[arg(long, default_value = "tiny", conflicts_with = "matcher_from")]
+    preset: String,
+    /// Seed of the matcher's random initialisation.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Copy the matcher from this model instead (same descriptor width).
+    #[arg(long)]
+    matcher_from: Option<PathBuf>,
+    /// The network's license text (default: LICENSE beside the checkpoint).
+    #[arg(long)]
+    license: Option<PathBuf>,
+    /// Replace a model already in OUT.
+    #[arg(long)]
+    force: bool,
+    /// Output model directory.
+    #[arg(short, long)]
+    out: PathBuf,
+}
+
+impl ImportArgs {
+    fn options(&self) -> ImportOptions<'_> {
+        ImportOptions {
+            pth: &self.pth,
+            variant: self.variant.as_deref(),
+            preset: &self.preset,
+            seed: self.seed,
+            matcher_from: self.matcher_from.as_deref(),
+            license: self.license.as_deref(),
+            force: self.force,
+        }
+    }
 }
 
 #[derive(clap::Args)]
@@ -448,11 +475,11 @@ struct PipelineArgs {
     #[arg(long, default_value_t = 2, value_parser = threads)]
     threads: usize,
     /// Refuse images larger than this after --resize, in megapixels.
-    #[arg(long, default_value_t = Limits::default().max_megapixels)]
+    #[arg(long, default_value_t = Limits::default().max_megapixels, value_parser = positive("megapixels"))]
     max_megapixels: f64,
     /// Refuse runs whose estimated memory exceeds this, in GiB (keypoints and image sizes
-    /// decide it).
-    #[arg(long, default_value_t = Limits::default().max_memory_gb)]
+    /// decide it, and decoding an image before --resize).
+    #[arg(long, default_value_t = Limits::default().max_memory_gb, value_parser = positive("GiB"))]
     max_memory_gb: f64,
     /// Also match image 1 turned by 90°, 180° and 270° (exact pixel turns) and keep the turn
     /// whose matches one relative pose explains best: for pairs turned beyond what the
@@ -596,11 +623,12 @@ fn threads(text: &str) -> Result<usize, String> {
     }
 }
 
-/// A positive, finite number of minutes.
-fn minutes(text: &str) -> Result<f64, String> {
-    match text.parse::<f64>() {
-        Ok(m) if m.is_finite() && m > 0.0 => Ok(m),
-        _ => Err(format!("`{text}` is not a positive number of minutes")),
+/// A parser of a positive, finite number of `unit`s: a NaN, infinite or zero limit would
+/// switch it off or refuse everything.
+fn positive(unit: &'static str) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync + 'static {
+    move |text| match text.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("`{text}` is not a positive number of {unit}")),
     }
 }
 
@@ -650,17 +678,11 @@ fn run(cli: Cli) -> man::Result<()> {
             let count = collection::write_pair_list(images.names(), plan, out)?;
             println!("wrote {count} pairs to {}", out.display());
         }
-        Command::Import(ImportCommand::Alike { pth, variant, preset, seed, matcher_from, license, force, out }) => {
-            let import = AlikeImport {
-                pth: &pth,
-                variant: variant.as_deref(),
-                preset: &preset,
-                seed,
-                matcher_from: matcher_from.as_deref(),
-                license: license.as_deref(),
-                force,
+        Command::Import(command) => {
+            let (imported, out) = match &command {
+                ImportCommand::Alike(args) => (alike::import_model_dir(&args.options(), &args.out)?, &args.out),
+                ImportCommand::Aliked(args) => (aliked::import_model_dir(&args.options(), &args.out)?, &args.out),
             };
-            let imported = alike::import_model_dir(&import, &out)?;
             println!("wrote {} ({imported})", out.display());
         }
         Command::Export {
@@ -703,9 +725,9 @@ fn run(cli: Cli) -> man::Result<()> {
             };
             report_run(&collection::match_pairs(&pairs, features, &run.options(), &out)?, "pairs", &out);
         }
-        Command::Merge { inputs, out } => {
+        Command::Merge { inputs, force, out } => {
             let paths: Vec<&std::path::Path> = inputs.iter().map(PathBuf::as_path).collect();
-            let entries = collection::merge(&paths, &out)?;
+            let entries = collection::merge(&paths, &out, force)?;
             println!("merged {entries} entries from {} files into {}", paths.len(), out.display());
         }
         Command::Colmap {

@@ -11,13 +11,15 @@ use crate::error::{Error, Result};
 use crate::geometry::essential::consistent_matches;
 use crate::geometry::homography::Homography;
 use crate::graph::{build_graph, encode, ExportOptions, GraphKind};
-use crate::image::Image;
+use crate::image::{Image, MIN_SIDE};
 use crate::limits::Limits;
 use crate::output::{check_outputs, write_atomic};
 use crate::runtime::{BackboneGraph, GraphOutputs, Model, PairGraphs, RuntimeKind, RuntimeOptions};
+use crate::config::BackboneKind;
 use crate::vision::detect::{detect, score_map_keypoints, Detector};
+use crate::vision::dkd::{dkd_keypoints, DKD_THRESHOLD};
 use crate::vision::keypoints::{check_inside, read_keypoints};
-use crate::vision::load::{load_image, resize_longest, resized_size, Resized};
+use crate::vision::load::{load_image_checked, resize_longest, resized_size, Resized};
 use crate::vision::rotation::Turn;
 use crate::vision::viz::{check_png_path, render, save_png, Colouring};
 use crate::weights::{load_model_dir, Weights, CONFIG_FILE, WEIGHTS_FILE};
@@ -133,27 +135,34 @@ pub enum KeypointSource<'a> {
         detector: Detector,
         max_keypoints: usize,
     },
-    /// The score map of the model's own backbone (`alike`), from its backbone graph: what
-    /// `Detector::Alike` becomes once `resolve`d.
+    /// The score map of the model's own backbone (`alike`, `aliked`), from its backbone
+    /// graph: what `Detector::Alike` and `Detector::Aliked` become once `resolve`d.
     ScoreMap {
         backbone: std::sync::Arc<BackboneGraph>,
         max_keypoints: usize,
+        /// How keypoints are read off the map: ALIKE's way or ALIKED's DKD.
+        detector: Detector,
     },
 }
 
 impl KeypointSource<'_> {
-    /// Turns `Detector::Alike` into the score map of the model's backbone; every other
-    /// source stays as it is.
+    /// Turns `Detector::Alike` and `Detector::Aliked` into the score map of the model's
+    /// backbone, which must be of that kind; every other source stays as it is.
     pub fn resolve(self, model: &LoadOptions) -> Result<Self> {
-        let KeypointSource::Detector { detector: Detector::Alike, max_keypoints } = self else { return Ok(self) };
+        let KeypointSource::Detector { detector, max_keypoints } = self else { return Ok(self) };
+        let needs = match detector {
+            Detector::Alike => BackboneKind::Alike,
+            Detector::Aliked => BackboneKind::Aliked,
+            _ => return Ok(self),
+        };
         let backbone = model.graph(GraphKind::Backbone)?.into_backbone()?;
-        if !backbone.layout.backbone.has_score() {
+        let kind = backbone.config.backbone.kind;
+        if kind != needs {
             return Err(Error::Argument(format!(
-                "the alike detector reads the backbone's score map, and this model's backbone ({}) has none",
-                backbone.config.backbone.kind
+                "--detector {detector} reads the score map of an {needs} backbone, and this model's backbone is {kind}"
             )));
         }
-        Ok(KeypointSource::ScoreMap { backbone: std::sync::Arc::new(backbone), max_keypoints })
+        Ok(KeypointSource::ScoreMap { backbone: std::sync::Arc::new(backbone), max_keypoints, detector })
     }
 }
 
@@ -168,10 +177,14 @@ impl KeypointSource<'_> {
             KeypointSource::Detector { detector, max_keypoints } => {
                 Ok((detect(image, *detector, *max_keypoints)?, None))
             }
-            KeypointSource::ScoreMap { backbone, max_keypoints } => {
+            KeypointSource::ScoreMap { backbone, max_keypoints, detector } => {
                 let score = backbone.dense(image)?.score;
                 let score = score.ok_or_else(|| Error::runtime("the backbone graph", "gave no score map"))?;
                 let (w, h) = (image.width, image.height);
+                if *detector == Detector::Aliked {
+                    let found = dkd_keypoints(&score, (w, h), *max_keypoints, Some(DKD_THRESHOLD))?;
+                    return Ok(found.iter().map(|k| (k.position, k.score)).unzip()).map(|(p, s)| (p, Some(s)));
+                }
                 let points = score_map_keypoints(&score, (w, h), *max_keypoints)?;
                 let at = |p: &[f32; 2]| score[p[1].round() as usize * w + p[0].round() as usize];
                 let values = points.iter().map(at).collect();
@@ -261,11 +274,22 @@ pub fn prepare_image(
     limits: &Limits,
 ) -> Result<PreparedImage> {
     let start = Instant::now();
-    let original = load_image(path, channels)?;
     let name = path.display().to_string();
+    let original = load_image_checked(path, channels, |(width, height), bytes| {
+        let (w, h) = resized_size(width, height, resize)?;
+        if let Some(long_side) = resize.filter(|_| w.min(h) < MIN_SIDE) {
+            return Err(Error::image(
+                &name,
+                format!(
+                    "--resize {long_side} makes its {width}x{height} pixels {w}x{h}, smaller than the \
+                     {MIN_SIDE}x{MIN_SIDE} the backbone needs (no keypoint is found there); give a larger --resize"
+                ),
+            ));
+        }
+        limits.check_image(&name, w, h)?;
+        limits.check_decode(&name, (width, height), bytes)
+    })?;
     original.validate(&name)?;
-    let (w, h) = resized_size(original.width, original.height, resize)?;
-    limits.check_image(&name, w, h)?;
     let resized = resize_longest(&original, resize)?;
     let load_ms = ms(start);
     let start = Instant::now();

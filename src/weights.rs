@@ -79,6 +79,12 @@ impl SpecList {
     }
 }
 
+/// How many parameters `config` implies, counted from its layout before any is allocated.
+pub fn parameter_count_of(config: &ModelConfig) -> u128 {
+    let specs = parameter_specs(&Layout::new(config), config.descriptor_dim);
+    specs.iter().map(|spec| spec.shape.iter().map(|&d| d as u128).product::<u128>()).sum()
+}
+
 /// The parameters a layout implies, in the design's order (backbone, kenc, gnn, final_proj, arms,
 /// sinkhorn, aux).
 fn parameter_specs(layout: &Layout, d: usize) -> Vec<ParamSpec> {

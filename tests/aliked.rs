@@ -20,8 +20,9 @@ use man::vision::dkd::{dkd_keypoints, ScoredKeypoint};
 use man::{ModelConfig, Weights};
 
 const VARIANTS: [&str; 4] = ["t16", "n16", "n16rot", "n32"];
-/// Sides that are not multiples of 32 (padded to 128 × 128, 32 before and 23 … after).
-const SIZE: (usize, usize) = (123, 97);
+/// Sides that are not multiples of 32: padded to 128 × 128, and to 32 × 32, where block4's
+/// map is a single pixel and DKD finds fewer maxima than its top-k.
+const SIZES: [(usize, usize); 2] = [(123, 97), (24, 20)];
 /// DKD's top-k in the comparisons.
 const TOP_K: usize = 60;
 
@@ -131,79 +132,90 @@ fn dkd_differences(got: &[ScoredKeypoint], expected: &[ScoredKeypoint], what: &s
 
 #[test]
 fn aliked_matches_an_independent_numpy_implementation_in_every_runtime() {
-    let (w, h) = SIZE;
-    let keypoints = test_keypoints(w, h);
     let mut runtimes = vec![RuntimeKind::Tract];
     if cfg!(feature = "ort") {
         runtimes.push(RuntimeKind::Ort);
     }
-    for (case, variant) in VARIANTS.into_iter().enumerate() {
+    for (seed, variant) in VARIANTS.into_iter().enumerate() {
         let weights = import(variant);
-        let d = weights.config.descriptor_dim;
-        let image = rgb(w, h, 10 * case as u64);
         let eager = Man::from_weights(&weights).unwrap();
-        let tensor = image_tensor(&image, 3).unwrap();
-        let out = eager.backbone(&tensor).unwrap();
-        let flat = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
-        let (eager_dense, eager_score) = (flat(&out.dense), flat(&out.score.unwrap()));
-        let eager_descriptors = flat(&eager.describe(&tensor, &keypoints).unwrap());
-        let eager_dkd = dkd_keypoints(&eager_score, (w, h), TOP_K, None).unwrap();
-
-        let numpy = reference(variant, &image, &keypoints);
-        let diff = common::max_abs_diff;
-        let (dd, ds, dk) = (
-            diff(&eager_dense, &numpy.dense),
-            diff(&eager_score, &numpy.score),
-            diff(&eager_descriptors, &numpy.descriptors),
-        );
-        eprintln!("aliked-{variant} eager vs numpy: dense {dd:.2e}, score {ds:.2e}, descriptors {dk:.2e}");
-        assert!(dd <= 1e-4 && ds <= 1e-4 && dk <= 1e-4, "aliked-{variant} eager vs numpy: {dd}, {ds}, {dk}");
-        // DKD on the same map as the reference's: the same keypoints; on the reference's own
-        // map (float64): the same keypoints too, within the maps' difference.
-        let (dp, dsc) = dkd_differences(&eager_dkd, &reference_dkd(&eager_score, (w, h), None), "DKD on our map");
-        assert!(dsc <= 1e-5, "aliked-{variant} DKD scores on our map: {dsc}");
-        for threshold in [0.2, 0.0] {
-            let ours = dkd_keypoints(&eager_score, (w, h), TOP_K, Some(threshold)).unwrap();
-            let theirs = reference_dkd(&eager_score, (w, h), Some(threshold));
-            let (p, sc) = dkd_differences(&ours, &theirs, &format!("DKD above {threshold} on our map"));
-            eprintln!(
-                "aliked-{variant} DKD above {threshold}: {} keypoints, |Δ position| {p:.2e}, |Δ score| {sc:.2e}",
-                ours.len()
-            );
-            assert!(sc <= 1e-5, "aliked-{variant} DKD above {threshold}: scores {sc}");
+        let graph = |kind| encode(&build_graph(&weights, &ExportOptions::new(kind)).unwrap());
+        let graphs = [graph(GraphKind::Backbone), graph(GraphKind::Descriptors)];
+        for (w, h) in SIZES {
+            let image = rgb(w, h, 10 * seed as u64);
+            check_image(variant, &eager, &graphs, &runtimes, &image);
         }
-        let (rp, rsc) = dkd_differences(&eager_dkd, &numpy.keypoints, "DKD vs the reference's map");
+    }
+}
+
+/// The eager model, and the backbone and descriptors graphs in each runtime, on one image,
+/// against each other and the reference.
+fn check_image(
+    variant: &str,
+    eager: &Man,
+    [backbone, describe]: &[Vec<u8>; 2],
+    runtimes: &[RuntimeKind],
+    image: &Image,
+) {
+    let (w, h, d) = (image.width, image.height, eager.config.descriptor_dim);
+    let case = format!("aliked-{variant} {w}x{h}");
+    let keypoints = test_keypoints(w, h);
+    let tensor = image_tensor(image, 3).unwrap();
+    let out = eager.backbone(&tensor).unwrap();
+    let flat = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+    let (eager_dense, eager_score) = (flat(&out.dense), flat(&out.score.unwrap()));
+    let eager_descriptors = flat(&eager.describe(&tensor, &keypoints).unwrap());
+    let eager_dkd = dkd_keypoints(&eager_score, (w, h), TOP_K, None).unwrap();
+
+    let numpy = reference(variant, image, &keypoints);
+    let diff = common::max_abs_diff;
+    let (dd, ds, dk) = (
+        diff(&eager_dense, &numpy.dense),
+        diff(&eager_score, &numpy.score),
+        diff(&eager_descriptors, &numpy.descriptors),
+    );
+    eprintln!("{case} eager vs numpy: dense {dd:.2e}, score {ds:.2e}, descriptors {dk:.2e}");
+    assert!(dd <= 1e-4 && ds <= 1e-4 && dk <= 1e-4, "{case} eager vs numpy: {dd}, {ds}, {dk}");
+    // DKD on the same map as the reference's: the same keypoints, in every mode; on the
+    // reference's own map (float64): the same keypoints too, within the maps' difference.
+    let (dp, dsc) = dkd_differences(&eager_dkd, &reference_dkd(&eager_score, (w, h), None), "DKD on our map");
+    assert!(dsc <= 1e-5, "{case} DKD scores on our map: {dsc}");
+    for threshold in [0.2, 0.0] {
+        let ours = dkd_keypoints(&eager_score, (w, h), TOP_K, Some(threshold)).unwrap();
+        let theirs = reference_dkd(&eager_score, (w, h), Some(threshold));
+        let (p, sc) = dkd_differences(&ours, &theirs, &format!("{case} DKD above {threshold} on our map"));
+        eprintln!("{case} DKD above {threshold}: {} keypoints, |Δ position| {p:.2e}, |Δ score| {sc:.2e}", ours.len());
+        assert!(sc <= 1e-5, "{case} DKD above {threshold}: scores {sc}");
+    }
+    let (rp, rsc) = dkd_differences(&eager_dkd, &numpy.keypoints, &format!("{case} DKD vs the reference's map"));
+    eprintln!(
+        "{case} DKD ({TOP_K}): on our map |Δ position| {dp:.2e}, |Δ score| {dsc:.2e}; \
+         vs the reference's map {rp:.2e}, {rsc:.2e}"
+    );
+    assert!(rsc <= 1e-4, "{case} DKD scores: {rsc}");
+
+    for &runtime in runtimes {
+        let options = RuntimeOptions::new(runtime, 2);
+        let maps = Model::from_bytes(backbone, "aliked backbone", &options).unwrap().into_backbone().unwrap();
+        let maps = maps.dense(image).unwrap();
+        assert_eq!(maps.shape, vec![1, d, h, w]);
+        let score = maps.score.unwrap();
+        let describer = Model::from_bytes(describe, "aliked descriptors", &options).unwrap();
+        let descriptors = describer.into_descriptors().unwrap().describe(image, &keypoints).unwrap();
+        let against = |expected: [&[f32]; 3]| {
+            [diff(&maps.dense, expected[0]), diff(&score, expected[1]), diff(&descriptors, expected[2])]
+        };
+        let [ed, es, ek] = against([&eager_dense, &eager_score, &eager_descriptors]);
+        let [nd, ns, nk] = against([&numpy.dense, &numpy.score, &numpy.descriptors]);
         eprintln!(
-            "aliked-{variant} DKD ({TOP_K}): on our map |Δ position| {dp:.2e}, |Δ score| {dsc:.2e}; \
-             vs the reference's map {rp:.2e}, {rsc:.2e}"
+            "{case} {runtime}: vs eager dense {ed:.2e}, score {es:.2e}, descriptors {ek:.2e}; \
+             vs numpy {nd:.2e}, {ns:.2e}, {nk:.2e}"
         );
-        assert!(rsc <= 1e-4, "aliked-{variant} DKD scores: {rsc}");
-
-        let backbone_bytes = encode(&build_graph(&weights, &ExportOptions::new(GraphKind::Backbone)).unwrap());
-        let describe_bytes = encode(&build_graph(&weights, &ExportOptions::new(GraphKind::Descriptors)).unwrap());
-        for &runtime in &runtimes {
-            let options = RuntimeOptions::new(runtime, 2);
-            let backbone = Model::from_bytes(&backbone_bytes, "aliked backbone", &options).unwrap();
-            let maps = backbone.into_backbone().unwrap().dense(&image).unwrap();
-            assert_eq!(maps.shape, vec![1, d, h, w]);
-            let score = maps.score.unwrap();
-            let describer = Model::from_bytes(&describe_bytes, "aliked descriptors", &options).unwrap();
-            let descriptors = describer.into_descriptors().unwrap().describe(&image, &keypoints).unwrap();
-            let against = |expected: [&[f32]; 3]| {
-                [diff(&maps.dense, expected[0]), diff(&score, expected[1]), diff(&descriptors, expected[2])]
-            };
-            let [ed, es, ek] = against([&eager_dense, &eager_score, &eager_descriptors]);
-            let [nd, ns, nk] = against([&numpy.dense, &numpy.score, &numpy.descriptors]);
-            eprintln!(
-                "aliked-{variant} {runtime}: vs eager dense {ed:.2e}, score {es:.2e}, descriptors {ek:.2e}; \
-                 vs numpy {nd:.2e}, {ns:.2e}, {nk:.2e}"
-            );
-            assert!(ed <= 1e-5 && es <= 1e-5 && ek <= 1e-5, "aliked-{variant} {runtime} vs eager: {ed}, {es}, {ek}");
-            assert!(nd <= 1e-4 && ns <= 1e-4 && nk <= 1e-4, "aliked-{variant} {runtime} vs numpy: {nd}, {ns}, {nk}");
-            let dkd = dkd_keypoints(&score, (w, h), TOP_K, None).unwrap();
-            let (p, s) = dkd_differences(&dkd, &eager_dkd, "DKD on the graph's map");
-            assert!(s <= 1e-5, "aliked-{variant} {runtime} DKD scores: {s} (positions {p})");
-        }
+        assert!(ed <= 1e-5 && es <= 1e-5 && ek <= 1e-5, "{case} {runtime} vs eager: {ed}, {es}, {ek}");
+        assert!(nd <= 1e-4 && ns <= 1e-4 && nk <= 1e-4, "{case} {runtime} vs numpy: {nd}, {ns}, {nk}");
+        let dkd = dkd_keypoints(&score, (w, h), TOP_K, None).unwrap();
+        let (p, s) = dkd_differences(&dkd, &eager_dkd, &format!("{case} {runtime} DKD on the graph's map"));
+        assert!(s <= 1e-5, "{case} {runtime} DKD scores: {s} (positions {p})");
     }
 }
 

@@ -378,6 +378,27 @@ fn hostile_and_careless_inputs_fail_clearly_and_lose_nothing() {
     let (zero_t, bent) = (corpus("pairs/zero-translation.txt"), corpus("pairs/non-rigid.txt"));
     let (zero_h, garbage_onnx) = (corpus("homography/zero.txt"), corpus("onnx/garbage.onnx"));
     let orphan_onnx = corpus("onnx/orphan-output.onnx");
+    // Sizes that would abort on allocation, each in a config of its own.
+    let absurd: Vec<(PathBuf, PathBuf)> = [
+        ("descriptor_dim", serde_json::json!(1_000_000)),
+        ("kenc_widths", serde_json::json!([32, 1u64 << 31])),
+        ("layers", serde_json::json!(vec!["self"; 10_000])),
+    ]
+    .into_iter()
+    .map(|(field, value)| {
+        let mut config: serde_json::Value =
+            serde_json::from_str(&man::ModelConfig::preset("tiny").unwrap().to_json()).unwrap();
+        config[field] = value;
+        let path = dir.path().join(format!("absurd-{field}.json"));
+        std::fs::write(&path, config.to_string()).unwrap();
+        (path, dir.path().join(format!("absurd-{field}-model")))
+    })
+    .collect();
+    let huge_image = corpus("image/huge-header.png");
+    let (singular, half_npy) = (corpus("homography/singular.txt"), corpus("keypoints/float16.npy"));
+    let (fifo, zero_link) = (dir.path().join("fifo.json"), dir.path().join("zero.json"));
+    assert!(std::process::Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+    std::os::unix::fs::symlink("/dev/zero", &zero_link).unwrap();
     let missing_img = dir.path().join("sequence");
     std::fs::create_dir(&missing_img).unwrap();
     for name in ["img1.png", "img2.png", "img4.png"] {
@@ -390,7 +411,7 @@ fn hostile_and_careless_inputs_fail_clearly_and_lose_nothing() {
     let rows: Vec<(Vec<&str>, &str)> = vec![
         (vec!["match", s(&jpeg), b], "truncated JPEG"),
         (vec!["inspect", s(&empty_onnx)], "not an ONNX model"),
-        (vec!["init", "--config", s(&huge), "-o", s(&huge_model)], "sinkhorn_iterations = 1000000000"),
+        (vec!["init", "--config", s(&huge), "-o", s(&huge_model)], "sinkhorn_iterations: 1000000000 must be in"),
         (
             vec!["train", "--config", s(&huge), "--steps", "1", "--minutes=-1", "--out", "x"],
             "positive number of minutes",
@@ -426,6 +447,20 @@ fn hostile_and_careless_inputs_fail_clearly_and_lose_nothing() {
         (vec!["match", a, b, "--homography", &zero_h], "homography"),
         (vec!["inspect", &garbage_onnx], "not an ONNX"),
         (vec!["match", a, b, "--onnx", &orphan_onnx], "graph output `no_such_value` is produced by no node"),
+        (vec!["init", "--config", s(&absurd[0].0), "-o", s(&absurd[0].1)], "descriptor_dim: 1000000 is more than 4096"),
+        (vec!["init", "--config", s(&absurd[1].0), "-o", s(&absurd[1].1)], "kenc_widths: 2147483648 is more"),
+        (vec!["init", "--config", s(&absurd[2].0), "-o", s(&absurd[2].1)], "layers: 10000 layers, more than"),
+        (vec!["match", &huge_image, b], "huge-header.png: 20000x20000 is 400.0 megapixels"),
+        (vec!["match", &huge_image, b, "--resize", "640"], "decoding its 20000x20000 pixels would take"),
+        (vec!["match", a, b, "--resize", "9"], "a.png: --resize 9 makes its 160x120 pixels 9x7"),
+        (vec!["match", a, b, "--max-megapixels", "nan"], "`nan` is not a positive number of megapixels"),
+        (vec!["match", a, b, "--max-megapixels", "inf"], "'--max-megapixels <MAX_MEGAPIXELS>'"),
+        (vec!["match", a, b, "--max-memory-gb", "0"], "`0` is not a positive number of GiB"),
+        (vec!["match", a, b, "--max-memory-gb=-1"], "'--max-memory-gb <MAX_MEMORY_GB>'"),
+        (vec!["match", a, b, "--homography", &singular], "singular.txt: a singular matrix"),
+        (vec!["match", a, b, "--keypoints0", &half_npy, "--keypoints1", s(&kp)], "float16.npy: dtype '<f2'"),
+        (vec!["match", a, b, "-o", s(&fifo)], "fifo.json: -o: is a FIFO, not a regular file"),
+        (vec!["match", a, b, "-o", s(&zero_link)], "zero.json: -o: is a device, not a regular file"),
     ];
     for (args, expected) in rows {
         let err = fails(&args);
@@ -435,6 +470,7 @@ fn hostile_and_careless_inputs_fail_clearly_and_lose_nothing() {
     assert_eq!(std::fs::read(&kp).unwrap(), kp_text, "a keypoint file was overwritten");
     assert_eq!(std::fs::read(&out).unwrap(), b"keep", "an output was written before all could be");
     assert_eq!(std::fs::read(model.join("weights.safetensors")).unwrap(), weights, "a model was replaced");
+    assert!(absurd.iter().all(|(_, out)| !out.exists()), "a refused init left its output folder");
 }
 
 /// Without onnxruntime's library, `man bench` (both kinds) says so before it times anything,

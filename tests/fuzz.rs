@@ -183,6 +183,70 @@ fn homography_files() {
 }
 
 #[test]
+fn collection_pairs_files() {
+    fuzz("sfm-pairs", corpus("sfm-pairs"), 5000, |name, bytes| through_file(name, bytes, man::sfm::pairs::read_pairs));
+}
+
+/// features.h5 and matches.h5 as `match-pairs` and `colmap` read them: the file, its kind and
+/// settings, and each entry's features.
+#[test]
+fn collection_files() {
+    use man::sfm::h5::{Array, H5File, Kind, Settings};
+    let dir = tempfile::tempdir().unwrap();
+    let mut features = H5File::default();
+    let keypoints = [1.0, 2.0, 30.5, 4.0, 0.0, 23.0];
+    let entry = [
+        ("keypoints".to_string(), Array::f32(vec![3, 2], &keypoints, false)),
+        ("descriptors".to_string(), Array::f32(vec![2, 3], &[0.6, 0.8, 1.0, 0.8, -0.6, 0.0], false)),
+        ("scores".to_string(), Array::f32(vec![3], &[1.0; 3], true)),
+        ("image_size".to_string(), Array::i64(&[32, 24])),
+    ];
+    features.entries.insert("seq/a.png".into(), entry.into());
+    features.set_kind(Kind::Features);
+    features.set_settings(&Settings::from([("keypoints".to_string(), "harris".to_string())]));
+    let mut matches = H5File::default();
+    let pair = [("matches0".to_string(), Array::i16(&[1, -1, 0]))];
+    matches.entries.insert("a.png/b.png".into(), pair.into());
+    let seeds = [("features.h5", features), ("matches.h5", matches)].map(|(name, file)| {
+        let path = dir.path().join(name);
+        file.save(&path).unwrap();
+        (name.to_string(), std::fs::read(&path).unwrap())
+    });
+    fuzz("h5", seeds.to_vec(), 2000, |name, bytes| {
+        through_file(name, bytes, |path| {
+            let file = H5File::open(path)?;
+            file.kind(path)?;
+            file.settings(path)?;
+            for (name, entry) in file.entries.iter().filter(|(_, e)| e.contains_key("keypoints")) {
+                let d = entry.get("descriptors").and_then(|a| a.shape.first().copied()).unwrap_or(0);
+                man::sfm::features::Features::read(entry, name, d, path)?;
+            }
+            Ok(())
+        })
+    });
+}
+
+/// Image files as every command reads them: the header checked against the limits before a
+/// pixel is decoded.
+#[test]
+fn image_files() {
+    use man::pipeline::{prepare_image, Given, KeypointSource};
+    let mut seeds = corpus("image");
+    let gray = image::GrayImage::from_fn(32, 24, |x, y| image::Luma([(x * 7 + y * 3) as u8]));
+    for format in [image::ImageFormat::Png, image::ImageFormat::Jpeg, image::ImageFormat::Bmp] {
+        let mut bytes = std::io::Cursor::new(Vec::new());
+        gray.write_to(&mut bytes, format).unwrap();
+        seeds.push((format!("small.{}", format.extensions_str()[0]), bytes.into_inner()));
+    }
+    let none = Given::Points(&[]);
+    let source = KeypointSource::Given([none, none]);
+    let limits = man::limits::Limits::default();
+    fuzz("image", seeds, 2000, |name, bytes| {
+        through_file(name, bytes, |path| prepare_image(path, Some(none), 3, &source, None, &limits))
+    });
+}
+
+#[test]
 fn image_lists() {
     fuzz("image-list", corpus("image-list"), 5000, |name, bytes| {
         through_file(name, bytes, man::sfm::pairs::read_image_list)

@@ -25,6 +25,17 @@ fn scene(dir: &Path, count: usize, seed: u64) {
     write_views(dir, &SceneParams { width: 320, height: 240 }, &textures, seed, count).unwrap();
 }
 
+/// `man colmap`'s arguments for a database from features, matches and pairs.
+fn colmap<'a>(database: &'a Path, features: &'a Path, matches: &'a Path, pairs: &'a Path) -> Vec<&'a str> {
+    vec!["colmap", "--database", s(database), "--features", s(features), "--matches", s(matches), "--pairs", s(pairs)]
+}
+
+/// The hidden files in `dir`: where an output's lock file and temporaries would be.
+fn hidden(dir: &Path) -> Vec<String> {
+    let names = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned());
+    names.filter(|name| name.starts_with('.')).collect()
+}
+
 fn last_json_line(text: &str) -> serde_json::Value {
     let line = text.lines().rev().find(|l| l.starts_with('{')).expect("a JSON line");
     serde_json::from_str(line).unwrap()
@@ -160,9 +171,13 @@ fn an_interrupted_run_resumes_to_the_same_file_and_shards_merge_to_the_whole() {
     child.wait().unwrap();
     let partial = man::sfm::h5::H5File::open(&cut).unwrap().entries.len();
     assert!((3..28).contains(&partial), "killed after {partial} of 28 pairs");
+    // A kill at the rename leaves the temporary beside the old file.
+    let temporary = d.join(".cut.h5.tmp12345");
+    std::fs::write(&temporary, b"half a file").unwrap();
     let rerun = ok(&args);
     assert!(rerun.contains(&format!("{} pairs done, {partial} skipped", 28 - partial)), "{rerun}");
     assert_eq!(std::fs::read(&cut).unwrap(), std::fs::read(&whole).unwrap());
+    assert_eq!(hidden(d), Vec::<String>::new(), "the killed run's lock or temporary stayed");
 }
 
 #[test]
@@ -189,11 +204,48 @@ fn collection_commands_refuse_bad_input_by_name() {
         .config
         .descriptor_dim;
     entry.insert("descriptors".into(), man::sfm::h5::Array::f32(vec![dim, n], &vec![0.125; dim * n], false));
+    entry.insert("scores".into(), man::sfm::h5::Array::f32(vec![n], &vec![1.0; n], false));
     file.save(&many).unwrap();
     let wide = d.join("wide");
     ok(&["init", "--preset", "superglue-size", "-o", s(&wide)]);
+    // Features a careless or hostile hand changed: one keypoint far outside the image, one
+    // non-finite.
+    let edited = |name: &str, point: [f32; 2]| {
+        let mut file = man::sfm::h5::H5File::open(&features).unwrap();
+        let entry = file.entries.get_mut("001.png").unwrap();
+        let mut keypoints = entry["keypoints"].to_f32().unwrap();
+        keypoints[2..4].copy_from_slice(&point);
+        let n = keypoints.len() / 2;
+        entry.insert("keypoints".into(), man::sfm::h5::Array::f32(vec![n, 2], &keypoints, false));
+        let path = d.join(name);
+        file.save(&path).unwrap();
+        path
+    };
+    let (far, nan) = (edited("far.h5", [1e9, 1e9]), edited("nan.h5", [f32::NAN, 3.0]));
+    // Matches of every pair, and a copy whose first pair maps two keypoints to one.
+    let made = d.join("made.h5");
+    ok(&["match-pairs", "--pairs", s(&pairs), "--features", s(&features), "-o", s(&made)]);
+    let mut file = man::sfm::h5::H5File::open(&made).unwrap();
+    let entry = file.entries.get_mut("000.png/001.png").unwrap();
+    let mut matches0 = entry["matches0"].to_i64().unwrap();
+    let matched: Vec<usize> = (0..matches0.len()).filter(|&i| matches0[i] >= 0).take(2).collect();
+    matches0[matched[1]] = matches0[matched[0]];
+    entry.insert("matches0".into(), man::sfm::h5::Array::i16(&matches0.iter().map(|&j| j as i16).collect::<Vec<_>>()));
+    let many_to_one = d.join("many-to-one.h5");
+    file.save(&many_to_one).unwrap();
+    // Features made otherwise (fewer keypoints), an existing file, a FIFO, an escaping list.
+    let fewer = d.join("fewer.h5");
+    ok(&["extract", "--images", s(&images), "--max-keypoints", "100", "-o", s(&fewer)]);
+    let existing = d.join("existing.h5");
+    std::fs::write(&existing, "not to be lost").unwrap();
+    let fifo = d.join("fifo.h5");
+    assert!(Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+    let escaping = d.join("escaping.txt");
+    std::fs::write(&escaping, "000.png\n../images/001.png\n").unwrap();
+    let absolute = d.join("absolute.txt");
+    std::fs::write(&absolute, format!("000.png\n{}\n", s(&images.join("001.png")))).unwrap();
     let matches = d.join("matches.h5");
-    let [f2, f3, none, m, db] = ["f2.h5", "f3.h5", "none.h5", "m.h5", "db.db"].map(|n| d.join(n));
+    let [f2, f3, f4, none, m, db] = ["f2.h5", "f3.h5", "f4.h5", "none.h5", "m.h5", "db.db"].map(|n| d.join(n));
     let rows: Vec<(Vec<&str>, &str)> = vec![
         (vec!["extract", "--images", s(&images), "--image-list", s(&list), "-o", s(&f2)], "missing.png: no such image"),
         (
@@ -218,24 +270,64 @@ fn collection_commands_refuse_bad_input_by_name() {
             ],
             "features from a model with another D",
         ),
-        (vec!["extract", "--images", s(&images), "--model", s(&wide), "-o", s(&features)], "features of another model"),
+        (
+            vec!["extract", "--images", s(&images), "--model", s(&wide), "-o", s(&features)],
+            "features.h5: -o: its entries were made otherwise (model: weights ",
+        ),
+        (
+            vec!["extract", "--images", s(&images), "--detector", "fast", "-o", s(&features)],
+            "(keypoints: harris there, fast in this run)",
+        ),
+        (
+            vec!["match-pairs", "--pairs", s(&pairs), "--features", s(&fewer), "-o", s(&made)],
+            "made.h5: -o: its entries were made otherwise (features.max_keypoints: 1024 there, 100 in this run)",
+        ),
+        (
+            vec!["match-pairs", "--pairs", s(&pairs), "--features", s(&far), "-o", s(&matches)],
+            "far.h5: `001.png`: keypoint 2 at (1000000000, 1000000000) is outside the 320x240 image",
+        ),
+        (
+            vec!["match-pairs", "--pairs", s(&pairs), "--features", s(&nan), "-o", s(&matches)],
+            "nan.h5: `001.png`: keypoint 2 has a non-finite coordinate",
+        ),
+        (
+            vec!["match-pairs", "--pairs", s(&pairs), "--features", s(&made), "-o", s(&matches)],
+            "made.h5: --features: holds matches (from man match-pairs), not features",
+        ),
+        (
+            vec!["match-pairs", "--pairs", s(&pairs), "--features", s(&fewer), "-o", s(&features)],
+            "features.h5: -o: holds features (from man extract), not matches",
+        ),
+        (vec!["extract", "--images", s(&images), "-o", s(&made)], "made.h5: -o: holds matches"),
+        (
+            vec!["extract", "--images", s(&images), "--resize", "8", "-o", s(&f4)],
+            "--resize 8 makes its 320x240 pixels 8x6",
+        ),
+        (vec!["extract", "--images", s(&images), "-o", s(&fifo)], "fifo.h5: -o: is a FIFO"),
+        (
+            vec!["extract", "--images", s(&images), "--image-list", s(&escaping), "-o", s(&f4)],
+            "`../images/001.png`: image names",
+        ),
+        (vec!["extract", "--images", s(&images), "--image-list", s(&absolute), "-o", s(&f4)], "stay inside it"),
+        (
+            vec!["merge", s(&features), s(&made), "-o", s(&m)],
+            "made.h5: merge: holds matches (from man match-pairs), not features",
+        ),
+        (
+            vec!["merge", s(&features), s(&fewer), "-o", s(&m)],
+            "fewer.h5: merge: its entries were made otherwise (max_keypoints: 100 there, 1024 in",
+        ),
+        (vec!["merge", s(&features), "-o", s(&existing)], "existing.h5: -o: exists, and merge writes a new file"),
+        (colmap(&db, &features, &many_to_one, &pairs), "000.png/001.png: matches0 matches keypoints"),
+        (colmap(&db, &made, &made, &pairs), "made.h5: --features: holds matches"),
+        (
+            colmap(&db, &fewer, &made, &pairs),
+            "fewer.h5: --features: its entries were made otherwise (max_keypoints: 100 there, 1024 in the features",
+        ),
         (vec!["match-pairs", "--pairs", s(&pairs), "--features", s(&features), "-o", s(&features)], "is also an input"),
         (vec!["extract", "--images", s(&images), "--shard", "3/2", "-o", s(&f3)], "not a shard"),
         (vec!["merge", s(&none), "-o", s(&m)], "no such file"),
-        (
-            vec![
-                "colmap",
-                "--database",
-                s(&db),
-                "--features",
-                s(&features),
-                "--matches",
-                s(&none),
-                "--pairs",
-                s(&pairs),
-            ],
-            "no matches for the pair",
-        ),
+        (colmap(&db, &features, &none, &pairs), "no matches for the pair"),
     ];
     for (args, expected) in rows {
         let out = common::man(&args);
@@ -243,7 +335,75 @@ fn collection_commands_refuse_bad_input_by_name() {
         assert!(!out.status.success() && err.contains(expected), "man {args:?}: expected `{expected}` in:\n{err}");
         assert!(!err.contains("panicked"), "{err}");
     }
-    assert!(!matches.exists() && !db.exists(), "a failed run left an output behind");
+    assert!(!matches.exists() && !db.exists() && !f4.exists() && !m.exists(), "a failed run left an output behind");
+    assert_eq!(hidden(d), Vec::<String>::new(), "lock files or temporaries left");
+    assert_eq!(std::fs::read(&existing).unwrap(), b"not to be lost");
+    ok(&["merge", s(&features), "--force", "-o", s(&existing)]);
+    assert_eq!(std::fs::read(&existing).unwrap(), std::fs::read(&features).unwrap());
+}
+
+/// A folder with links in it: a loop to itself and a second name of a file. Each real image
+/// is listed once and the walk ends; a pairs file listing a pair again, either way, matches it
+/// once.
+#[test]
+fn links_and_repeats_count_each_image_and_pair_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    scene(d, 3, 2);
+    let [images, pairs, features, matches] = ["images", "pairs.txt", "features.h5", "matches.h5"].map(|n| d.join(n));
+    std::os::unix::fs::symlink(".", images.join("self")).unwrap();
+    std::os::unix::fs::symlink("000.png", images.join("again.png")).unwrap();
+    let text = ok(&["pairs", "exhaustive", "--images", s(&images), "-o", s(&pairs)]);
+    assert!(text.contains("wrote 3 pairs"), "{text}");
+    let text = ok(&["extract", "--images", s(&images), "-o", s(&features)]);
+    assert!(text.contains("3 images done, 0 skipped"), "{text}");
+    let listed = std::fs::read_to_string(&pairs).unwrap();
+    std::fs::write(&pairs, format!("{listed}{listed}001.png 000.png\n")).unwrap();
+    let text = ok(&["match-pairs", "--pairs", s(&pairs), "--features", s(&features), "-o", s(&matches)]);
+    assert!(text.contains("3 pairs done, 0 skipped"), "{text}");
+}
+
+/// Two jobs on one output: while one holds it, the other is refused by name; started at once,
+/// one does the work and the other is refused or finds it done, never both writing.
+#[test]
+fn two_writers_of_one_output_never_both_write() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let [images, pairs, features, matches] = ["images", "pairs.txt", "features.h5", "matches.h5"].map(|n| d.join(n));
+    scene(d, 6, 3);
+    ok(&["extract", "--images", s(&images), "-o", s(&features)]);
+    ok(&["pairs", "exhaustive", "--images", s(&images), "-o", s(&pairs)]);
+    let args = ["match-pairs", "--pairs", s(&pairs), "--features", s(&features), "--threads", "1", "-o", s(&matches)];
+    let held = man::output::OutputLock::take(&matches, "-o").unwrap();
+    let out = common::man(&args);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("matches.h5: -o: another job is writing it"), "{err}");
+    assert!(!matches.exists());
+    drop(held);
+    let jobs: Vec<_> = (0..2)
+        .map(|_| {
+            Command::new(env!("CARGO_BIN_EXE_man"))
+                .args(args)
+                .stderr(std::process::Stdio::piped())
+                .stdout(std::process::Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    let outputs: Vec<_> = jobs.into_iter().map(|job| job.wait_with_output().unwrap()).collect();
+    let mut done = 0;
+    for out in &outputs {
+        let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        if out.status.success() {
+            let line = text.lines().find(|l| l.contains("pairs done")).unwrap_or_else(|| panic!("{text}"));
+            done += line.split_whitespace().next().unwrap().parse::<usize>().unwrap();
+        } else {
+            assert!(text.contains("another job is writing it"), "{text}");
+        }
+    }
+    eprintln!("two writers at once: {:?}", outputs.iter().map(|o| o.status.success()).collect::<Vec<_>>());
+    assert_eq!(done, 15, "the 15 pairs were matched {done} times");
+    assert_eq!(man::sfm::h5::H5File::open(&matches).unwrap().entries.len(), 15);
 }
 
 /// The library's collection functions, called without the CLI, write what the commands write.

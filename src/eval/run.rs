@@ -187,7 +187,9 @@ fn read_npz_keypoints(npz: &mut Npz, path: &Path) -> Result<[Vec<[f32; 2]>; 2]> 
         if array.ncols() != 2 {
             return Err(bad(format!("`{name}` is {:?}, not [K, 2]", array.shape())));
         }
-        Ok(array.rows().into_iter().map(|r| [r[0] as f32, r[1] as f32]).collect())
+        let points: Vec<[f32; 2]> = array.rows().into_iter().map(|r| [r[0] as f32, r[1] as f32]).collect();
+        crate::image::validate_keypoints(&points, &format!("{}: {name}", path.display()))?;
+        Ok(points)
     };
     Ok([points("keypoints0")?, points("keypoints1")?])
 }

@@ -155,6 +155,14 @@ impl Homography {
         for (i, v) in values.into_iter().enumerate() {
             h[i / 3][i % 3] = v;
         }
+        // A singular matrix maps the image onto a line or a point: no match can be correct under
+        // it. The determinant is compared at unit scale, as a homography's scale is arbitrary.
+        if det(&scale(&h, 1.0 / frobenius(&h))).abs() <= RANK_TOLERANCE {
+            return Err(crate::Error::data(
+                path.display(),
+                "a singular matrix (determinant 0) is not a homography: it maps the image onto a line or a point",
+            ));
+        }
         Ok(Self(h))
     }
 
@@ -304,5 +312,19 @@ mod tests {
         let back = h.inverse().unwrap().map(h.map(p).unwrap()).unwrap();
         assert!((back[0] - p[0]).abs() < 1e-9 && (back[1] - p[1]).abs() < 1e-9);
         assert!(Homography([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 0.0, 1.0]]).inverse().is_none());
+    }
+
+    #[test]
+    fn a_singular_file_is_refused_by_name_at_any_scale() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("H1to2p");
+        for text in ["1 2 3 2 4 6 0 0 1", "1e-9 2e-9 3e-9 2e-9 4e-9 6e-9 0 0 1e-9", "1 0 0 0 1 0 0 0 0"] {
+            std::fs::write(&path, text).unwrap();
+            let e = Homography::read(&path).unwrap_err().to_string();
+            assert!(e.contains("H1to2p") && e.contains("singular"), "{text}: {e}");
+        }
+        // A homography scaled far down is still one.
+        std::fs::write(&path, "1e-6 0 3e-6 0 1e-6 0 0 0 1e-6").unwrap();
+        assert!(Homography::read(&path).is_ok());
     }
 }

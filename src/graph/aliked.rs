@@ -4,17 +4,21 @@
 //! not every runtime has); the few divisions whose f32 rounding decides a patch position run
 //! in f64 (`exact_div`).
 
-use super::backbone::{conv, l2_normalize, pointwise_conv, size_and_padded, upsample_align_corners, BackboneOutputs};
+use super::backbone::{
+    aggregation_at, conv, l2_normalize, pointwise_conv, size_and_padded, upsample_align_corners, AggregationSource,
+    BackboneOutputs,
+};
 use super::builder::{Attr, Elem, GraphBuilder, Value};
-use super::sampler::taps;
+use super::sampler::{taps, Tap};
 use crate::layout::{AlikedConv, AlikedLayout, Conv, SddhLayout, SELU_ALPHA, SELU_SCALE};
 
 /// image [1, 3, H, W] → the dense map [1, dim, H, W] and the score map [1, 1, H, W].
 pub fn aliked(g: &mut GraphBuilder, image: &Value, layout: &AlikedLayout) -> BackboneOutputs {
-    let maps = features(g, image, layout);
+    let maps = blocks(g, image, layout);
+    let features = aggregation(g, &maps, layout);
     let score = g.scoped("score_head", |g| {
         let [hidden @ .., last] = &layout.score_head;
-        let x = hidden.iter().fold(maps.features.clone(), |x, c| {
+        let x = hidden.iter().fold(features.clone(), |x, c| {
             let y = conv(g, &x, c);
             selu(g, &y)
         });
@@ -22,35 +26,39 @@ pub fn aliked(g: &mut GraphBuilder, image: &Value, layout: &AlikedLayout) -> Bac
         g.unary("Sigmoid", &logit)
     });
     let score = maps.crop(g, &score);
-    BackboneOutputs { dense: dense_map(g, &maps), score: Some(score) }
+    let dense = maps.crop(g, &features);
+    BackboneOutputs { dense: l2_normalize(g, &dense, 1), score: Some(score) }
 }
 
-/// SDDH's descriptors [K, dim] at keypoints [K, 2] (pixels), L2-normalised.
+/// SDDH's descriptors [K, dim] at keypoints [K, 2] (pixels), L2-normalised. The dense map
+/// is not made: the aggregation is computed at the pixels SDDH reads only, and normalised
+/// there (`aggregation_at`), the same numbers without the full-resolution aggregation.
 pub fn descriptors_at(g: &mut GraphBuilder, image: &Value, keypoints: &Value, layout: &AlikedLayout) -> Value {
-    let maps = features(g, image, layout);
-    let dense = dense_map(g, &maps);
-    g.scoped("desc_head", |g| sddh(g, &dense, keypoints, &layout.descriptor_head))
+    let maps = blocks(g, image, layout);
+    g.scoped("desc_head", |g| sddh(g, &maps, keypoints, layout))
 }
 
-/// The concatenated aggregation [1, dim, Hp, Wp] on the padded image, and where the image
-/// lies in it.
+/// The four blocks' outputs on the padded image, and where the image lies in it.
 struct Maps {
-    features: Value,
-    /// i64 [2]: the image's first row and column in the padded map, and one past its last.
-    starts: Value,
-    ends: Value,
+    blocks: Vec<Value>,
+    /// f32 [2]: the image's first row and column in the padded map, its (H, W) and the
+    /// padded (H, W).
+    origin: Value,
+    size: Value,
+    padded_size: Value,
 }
 
 impl Maps {
     fn crop(&self, g: &mut GraphBuilder, x: &Value) -> Value {
+        let ends = g.add(&self.origin, &self.size);
+        let (starts, ends) = (g.cast(&self.origin, Elem::I64), g.cast(&ends, Elem::I64));
         let axes = g.const_i64(&[2, 3]);
-        g.op("Slice", &[x, &self.starts, &self.ends, &axes], vec![])
+        g.op("Slice", &[x, &starts, &ends, &axes], vec![])
     }
 }
 
-fn features(g: &mut GraphBuilder, image: &Value, layout: &AlikedLayout) -> Maps {
-    let (padded, starts, ends) = pad_edges(g, image, layout.pad_multiple);
-    let padded_size = g.dims(&padded, 2, 4);
+fn blocks(g: &mut GraphBuilder, image: &Value, layout: &AlikedLayout) -> Maps {
+    let (padded, origin, size, padded_size) = pad_edges(g, image, layout.pad_multiple);
     let x1 = g.scoped("block1", |g| {
         layout.block1.iter().fold(padded, |x, c| {
             let y = conv(g, &x, c);
@@ -76,8 +84,14 @@ fn features(g: &mut GraphBuilder, image: &Value, layout: &AlikedLayout) -> Maps 
         });
         outputs.push(x);
     }
+    Maps { blocks: outputs, origin, size, padded_size }
+}
+
+/// The aggregation [1, dim, Hp, Wp] on the padded image.
+fn aggregation(g: &mut GraphBuilder, maps: &Maps, layout: &AlikedLayout) -> Value {
+    let padded_size = g.cast(&maps.padded_size, Elem::I64);
     let parts: Vec<Value> = g.scoped("aggregation", |g| {
-        outputs
+        maps.blocks
             .iter()
             .zip(&layout.aggregation)
             .map(|(x, agg)| {
@@ -91,24 +105,22 @@ fn features(g: &mut GraphBuilder, image: &Value, layout: &AlikedLayout) -> Maps 
             })
             .collect()
     });
-    let features = g.concat(&parts.iter().collect::<Vec<_>>(), 1);
-    Maps { features, starts, ends }
-}
-
-/// The aggregation cropped to the image and L2-normalised per pixel.
-fn dense_map(g: &mut GraphBuilder, maps: &Maps) -> Value {
-    let cropped = maps.crop(g, &maps.features);
-    l2_normalize(g, &cropped, 1)
+    g.concat(&parts.iter().collect::<Vec<_>>(), 1)
 }
 
 fn selu(g: &mut GraphBuilder, x: &Value) -> Value {
     g.op("Selu", &[x], vec![("alpha", Attr::Float(SELU_ALPHA)), ("gamma", Attr::Float(SELU_SCALE))])
 }
 
+fn selu_rows(g: &mut GraphBuilder, x: Value) -> Value {
+    selu(g, &x)
+}
+
 /// Pads x [1, C, H, W] by edge replication to multiples of `multiple`: ⌊pad/2⌋ before and
-/// the rest after, on each axis. Returns the padded value and the image's (row, column)
-/// starts and ends in it (i64 [2]). Size arithmetic in float, as tract wants for shape values.
-fn pad_edges(g: &mut GraphBuilder, x: &Value, multiple: usize) -> (Value, Value, Value) {
+/// the rest after, on each axis. Returns the padded value, the image's first row and column
+/// in it, (H, W) and the padded (H, W), all f32 [2]. Size arithmetic in float, as tract wants
+/// for shape values.
+fn pad_edges(g: &mut GraphBuilder, x: &Value, multiple: usize) -> (Value, Value, Value, Value) {
     g.scoped("pad", |g| {
         let (size, padded_size) = size_and_padded(g, x, multiple);
         let extra = g.sub(&padded_size, &size);
@@ -120,8 +132,7 @@ fn pad_edges(g: &mut GraphBuilder, x: &Value, multiple: usize) -> (Value, Value,
         let pads = g.concat(&[&none, &before, &none, &after], 0);
         let pads = g.cast(&pads, Elem::I64);
         let padded = g.op("Pad", &[x, &pads], vec![("mode", Attr::Str("edge"))]);
-        let ends = g.add(&before, &size);
-        (padded, g.cast(&before, Elem::I64), g.cast(&ends, Elem::I64))
+        (padded, before, size, padded_size)
     })
 }
 
@@ -248,15 +259,38 @@ fn grid_position(g: &mut GraphBuilder, p: &Value, last: &Value) -> Value {
     g.mul(&halved, last)
 }
 
-/// SDDH on the dense map [1, dim, H, W] (cropped, normalised) at keypoints [N, 2] → [N, dim].
-/// The patch is LightGlue's fallback extraction: its top-left corner trunc(p − K/2 + 1), p the
-/// truncated round-tripped keypoint, clamped to [0, W − 1 − K] × [0, H − 1 − K].
-fn sddh(g: &mut GraphBuilder, dense: &Value, keypoints: &Value, head: &SddhLayout) -> Value {
+/// SDDH at keypoints [N, 2] → [N, dim], on the dense map of `maps`. The patch is
+/// LightGlue's fallback extraction: its top-left corner trunc(p − K/2 + 1), p the truncated
+/// round-tripped keypoint, clamped to [0, W − 1 − K] × [0, H − 1 − K].
+fn sddh(g: &mut GraphBuilder, maps: &Maps, keypoints: &Value, layout: &AlikedLayout) -> Value {
+    let head = &layout.descriptor_head;
     let (dim, k, m) = (head.dim as i64, head.kernel, head.samples as i64);
-    let shape = g.shape_f32(dense);
-    let (two, three) = (g.const_i64(&[2]), g.const_i64(&[3]));
-    let h = g.gather(&shape, &two, 0);
-    let w = g.gather(&shape, &three, 0);
+    let (first, second) = (g.const_i64(&[0]), g.const_i64(&[1]));
+    let [(h, w), (top, left), (hp, wp)] =
+        [&maps.size, &maps.origin, &maps.padded_size].map(|v| (g.gather(v, &first, 0), g.gather(v, &second, 0)));
+    // The dense map at image pixels (x, y) (inside the image, any shape) as rows [count,
+    // dim]: the aggregation at those pixels of the padded map, normalised. block1's part is
+    // convolved at the pixels; the coarser ones on their grids, which SDDH's corners outnumber.
+    let sources: Vec<AggregationSource> = g.scoped("aggregation", |g| {
+        maps.blocks
+            .iter()
+            .zip(&layout.aggregation)
+            .map(|(block, agg)| {
+                if agg.upsample == 1 {
+                    return AggregationSource::raw(g, block, agg);
+                }
+                let part = conv(g, block, &agg.conv);
+                let part = selu(g, &part);
+                AggregationSource { columns: g.reshape(&part, &[agg.conv.out as i64, -1]), convolved: true }
+            })
+            .collect()
+    });
+    let pixels = |g: &mut GraphBuilder, x: &Value, y: &Value| {
+        let (x, y) = (g.add(x, &left), g.add(y, &top));
+        let (x, y) = (g.reshape(&x, &[-1, 1]), g.reshape(&y, &[-1, 1]));
+        let rows = aggregation_at(g, &sources, &layout.aggregation, [&wp, &hp], [&x, &y], selu_rows);
+        l2_normalize(g, &rows, -1)
+    };
     let one = g.scalar(1.0);
     let (last_x, last_y) = (g.sub(&w, &one), g.sub(&h, &one));
     let wh = g.concat(&[&last_x, &last_y], 0);
@@ -275,19 +309,13 @@ fn sddh(g: &mut GraphBuilder, dense: &Value, keypoints: &Value, head: &SddhLayou
     let corner = g.op("Max", &[&corner, &zero], vec![]);
     let cx = g.slice(&corner, &[0], &[1], &[1]);
     let cy = g.slice(&corner, &[1], &[2], &[1]);
-    // The patch's pixels [N, K·K] (row a, column b at a·K + b), gathered as rows of the map.
+    // The patch's pixels [N, K·K] (row a, column b at a·K + b).
     let steps: Vec<(f32, f32)> = (0..k * k).map(|t| ((t / k) as f32, (t % k) as f32)).collect();
     let patch_rows = g.const_f32(&[1, k * k], &steps.iter().map(|s| s.0).collect::<Vec<_>>());
     let patch_columns = g.const_f32(&[1, k * k], &steps.iter().map(|s| s.1).collect::<Vec<_>>());
     let y = g.add(&cy, &patch_rows);
     let x = g.add(&cx, &patch_columns);
-    let row = g.mul(&y, &w);
-    let index = g.add(&row, &x);
-    let index = g.cast(&index, Elem::I64);
-    let index = g.reshape(&index, &[-1]);
-    let flat = g.reshape(dense, &[dim, -1]);
-    let rows = g.transpose(&flat, &[1, 0]);
-    let patch = g.gather(&rows, &index, 0);
+    let patch = pixels(g, &x, &y);
     let patch = g.reshape(&patch, &[-1, (k * k) as i64 * dim]);
     let offsets = patch_offsets(g, &patch, head);
     let largest = g.op("Max", &[&h, &w], vec![]);
@@ -304,18 +332,19 @@ fn sddh(g: &mut GraphBuilder, dense: &Value, keypoints: &Value, head: &SddhLayou
     let py = g.add(&ky, &dy);
     let px = grid_position(g, &px, &last_x);
     let py = grid_position(g, &py, &last_y);
-    let mut sum: Option<Value> = None;
-    for tap in taps(g, &px, &py, &last_x, &last_y) {
-        let corner = tap.gather(g, &rows, &w);
-        let weight = g.reshape(&tap.weight, &[-1, 1]);
-        let term = g.mul(&corner, &weight);
-        sum = Some(match sum {
-            None => term,
-            Some(acc) => g.add(&acc, &term),
-        });
-    }
+    // The four corners of all samples looked up as one column, corner-major.
+    let corners = taps(g, &px, &py, &last_x, &last_y);
+    let stack = |g: &mut GraphBuilder, field: fn(&Tap) -> &Value| {
+        let parts: Vec<Value> = corners.iter().map(|c| g.reshape(field(c), &[-1, 1])).collect();
+        g.concat(&parts.iter().collect::<Vec<_>>(), 0)
+    };
+    let (x, y, weight) = (stack(g, |c| &c.x), stack(g, |c| &c.y), stack(g, |c| &c.weight));
+    let rows = pixels(g, &x, &y);
+    let weighted = g.mul(&rows, &weight);
+    let per_corner = g.reshape(&weighted, &[4, -1, dim]);
+    let samples = g.reduce("ReduceSum", &per_corner, &[0], false);
     // [N·M, dim] (sample-minor) → sf_conv, SELU → [N, M·dim] · agg [M·dim, dim].
-    let features = pointwise_conv(g, &sum.expect("four corners"), &head.sample_conv);
+    let features = pointwise_conv(g, &samples, &head.sample_conv);
     let features = selu(g, &features);
     let features = g.reshape(&features, &[-1, m * dim]);
     let agg = g.param(&head.agg_weights);

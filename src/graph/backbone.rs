@@ -3,8 +3,8 @@
 //! `super::aliked`), as `layout::BackboneLayout` describes them.
 
 use super::builder::{Attr, Elem, GraphBuilder, Value};
-use super::sampler::{sample_descriptors, taps, Tap};
-use crate::layout::{AlikeLayout, BackboneLayout, Conv, VggLayer};
+use super::sampler::{flat_index, sample_descriptors, taps, Tap};
+use crate::layout::{Aggregation, AlikeLayout, BackboneLayout, Conv, VggLayer};
 
 /// What γ gives: the dense map [1, D, H/s, W/s], L2-normalised per pixel, and for `alike`
 /// the keypoint score map [1, 1, H, W].
@@ -113,10 +113,8 @@ fn alike(g: &mut GraphBuilder, image: &Value, layout: &AlikeLayout) -> BackboneO
 }
 
 /// The dense map of `alike` at the keypoints, bilinearly sampled (stride 1: map position =
-/// pixel), computed per tap: the upsampled features at a tap pixel are each block's output
-/// looked up there (at the tap, or at its four corners in a coarser block's grid, align
-/// corners), put through the block's aggregation conv and interpolated, and the head is a
-/// matrix product on them. The four taps of
+/// pixel), computed per tap: the aggregation at the taps (`aggregation_at`), and the head as
+/// a matrix product on it. The four taps of
 /// all keypoints are stacked into one column [4M, 1] (tap-major), so that each part is looked
 /// up and the head run once for all of them: about a third of the nodes, which is what
 /// tract's plan building pays for (`man bench --pipeline`).
@@ -128,7 +126,6 @@ fn head_at_keypoints(g: &mut GraphBuilder, f: &AlikeFeatures, layout: &AlikeLayo
     let [h, w, hp, wp] =
         [(&size, &first), (&size, &second), (&padded, &first), (&padded, &second)].map(|(v, i)| g.gather(v, i, 0));
     let (max_x, max_y) = (g.sub(&w, &one), g.sub(&h, &one));
-    let (last_xp, last_yp) = (g.sub(&wp, &one), g.sub(&hp, &one));
     let x = g.slice(keypoints, &[0], &[1], &[1]);
     let y = g.slice(keypoints, &[1], &[2], &[1]);
     let outer = taps(g, &x, &y, &max_x, &max_y);
@@ -137,34 +134,65 @@ fn head_at_keypoints(g: &mut GraphBuilder, f: &AlikeFeatures, layout: &AlikeLayo
         g.concat(&column, 0)
     };
     let tap = Tap { x: stack(g, |t| &t.x), y: stack(g, |t| &t.y), weight: stack(g, |t| &t.weight) };
-    let features: Vec<Value> = f
-        .blocks
+    let sources: Vec<AggregationSource> =
+        f.blocks.iter().zip(&layout.aggregation).map(|(block, agg)| AggregationSource::raw(g, block, agg)).collect();
+    let mut x = aggregation_at(g, &sources, &layout.aggregation, [&wp, &hp], [&tap.x, &tap.y], |_, rows| rows);
+    for c in &layout.head {
+        x = pointwise_conv(g, &x, c);
+    }
+    let descriptors = g.slice(&x, &[0], &[dim], &[1]);
+    let descriptors = l2_normalize(g, &descriptors, -1);
+    let weighted = g.mul(&descriptors, &tap.weight);
+    let per_tap = g.reshape(&weighted, &[4, -1, dim]);
+    let sum = g.reduce("ReduceSum", &per_tap, &[0], false);
+    l2_normalize(g, &sum, -1)
+}
+
+/// The aggregation of `alike` and `aliked` (each block's 1×1 conv, `gate` after it, upsampled
+/// to the padded size `padded` (W, H) and concatenated) at the padded map's pixels (x, y)
+/// [n, 1], as rows [n, Σ out]. Each block's output is looked up at the pixel, or at its four
+/// corners in a coarser block's grid (align corners), and convolved and interpolated there:
+/// the values of convolving the whole maps and looking up after, for 4 or 16 rows a pixel
+/// instead of full-resolution maps (the largest cost of the graph otherwise). A block whose
+/// `AggregationSource` is already convolved is only looked up: cheaper where the looked-up
+/// corners outnumber the pixels of its grid.
+pub(super) fn aggregation_at(
+    g: &mut GraphBuilder,
+    sources: &[AggregationSource],
+    aggregation: &[Aggregation],
+    [wp, hp]: [&Value; 2],
+    [x, y]: [&Value; 2],
+    gate: fn(&mut GraphBuilder, Value) -> Value,
+) -> Value {
+    let one = g.scalar(1.0);
+    let (last_xp, last_yp) = (g.sub(wp, &one), g.sub(hp, &one));
+    let features: Vec<Value> = sources
         .iter()
-        .zip(&layout.aggregation)
-        .map(|(block, agg)| {
-            // The block's output as columns [C_k, h_k·w_k], its width and its last pixel.
-            let map = g.reshape(block, &[agg.conv.inp as i64, -1]);
+        .zip(aggregation)
+        .map(|(source, agg)| {
+            // The block's width and last pixel.
             let up = g.scalar(agg.upsample as f32);
-            let (width, height) = (g.div(&wp, &up), g.div(&hp, &up));
-            // The aggregation conv (1×1, ReLU) at the looked-up pixels only: the values of
-            // convolving the whole map and looking up after, for 4 or 16 rows a keypoint
-            // instead of a full-resolution map (the largest cost of this graph otherwise).
+            let (width, height) = (g.div(wp, &up), g.div(hp, &up));
             let convolved = |g: &mut GraphBuilder, index: &Value| {
-                let columns = g.gather(&map, index, 1);
+                let columns = g.gather(&source.columns, index, 1);
                 let rows = g.transpose(&columns, &[1, 0]);
-                pointwise_conv(g, &rows, &agg.conv)
+                if source.convolved {
+                    return rows;
+                }
+                let rows = pointwise_conv(g, &rows, &agg.conv);
+                gate(g, rows)
             };
             if agg.upsample == 1 {
-                let index = tap.index(g, &width);
+                let index = flat_index(g, x, y, &width);
                 return convolved(g, &index);
             }
             let (last_x, last_y) = (g.sub(&width, &one), g.sub(&height, &one));
             // Resize with align_corners: source = target · (in − 1) / (out − 1).
-            let sx = g.mul(&tap.x, &last_x);
+            let sx = g.mul(x, &last_x);
             let sx = g.div(&sx, &last_xp);
-            let sy = g.mul(&tap.y, &last_y);
+            let sy = g.mul(y, &last_y);
             let sy = g.div(&sy, &last_yp);
-            // The four corners of every tap convolved as one stack, then weighted and summed.
+            // The four corners of every pixel convolved as one stack, then weighted and summed.
             let corners = taps(g, &sx, &sy, &last_x, &last_y);
             let indices: Vec<Value> = corners.iter().map(|c| c.index(g, &width)).collect();
             let index = g.concat(&indices.iter().collect::<Vec<_>>(), 0);
@@ -177,16 +205,20 @@ fn head_at_keypoints(g: &mut GraphBuilder, f: &AlikeFeatures, layout: &AlikeLayo
             g.reduce("ReduceSum", &weighted, &[0], false)
         })
         .collect();
-    let mut x = g.concat(&features.iter().collect::<Vec<_>>(), 1);
-    for c in &layout.head {
-        x = pointwise_conv(g, &x, c);
+    g.concat(&features.iter().collect::<Vec<_>>(), 1)
+}
+
+/// A block's output as `aggregation_at` reads it: columns [C, h·w], raw (convolved at the
+/// looked-up pixels), or already through its aggregation conv and gate.
+pub(super) struct AggregationSource {
+    pub columns: Value,
+    pub convolved: bool,
+}
+
+impl AggregationSource {
+    pub(super) fn raw(g: &mut GraphBuilder, block: &Value, agg: &Aggregation) -> Self {
+        Self { columns: g.reshape(block, &[agg.conv.inp as i64, -1]), convolved: false }
     }
-    let descriptors = g.slice(&x, &[0], &[dim], &[1]);
-    let descriptors = l2_normalize(g, &descriptors, -1);
-    let weighted = g.mul(&descriptors, &tap.weight);
-    let per_tap = g.reshape(&weighted, &[4, -1, dim]);
-    let sum = g.reduce("ReduceSum", &per_tap, &[0], false);
-    l2_normalize(g, &sum, -1)
 }
 
 /// A 1×1 convolution applied to rows x [M, in] → [M, out], then ReLU if asked.

@@ -66,11 +66,16 @@ impl Tap {
 
     /// The flat pixel index (i64 [M]) of this tap in a row-major map of `width` w.
     pub fn index(&self, g: &mut GraphBuilder, width: &Value) -> Value {
-        let row = g.mul(&self.y, width);
-        let flat_index = g.add(&row, &self.x);
-        let flat_index = g.cast(&flat_index, Elem::I64);
-        g.reshape(&flat_index, &[-1])
+        flat_index(g, &self.x, &self.y, width)
     }
+}
+
+/// The flat index (i64, flattened) of pixels (x, y) in a row-major map of `width` w.
+pub fn flat_index(g: &mut GraphBuilder, x: &Value, y: &Value, width: &Value) -> Value {
+    let row = g.mul(y, width);
+    let flat_index = g.add(&row, x);
+    let flat_index = g.cast(&flat_index, Elem::I64);
+    g.reshape(&flat_index, &[-1])
 }
 
 /// The four bilinear taps of map positions (x, y) [M, 1] on a map whose last pixel is

@@ -1,21 +1,24 @@
 //! Collection runs end to end, as `man pairs`, `man extract`, `man match-pairs`, `man merge` and
-//! `man colmap` do them: every output checked against every input first, the model loaded
-//! once, one image or pair per thread, saved as it goes and resumable.
+//! `man colmap` do them: every output checked against every input first and locked for one
+//! writer, the model loaded once, one image or pair per thread, saved as it goes and
+//! resumable with the settings that made it.
 
+use std::borrow::Cow;
 use std::path::{Path, PathBuf};
 
 use super::colmap::{write_database, DatabaseOptions, DatabaseSummary};
 use super::features::{Extractor, KeypointFiles};
-use super::h5::H5File;
+use super::h5::{H5File, Kind, Settings};
 use super::jobs::{self, RunOptions, RunSummary, Shard};
 use super::matching::{pair_key, FeatureMatcher};
 use super::pairs::{exhaustive, images_of, list_images, read_image_list, read_pairs, sequential, write_pairs};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::graph::GraphKind;
-use crate::output::check_outputs;
-use crate::pipeline::{KeypointSource, LoadOptions};
+use crate::output::{check_outputs, OutputLock};
+use crate::pipeline::{KeypointSource, LoadOptions, ModelSource, DEFAULT_WEIGHTS};
 use crate::runtime::DescriptorGraph;
 use crate::vision::detect::Detector;
+use crate::weights::WEIGHTS_FILE;
 
 /// Which images of a collection: the names in a list file, or every image below a folder.
 #[derive(Clone, Copy, Debug)]
@@ -123,6 +126,69 @@ impl CollectionOptions<'_> {
     fn inputs<'b>(&self, more: impl IntoIterator<Item = &'b Path>) -> Vec<PathBuf> {
         more.into_iter().map(Path::to_path_buf).chain(self.model.model_files()).collect()
     }
+
+    /// The model's identity: a hash of its weights (or exported graph) file.
+    fn model_identity(&self) -> Result<String> {
+        let read = |path: &Path| std::fs::read(path).map(Cow::Owned).map_err(|e| Error::io(path, e));
+        let bytes = match self.model.source {
+            ModelSource::Default => Cow::Borrowed(DEFAULT_WEIGHTS),
+            ModelSource::Dir(dir) => read(&dir.join(WEIGHTS_FILE))?,
+            ModelSource::Onnx(file) => read(file)?,
+        };
+        // FNV-1a: the same on every build and platform, as a resume on another machine needs.
+        let hash = bytes.iter().fold(0xcbf2_9ce4_8422_2325_u64, |h, &b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
+        Ok(format!("weights {hash:016x}"))
+    }
+
+    /// What makes an image's features: the keypoints' source, the resize, the model (its
+    /// `model_identity`), the turned descriptors, and the float width stored.
+    fn feature_settings(&self, model: &str, keypoint_files: Option<&Path>, half: bool) -> Settings {
+        let mut settings = Settings::from([
+            ("model".into(), model.into()),
+            ("resize".into(), self.resize.map_or("none".into(), |r| r.to_string())),
+            ("rotation_search".into(), on_off(self.rotation_search)),
+            ("float".into(), if half { "float16" } else { "float32" }.into()),
+        ]);
+        match keypoint_files {
+            Some(dir) => settings.insert("keypoints".into(), format!("files in {}", dir.display())),
+            None => {
+                settings.insert("max_keypoints".into(), self.max_keypoints.to_string());
+                settings.insert("keypoints".into(), self.detector.to_string())
+            }
+        };
+        settings
+    }
+
+    /// What makes a pair's matches: the model, its threshold, the rotation search, and the
+    /// features matched (their settings, each under `features.`), whose keypoints the
+    /// matches index.
+    fn match_settings(&self, model: &str, features: Option<&Settings>) -> Settings {
+        let mut settings = Settings::from([
+            ("model".into(), model.into()),
+            ("match_threshold".into(), self.model.match_threshold.map_or("the model's".into(), |t| t.to_string())),
+            ("rotation_search".into(), on_off(self.rotation_search)),
+        ]);
+        settings.extend(features.into_iter().flatten().map(|(k, v)| (format!("{FEATURES}{k}"), v.clone())));
+        settings
+    }
+}
+
+fn on_off(flag: bool) -> String {
+    if flag { "on" } else { "off" }.into()
+}
+
+/// The prefix of the features' settings among a matches file's.
+const FEATURES: &str = "features.";
+
+/// Opens an output to complete: it must hold `kind`, made with `settings`, which it records
+/// from now on.
+fn open_output(out: &Path, kind: Kind, settings: &Settings) -> Result<H5File> {
+    let mut file = H5File::open(out)?;
+    file.expect_kind(kind, out, "-o")?;
+    file.check_settings(Some(settings), out, "-o", "this run")?;
+    file.set_kind(kind);
+    file.set_settings(settings);
+    Ok(file)
 }
 
 /// One extraction: the images, their keypoints, and what is stored.
@@ -142,12 +208,13 @@ pub struct Extraction<'a> {
 pub fn extract(extraction: &Extraction, options: &CollectionOptions, out: &Path) -> Result<RunSummary> {
     let inputs = options.inputs(extraction.names.file());
     check_outputs(&inputs.iter().map(PathBuf::as_path).collect::<Vec<_>>(), &[("-o", out)])?;
+    let _lock = OutputLock::take(out, "-o")?;
     let names = options.shard.select(&extraction.names.read()?);
+    let settings = options.feature_settings(&options.model_identity()?, extraction.keypoint_files, extraction.half);
+    let mut file = open_output(out, Kind::Features, &settings)?;
     let describer = options.describer()?;
     let keypoint_files = extraction.keypoint_files.map(|dir| KeypointFiles(dir.to_path_buf()));
     let extractor = options.extractor(&describer, extraction.images, keypoint_files, extraction.half)?;
-    let mut file = H5File::open(out)?;
-    extractor.check_resumable(&file, out)?;
     jobs::run(&names, String::clone, |n| extractor.extract(n), &mut file, Some(out), options.run_options(), "images")
 }
 
@@ -174,31 +241,47 @@ pub fn match_pairs(
     };
     let inputs = options.inputs([pairs].into_iter().chain(features_file));
     check_outputs(&inputs.iter().map(PathBuf::as_path).collect::<Vec<_>>(), &[("-o", out)])?;
+    let _lock = OutputLock::take(out, "-o")?;
     let list = options.shard.select(&read_pairs(pairs)?);
-    let matcher = options.model.single_threaded().graph(GraphKind::Matcher)?.into_matcher()?;
-    let (stored, origin) = match features {
-        FeatureSource::File(path) => (H5File::open(path)?, path),
-        FeatureSource::Images(dir) => {
-            let describer = options.describer()?;
-            let extractor = options.extractor(&describer, dir, None, false)?;
-            let names: Vec<String> = images_of(&list).into_iter().map(String::from).collect();
-            let mut file = H5File::default();
-            let extract = |n: &String| extractor.extract(n);
-            jobs::run(&names, String::clone, extract, &mut file, None, options.run_options(), "images")?;
-            (file, dir)
+    // The features, and the settings that made them (those of this run for --images).
+    let model = options.model_identity()?;
+    let (mut stored, origin, feature_settings) = match features {
+        FeatureSource::File(path) => {
+            let file = H5File::open(path)?;
+            file.expect_kind(Kind::Features, path, "--features")?;
+            let settings = file.settings(path)?;
+            (file, path, settings)
         }
+        FeatureSource::Images(dir) => (H5File::default(), dir, Some(options.feature_settings(&model, None, false))),
     };
-    let pair_matcher = FeatureMatcher { matcher: &matcher, features: &stored, origin, rotation_search: options.rotation_search };
+    let mut file = open_output(out, Kind::Matches, &options.match_settings(&model, feature_settings.as_ref()))?;
+    let matcher = options.model.single_threaded().graph(GraphKind::Matcher)?.into_matcher()?;
+    if let FeatureSource::Images(dir) = features {
+        let describer = options.describer()?;
+        let extractor = options.extractor(&describer, dir, None, false)?;
+        let names: Vec<String> = images_of(&list).into_iter().map(String::from).collect();
+        let extract = |n: &String| extractor.extract(n);
+        jobs::run(&names, String::clone, extract, &mut stored, None, options.run_options(), "images")?;
+    }
+    let pair_matcher =
+        FeatureMatcher { matcher: &matcher, features: &stored, origin, rotation_search: options.rotation_search };
     pair_matcher.check(&list)?;
-    let mut file = H5File::open(out)?;
     let key = |(a, b): &(String, String)| pair_key(a, b);
     let work = |(a, b): &(String, String)| pair_matcher.match_pair(a, b);
     jobs::run(&list, key, work, &mut file, Some(out), options.run_options(), "pairs")
 }
 
-/// `man merge`: the outputs of several shards in one file; returns its entry count.
-pub fn merge(inputs: &[&Path], out: &Path) -> Result<usize> {
+/// `man merge`: the outputs of several shards in one new file (with `force`, one that replaces
+/// an existing file); returns its entry count.
+pub fn merge(inputs: &[&Path], out: &Path, force: bool) -> Result<usize> {
     check_outputs(inputs, &[("-o", out)])?;
+    let _lock = OutputLock::take(out, "-o")?;
+    if out.exists() && !force {
+        return Err(Error::output(
+            out.display(),
+            "-o: exists, and merge writes a new file: name another, or pass --force to replace it",
+        ));
+    }
     let merged = jobs::merge(inputs)?;
     merged.save(out)?;
     Ok(merged.entries.len())
@@ -216,7 +299,21 @@ pub struct DatabaseInputs<'a> {
 /// `man colmap`: a new COLMAP database at `database` from features, matches and pairs.
 pub fn colmap_database(inputs: &DatabaseInputs, options: &DatabaseOptions, database: &Path) -> Result<DatabaseSummary> {
     check_outputs(&[inputs.features, inputs.matches, inputs.pairs], &[("--database", database)])?;
+    let _lock = OutputLock::take(database, "--database")?;
     let list = read_pairs(inputs.pairs)?;
     let (features, matches) = (H5File::open(inputs.features)?, H5File::open(inputs.matches)?);
+    features.expect_kind(Kind::Features, inputs.features, "--features")?;
+    matches.expect_kind(Kind::Matches, inputs.matches, "--matches")?;
+    // Matches index the keypoints of the features they were made from.
+    let made_from: Settings = matches
+        .settings(inputs.matches)?
+        .unwrap_or_default()
+        .into_iter()
+        .filter_map(|(k, v)| Some((k.strip_prefix(FEATURES)?.to_string(), v)))
+        .collect();
+    if !made_from.is_empty() {
+        let run = format!("the features {} were made from", inputs.matches.display());
+        features.check_settings(Some(&made_from), inputs.features, "--features", &run)?;
+    }
     write_database(database, (&features, inputs.features), (&matches, inputs.matches), &list, options)
 }

@@ -214,9 +214,9 @@ pub fn write_database(
         Features::read(entry, name, d, features.1)
     };
     let all: Vec<Features> = names.iter().map(|n| read(n)).collect::<Result<_>>()?;
-    // Written into a temporary file and renamed: an interrupted run leaves no half database.
-    let tmp = database.with_extension("db.tmp");
-    let _ = std::fs::remove_file(&tmp);
+    // Written into a temporary file and renamed: an interrupted run leaves no half database,
+    // and the next run on it (holding its `OutputLock`) removes the temporary.
+    let tmp = crate::output::temporary(database)?;
     let result = (|| -> Result<DatabaseSummary> {
         let mut db = Connection::open(&tmp).map_err(sql(database))?;
         let tx = db.transaction().map_err(sql(database))?;
@@ -278,15 +278,11 @@ pub fn write_database(
             indicatif::ProgressStyle::with_template("database {bar:30} {pos}/{len} pairs ({per_sec}, eta {eta})")
                 .expect("a valid template"),
         );
-        let mut seen = std::collections::HashSet::new();
         for (name0, name1) in pairs {
             bar.inc(1);
             let index = |n: &str| names.binary_search(&n).expect("a name of the pairs");
             let (i0, i1) = (index(name0), index(name1));
             let (id, swap) = pair_id(i0 as i64 + 1, i1 as i64 + 1);
-            if !seen.insert(id) {
-                continue; // a pair listed twice, or both ways
-            }
             let key = pair_key(name0, name1);
             let entry = matches.0.entries.get(&key).ok_or_else(|| {
                 Error::data(matches.1.display(), format!("no matches for the pair `{name0} {name1}` (group {key})"))
@@ -304,6 +300,20 @@ pub fn write_database(
             }
             let pairs_ij: Vec<[u32; 2]> =
                 matches0.iter().enumerate().filter(|(_, &j)| j >= 0).map(|(i, &j)| [i as u32, j as u32]).collect();
+            // MAN's matches are mutual, so each keypoint of image 1 is matched at most once; a
+            // file that says otherwise was not made by it, or is damaged.
+            let mut first_of = vec![None; n1];
+            for &[i, j] in &pairs_ij {
+                if let Some(earlier) = first_of[j as usize].replace(i) {
+                    return Err(Error::data(
+                        matches.1.display(),
+                        format!(
+                            "{key}: matches0 matches keypoints {earlier} and {i} of `{name0}` both to keypoint {j} \
+                             of `{name1}`: not one-to-one"
+                        ),
+                    ));
+                }
+            }
             let oriented = |m: &[[u32; 2]]| -> Vec<u8> {
                 m.iter().flat_map(|&[i, j]| if swap { [j, i] } else { [i, j] }).flat_map(u32::to_le_bytes).collect()
             };

@@ -10,6 +10,7 @@ use crate::error::{Error, Result};
 use crate::limits::Limits;
 use crate::pipeline::{prepare_image, Given, KeypointSource};
 use crate::runtime::DescriptorGraph;
+use crate::vision::keypoints::check_within;
 use crate::vision::rotation::Turn;
 
 /// Where an image's keypoints come from besides a detector: `DIR/<image name>.{json,csv,npy}`.
@@ -44,25 +45,6 @@ pub struct Extractor<'a> {
 }
 
 impl Extractor<'_> {
-    /// An output to complete must hold features of this model's width.
-    pub fn check_resumable(&self, file: &super::h5::H5File, origin: &Path) -> Result<()> {
-        if let Some((name, _)) = file.entries.iter().find(|(_, e)| e.contains_key(TURNED) != self.rotation_search) {
-            let (made, asked) = if self.rotation_search { ("without", "with") } else { ("with", "without") };
-            return Err(Error::data(
-                origin.display(),
-                format!("`{name}` was extracted {made} --rotation-search, this run is {asked} it; write elsewhere"),
-            ));
-        }
-        let d = self.describer.config.descriptor_dim;
-        match file.entries.iter().find(|(_, e)| e.get("descriptors").and_then(|a| a.shape.first()) != Some(&d)) {
-            Some((name, _)) => Err(Error::data(
-                origin.display(),
-                format!("`{name}` has no descriptors of width {d}: features of another model; write elsewhere"),
-            )),
-            None => Ok(()),
-        }
-    }
-
     /// The features entry of image `name` (relative to the images folder).
     pub fn extract(&self, name: &str) -> Result<Entry> {
         let path = self.images.join(name);
@@ -164,7 +146,17 @@ impl Features {
         }
         let floats = |a: &Array, field: &str| a.to_f32().ok_or_else(|| bad(format!("`{field}` is not float data")));
         let keypoints: Vec<[f32; 2]> = floats(kp, "keypoints")?.chunks_exact(2).map(|p| [p[0], p[1]]).collect();
-        let descriptors = rows(&floats(desc, "descriptors")?, d);
+        let descriptors = floats(desc, "descriptors")?;
+        if let Some(i) = descriptors.iter().position(|v| !v.is_finite()) {
+            let (channel, keypoint) = (i / n, i % n + 1);
+            return Err(bad(format!("the descriptor of keypoint {keypoint} is not finite in channel {channel}")));
+        }
+        let descriptors = rows(&descriptors, d);
+        if let Some(scores) = entry.get("scores") {
+            if scores.shape != [n] {
+                return Err(bad(format!("scores of shape {:?}, not ({n}): one per keypoint", scores.shape)));
+            }
+        }
         let turned = match entry.get(TURNED) {
             None => None,
             Some(a) if a.shape == [3, d, n] => {
@@ -178,9 +170,12 @@ impl Features {
             None => floats(size, "image_size")?.into_iter().map(f64::from).collect(),
         };
         let [w, h] = size[..] else { return Err(bad("image_size is not (W, H)".into())) };
-        if !(w >= 1.0 && h >= 1.0) {
+        if !(w >= 1.0 && h >= 1.0 && w.is_finite() && h.is_finite()) {
             return Err(bad(format!("image_size ({w}, {h}) is not an image size")));
         }
+        // Keypoints anywhere on the image's extent: a resize that enlarges maps the top-left
+        // pixel's centre a little below 0.
+        check_within(&keypoints, (w as usize, h as usize), 0.5).map_err(bad)?;
         Ok(Self { keypoints, descriptors, turned, image_size: (w as f32, h as f32) })
     }
 }

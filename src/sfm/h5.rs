@@ -126,22 +126,79 @@ impl Array {
 /// An entry's datasets by name.
 pub type Entry = BTreeMap<String, Array>;
 
-/// A whole file: entries by group path (`a/b.jpg` nests `b.jpg` in group `a`, as h5py does).
+/// What a file holds: the features of images (`man extract`, hloc's `features.h5`) or the
+/// matches of pairs (`man match-pairs`, hloc's `matches.h5`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kind {
+    Features,
+    Matches,
+}
+
+impl Kind {
+    const ALL: [Kind; 2] = [Kind::Features, Kind::Matches];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Kind::Features => "features",
+            Kind::Matches => "matches",
+        }
+    }
+
+    /// The dataset every entry of this kind has.
+    fn dataset(self) -> &'static str {
+        match self {
+            Kind::Features => "keypoints",
+            Kind::Matches => "matches0",
+        }
+    }
+
+    /// The command that writes files of this kind.
+    fn command(self) -> &'static str {
+        match self {
+            Kind::Features => "man extract",
+            Kind::Matches => "man match-pairs",
+        }
+    }
+}
+
+/// What made a file, setting by setting (detector, model, …): a resumed run or a merge must
+/// have made its entries the same way.
+pub type Settings = BTreeMap<String, String>;
+
+/// The root attributes MAN records: the kind, and the settings as a JSON object.
+const KIND: &str = "man.kind";
+const SETTINGS: &str = "man.settings";
+
+/// A whole file: entries by group path (`a/b.jpg` nests `b.jpg` in group `a`, as h5py does),
+/// and the root group's string attributes (hloc's readers look at datasets only).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct H5File {
     pub entries: BTreeMap<String, Entry>,
+    pub attributes: BTreeMap<String, String>,
 }
 
 impl H5File {
     /// Reads `path`; a file that does not exist is empty. An unreadable or foreign file is an
     /// error that names it (and is never overwritten).
     pub fn open(path: &Path) -> Result<Self> {
-        if !path.exists() {
-            return Ok(Self::default());
+        let meta = match std::fs::metadata(path) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Self::default()),
+            meta => meta.map_err(|e| Error::io(path, e))?,
+        };
+        let bad = |what: String| Error::data(path.display(), what);
+        if !meta.is_file() {
+            let kind = if meta.is_dir() { "a folder" } else { crate::output::special_kind(&meta) };
+            return Err(bad(format!("is {kind}, not an HDF5 file")));
         }
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-        let bad = |what: String| Error::data(path.display(), what);
         let file = hdf5_pure::File::from_bytes(bytes).map_err(|e| bad(format!("not a readable HDF5 file ({e})")))?;
+        let attributes = file
+            .root()
+            .attrs()
+            .map_err(|e| bad(format!("its attributes: {e}")))?
+            .into_iter()
+            .filter_map(|(name, value)| Some((name, value.as_str()?.to_string())))
+            .collect();
         let mut entries = BTreeMap::new();
         let mut pending = vec![String::new()];
         while let Some(prefix) = pending.pop() {
@@ -176,7 +233,109 @@ impl H5File {
             }
             pending.extend(group.groups().map_err(|e| bad(format!("{prefix}: {e}")))?.iter().map(|g| join(g)));
         }
-        Ok(Self { entries })
+        Ok(Self { entries, attributes })
+    }
+
+    /// What the file holds, as recorded or, in a file that records nothing (hloc's), as its
+    /// entries show; `None` for an empty file.
+    pub fn kind(&self, origin: &Path) -> Result<Option<Kind>> {
+        if let Some(recorded) = self.attributes.get(KIND) {
+            return Kind::ALL.into_iter().find(|k| k.name() == recorded).map(Some).ok_or_else(|| {
+                Error::data(origin.display(), format!("records the unknown kind `{recorded}` ({KIND})"))
+            });
+        }
+        let of = |entry: &Entry| Kind::ALL.into_iter().find(|k| entry.contains_key(k.dataset()));
+        let mut kinds = self.entries.iter().map(|(name, entry)| (name, of(entry)));
+        let Some((first, kind)) = kinds.next() else { return Ok(None) };
+        match kinds.find(|(_, k)| *k != kind) {
+            None => Ok(kind),
+            Some((other, _)) => Err(Error::data(
+                origin.display(),
+                format!("`{first}` and `{other}` are entries of different kinds (keypoints, matches0 or neither)"),
+            )),
+        }
+    }
+
+    /// Refuses a file that holds another kind than `kind`; `what` names it on the command line.
+    pub fn expect_kind(&self, kind: Kind, origin: &Path, what: &str) -> Result<()> {
+        match self.kind(origin)? {
+            Some(held) if held != kind => Err(Error::data(
+                origin.display(),
+                format!(
+                    "{what}: holds {} (from {}), not {}; name a {} file",
+                    held.name(),
+                    held.command(),
+                    kind.name(),
+                    kind.name()
+                ),
+            )),
+            _ => Ok(()),
+        }
+    }
+
+    /// Records what the file holds.
+    pub fn set_kind(&mut self, kind: Kind) {
+        self.attributes.insert(KIND.into(), kind.name().into());
+    }
+
+    /// The settings that made the file, if it records them.
+    pub fn settings(&self, origin: &Path) -> Result<Option<Settings>> {
+        self.attributes
+            .get(SETTINGS)
+            .map(|json| {
+                serde_json::from_str(json).map_err(|e| {
+                    Error::data(origin.display(), format!("its {SETTINGS} is not a settings object ({e})"))
+                })
+            })
+            .transpose()
+    }
+
+    pub fn set_settings(&mut self, settings: &Settings) {
+        self.attributes.insert(SETTINGS.into(), serde_json::to_string(settings).expect("strings serialise"));
+    }
+
+    /// Refuses to put this file's entries (`origin`, named `what`) beside entries made with
+    /// `settings` when they were made otherwise, naming each difference; `run` says where the
+    /// other entries come from ("this run", another input's name).
+    pub fn check_settings(&self, settings: Option<&Settings>, origin: &Path, what: &str, run: &str) -> Result<()> {
+        let recorded = match (self.settings(origin)?, settings) {
+            _ if self.entries.is_empty() => return Ok(()),
+            (None, None) => return Ok(()),
+            (None, Some(_)) => {
+                return Err(Error::data(
+                    origin.display(),
+                    format!(
+                        "{what}: its {} entries record no settings (not written by this version of man), \
+                         unlike {run}; write elsewhere",
+                        self.entries.len()
+                    ),
+                ))
+            }
+            (Some(recorded), _) => recorded,
+        };
+        let settings = settings.cloned().unwrap_or_default();
+        let none = String::from("(none)");
+        let differences: Vec<String> = recorded
+            .keys()
+            .chain(settings.keys())
+            .collect::<std::collections::BTreeSet<_>>()
+            .into_iter()
+            .filter(|key| recorded.get(*key) != settings.get(*key))
+            .map(|key| {
+                let (was, is) = (recorded.get(key).unwrap_or(&none), settings.get(key).unwrap_or(&none));
+                format!("{key}: {was} there, {is} in {run}")
+            })
+            .collect();
+        if differences.is_empty() {
+            return Ok(());
+        }
+        Err(Error::data(
+            origin.display(),
+            format!(
+                "{what}: its entries were made otherwise ({}); write elsewhere, or remove it to start afresh",
+                differences.join("; ")
+            ),
+        ))
     }
 
     /// Writes every entry, in sorted order, to `path` atomically.
@@ -210,6 +369,9 @@ impl H5File {
             }
         }
         let mut builder = hdf5_pure::FileBuilder::new();
+        for (name, value) in &self.attributes {
+            builder.set_attr(name, hdf5_pure::AttrValue::String(value.clone()));
+        }
         for (name, child) in &root.children {
             let mut group = builder.create_group(name);
             build(&mut group, child);
@@ -253,5 +415,42 @@ mod tests {
         assert_eq!(std::fs::read(&path).unwrap(), std::fs::read(&again).unwrap());
         std::fs::write(&path, b"not hdf5").unwrap();
         assert!(H5File::open(&path).unwrap_err().to_string().contains("not a readable HDF5 file"));
+        let e = H5File::open(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("is a folder, not an HDF5 file"), "{e}");
+    }
+
+    #[test]
+    fn files_record_their_kind_and_settings_and_refuse_other_ones() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("f.h5");
+        let features: Entry = [("keypoints".to_string(), Array::f32(vec![1, 2], &[1.0, 2.0], false))].into();
+        let matches: Entry = [("matches0".to_string(), Array::i16(&[-1]))].into();
+        let mut file = H5File::default();
+        file.entries.insert("a.png".into(), features.clone());
+        // A file without attributes (hloc's) is known by its entries.
+        assert_eq!(file.kind(&path).unwrap(), Some(Kind::Features));
+        let settings = Settings::from([("keypoints".to_string(), "harris".to_string())]);
+        file.set_kind(Kind::Features);
+        file.set_settings(&settings);
+        file.save(&path).unwrap();
+        let read = H5File::open(&path).unwrap();
+        assert_eq!(read, file);
+        assert_eq!(read.settings(&path).unwrap(), Some(settings.clone()));
+        let e = read.expect_kind(Kind::Matches, &path, "-o").unwrap_err().to_string();
+        assert!(e.contains("f.h5: -o: holds features (from man extract), not matches"), "{e}");
+        read.check_settings(Some(&settings), &path, "-o", "this run").unwrap();
+        let other = Settings::from([("keypoints".to_string(), "fast".to_string())]);
+        let e = read.check_settings(Some(&other), &path, "-o", "this run").unwrap_err().to_string();
+        assert!(e.contains("keypoints: harris there, fast in this run"), "{e}");
+        // Entries that record nothing are not completed with entries made some way.
+        let e = H5File { entries: read.entries.clone(), ..H5File::default() }
+            .check_settings(Some(&settings), &path, "-o", "this run")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("record no settings"), "{e}");
+        file.entries.insert("b.png/a.png".into(), matches);
+        file.attributes.clear();
+        let e = file.kind(&path).unwrap_err().to_string();
+        assert!(e.contains("different kinds"), "{e}");
     }
 }

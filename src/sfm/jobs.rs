@@ -127,7 +127,8 @@ pub fn run<T: Sync>(
     });
     bar.finish_and_clear();
     if let Some(out) = out {
-        if since_save > 0 || !out.exists() {
+        // A run that did nothing writes its (empty) output only when it succeeded.
+        if since_save > 0 || (!out.exists() && failure.is_none()) {
             file.save(out)?;
         }
     }
@@ -139,14 +140,26 @@ pub fn run<T: Sync>(
     Ok(RunSummary { done, skipped, seconds_per_item })
 }
 
-/// Every entry of `inputs` in one file; an entry in several inputs must be the same in each.
+/// Every entry of `inputs` in one file, with what the first records of their kind and
+/// settings: the inputs must hold one kind, made the same way, and an entry in several inputs
+/// must be the same in each.
 pub fn merge(inputs: &[&Path]) -> Result<H5File> {
     let mut merged = H5File::default();
-    for input in inputs {
+    for (k, input) in inputs.iter().enumerate() {
         if !input.exists() {
             return Err(Error::data(input.display(), "no such file"));
         }
-        for (name, entry) in H5File::open(input)?.entries {
+        let file = H5File::open(input)?;
+        let first = inputs[0];
+        if k == 0 {
+            merged.attributes = file.attributes.clone();
+        } else {
+            if let Some(kind) = merged.kind(first)? {
+                file.expect_kind(kind, input, "merge")?;
+            }
+            file.check_settings(merged.settings(first)?.as_ref(), input, "merge", &first.display().to_string())?;
+        }
+        for (name, entry) in file.entries {
             match merged.entries.get(&name) {
                 Some(existing) if *existing != entry => {
                     return Err(Error::data(
@@ -202,7 +215,10 @@ mod tests {
         assert_eq!(all.entries["k3"]["v"].to_i64().unwrap(), vec![3]);
         // Merging two shards of the whole gives the whole; a conflicting entry is refused.
         let (a, b) = (dir.path().join("a.h5"), dir.path().join("b.h5"));
-        let mut part = H5File { entries: all.entries.iter().take(3).map(|(k, v)| (k.clone(), v.clone())).collect() };
+        let mut part = H5File {
+            entries: all.entries.iter().take(3).map(|(k, v)| (k.clone(), v.clone())).collect(),
+            ..H5File::default()
+        };
         part.save(&a).unwrap();
         part.entries = all.entries.iter().skip(2).map(|(k, v)| (k.clone(), v.clone())).collect();
         part.save(&b).unwrap();

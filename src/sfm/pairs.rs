@@ -1,7 +1,8 @@
 //! Pair lists in hloc's format (`name0 name1` per line) from an image list: every pair, or
 //! the neighbours of each image in a sequence plus sparse loop-closure candidates.
 
-use std::path::{Path, PathBuf};
+use std::collections::HashSet;
+use std::path::{Component, Path, PathBuf};
 
 use crate::error::{Error, Result};
 
@@ -14,22 +15,36 @@ pub fn read_image_list(path: &Path) -> Result<Vec<String>> {
 }
 
 /// Every image file below `dir`, by its path relative to `dir` with `/` separators, sorted.
+/// Links are followed, each real folder and file once: a folder reached again (a link loop,
+/// or a second link to it) is not walked again, and a file reached under several names is
+/// listed under the first in sorted order.
 pub fn list_images(dir: &Path) -> Result<Vec<String>> {
-    let mut names = Vec::new();
+    let canonical = |path: &Path| std::fs::canonicalize(path).map_err(|e| Error::io(path, e));
+    let mut found: Vec<(String, PathBuf)> = Vec::new();
+    let mut walked = HashSet::from([canonical(dir)?]);
     let mut folders = vec![PathBuf::new()];
     while let Some(relative) = folders.pop() {
-        let entries = std::fs::read_dir(dir.join(&relative)).map_err(|e| Error::io(dir.join(&relative), e))?;
-        for entry in entries {
-            let entry = entry.map_err(|e| Error::io(dir.join(&relative), e))?;
-            let name = relative.join(entry.file_name());
-            if entry.path().is_dir() {
-                folders.push(name);
-            } else if is_image(&name) {
-                names.push(name.to_string_lossy().replace('\\', "/"));
+        let folder = dir.join(&relative);
+        let mut entries = std::fs::read_dir(&folder)
+            .and_then(|entries| entries.map(|e| e.map(|e| e.file_name())).collect::<std::io::Result<Vec<_>>>())
+            .map_err(|e| Error::io(&folder, e))?;
+        // In sorted order, so that the name a folder reached twice is walked under never
+        // depends on the order the system lists a folder in.
+        entries.sort();
+        for file_name in entries {
+            let (name, path) = (relative.join(&file_name), folder.join(&file_name));
+            if path.is_dir() {
+                if walked.insert(canonical(&path)?) {
+                    folders.push(name);
+                }
+            } else if is_image(&name) && path.is_file() {
+                found.push((name.to_string_lossy().replace('\\', "/"), canonical(&path)?));
             }
         }
     }
-    names.sort();
+    found.sort();
+    let mut listed = HashSet::new();
+    let names = found.into_iter().filter(|(_, real)| listed.insert(real.clone())).map(|(name, _)| name).collect();
     check_names(names, dir)
 }
 
@@ -48,12 +63,31 @@ fn check_names(names: Vec<String>, origin: &Path) -> Result<Vec<String>> {
             format!("`{bad}`: hloc's pairs format has no room for spaces in names"),
         ));
     }
+    names.iter().try_for_each(|name| check_relative(name, origin))?;
     let mut sorted = names.clone();
     sorted.sort();
     if let Some(w) = sorted.windows(2).find(|w| w[0] == w[1]) {
         return Err(Error::data(origin.display(), format!("`{}` is listed twice", w[0])));
     }
     Ok(names)
+}
+
+/// An image name must stay inside the images folder it is relative to (and be a group path of
+/// the HDF5 files): no absolute path, no `..`, no empty or `.` component.
+fn check_relative(name: &str, origin: &Path) -> Result<()> {
+    let inside = !name.is_empty()
+        && !name.starts_with('/')
+        && name.split('/').all(|part| !part.is_empty() && part != ".")
+        && Path::new(name).components().all(|c| matches!(c, Component::Normal(_)));
+    if inside {
+        return Ok(());
+    }
+    Err(Error::data(
+        origin.display(),
+        format!(
+            "`{name}`: image names are relative to the images folder and stay inside it (no absolute path, no `..`)"
+        ),
+    ))
 }
 
 /// Every unordered pair once, (i, j) with i < j in list order.
@@ -86,16 +120,27 @@ pub fn sequential(names: &[String], window: usize, loop_closure: usize) -> Resul
 }
 
 /// Reads hloc's pairs file: `name0 name1` per line (blank lines and `#` comments skipped).
+/// A pair listed again, in either order, is matched once, at its first line: hloc's
+/// retrieval lists both orders of two images that retrieve each other, and hloc matches them
+/// once too.
 pub fn read_pairs(path: &Path) -> Result<Vec<(String, String)>> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     let mut pairs = Vec::new();
+    let mut seen = HashSet::new();
     for (i, line) in text.lines().enumerate() {
         let line = line.trim();
         if line.is_empty() || line.starts_with('#') {
             continue;
         }
         match line.split_whitespace().collect::<Vec<_>>()[..] {
-            [a, b] if a != b => pairs.push((a.to_string(), b.to_string())),
+            [a, b] if a != b => {
+                check_relative(a, path)?;
+                check_relative(b, path)?;
+                let unordered = if a < b { (a, b) } else { (b, a) };
+                if seen.insert(unordered) {
+                    pairs.push((a.to_string(), b.to_string()));
+                }
+            }
             [_, _] => return Err(Error::data(path.display(), format!("line {}: an image paired with itself", i + 1))),
             _ => return Err(Error::data(path.display(), format!("line {}: expected `name0 name1`", i + 1))),
         }
@@ -166,5 +211,35 @@ mod tests {
         assert_eq!(read_pairs(&pairs).unwrap(), exhaustive(&names(3)));
         std::fs::write(&pairs, "a.jpg b.jpg c.jpg\n").unwrap();
         assert!(read_pairs(&pairs).unwrap_err().to_string().contains("line 1"));
+        // A pair again, in either order, is matched once, at its first line.
+        std::fs::write(&pairs, "a.jpg b.jpg\nb.jpg c.jpg\na.jpg b.jpg\nb.jpg a.jpg\n").unwrap();
+        let once = [("a.jpg".to_string(), "b.jpg".to_string()), ("b.jpg".into(), "c.jpg".into())];
+        assert_eq!(read_pairs(&pairs).unwrap(), once);
+        // Names that leave the images folder are refused by name, in lists and pairs alike.
+        for name in ["/etc/passwd.png", "../up.png", "a/../../up.png", "a//b.png", "./x.png"] {
+            std::fs::write(&list, format!("x.png\n{name}\n")).unwrap();
+            let e = read_image_list(&list).unwrap_err().to_string();
+            assert!(e.contains("list.txt") && e.contains(&format!("`{name}`")) && e.contains("stay inside"), "{e}");
+            std::fs::write(&pairs, format!("x.png {name}\n")).unwrap();
+            let e = read_pairs(&pairs).unwrap_err().to_string();
+            assert!(e.contains(&format!("`{name}`")) && e.contains("stay inside"), "{e}");
+        }
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn links_are_followed_once_per_real_folder_and_file() {
+        use std::os::unix::fs::symlink;
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(dir.path().join("a")).unwrap();
+        for name in ["x.png", "a/y.png"] {
+            std::fs::write(dir.path().join(name), b"").unwrap();
+        }
+        // A loop to the folder itself, one to a parent, a second name of a folder and of a file.
+        symlink(".", dir.path().join("self")).unwrap();
+        symlink("..", dir.path().join("a/up")).unwrap();
+        symlink("a", dir.path().join("b")).unwrap();
+        symlink("x.png", dir.path().join("z.png")).unwrap();
+        assert_eq!(list_images(dir.path()).unwrap(), ["a/y.png", "x.png"]);
     }
 }

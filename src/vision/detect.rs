@@ -24,6 +24,9 @@ pub enum Detector {
     /// The backbone's own keypoint score map (`alike` backbones): the same network serves
     /// as detector and γ. Needs the model, see `score_map_keypoints`.
     Alike,
+    /// ALIKED's keypoints from an `aliked` backbone's score map, as ALIKED's DKD finds them
+    /// (`dkd::dkd_keypoints`, sub-pixel). Needs the model.
+    Aliked,
 }
 
 named_choices!(Detector, "detector", {
@@ -32,6 +35,7 @@ named_choices!(Detector, "detector", {
     ShiTomasi => "shi-tomasi",
     Grid => "grid",
     Alike => "alike",
+    Aliked => "aliked",
 });
 
 /// Radius of the score map's non-maximum suppression and of the border it ignores.
@@ -64,10 +68,10 @@ pub fn detect(image: &Image, detector: Detector, max_keypoints: usize) -> Result
             let response = structure_response(image, detector);
             response.iter().enumerate().map(|(i, &r)| (i % w, i / w, r)).collect()
         }
-        Detector::Alike => {
-            return Err(Error::Argument(
-                "the alike detector reads the model's score map: get keypoints with score_map_keypoints".into(),
-            ))
+        Detector::Alike | Detector::Aliked => {
+            return Err(Error::Argument(format!(
+                "the {detector} detector reads the model's score map: resolve it with the model first"
+            )))
         }
     };
     let max = scored.iter().map(|c| c.2).fold(0.0f32, f32::max);

@@ -9,6 +9,9 @@ use crate::error::{Error, Result};
 pub const DKD_RADIUS: usize = 2;
 /// Temperature of the refinement's softmax over the raw scores.
 pub const DKD_TEMPERATURE: f64 = 0.1;
+/// ALIKED's own detection threshold (its `scores_th`): `--detector aliked` keeps the maxima
+/// above it, at most `--max-keypoints` of them.
+pub const DKD_THRESHOLD: f32 = 0.2;
 
 /// A pixel coordinate in [−1, 1] as ALIKED normalises it: x / last · 2 − 1, where `last` is
 /// W − 1 for x and H − 1 for y (align_corners).

@@ -39,12 +39,17 @@ pub fn read_keypoints(path: &Path, image_size: (usize, usize)) -> Result<Vec<[f3
 
 /// Every keypoint must be finite and inside the image: 0 ≤ x < W, 0 ≤ y < H. Keypoints are
 /// numbered from 1, as the rows of the file that holds them.
-pub fn check_inside(points: &[[f32; 2]], (w, h): (usize, usize)) -> Result<(), String> {
+pub fn check_inside(points: &[[f32; 2]], size: (usize, usize)) -> Result<(), String> {
+    check_within(points, size, 0.0)
+}
+
+/// The same, with `margin` pixels beyond each edge allowed: −margin ≤ x < W + margin.
+pub fn check_within(points: &[[f32; 2]], (w, h): (usize, usize), margin: f32) -> Result<(), String> {
     for (i, &[x, y]) in (1..).zip(points) {
         if !(x.is_finite() && y.is_finite()) {
             return Err(format!("keypoint {i} has a non-finite coordinate ({x}, {y})"));
         }
-        if x < 0.0 || y < 0.0 || x >= w as f32 || y >= h as f32 {
+        if x < -margin || y < -margin || x >= w as f32 + margin || y >= h as f32 + margin {
             return Err(format!("keypoint {i} at ({x}, {y}) is outside the {w}x{h} image"));
         }
     }
@@ -135,7 +140,14 @@ fn check_npy_size(bytes: &[u8]) -> Result<(), String> {
         .map(str::trim)
         .filter(|d| !d.is_empty())
         .try_fold(1u128, |acc, d| d.parse::<u128>().ok().and_then(|d| acc.checked_mul(d)));
-    let item = if header.contains("f8") { 8 } else { 4 };
+    // The element size is the dtype's; a dtype keypoints cannot have is named as such, not
+    // taken for a short file.
+    let item = match header.split("'descr':").nth(1).and_then(|d| d.split('\'').nth(1)) {
+        Some(descr) if descr.ends_with("f8") => 8,
+        Some(descr) if descr.ends_with("f4") => 4,
+        Some(descr) => return Err(format!("dtype '{descr}': keypoints are float32 or float64")),
+        None => return Ok(()),
+    };
     let data = (bytes.len() - (start + length)) as u128;
     match elements.and_then(|e| e.checked_mul(item)) {
         Some(needed) if needed <= data => Ok(()),
@@ -216,6 +228,20 @@ mod tests {
         assert!(err("k.npy", &scalar).contains("a scalar"));
         let ints = npy(&|b| ndarray::arr2(&[[1i32, 2]]).write_npy(b).unwrap());
         assert!(err("k.npy", &ints).contains("float32 or float64"));
+        // Narrower elements than float32 are a dtype error, not a short file.
+        let narrow = [
+            ("u1", npy(&|b| ndarray::arr2(&[[1u8, 2], [3, 4]]).write_npy(b).unwrap())),
+            ("b1", npy(&|b| ndarray::arr2(&[[true, false]]).write_npy(b).unwrap())),
+            ("f2", {
+                // float32's header with float16's descriptor and as many bytes as float16 takes.
+                let at = good.windows(3).position(|w| w == b"<f4").unwrap();
+                [&good[..at], b"<f2", &good[at + 3..good.len() - 8]].concat()
+            }),
+        ];
+        for (dtype, file) in narrow {
+            let e = err("k.npy", &file);
+            assert!(e.contains("dtype") && e.contains(dtype) && !e.contains("truncated"), "{e}");
+        }
         let huge =
             std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fuzz-corpus/keypoints/huge-shape.npy")).unwrap();
         assert!(err("k.npy", &huge).contains("shape (1000000000000, 2) needs more data than the 17 bytes"));

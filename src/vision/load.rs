@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use image::imageops::FilterType;
-use image::{ImageBuffer, Luma};
+use image::{ImageBuffer, ImageDecoder, Luma};
 
 use crate::error::{Error, Result};
 use crate::image::Image;
@@ -12,10 +12,27 @@ use crate::image::Image;
 /// Loads an image file as f32 in [0, 1]: gray for `channels` = 1; for 3, RGB as stored (a
 /// grayscale file is replicated, as an RGB backbone wants).
 pub fn load_image(path: &Path, channels: usize) -> Result<Image> {
+    load_image_checked(path, channels, |_, _| Ok(()))
+}
+
+/// The same, with `check` shown the image's size (W, H) and the bytes decoding it takes (the
+/// decoder's buffer and the f32 copies made from it) as its header gives them, before a pixel
+/// is decoded: a small file may hold a huge image.
+pub fn load_image_checked(
+    path: &Path,
+    channels: usize,
+    check: impl FnOnce((usize, usize), u64) -> Result<()>,
+) -> Result<Image> {
     refuse_truncated_jpeg(path)?;
     let reader = image::ImageReader::open(path).map_err(|e| Error::io(path, e))?;
     let reader = reader.with_guessed_format().map_err(|e| Error::io(path, e))?;
-    let decoded = reader.decode().map_err(|e| Error::image(path.display(), "cannot decode image").caused_by(e))?;
+    let undecodable = |e| Error::image(path.display(), "cannot decode image").caused_by(e);
+    let decoder = reader.into_decoder().map_err(undecodable)?;
+    let (w, h) = decoder.dimensions();
+    // RGB is converted twice: to interleaved f32, then to planes.
+    let copies = 4 * channels as u64 * if channels == 1 { 1 } else { 2 };
+    check((w as usize, h as usize), decoder.total_bytes().saturating_add(copies * w as u64 * h as u64))?;
+    let decoded = image::DynamicImage::from_decoder(decoder).map_err(undecodable)?;
     let (w, h) = (decoded.width() as usize, decoded.height() as usize);
     if channels == 1 {
         return Image::new(w, h, decoded.to_luma32f().into_raw());
