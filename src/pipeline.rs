@@ -7,6 +7,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 use crate::choice::Choice;
+use crate::config::BackboneKind;
 use crate::error::{Error, Result};
 use crate::geometry::essential::consistent_matches;
 use crate::geometry::homography::Homography;
@@ -15,7 +16,6 @@ use crate::image::{Image, MIN_SIDE};
 use crate::limits::Limits;
 use crate::output::{check_outputs, write_atomic};
 use crate::runtime::{BackboneGraph, GraphOutputs, Model, PairGraphs, RuntimeKind, RuntimeOptions};
-use crate::config::BackboneKind;
 use crate::vision::detect::{detect, score_map_keypoints, Detector};
 use crate::vision::dkd::{dkd_keypoints, DKD_THRESHOLD};
 use crate::vision::keypoints::{check_inside, read_keypoints};

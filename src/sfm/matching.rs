@@ -56,39 +56,40 @@ impl FeatureMatcher<'_> {
     /// The matches entry of one pair.
     pub fn match_pair(&self, name0: &str, name1: &str) -> Result<Entry> {
         let (a, b) = (self.features(name0)?, self.features(name1)?);
-        let out =
-            match (self.rotation_search, &b.turned) {
-                (false, _) => self.matcher.match_descriptors(
-                    [&a.keypoints, &b.keypoints],
-                    [&a.descriptors, &b.descriptors],
-                    [a.image_size, b.image_size],
-                )?,
-                (true, None) => return Err(Error::data(
+        let out = match (self.rotation_search, &b.turned) {
+            (false, _) => self.matcher.match_descriptors(
+                [&a.keypoints, &b.keypoints],
+                [&a.descriptors, &b.descriptors],
+                [a.image_size, b.image_size],
+            )?,
+            (true, None) => {
+                return Err(Error::data(
                     self.origin.display(),
                     format!(
                         "`{name1}` has no {TURNED}: extract with --rotation-search for match-pairs --rotation-search"
                     ),
-                )),
-                (true, Some(turned)) => {
-                    let pixels = |(w, h): (f32, f32)| (w.round() as usize, h.round() as usize);
-                    let (size0, size1) = (pixels(a.image_size), pixels(b.image_size));
-                    let descriptors = std::iter::once(&b.descriptors).chain(turned);
-                    let outputs = Turn::ALL
-                        .iter()
-                        .zip(descriptors)
-                        .map(|(turn, d1)| {
-                            let kp1: Vec<[f32; 2]> = b.keypoints.iter().map(|&p| turn.point(p, size1)).collect();
-                            let (w, h) = turn.size(size1);
-                            self.matcher.match_descriptors(
-                                [&a.keypoints, &kp1],
-                                [&a.descriptors, d1],
-                                [a.image_size, (w as f32, h as f32)],
-                            )
-                        })
-                        .collect::<Result<Vec<_>>>()?;
-                    best_turn(outputs, [&a.keypoints, &b.keypoints], [size0, size1]).0
-                }
-            };
+                ))
+            }
+            (true, Some(turned)) => {
+                let pixels = |(w, h): (f32, f32)| (w.round() as usize, h.round() as usize);
+                let (size0, size1) = (pixels(a.image_size), pixels(b.image_size));
+                let descriptors = std::iter::once(&b.descriptors).chain(turned);
+                let outputs = Turn::ALL
+                    .iter()
+                    .zip(descriptors)
+                    .map(|(turn, d1)| {
+                        let kp1: Vec<[f32; 2]> = b.keypoints.iter().map(|&p| turn.point(p, size1)).collect();
+                        let (w, h) = turn.size(size1);
+                        self.matcher.match_descriptors(
+                            [&a.keypoints, &kp1],
+                            [&a.descriptors, d1],
+                            [a.image_size, (w as f32, h as f32)],
+                        )
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                best_turn(outputs, [&a.keypoints, &b.keypoints], [size0, size1]).0
+            }
+        };
         let matches0: Vec<i16> = out.matches.matches0.iter().map(|&j| j as i16).collect();
         let scores: Vec<f32> = out.matches.scores0.clone();
         Ok([
