@@ -132,7 +132,8 @@ pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::Mod
                 (descriptors, image_size(&mut g, image))
             });
             let [(desc0, size0), (desc1, size1)] = sides;
-            matcher_core(&mut g, [&kp0, &kp1], [&desc0, &desc1], [&size0, &size1], iterations, options);
+            let sides = Sides { keypoints: [kp0, kp1], descriptors: [desc0, desc1], sizes: [size0, size1] };
+            matcher_core(&mut g, &sides, iterations, options);
             format!(
                 "MAN full graph ({iterations} Sinkhorn iterations): images and keypoints in, \
                  matches out. Needs M >= 1 and N >= 1 keypoints (ArgMax over an empty axis fails \
@@ -143,8 +144,8 @@ pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::Mod
         GraphKind::Matcher => {
             let names =
                 MatcherInputs { keypoints: io::KEYPOINTS, descriptors: io::DESCRIPTORS, sizes: io::IMAGE_SIZES };
-            let [kp0, kp1, desc0, desc1, size0, size1] = matcher_inputs(&mut g, &names, keypoint_doc);
-            matcher_core(&mut g, [&kp0, &kp1], [&desc0, &desc1], [&size0, &size1], iterations, options);
+            let sides = matcher_inputs(&mut g, &names, keypoint_doc);
+            matcher_core(&mut g, &sides, iterations, options);
             format!(
                 "MAN matcher graph ({iterations} Sinkhorn iterations): keypoints and descriptors \
                  in, matches out. Needs M >= 1 and N >= 1 keypoints (ArgMax over an empty axis \
@@ -158,8 +159,8 @@ pub fn build_graph(weights: &Weights, options: &ExportOptions) -> Result<pb::Mod
                 descriptors: colmap::DESCRIPTORS,
                 sizes: colmap::IMAGE_SIZES,
             };
-            let [kp0, kp1, desc0, desc1, size0, size1] = matcher_inputs(&mut g, &names, keypoint_doc);
-            let matches = match_values(&mut g, [&kp0, &kp1], [&desc0, &desc1], [&size0, &size1], iterations, options);
+            let sides = matcher_inputs(&mut g, &names, keypoint_doc);
+            let matches = match_values(&mut g, &sides, iterations, options);
             let m = [Dim::Named("M")];
             let matches0 = g.reshape(&matches.matches.matches0, &[-1]);
             let scores0 = g.reshape(&matches.matches.scores0, &[-1]);
@@ -210,9 +211,16 @@ struct MatcherInputs {
     sizes: [&'static str; 2],
 }
 
-/// A matcher graph's inputs, in their order: keypoints [K, 2], descriptors [K, D] and image
-/// sizes [1, 2] of both images.
-fn matcher_inputs(g: &mut GraphBuilder, names: &MatcherInputs, keypoint_doc: &str) -> [Value; 6] {
+/// What the matcher reads of each image: keypoints [K, 2], descriptors [K, D], (W, H) [1, 2].
+struct Sides {
+    keypoints: [Value; 2],
+    descriptors: [Value; 2],
+    sizes: [Value; 2],
+}
+
+/// A matcher graph's inputs, declared in their order: the keypoints, descriptors and image
+/// sizes of both images.
+fn matcher_inputs(g: &mut GraphBuilder, names: &MatcherInputs, keypoint_doc: &str) -> Sides {
     let d = g.weights().config.descriptor_dim as i64;
     let kp0 = keypoints_input(g, names.keypoints[0], "M", keypoint_doc);
     let kp1 = keypoints_input(g, names.keypoints[1], "N", keypoint_doc);
@@ -223,9 +231,8 @@ fn matcher_inputs(g: &mut GraphBuilder, names: &MatcherInputs, keypoint_doc: &st
     let size_dims = [Dim::Fixed(1), Dim::Fixed(2)];
     let size0 = g.input(names.sizes[0], Elem::F32, &size_dims, "(W, H) of image 0");
     let size1 = g.input(names.sizes[1], Elem::F32, &size_dims, "(W, H) of image 1");
-    let desc0 = g.reshape(&desc0, &[-1, d]);
-    let desc1 = g.reshape(&desc1, &[-1, d]);
-    [kp0, kp1, desc0, desc1, size0, size1]
+    let descriptors = [g.reshape(&desc0, &[-1, d]), g.reshape(&desc1, &[-1, d])];
+    Sides { keypoints: [kp0, kp1], descriptors, sizes: [size0, size1] }
 }
 
 /// What the matcher computes that its outputs are made of.
@@ -237,19 +244,12 @@ struct MatchValues {
 }
 
 /// Everything after the descriptors: kenc, GNN, final_proj, arms, Sinkhorn, matches.
-fn match_values(
-    g: &mut GraphBuilder,
-    keypoints: [&Value; 2],
-    descriptors: [&Value; 2],
-    image_sizes: [&Value; 2],
-    iterations: usize,
-    options: &ExportOptions,
-) -> MatchValues {
+fn match_values(g: &mut GraphBuilder, sides: &Sides, iterations: usize, options: &ExportOptions) -> MatchValues {
     let config = &g.weights().config;
     let [x0, x1] = [0, 1].map(|i| {
-        let pn = kenc::normalize_keypoints(g, keypoints[i], image_sizes[i]);
+        let pn = kenc::normalize_keypoints(g, &sides.keypoints[i], &sides.sizes[i]);
         let encoded = kenc::keypoint_encoder(g, &pn);
-        g.add(descriptors[i], &encoded)
+        g.add(&sides.descriptors[i], &encoded)
     });
     let (f0, f1) = gnn::gnn(g, &x0, &x1);
     let f0 = arms::final_proj(g, &f0);
@@ -269,16 +269,8 @@ fn match_values(
 
 /// The matcher and the outputs of design §4: matches and scores of both images, and the log
 /// assignment and auxiliary heads when asked.
-fn matcher_core(
-    g: &mut GraphBuilder,
-    keypoints: [&Value; 2],
-    descriptors: [&Value; 2],
-    image_sizes: [&Value; 2],
-    iterations: usize,
-    options: &ExportOptions,
-) {
-    let MatchValues { matches, transport, potentials, features } =
-        match_values(g, keypoints, descriptors, image_sizes, iterations, options);
+fn matcher_core(g: &mut GraphBuilder, sides: &Sides, iterations: usize, options: &ExportOptions) {
+    let MatchValues { matches, transport, potentials, features } = match_values(g, sides, iterations, options);
     let m = |count| [Dim::Fixed(1), Dim::Named(count)];
     let index_doc = "index of the match in the other image, -1 if unmatched";
     let score_doc = "match confidence (minimum over the arms), 0 if unmatched";
