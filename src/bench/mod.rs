@@ -215,11 +215,8 @@ impl<'a> Case<'a> {
         options.sinkhorn_iterations = Some(self.iterations);
         options.sinkhorn_form = self.form;
         let bytes = encode(&build_graph(self.weights, &options)?);
-        let runtime = RuntimeOptions {
-            ort_optimisation: self.ort,
-            tract_kernels: self.kernels,
-            ..RuntimeOptions::new(self.runtime, threads)
-        };
+        let runtime =
+            RuntimeOptions::new(self.runtime, threads).with_tract_kernels(self.kernels).with_ort_optimisation(self.ort);
         Model::from_bytes(&bytes, "bench graph", &runtime)
     }
 

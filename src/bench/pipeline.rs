@@ -49,11 +49,8 @@ struct Flavour {
 impl Flavour {
     /// The model of `source` in this flavour's runtime.
     fn options<'a>(&self, source: ModelSource<'a>, threads: usize) -> LoadOptions<'a> {
-        let runtime = RuntimeOptions {
-            ort_optimisation: self.ort,
-            tract_kernels: self.kernels,
-            ..RuntimeOptions::new(self.runtime, threads)
-        };
+        let runtime =
+            RuntimeOptions::new(self.runtime, threads).with_tract_kernels(self.kernels).with_ort_optimisation(self.ort);
         LoadOptions::new(source, runtime)
     }
 }

@@ -132,6 +132,10 @@ impl RuntimeOptions {
         Self { tract_kernels, ..self }
     }
 
+    pub fn with_ort_optimisation(self, ort_optimisation: OrtOptimisation) -> Self {
+        Self { ort_optimisation, ..self }
+    }
+
     pub fn with_limits(self, limits: Limits) -> Self {
         Self { limits, ..self }
     }
